@@ -1,0 +1,17 @@
+"""Gymnasium environment for occlusion-free IBVS: ``import occlusion_ibvs_env`` registers
+``OcclusionIBVS-v0``.
+
+Modules, one job each: :mod:`config` (typed defaults and validation), :mod:`puma` (DH
+kinematics and URDF), :mod:`camera` (intrinsics and mount), :mod:`scene` (target and moving
+obstacle), :mod:`sim` (the only PyBullet importer), :mod:`render` (image overlays) and
+:mod:`env` (the Gymnasium env).
+"""
+
+from gymnasium.envs.registration import register
+
+from occlusion_ibvs_env.config import EnvConfig
+from occlusion_ibvs_env.env import OcclusionIBVSEnv
+
+register(id="OcclusionIBVS-v0", entry_point="occlusion_ibvs_env.env:OcclusionIBVSEnv")
+
+__all__ = ["EnvConfig", "OcclusionIBVSEnv"]

@@ -1,0 +1,219 @@
+"""Typed configuration of the environment: the one place where defaults live.
+
+YAML files hold only overrides (``configs/env/default.yaml`` restates the defaults for
+readability). :meth:`EnvConfig.from_yaml` and keyword overrides both go through
+:meth:`EnvConfig.replace`, which validates: an unknown field or an impossible value raises
+``ValueError`` naming the field and the value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+OBSTACLE_MOTIONS = ("static", "pingpong", "constant")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """All settings of ``OcclusionIBVS-v0``. Units: metres, seconds, degrees, pixels.
+
+    Camera
+        ``image_width``, ``image_height`` (px), ``focal_px`` (px), ``principal_point``
+        (px; ``None`` means the image centre). ``camera_offset`` is the camera position in
+        the flange frame (m) and ``camera_rpy_deg`` its fixed orientation (roll-pitch-yaw,
+        deg) in the flange frame; the default ``(0, 0, -90)`` makes the image upright when
+        the flange points along world ``+x`` with its ``x`` axis down.
+    Control
+        ``dt`` (s) control period; ``max_linear_speed`` (m/s) and ``max_angular_speed``
+        (rad/s) scale the normalized action; ``joint_rate_limit`` (rad/s) caps each joint
+        rate; ``dls_damping`` is the damping ``lambda`` of the least-squares inverse.
+    Scene
+        ``desired_joint_angles_deg`` fixes the desired camera pose; the target square
+        (side ``target_size``) faces it at ``target_distance`` along the optical axis.
+        ``initial_joint_angles_deg`` is the start; ``initial_joint_noise_deg`` adds a
+        uniform perturbation per joint at reset.
+    Obstacle
+        A sphere of radius ``obstacle_radius`` moving from ``obstacle_start`` towards
+        ``obstacle_end`` (world, m) at ``obstacle_speed`` (m/s): ``"pingpong"`` bounces
+        between them, ``"constant"`` keeps going, ``"static"`` stays at the start.
+        ``obstacle_start_jitter`` (m) and ``obstacle_speed_jitter`` (fraction) randomise
+        them at reset.
+    Measurement
+        ``noise_std_px``: standard deviation of the Gaussian pixel noise on every observed
+        feature and on the obstacle centre (default ``sqrt(10)``, the paper's variance of
+        10 px^2; 0 means exact). Depths are exact.
+    Episode
+        ``max_steps`` (truncation), ``success_threshold_px`` (mean true pixel error),
+        ``terminate_on_success``, and the reward weights ``reward_*``.
+    """
+
+    # camera
+    image_width: int = 640
+    image_height: int = 480
+    focal_px: float = 800.0
+    principal_point: tuple[float, float] | None = None
+    camera_offset: tuple[float, float, float] = (0.0, 0.0, 0.06)
+    camera_rpy_deg: tuple[float, float, float] = (0.0, 0.0, -90.0)
+    # control
+    dt: float = 0.02
+    max_linear_speed: float = 0.25
+    max_angular_speed: float = 0.6
+    joint_rate_limit: float = 2.0
+    dls_damping: float = 0.01
+    # scene
+    desired_joint_angles_deg: tuple[float, ...] = (0.0, 45.0, -180.0, 0.0, 45.0, 0.0)
+    initial_joint_angles_deg: tuple[float, ...] = (-6.6, 58.8, -216.9, -8.1, 72.3, 33.1)
+    initial_joint_noise_deg: float = 2.0
+    target_distance: float = 0.5
+    target_size: float = 0.16
+    # obstacle
+    obstacle_radius: float = 0.025
+    obstacle_start: tuple[float, float, float] = (0.85, 0.05, 0.63)
+    obstacle_end: tuple[float, float, float] = (0.85, -0.40, 0.63)
+    obstacle_speed: float = 0.12
+    obstacle_motion: str = "pingpong"
+    obstacle_start_jitter: float = 0.03
+    obstacle_speed_jitter: float = 0.2
+    # measurement
+    noise_std_px: float = math.sqrt(10.0)
+    # episode
+    max_steps: int = 500
+    success_threshold_px: float = 5.0
+    terminate_on_success: bool = True
+    reward_error_weight: float = 1.0
+    reward_progress_weight: float = 10.0
+    reward_occlusion_weight: float = 1.0
+    reward_success_bonus: float = 10.0
+    reward_failure_penalty: float = 10.0
+    reward_action_weight: float = 0.01
+    # rendering
+    render_width: int = 480
+    render_height: int = 360
+
+    def __post_init__(self):
+        self._validate()
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any] | None = None) -> "EnvConfig":
+        return cls().replace(**(values or {}))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, **overrides) -> "EnvConfig":
+        """Load overrides from a YAML mapping, then apply keyword ``overrides``."""
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"config file {str(path)!r} does not exist")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"config file {str(path)!r} must hold a mapping, got {type(data).__name__}")
+        data.update(overrides)
+        return cls.from_dict(data)
+
+    def replace(self, **changes) -> "EnvConfig":
+        """A validated copy with ``changes`` applied; unknown names raise ``ValueError``."""
+        names = self.field_names()
+        unknown = sorted(set(changes) - set(names))
+        if unknown:
+            raise ValueError(f"unknown EnvConfig field(s) {unknown}; valid fields are {list(names)}")
+        coerced = {k: _coerce(k, v, getattr(self, k)) for k, v in changes.items()}
+        return dataclasses.replace(self, **coerced)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def principal(self) -> tuple[float, float]:
+        if self.principal_point is None:
+            return (self.image_width / 2.0, self.image_height / 2.0)
+        return tuple(self.principal_point)
+
+    @property
+    def image_bounds(self) -> tuple[float, float, float, float]:
+        """Normalized image bounds ``(x_min, x_max, y_min, y_max)``."""
+        px, py = self.principal
+        f = self.focal_px
+        return (-px / f, (self.image_width - px) / f, -py / f, (self.image_height - py) / f)
+
+    @property
+    def noise_std_normalized(self) -> float:
+        return self.noise_std_px / self.focal_px
+
+    @property
+    def twist_scale(self) -> np.ndarray:
+        return np.array([self.max_linear_speed] * 3 + [self.max_angular_speed] * 3)
+
+    # ------------------------------------------------------------------ checks
+    def _validate(self):
+        def bad(name, why):
+            raise ValueError(f"EnvConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
+
+        for name in ("image_width", "image_height", "max_steps", "render_width", "render_height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                bad(name, "must be a positive integer")
+        for name in ("focal_px", "dt", "max_linear_speed", "max_angular_speed", "joint_rate_limit",
+                     "target_distance", "target_size", "obstacle_radius", "success_threshold_px"):
+            v = getattr(self, name)
+            if not _finite(v) or v <= 0:
+                bad(name, "must be a finite number > 0")
+        for name in ("dls_damping", "initial_joint_noise_deg", "obstacle_speed", "obstacle_start_jitter",
+                     "obstacle_speed_jitter", "noise_std_px", "reward_error_weight", "reward_progress_weight",
+                     "reward_occlusion_weight", "reward_success_bonus", "reward_failure_penalty",
+                     "reward_action_weight"):
+            v = getattr(self, name)
+            if not _finite(v) or v < 0:
+                bad(name, "must be a finite number >= 0")
+        for name, n in (("camera_offset", 3), ("camera_rpy_deg", 3), ("desired_joint_angles_deg", 6),
+                        ("initial_joint_angles_deg", 6), ("obstacle_start", 3), ("obstacle_end", 3)):
+            v = getattr(self, name)
+            if len(v) != n or not all(_finite(x) for x in v):
+                bad(name, f"must be {n} finite numbers")
+        if self.principal_point is not None:
+            px, py = self.principal_point
+            if not (0 <= px <= self.image_width and 0 <= py <= self.image_height):
+                bad("principal_point", "must lie inside the image")
+        if self.obstacle_motion not in OBSTACLE_MOTIONS:
+            bad("obstacle_motion", f"must be one of {OBSTACLE_MOTIONS}")
+        if self.obstacle_motion != "static" and np.allclose(self.obstacle_start, self.obstacle_end):
+            bad("obstacle_end", "must differ from obstacle_start for a moving obstacle")
+        if self.obstacle_speed_jitter >= 1.0:
+            bad("obstacle_speed_jitter", "must be < 1 (a fraction of obstacle_speed)")
+        half = self.target_size / (2.0 * self.target_distance)
+        x_min, x_max, y_min, y_max = self.image_bounds
+        if not (x_min < -half and half < x_max and y_min < -half and half < y_max):
+            bad("target_size", f"with target_distance {self.target_distance} the desired features "
+                f"(+-{half:.3f} normalized) fall outside the image bounds {self.image_bounds}")
+        from occlusion_ibvs_env.puma import JOINT_LIMITS
+
+        for name in ("desired_joint_angles_deg", "initial_joint_angles_deg"):
+            q = np.radians(getattr(self, name))
+            if np.any(q < JOINT_LIMITS[:, 0]) or np.any(q > JOINT_LIMITS[:, 1]):
+                bad(name, f"outside the PUMA 560 joint limits {np.degrees(JOINT_LIMITS).round(1).tolist()} deg")
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _coerce(name: str, value, default):
+    """Turn YAML lists into tuples and ints into floats where the default is a float."""
+    if isinstance(default, tuple) or (default is None and isinstance(value, (list, tuple))):
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"EnvConfig.{name} = {value!r} is invalid: must be a list")
+        return tuple(float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else x for x in value)
+    if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value

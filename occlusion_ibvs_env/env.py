@@ -1,0 +1,467 @@
+"""``OcclusionIBVS-v0``: eye-in-hand IBVS on a PUMA 560 with a moving spherical obstacle."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ibvs_geometry import segment_sphere_occluded, sphere_image_radius
+from occlusion_ibvs_env.camera import PinholeCamera
+from occlusion_ibvs_env.config import EnvConfig
+from occlusion_ibvs_env.puma import JOINT_LIMITS, Puma560, dh_frames, puma_urdf
+from occlusion_ibvs_env.scene import MovingSphere, target_points
+
+#: Depth below which a point counts as behind the camera (m).
+MIN_DEPTH = 1e-3
+N_FEATURES = 4
+_COORD_BOUND = 2.0     # normalized-coordinate bound of the observation space
+_OBSTACLE_BOUND = 10.0  # bound on the obstacle's normalized centre (it may be far off-image)
+_DEPTH_BOUND = 10.0
+
+
+class OcclusionIBVSEnv(gym.Env):
+    """Image-based visual servoing with a moving occluder, kinematic PUMA 560, eye-in-hand camera.
+
+    The camera, on the PUMA's flange, must bring 4 point features of a square target to
+    their desired image positions while a sphere moves across the lines of sight.
+
+    ## Action Space
+    ``Box(-1, 1, (6,), float32)``: the camera twist ``V = [vx, vy, vz, wx, wy, wz]`` in the
+    camera frame, normalized; ``V = a * [v_max]*3 + [w_max]*3`` (``max_linear_speed`` m/s,
+    ``max_angular_speed`` rad/s). Out-of-range actions are clipped (``info["action_clipped"]``);
+    a NaN/inf or wrong-shaped action raises ``ValueError``. The twist is mapped to joint
+    rates by damped least squares on the camera Jacobian, scaled down uniformly to respect
+    ``joint_rate_limit`` and clipped at the joint limits; ``info["twist_clamped"]`` says when
+    that changed the executed twist (``info["executed_twist"]``).
+
+    ## Observation Space
+    ``Dict`` of ``float32`` arrays (camera frame, normalized image coordinates ``x = X/Z``):
+
+    | key | shape | meaning | units |
+    |---|---|---|---|
+    | ``features`` | (8,) | measured ``[x1, y1, ..., x4, y4]``, true + Gaussian pixel noise | normalized |
+    | ``desired_features`` | (8,) | desired ``[x1*, y1*, ...]`` | normalized |
+    | ``feature_depths`` | (4,) | true depths ``Z_i`` (exact, as in the paper) | m |
+    | ``obstacle_center`` | (2,) | measured obstacle centre ``s_o``, with pixel noise | normalized |
+    | ``obstacle_depth`` | (1,) | depth ``Z_o`` of the sphere centre (exact) | m |
+    | ``obstacle_radius`` | (1,) | ``R_n = R / Z_o`` (the paper's image radius) | normalized |
+
+    Values are clipped to the space bounds (``|x| <= 2``, ``|s_o| <= 10``, depths in
+    ``[-10, 10]``), so no NaN or inf ever enters an observation. When the obstacle is
+    behind the camera (``Z_o <= 1 mm``) its centre reads ``[10, 10]`` and its radius 0.
+
+    ## Rewards
+    Returned per term in ``info`` (``reward_error``, ``reward_progress``, ``reward_occlusion``,
+    ``reward_success``, ``reward_failure``, ``reward_action``) and summed:
+    ``-w_e E/100 + w_p (E_prev - E)/100 - w_o n_occ/4 + bonus*success - penalty*failure - w_a ||a||^2``
+    with ``E`` the mean true pixel error and ``n_occ`` the number of occluded features.
+
+    ## Starting State
+    Joint angles ``initial_joint_angles_deg`` plus a uniform perturbation of
+    ``+-initial_joint_noise_deg`` (redrawn until all features are in view); the obstacle at
+    ``obstacle_start`` plus a uniform jitter of ``+-obstacle_start_jitter`` m per axis, speed
+    scaled by ``1 +- obstacle_speed_jitter``. ``reset(options=...)`` accepts
+    ``initial_joint_angles_deg``, ``obstacle_start``, ``obstacle_end`` and
+    ``obstacle_speed`` to override them. All randomness comes from ``self.np_random``.
+
+    ## Episode End
+    *Terminated* on success (mean true pixel error ``<= success_threshold_px``, when
+    ``terminate_on_success``) or failure: a true feature leaves the image or passes
+    behind the camera, or the camera centre enters the obstacle (``info["failure"]`` names
+    it). *Truncated* after ``max_steps`` steps.
+
+    ## Info (every step and at reset)
+    ``true_features`` (8,), ``occluded`` (4 bools, 3-D line-of-sight test),
+    ``min_distance_px`` (the paper's ``Dis``: ``min_i ||q_i - q_o|| - f R / Z_o`` on true
+    values; ``inf`` when the obstacle is behind the camera), ``feature_error_px``,
+    ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
+    ``out_of_view``, ``n_occluded``, ``action_clipped``, ``twist_clamped``,
+    ``commanded_twist``, ``executed_twist``, ``failure``, and the reward terms.
+
+    ## Arguments
+    ``gym.make("OcclusionIBVS-v0", config=None, render_mode=None, render_view="camera", **fields)``:
+    ``config`` is an :class:`EnvConfig` or a YAML path, any :class:`EnvConfig` field can be
+    overridden by keyword. ``render_mode="rgb_array"`` returns the camera view (PyBullet
+    TinyRenderer, headless) with the overlay of :mod:`occlusion_ibvs_env.render`;
+    ``render_view="external"`` gives a third-person view of the arm; ``"human"`` opens
+    the PyBullet GUI.
+
+    The simulation is kinematic: joint angles are integrated with the control period
+    ``dt`` and the kinematics are the exact DH model of :mod:`occlusion_ibvs_env.puma`.
+    PyBullet's scene is synchronised with it lazily, whenever an image is rendered.
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 50}
+
+    def __init__(self, config: EnvConfig | str | None = None, render_mode: str | None = None,
+                 render_view: str = "camera", **overrides):
+        if config is None:
+            config = EnvConfig()
+        elif not isinstance(config, EnvConfig):
+            config = EnvConfig.from_yaml(config)
+        self.config = config.replace(**overrides) if overrides else config
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r} is not one of {self.metadata['render_modes']}")
+        if render_view not in ("camera", "external"):
+            raise ValueError(f"render_view={render_view!r} must be 'camera' or 'external'")
+        self.render_mode = render_mode
+        self.render_view = render_view
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.config.dt))}
+        cfg = self.config
+
+        self.camera = PinholeCamera.from_config(cfg)
+        self.robot = Puma560(self.camera.flange_to_camera)
+        self.dt = cfg.dt
+        self.twist_scale = cfg.twist_scale
+        self._q_desired = np.radians(cfg.desired_joint_angles_deg)
+        self._q_initial = np.radians(cfg.initial_joint_angles_deg)
+        T_desired = self.robot.camera_pose(self._q_desired)
+        self.target_world, self._board_pose = target_points(T_desired, cfg.target_distance, cfg.target_size)
+        P_des = self.camera.to_camera(T_desired, self.target_world)
+        self._desired = (P_des[:, :2] / P_des[:, 2:]).astype(np.float32).reshape(-1)
+        self._desired_px = self.camera.to_pixels(self._desired.reshape(-1, 2).astype(float))
+        self.desired_depths = P_des[:, 2].copy()
+        self.obstacle = MovingSphere(cfg.obstacle_radius, cfg.obstacle_start, cfg.obstacle_end,
+                                     cfg.obstacle_speed, cfg.obstacle_motion)
+        if not np.all(self._visible(self._q_initial)):
+            raise ValueError(f"EnvConfig.initial_joint_angles_deg = {cfg.initial_joint_angles_deg!r} is invalid: "
+                             "some target features are out of view at the initial pose")
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
+        b, ob, db = _COORD_BOUND, _OBSTACLE_BOUND, _DEPTH_BOUND
+        self.observation_space = spaces.Dict({
+            "features": spaces.Box(-b, b, shape=(2 * N_FEATURES,), dtype=np.float32),
+            "desired_features": spaces.Box(-b, b, shape=(2 * N_FEATURES,), dtype=np.float32),
+            "feature_depths": spaces.Box(0.0, db, shape=(N_FEATURES,), dtype=np.float32),
+            "obstacle_center": spaces.Box(-ob, ob, shape=(2,), dtype=np.float32),
+            "obstacle_depth": spaces.Box(-db, db, shape=(1,), dtype=np.float32),
+            "obstacle_radius": spaces.Box(0.0, ob, shape=(1,), dtype=np.float32),
+        })
+        self._sim = None
+        self._sim_dirty = True
+        self._noise_std = cfg.noise_std_normalized
+        self._rate_limit = cfg.joint_rate_limit
+        self._damping2 = cfg.dls_damping**2
+        self._q = self._q_initial.copy()
+        self._set_kinematics(self._q)
+        self._steps = 0
+        self._prev_error_px = 0.0
+        self._last = None
+
+    # ------------------------------------------------------------------ public helpers
+    def action_to_twist(self, action: np.ndarray) -> np.ndarray:
+        """Camera twist (m/s, rad/s) of a normalized action."""
+        return np.asarray(action, dtype=float) * self.twist_scale
+
+    def twist_to_action(self, twist: np.ndarray) -> np.ndarray:
+        """Normalized action (float32, not clipped) of a camera twist."""
+        return (np.asarray(twist, dtype=float) / self.twist_scale).astype(np.float32)
+
+    def safety_context(self) -> dict[str, Any]:
+        """What a safety shield needs to know about this env (see ``safety.PrCBCSafetyWrapper``).
+
+        Camera constants, the measurement-noise model and the speed limits; plain Python
+        and numpy values, so any env that returns the same keys can be shielded.
+        """
+        cfg = self.config
+        return {
+            "focal_px": float(cfg.focal_px),
+            "principal_point": tuple(float(v) for v in cfg.principal),
+            "image_size": (cfg.image_width, cfg.image_height),
+            "noise_std_px": float(cfg.noise_std_px),
+            "twist_scale": self.twist_scale.copy(),
+            "dt": float(cfg.dt),
+        }
+
+    def obstacle_image_drift(self) -> tuple[np.ndarray, float]:
+        """Image motion of the obstacle caused by its *own* velocity (known in simulation).
+
+        With ``u`` the obstacle velocity in the camera frame and ``C = (X, Y, Z)`` its centre,
+        ``d/dt (X/Z, Y/Z) = ((u_x - x u_z) / Z, (u_y - y u_z) / Z)`` and
+        ``d/dt (R/Z) = -R u_z / Z^2``. Returns ``(sdot_o (2,), dR_n/dt)``; zeros when the
+        obstacle is behind the camera.
+        """
+        C = self._obstacle_cam
+        Z = C[2]
+        if Z <= MIN_DEPTH:
+            return np.zeros(2), 0.0
+        u = self._T_wc[:3, :3].T @ self.obstacle.velocity
+        x, y = C[0] / Z, C[1] / Z
+        return np.array([(u[0] - x * u[2]) / Z, (u[1] - y * u[2]) / Z]), float(-self.obstacle.radius * u[2] / Z**2)
+
+    @property
+    def joint_angles(self) -> np.ndarray:
+        return self._q.copy()
+
+    @property
+    def camera_pose(self) -> np.ndarray:
+        """World pose (4x4) of the camera."""
+        return self._T_wc.copy()
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        cfg = self.config
+        known = {"initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacle_speed"}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; valid: {sorted(known)}")
+        rng = self.np_random
+        if "initial_joint_angles_deg" in options:
+            q0 = np.radians(np.asarray(options["initial_joint_angles_deg"], dtype=float))
+            if q0.shape != (6,) or not np.all(np.isfinite(q0)):
+                raise ValueError(f"options['initial_joint_angles_deg'] = {options['initial_joint_angles_deg']!r} "
+                                 "must be 6 finite angles")
+            if not np.all(self._visible(q0)):
+                raise ValueError(f"options['initial_joint_angles_deg'] = {options['initial_joint_angles_deg']!r} "
+                                 "puts target features out of view")
+        else:
+            q0 = self._q_initial.copy()
+            if cfg.initial_joint_noise_deg > 0:
+                for _ in range(100):
+                    q_try = q0 + np.radians(rng.uniform(-cfg.initial_joint_noise_deg, cfg.initial_joint_noise_deg, 6))
+                    q_try = np.clip(q_try, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+                    if np.all(self._visible(q_try)):
+                        q0 = q_try
+                        break
+        start = np.asarray(options.get("obstacle_start", cfg.obstacle_start), dtype=float)
+        end = np.asarray(options.get("obstacle_end", cfg.obstacle_end), dtype=float)
+        speed = float(options.get("obstacle_speed", cfg.obstacle_speed))
+        if start.shape != (3,) or end.shape != (3,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(end))):
+            raise ValueError(f"obstacle_start/obstacle_end must be 3 finite numbers, got {start!r}, {end!r}")
+        if not math.isfinite(speed) or speed < 0:
+            raise ValueError(f"options['obstacle_speed'] = {speed!r} must be finite and >= 0")
+        if cfg.obstacle_start_jitter > 0:
+            jitter = rng.uniform(-cfg.obstacle_start_jitter, cfg.obstacle_start_jitter, 3)
+            start, end = start + jitter, end + jitter
+        if cfg.obstacle_speed_jitter > 0:
+            speed *= 1.0 + rng.uniform(-cfg.obstacle_speed_jitter, cfg.obstacle_speed_jitter)
+        self.obstacle.reset(start, end, speed)
+        self._q = q0
+        self._set_kinematics(q0)
+        self._steps = 0
+        self._sim_dirty = True
+        obs, info = self._observe(action=np.zeros(6), commanded=np.zeros(6), executed=np.zeros(6),
+                                  clipped=False, clamped=False)
+        self._prev_error_px = info["feature_error_px"]
+        info.update({k: 0.0 for k in _REWARD_TERMS})
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def step(self, action):
+        a = np.asarray(action, dtype=float)
+        if a.shape != (6,):
+            raise ValueError(f"action must have shape (6,), got shape {a.shape}: {action!r}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {action!r}")
+        clipped = bool(np.any(np.abs(a) > 1.0))
+        if clipped:
+            a = np.clip(a, -1.0, 1.0)
+        commanded = a * self.twist_scale
+
+        # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
+        J = self._J_cam
+        JJt = J @ J.T
+        JJt[np.diag_indices(6)] += self._damping2
+        qdot = J.T @ np.linalg.solve(JJt, commanded)
+        clamped = False
+        peak = np.max(np.abs(qdot)) / self._rate_limit
+        if peak > 1.0:
+            qdot = qdot / peak
+            clamped = True
+        q_new = self._q + qdot * self.dt
+        lim = JOINT_LIMITS
+        if np.any(q_new < lim[:, 0]) or np.any(q_new > lim[:, 1]):
+            q_new = np.clip(q_new, lim[:, 0], lim[:, 1])
+            qdot = (q_new - self._q) / self.dt
+            clamped = True
+        executed = J @ qdot
+        self._q = q_new
+        self._set_kinematics(q_new)
+        self.obstacle.step(self.dt)
+        self._steps += 1
+        self._sim_dirty = True
+
+        obs, info = self._observe(a, commanded, executed, clipped, clamped)
+        reward, terms = self._reward(a, info)
+        info.update(terms)
+        terminated = info["failure"] != "" or (self.config.terminate_on_success and info["is_success"])
+        truncated = (not terminated) and self._steps >= self.config.max_steps
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        if self.render_mode == "human":
+            self._sync_sim(gui=True)
+            return None
+        return self.render_camera() if self.render_view == "camera" else self.render_external()
+
+    def render_camera(self) -> np.ndarray:
+        """The eye-in-hand camera image ``(H, W, 3)`` uint8, with the feature/obstacle overlay."""
+        from occlusion_ibvs_env.render import draw_overlay
+
+        self._sync_sim()
+        cam = self.camera
+        img = self._sim.render(self._T_wc, cam.width, cam.height, cam.fov_y_deg)
+        last = self._last
+        C = self._obstacle_cam
+        obstacle_px = radius_px = cone_px = None
+        if C[2] > MIN_DEPTH:
+            s_o = C[:2] / C[2]
+            obstacle_px = cam.to_pixels(s_o)
+            radius_px = cam.focal_px * self.obstacle.radius / C[2]
+            cone = sphere_image_radius(s_o[0], s_o[1], C[2], self.obstacle.radius, "cone")
+            cone_px = cam.focal_px * cone if np.isfinite(cone) else None
+        return draw_overlay(
+            img,
+            current_px=cam.to_pixels(last["true_features"].reshape(-1, 2)),
+            desired_px=self._desired_px,
+            measured_px=cam.to_pixels(last["features"].reshape(-1, 2).astype(float)),
+            occluded=last["occluded"],
+            obstacle_px=obstacle_px, obstacle_radius_px=radius_px, obstacle_cone_radius_px=cone_px,
+        )
+
+    def render_external(self) -> np.ndarray:
+        """A third-person view ``(H, W, 3)`` of the arm, the target and the obstacle."""
+        self._sync_sim()
+        from occlusion_ibvs_env.camera import rpy_matrix
+
+        look_at = 0.5 * (self._T_wc[:3, 3] + self.target_world.mean(axis=0))
+        eye = look_at + np.array([-0.6, 1.4, 0.6])
+        z = look_at - eye
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, -1.0])
+        x /= np.linalg.norm(x)
+        pose = np.eye(4)
+        pose[:3, :3] = np.column_stack((x, np.cross(z, x), z))
+        pose[:3, 3] = eye
+        del rpy_matrix
+        return self._sim.render(pose, self.config.render_width, self.config.render_height, 50.0, far=10.0)
+
+    def close(self):
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+
+    # ------------------------------------------------------------------ internals
+    def _set_kinematics(self, q: np.ndarray):
+        frames = dh_frames(q)
+        self._J_cam, self._T_wc = self.robot.camera_jacobian(q, frames)
+
+    def _visible(self, q: np.ndarray) -> np.ndarray:
+        T = self.robot.camera_pose(q)
+        P = self.camera.to_camera(T, self.target_world)
+        if np.any(P[:, 2] <= MIN_DEPTH):
+            return np.zeros(N_FEATURES, dtype=bool)
+        return self.camera.in_image(P[:, :2] / P[:, 2:])
+
+    def _sync_sim(self, gui: bool = False):
+        if self._sim is None:
+            from occlusion_ibvs_env.sim import BulletSim
+
+            cfg = self.config
+            self._sim = BulletSim(puma_urdf(cfg.camera_offset, np.radians(cfg.camera_rpy_deg)), gui=gui)
+            self._sim.add_board("target", self._board_pose, [0.7 * cfg.target_size, 0.7 * cfg.target_size, 0.002])
+            for i, p in enumerate(self.target_world):
+                self._sim.add_sphere(f"feature{i}", 0.008, rgba=(0.05, 0.05, 0.05, 1.0))
+                self._sim.set_position(f"feature{i}", p)
+            self._sim.add_sphere("obstacle", self.obstacle.radius)
+            self._sim_dirty = True
+        if self._sim_dirty:
+            self._sim.set_joint_angles(self._q)
+            self._sim.set_position("obstacle", self.obstacle.position)
+            self._sim_dirty = False
+
+    def _observe(self, action, commanded, executed, clipped, clamped):
+        cam = self.camera
+        R, p = self._T_wc[:3, :3], self._T_wc[:3, 3]
+        P = (self.target_world - p) @ R
+        C = (self.obstacle.position - p) @ R
+        self._obstacle_cam = C
+        Z = P[:, 2]
+        behind = bool(np.any(Z <= MIN_DEPTH))
+        s_true = P[:, :2] / np.maximum(Z, MIN_DEPTH)[:, None]
+        noise = self.np_random.normal(0.0, 1.0, 10) * self._noise_std if self._noise_std > 0 else np.zeros(10)
+        features = np.clip(s_true.reshape(-1) + noise[:8], -_COORD_BOUND, _COORD_BOUND)
+        R_obs = self.obstacle.radius
+        dist_cam = math.sqrt(C @ C)
+        if C[2] > MIN_DEPTH:
+            s_o = C[:2] / C[2]
+            obstacle_center = np.clip(s_o + noise[8:], -_OBSTACLE_BOUND, _OBSTACLE_BOUND)
+            radius_n = R_obs / C[2]
+            d = s_true - s_o
+            min_dist_px = cam.focal_px * (math.sqrt(np.min(np.einsum("ij,ij->i", d, d))) - radius_n)
+        else:
+            obstacle_center = np.full(2, _OBSTACLE_BOUND)
+            radius_n = 0.0
+            min_dist_px = math.inf
+        occluded = segment_sphere_occluded(P, C, R_obs) if not behind else np.ones(N_FEATURES, dtype=bool)
+        q_px = s_true * cam.focal_px
+        err_px = float(np.mean(np.linalg.norm(q_px - self._desired_px + np.asarray(cam.principal_point), axis=1)))
+        pix = q_px + np.asarray(cam.principal_point)
+        in_view = (not behind) and bool(np.all((pix[:, 0] >= 0) & (pix[:, 0] <= cam.width)
+                                                & (pix[:, 1] >= 0) & (pix[:, 1] <= cam.height)))
+        failure = ""
+        if behind:
+            failure = "feature_behind_camera"
+        elif not in_view:
+            failure = "feature_out_of_view"
+        elif dist_cam <= R_obs:
+            failure = "camera_inside_obstacle"
+        n_occ = int(np.count_nonzero(occluded))
+        obs = {
+            "features": features.astype(np.float32),
+            "desired_features": self._desired.copy(),
+            "feature_depths": np.clip(Z, 0.0, _DEPTH_BOUND).astype(np.float32),
+            "obstacle_center": obstacle_center.astype(np.float32),
+            "obstacle_depth": np.array([np.clip(C[2], -_DEPTH_BOUND, _DEPTH_BOUND)], dtype=np.float32),
+            "obstacle_radius": np.array([min(radius_n, _OBSTACLE_BOUND)], dtype=np.float32),
+        }
+        info = {
+            "true_features": s_true.reshape(-1),
+            "occluded": occluded,
+            "n_occluded": n_occ,
+            "min_distance_px": float(min_dist_px),
+            "feature_error_px": err_px,
+            "out_of_view": not in_view,
+            "cost": 1.0 if (n_occ > 0 or not in_view) else 0.0,
+            "is_success": bool(err_px <= self.config.success_threshold_px and failure == ""),
+            "failure": failure,
+            "action_clipped": clipped,
+            "twist_clamped": clamped,
+            "commanded_twist": commanded,
+            "executed_twist": executed,
+        }
+        self._last = {"true_features": info["true_features"], "features": obs["features"], "occluded": occluded}
+        return obs, info
+
+    def _reward(self, action, info) -> tuple[float, dict[str, float]]:
+        cfg = self.config
+        err = info["feature_error_px"]
+        terms = {
+            "reward_error": -cfg.reward_error_weight * err / 100.0,
+            "reward_progress": cfg.reward_progress_weight * (self._prev_error_px - err) / 100.0,
+            "reward_occlusion": -cfg.reward_occlusion_weight * info["n_occluded"] / N_FEATURES,
+            "reward_success": cfg.reward_success_bonus if info["is_success"] else 0.0,
+            "reward_failure": -cfg.reward_failure_penalty if info["failure"] else 0.0,
+            "reward_action": -cfg.reward_action_weight * float(action @ action),
+        }
+        self._prev_error_px = err
+        return float(sum(terms.values())), terms
+
+
+_REWARD_TERMS = ("reward_error", "reward_progress", "reward_occlusion", "reward_success",
+                 "reward_failure", "reward_action")

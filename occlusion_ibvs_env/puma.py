@@ -1,0 +1,184 @@
+"""PUMA 560 kinematics from the standard Denavit-Hartenberg table, and its URDF.
+
+The DH table is the one Corke's Robotics Toolbox uses (``models.DH.Puma560``), with the base
+at the world origin:
+
+=====  =========  ========  ==========  =============================
+joint  d (m)      a (m)     alpha       limits (deg, Corke / Wang-Chen)
+=====  =========  ========  ==========  =============================
+1      0.6718     0         +90 deg     [-160, 160]
+2      0          0.4318    0           [-45, 225]
+3      0.15005    0.0203    -90 deg     [-225, 45]
+4      0.4318     0         +90 deg     [-110, 170]
+5      0          0         -90 deg     [-100, 100]
+6      0          0         0           [-266, 266]
+=====  =========  ========  ==========  =============================
+
+Link ``i`` moves frame ``i-1`` to frame ``i`` by
+``A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``; the flange is frame 6,
+``T_6 = A_1 ... A_6``.
+
+The URDF is generated from the same table (:func:`puma_urdf`). URDF applies a joint's fixed
+origin *before* its rotation, whereas DH rotates first, so URDF link ``i`` is placed at
+``T_{i-1} Rz(q_i)`` and joint ``i+1`` carries the origin ``Tz(d_i) Tx(a_i) Rx(alpha_i)``;
+a fixed joint then adds the last link's origin to reach the flange. The tests check that
+PyBullet's link frames equal these DH frames.
+
+This module is pure numpy; the PyBullet side lives in :mod:`occlusion_ibvs_env.sim`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+DH_D = np.array([0.6718, 0.0, 0.15005, 0.4318, 0.0, 0.0])
+DH_A = np.array([0.0, 0.4318, 0.0203, 0.0, 0.0, 0.0])
+DH_ALPHA = np.radians([90.0, 0.0, -90.0, 90.0, -90.0, 0.0])
+JOINT_LIMITS = np.radians([[-160.0, 160.0], [-45.0, 225.0], [-225.0, 45.0],
+                           [-110.0, 170.0], [-100.0, 100.0], [-266.0, 266.0]])
+N_JOINTS = 6
+
+
+def _dh_fixed(i: int) -> np.ndarray:
+    """``Tz(d_i) Tx(a_i) Rx(alpha_i)``: the part of ``A_i`` that does not depend on ``q_i``."""
+    ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
+    return np.array([[1.0, 0.0, 0.0, DH_A[i]],
+                     [0.0, ca, -sa, 0.0],
+                     [0.0, sa, ca, DH_D[i]],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
+_FIXED = [_dh_fixed(i) for i in range(N_JOINTS)]
+
+
+def _rot_z(q: float) -> np.ndarray:
+    c, s = math.cos(q), math.sin(q)
+    return np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+def dh_frames(q: np.ndarray) -> np.ndarray:
+    """World poses of DH frames ``0..6`` as a ``(7, 4, 4)`` array (frame 6 is the flange)."""
+    frames = np.empty((N_JOINTS + 1, 4, 4))
+    T = np.eye(4)
+    frames[0] = T
+    for i in range(N_JOINTS):
+        T = T @ _rot_z(q[i]) @ _FIXED[i]
+        frames[i + 1] = T
+    return frames
+
+
+class Puma560:
+    """Kinematics of the PUMA 560: forward kinematics, geometric Jacobian and limits.
+
+    Args:
+        flange_to_camera: ``(4, 4)`` fixed pose of the camera in the flange frame.
+    """
+
+    joint_limits = JOINT_LIMITS
+
+    def __init__(self, flange_to_camera: np.ndarray | None = None):
+        self.flange_to_camera = np.eye(4) if flange_to_camera is None else np.asarray(flange_to_camera, float)
+
+    def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
+        """World pose ``(4, 4)`` of the flange (DH frame 6) at joint angles ``q`` (rad)."""
+        return dh_frames(np.asarray(q, dtype=float))[-1]
+
+    def jacobian(self, q: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+        """Geometric Jacobian ``(6, 6)`` of the flange origin, in the world frame.
+
+        ``[v; w] = J(q) dq/dt`` with column ``i``: ``[z_{i-1} x (p_6 - p_{i-1}); z_{i-1}]``,
+        ``v`` the linear velocity of the flange origin and ``w`` the angular velocity, both
+        in world coordinates.
+        """
+        if frames is None:
+            frames = dh_frames(np.asarray(q, dtype=float))
+        z = frames[:-1, :3, 2]
+        p = frames[:-1, :3, 3]
+        J = np.empty((6, N_JOINTS))
+        J[:3] = np.cross(z, frames[-1, :3, 3] - p).T
+        J[3:] = z.T
+        return J
+
+    def camera_pose(self, q: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+        """World pose ``(4, 4)`` of the camera."""
+        if frames is None:
+            frames = dh_frames(np.asarray(q, dtype=float))
+        return frames[-1] @ self.flange_to_camera
+
+    def camera_jacobian(self, q: np.ndarray, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobian ``(6, 6)`` from joint rates to the camera twist *in the camera frame*.
+
+        The camera origin moves as ``v_c = v_6 + w x (p_c - p_6)``; both parts are then
+        expressed in the camera frame, ``[R^T v_c; R^T w]`` with ``R`` the camera rotation.
+
+        Returns:
+            ``(J_cam, T_world_camera)``.
+        """
+        if frames is None:
+            frames = dh_frames(np.asarray(q, dtype=float))
+        J = self.jacobian(q, frames)
+        T_c = frames[-1] @ self.flange_to_camera
+        r = T_c[:3, 3] - frames[-1, :3, 3]
+        Jv = J[:3] - np.cross(r, J[3:].T).T  # v + w x r = v - r x w
+        R_t = T_c[:3, :3].T
+        return np.vstack((R_t @ Jv, R_t @ J[3:])), T_c
+
+
+def puma_urdf(camera_offset: np.ndarray, camera_rpy: np.ndarray = (0.0, 0.0, 0.0)) -> str:
+    """URDF text of the PUMA 560 generated from the DH table, with a camera link.
+
+    Links are simple capsules/boxes for rendering only (the env steps kinematically, so
+    inertias are nominal). Joint ``i`` sits on link ``i-1`` with origin
+    ``Tz(d_{i-1}) Tx(a_{i-1}) Rx(alpha_{i-1})`` (identity for joint 1) and rotates about
+    its local ``z``; see the module docstring.
+
+    Args:
+        camera_offset: ``(3,)`` camera position in the flange frame (m).
+        camera_rpy: ``(3,)`` URDF roll-pitch-yaw (rad) of the camera in the flange frame,
+            ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
+    """
+
+    def origin(i: int) -> str:
+        if i < 0:
+            return '<origin xyz="0 0 0" rpy="0 0 0"/>'
+        return f'<origin xyz="{DH_A[i]:.6f} 0 {DH_D[i]:.6f}" rpy="{DH_ALPHA[i]:.12f} 0 0"/>'
+
+    def visual(i: int) -> str:
+        # A cylinder from the joint axis along the next link's offset, for the picture only.
+        length = max(float(np.hypot(DH_A[i], DH_D[i])), 0.06)
+        if DH_A[i] > DH_D[i]:
+            geom_origin = f'<origin xyz="{DH_A[i] / 2:.5f} 0 {DH_D[i]:.5f}" rpy="0 1.5707963 0"/>'
+        else:
+            geom_origin = f'<origin xyz="{DH_A[i]:.5f} 0 {DH_D[i] / 2:.5f}" rpy="0 0 0"/>'
+        colour = "0.75 0.75 0.78 1" if i % 2 == 0 else "0.35 0.45 0.65 1"
+        return (f'<visual>{geom_origin}<geometry><cylinder radius="0.045" length="{length:.5f}"/></geometry>'
+                f'<material name="m{i}"><color rgba="{colour}"/></material></visual>')
+
+    inertial = ('<inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="1.0"/>'
+                '<inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial>')
+    parts = ['<?xml version="1.0"?>', '<robot name="puma560">',
+             f'<link name="base">{inertial}<visual><origin xyz="0 0 0.25" rpy="0 0 0"/>'
+             '<geometry><cylinder radius="0.08" length="0.5"/></geometry>'
+             '<material name="base"><color rgba="0.3 0.3 0.3 1"/></material></visual></link>']
+    parent = "base"
+    for i in range(N_JOINTS):
+        lo, hi = JOINT_LIMITS[i]
+        parts.append(f'<link name="link{i + 1}">{inertial}{visual(i)}</link>')
+        parts.append(f'<joint name="joint{i + 1}" type="revolute"><parent link="{parent}"/>'
+                     f'<child link="link{i + 1}"/>{origin(i - 1)}<axis xyz="0 0 1"/>'
+                     f'<limit lower="{lo:.8f}" upper="{hi:.8f}" effort="100" velocity="10"/></joint>')
+        parent = f"link{i + 1}"
+    cx, cy, cz = (float(v) for v in camera_offset)
+    rr, rp, ry = (float(v) for v in camera_rpy)
+    parts.append(f'<link name="flange">{inertial}</link>')
+    parts.append(f'<joint name="flange_joint" type="fixed"><parent link="link6"/><child link="flange"/>'
+                 f'{origin(N_JOINTS - 1)}</joint>')
+    parts.append(f'<link name="camera">{inertial}<visual><origin xyz="0 0 {-cz / 2:.5f}" rpy="0 0 0"/>'
+                 f'<geometry><box size="0.05 0.05 {max(cz, 0.02):.5f}"/></geometry>'
+                 '<material name="cam"><color rgba="0.1 0.1 0.1 1"/></material></visual></link>')
+    parts.append(f'<joint name="camera_joint" type="fixed"><parent link="flange"/><child link="camera"/>'
+                 f'<origin xyz="{cx:.6f} {cy:.6f} {cz:.6f}" rpy="{rr:.12f} {rp:.12f} {ry:.12f}"/></joint>')
+    parts.append("</robot>")
+    return "\n".join(parts)

@@ -1,0 +1,124 @@
+"""The only module that talks to PyBullet.
+
+Each :class:`BulletSim` owns its own physics client (``pybullet_utils.bullet_client``), so
+several environments live in one process, and keeps a name-to-body-id map. The
+environment is kinematic: joint angles are *set* (``resetJointState``), never simulated,
+so PyBullet serves as the scene for rendering and as an independent check of the
+kinematics (the tests compare its link frames with the DH model).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+import pybullet
+from pybullet_utils import bullet_client
+
+
+class BulletSim:
+    """A PyBullet world holding the PUMA, the target board and the obstacle sphere.
+
+    Args:
+        urdf_text: robot URDF (see :func:`occlusion_ibvs_env.puma.puma_urdf`).
+        gui: open the PyBullet GUI (``render_mode="human"``); needs a display.
+    """
+
+    def __init__(self, urdf_text: str, gui: bool = False):
+        mode = pybullet.GUI if gui else pybullet.DIRECT
+        try:
+            self.client = bullet_client.BulletClient(connection_mode=mode)
+        except Exception as e:  # pragma: no cover - depends on a display
+            raise RuntimeError(f"could not start PyBullet in {'GUI' if gui else 'DIRECT'} mode: {e}") from e
+        self.bodies: dict[str, int] = {}
+        fd, path = tempfile.mkstemp(suffix=".urdf", prefix="puma560_")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(urdf_text)
+        try:
+            self.bodies["robot"] = self.client.loadURDF(path, basePosition=[0, 0, 0], useFixedBase=True)
+        finally:
+            os.unlink(path)
+        robot = self.bodies["robot"]
+        self.link_index = {}
+        for j in range(self.client.getNumJoints(robot)):
+            info = self.client.getJointInfo(robot, j)
+            self.link_index[info[12].decode()] = j
+        self.arm_joints = [self.link_index[f"link{i}"] for i in range(1, 7)]
+
+    # ------------------------------------------------------------------ bodies
+    def add_sphere(self, name: str, radius: float, rgba=(0.85, 0.15, 0.1, 1.0)) -> int:
+        vis = self.client.createVisualShape(pybullet.GEOM_SPHERE, radius=radius, rgbaColor=list(rgba))
+        self.bodies[name] = self.client.createMultiBody(baseMass=0.0, baseVisualShapeIndex=vis)
+        return self.bodies[name]
+
+    def add_board(self, name: str, pose: np.ndarray, half_extents, rgba=(0.95, 0.95, 0.95, 1.0)) -> int:
+        """A thin box whose local ``z`` is the board normal, at world ``pose`` (4x4)."""
+        vis = self.client.createVisualShape(pybullet.GEOM_BOX, halfExtents=list(half_extents), rgbaColor=list(rgba))
+        body = self.client.createMultiBody(baseMass=0.0, baseVisualShapeIndex=vis)
+        self.bodies[name] = body
+        self.set_pose(name, pose)
+        return body
+
+    def set_pose(self, name: str, pose: np.ndarray):
+        quat = _quat_from_matrix(pose[:3, :3])
+        self.client.resetBasePositionAndOrientation(self.bodies[name], pose[:3, 3].tolist(), quat)
+
+    def set_position(self, name: str, position: np.ndarray):
+        self.client.resetBasePositionAndOrientation(self.bodies[name], list(position), [0, 0, 0, 1])
+
+    # ------------------------------------------------------------------ robot
+    def set_joint_angles(self, q: np.ndarray):
+        robot = self.bodies["robot"]
+        for j, qj in zip(self.arm_joints, q):
+            self.client.resetJointState(robot, j, float(qj))
+
+    def link_pose(self, link_name: str) -> np.ndarray:
+        """World pose (4x4) of a URDF link frame, as PyBullet computes it."""
+        state = self.client.getLinkState(self.bodies["robot"], self.link_index[link_name],
+                                         computeForwardKinematics=True)
+        T = np.eye(4)
+        T[:3, :3] = np.array(self.client.getMatrixFromQuaternion(state[5])).reshape(3, 3)
+        T[:3, 3] = state[4]
+        return T
+
+    # ------------------------------------------------------------------ images
+    def render(self, eye_pose: np.ndarray, width: int, height: int, fov_y_deg: float,
+               near: float = 0.01, far: float = 5.0) -> np.ndarray:
+        """RGB image ``(height, width, 3)`` uint8 seen from a camera at ``eye_pose``.
+
+        ``eye_pose`` follows the vision convention (``z`` forward, ``y`` down); TinyRenderer
+        is used, so this works headless.
+        """
+        eye = eye_pose[:3, 3]
+        target = eye + eye_pose[:3, 2]
+        up = -eye_pose[:3, 1]
+        view = self.client.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist())
+        proj = self.client.computeProjectionMatrixFOV(fov_y_deg, width / height, near, far)
+        _, _, rgba, _, _ = self.client.getCameraImage(width, height, view, proj,
+                                                      renderer=pybullet.ER_TINY_RENDERER)
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+
+    def close(self):
+        try:
+            self.client.disconnect()
+        except Exception:  # already disconnected
+            pass
+
+
+def _quat_from_matrix(R: np.ndarray) -> list[float]:
+    """Unit quaternion ``[x, y, z, w]`` of a rotation matrix (Shepperd's method)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
+    return [float(v) for v in q]
