@@ -121,9 +121,9 @@ def segment_sphere_occluded(points_cam: np.ndarray, center_cam: np.ndarray, radi
     """
     P = np.asarray(points_cam, dtype=float)
     C = np.asarray(center_cam, dtype=float)
-    t = np.clip((P @ C) / np.einsum("ij,ij->i", P, P), 0.0, 1.0)
+    t = np.minimum(np.maximum((P @ C) / (P * P).sum(axis=1), 0.0), 1.0)
     closest = t[:, None] * P - C
-    return np.einsum("ij,ij->i", closest, closest) < radius * radius
+    return (closest * closest).sum(axis=1) < radius * radius
 
 
 def min_feature_obstacle_distance(features: np.ndarray, obstacle_center: np.ndarray, radius_n: float) -> float:

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from scipy.linalg.lapack import dposv as _dposv
 
 from ibvs_geometry import segment_sphere_occluded, sphere_image_radius
 from occlusion_ibvs_env.camera import PinholeCamera
@@ -128,6 +129,9 @@ class OcclusionIBVSEnv(gym.Env):
         self._desired = (P_des[:, :2] / P_des[:, 2:]).astype(np.float32).reshape(-1)
         self._desired_px = self.camera.to_pixels(self._desired.reshape(-1, 2).astype(float))
         self.desired_depths = P_des[:, 2].copy()
+        self._desired_flat = self._desired.astype(float)
+        self._principal = np.asarray(self.camera.principal_point, dtype=float)
+        self._image_size = np.array([self.camera.width, self.camera.height], dtype=float)
         self.obstacle = MovingSphere(cfg.obstacle_radius, cfg.obstacle_start, cfg.obstacle_end,
                                      cfg.obstacle_speed, cfg.obstacle_motion)
         if not np.all(self._visible(self._q_initial)):
@@ -148,7 +152,7 @@ class OcclusionIBVSEnv(gym.Env):
         self._sim_dirty = True
         self._noise_std = cfg.noise_std_normalized
         self._rate_limit = cfg.joint_rate_limit
-        self._damping2 = cfg.dls_damping**2
+        self._damping_eye = cfg.dls_damping**2 * np.eye(6)
         self._q = self._q_initial.copy()
         self._set_kinematics(self._q)
         self._steps = 0
@@ -261,27 +265,28 @@ class OcclusionIBVSEnv(gym.Env):
         a = np.asarray(action, dtype=float)
         if a.shape != (6,):
             raise ValueError(f"action must have shape (6,), got shape {a.shape}: {action!r}")
-        if not np.all(np.isfinite(a)):
+        lo, hi = a.min(), a.max()
+        if not (math.isfinite(lo) and math.isfinite(hi)):
             raise ValueError(f"action must be finite, got {action!r}")
-        clipped = bool(np.any(np.abs(a) > 1.0))
+        clipped = lo < -1.0 or hi > 1.0
         if clipped:
-            a = np.clip(a, -1.0, 1.0)
+            a = np.minimum(np.maximum(a, -1.0), 1.0)
         commanded = a * self.twist_scale
 
         # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
         J = self._J_cam
-        JJt = J @ J.T
-        JJt[np.diag_indices(6)] += self._damping2
-        qdot = J.T @ np.linalg.solve(JJt, commanded)
+        JJt = J @ J.T + self._damping_eye
+        _, x, fail = _dposv(JJt, commanded)
+        qdot = J.T @ (x if fail == 0 else np.linalg.lstsq(JJt, commanded, rcond=None)[0])
         clamped = False
-        peak = np.max(np.abs(qdot)) / self._rate_limit
+        peak = float(np.abs(qdot).max()) / self._rate_limit
         if peak > 1.0:
             qdot = qdot / peak
             clamped = True
         q_new = self._q + qdot * self.dt
         lim = JOINT_LIMITS
-        if np.any(q_new < lim[:, 0]) or np.any(q_new > lim[:, 1]):
-            q_new = np.clip(q_new, lim[:, 0], lim[:, 1])
+        if (q_new < lim[:, 0]).any() or (q_new > lim[:, 1]).any():
+            q_new = np.minimum(np.maximum(q_new, lim[:, 0]), lim[:, 1])
             qdot = (q_new - self._q) / self.dt
             clamped = True
         executed = J @ qdot
@@ -337,18 +342,15 @@ class OcclusionIBVSEnv(gym.Env):
     def render_external(self) -> np.ndarray:
         """A third-person view ``(H, W, 3)`` of the arm, the target and the obstacle."""
         self._sync_sim()
-        from occlusion_ibvs_env.camera import rpy_matrix
-
-        look_at = 0.5 * (self._T_wc[:3, 3] + self.target_world.mean(axis=0))
-        eye = look_at + np.array([-0.6, 1.4, 0.6])
+        look_at = 0.5 * (np.array([0.0, 0.0, 0.6]) + self.target_world.mean(axis=0))
+        eye = look_at + np.array([-0.2, 1.7, 0.5])
         z = look_at - eye
         z /= np.linalg.norm(z)
-        x = np.cross(z, [0.0, 0.0, -1.0])
+        x = np.cross(z, [0.0, 0.0, 1.0])  # right = forward x up; then y = z x x points down
         x /= np.linalg.norm(x)
         pose = np.eye(4)
         pose[:3, :3] = np.column_stack((x, np.cross(z, x), z))
         pose[:3, 3] = eye
-        del rpy_matrix
         return self._sim.render(pose, self.config.render_width, self.config.render_height, 50.0, far=10.0)
 
     def close(self):
@@ -387,65 +389,72 @@ class OcclusionIBVSEnv(gym.Env):
 
     def _observe(self, action, commanded, executed, clipped, clamped):
         cam = self.camera
+        f = cam.focal_px
         R, p = self._T_wc[:3, :3], self._T_wc[:3, 3]
         P = (self.target_world - p) @ R
         C = (self.obstacle.position - p) @ R
         self._obstacle_cam = C
         Z = P[:, 2]
-        behind = bool(np.any(Z <= MIN_DEPTH))
+        behind = bool((Z <= MIN_DEPTH).any())
         s_true = P[:, :2] / np.maximum(Z, MIN_DEPTH)[:, None]
-        noise = self.np_random.normal(0.0, 1.0, 10) * self._noise_std if self._noise_std > 0 else np.zeros(10)
-        features = np.clip(s_true.reshape(-1) + noise[:8], -_COORD_BOUND, _COORD_BOUND)
-        R_obs = self.obstacle.radius
-        dist_cam = math.sqrt(C @ C)
-        if C[2] > MIN_DEPTH:
-            s_o = C[:2] / C[2]
-            obstacle_center = np.clip(s_o + noise[8:], -_OBSTACLE_BOUND, _OBSTACLE_BOUND)
-            radius_n = R_obs / C[2]
-            d = s_true - s_o
-            min_dist_px = cam.focal_px * (math.sqrt(np.min(np.einsum("ij,ij->i", d, d))) - radius_n)
+        if self._noise_std > 0:
+            noise = self.np_random.normal(0.0, self._noise_std, 10)
         else:
-            obstacle_center = np.full(2, _OBSTACLE_BOUND)
+            noise = np.zeros(10)
+        flat = s_true.reshape(-1)
+        features = np.minimum(np.maximum(flat + noise[:8], -_COORD_BOUND), _COORD_BOUND)
+        R_obs = self.obstacle.radius
+        cx, cy, cz = float(C[0]), float(C[1]), float(C[2])
+        if cz > MIN_DEPTH:
+            xo, yo = cx / cz, cy / cz
+            b = _OBSTACLE_BOUND
+            obstacle_center = np.array([min(max(xo + noise[8], -b), b), min(max(yo + noise[9], -b), b)],
+                                       dtype=np.float32)
+            radius_n = R_obs / cz
+            dx, dy = s_true[:, 0] - xo, s_true[:, 1] - yo
+            min_dist_px = f * (math.sqrt(float((dx * dx + dy * dy).min())) - radius_n)
+        else:
+            obstacle_center = np.full(2, _OBSTACLE_BOUND, dtype=np.float32)
             radius_n = 0.0
             min_dist_px = math.inf
         occluded = segment_sphere_occluded(P, C, R_obs) if not behind else np.ones(N_FEATURES, dtype=bool)
-        q_px = s_true * cam.focal_px
-        err_px = float(np.mean(np.linalg.norm(q_px - self._desired_px + np.asarray(cam.principal_point), axis=1)))
-        pix = q_px + np.asarray(cam.principal_point)
-        in_view = (not behind) and bool(np.all((pix[:, 0] >= 0) & (pix[:, 0] <= cam.width)
-                                                & (pix[:, 1] >= 0) & (pix[:, 1] <= cam.height)))
+        e = (flat - self._desired_flat) * f
+        ex, ey = e[0::2], e[1::2]
+        err_px = float(np.sqrt(ex * ex + ey * ey).mean())
+        pix = s_true * f + self._principal
+        in_view = (not behind) and bool(((pix >= 0.0) & (pix <= self._image_size)).all())
         failure = ""
         if behind:
             failure = "feature_behind_camera"
         elif not in_view:
             failure = "feature_out_of_view"
-        elif dist_cam <= R_obs:
+        elif cx * cx + cy * cy + cz * cz <= R_obs * R_obs:
             failure = "camera_inside_obstacle"
-        n_occ = int(np.count_nonzero(occluded))
+        n_occ = int(occluded.sum())
         obs = {
             "features": features.astype(np.float32),
             "desired_features": self._desired.copy(),
-            "feature_depths": np.clip(Z, 0.0, _DEPTH_BOUND).astype(np.float32),
-            "obstacle_center": obstacle_center.astype(np.float32),
-            "obstacle_depth": np.array([np.clip(C[2], -_DEPTH_BOUND, _DEPTH_BOUND)], dtype=np.float32),
+            "feature_depths": np.minimum(np.maximum(Z, 0.0), _DEPTH_BOUND).astype(np.float32),
+            "obstacle_center": obstacle_center,
+            "obstacle_depth": np.array([min(max(cz, -_DEPTH_BOUND), _DEPTH_BOUND)], dtype=np.float32),
             "obstacle_radius": np.array([min(radius_n, _OBSTACLE_BOUND)], dtype=np.float32),
         }
         info = {
-            "true_features": s_true.reshape(-1),
+            "true_features": flat,
             "occluded": occluded,
             "n_occluded": n_occ,
-            "min_distance_px": float(min_dist_px),
+            "min_distance_px": min_dist_px,
             "feature_error_px": err_px,
             "out_of_view": not in_view,
             "cost": 1.0 if (n_occ > 0 or not in_view) else 0.0,
-            "is_success": bool(err_px <= self.config.success_threshold_px and failure == ""),
+            "is_success": err_px <= self.config.success_threshold_px and failure == "",
             "failure": failure,
             "action_clipped": clipped,
             "twist_clamped": clamped,
             "commanded_twist": commanded,
             "executed_twist": executed,
         }
-        self._last = {"true_features": info["true_features"], "features": obs["features"], "occluded": occluded}
+        self._last = {"true_features": flat, "features": obs["features"], "occluded": occluded}
         return obs, info
 
     def _reward(self, action, info) -> tuple[float, dict[str, float]]:

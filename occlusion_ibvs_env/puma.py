@@ -41,32 +41,50 @@ JOINT_LIMITS = np.radians([[-160.0, 160.0], [-45.0, 225.0], [-225.0, 45.0],
 N_JOINTS = 6
 
 
-def _dh_fixed(i: int) -> np.ndarray:
-    """``Tz(d_i) Tx(a_i) Rx(alpha_i)``: the part of ``A_i`` that does not depend on ``q_i``."""
-    ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
-    return np.array([[1.0, 0.0, 0.0, DH_A[i]],
-                     [0.0, ca, -sa, 0.0],
-                     [0.0, sa, ca, DH_D[i]],
-                     [0.0, 0.0, 0.0, 1.0]])
+_COS_ALPHA = np.cos(DH_ALPHA)
+_SIN_ALPHA = np.sin(DH_ALPHA)
 
 
-_FIXED = [_dh_fixed(i) for i in range(N_JOINTS)]
+def link_transforms(q: np.ndarray) -> np.ndarray:
+    """``A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`` for all six links, ``(6, 4, 4)``.
 
-
-def _rot_z(q: float) -> np.ndarray:
-    c, s = math.cos(q), math.sin(q)
-    return np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    Closed form: ``[[c, -s ca, s sa, a c], [s, c ca, -c sa, a s], [0, sa, ca, d], [0, 0, 0, 1]]``.
+    """
+    c, s = np.cos(q), np.sin(q)
+    A = np.zeros((N_JOINTS, 4, 4))
+    A[:, 0, 0] = c
+    A[:, 0, 1] = -s * _COS_ALPHA
+    A[:, 0, 2] = s * _SIN_ALPHA
+    A[:, 0, 3] = DH_A * c
+    A[:, 1, 0] = s
+    A[:, 1, 1] = c * _COS_ALPHA
+    A[:, 1, 2] = -c * _SIN_ALPHA
+    A[:, 1, 3] = DH_A * s
+    A[:, 2, 1] = _SIN_ALPHA
+    A[:, 2, 2] = _COS_ALPHA
+    A[:, 2, 3] = DH_D
+    A[:, 3, 3] = 1.0
+    return A
 
 
 def dh_frames(q: np.ndarray) -> np.ndarray:
     """World poses of DH frames ``0..6`` as a ``(7, 4, 4)`` array (frame 6 is the flange)."""
+    A = link_transforms(np.asarray(q, dtype=float))
     frames = np.empty((N_JOINTS + 1, 4, 4))
-    T = np.eye(4)
-    frames[0] = T
-    for i in range(N_JOINTS):
-        T = T @ _rot_z(q[i]) @ _FIXED[i]
-        frames[i + 1] = T
+    frames[0] = np.eye(4)
+    frames[1] = A[0]
+    for i in range(1, N_JOINTS):
+        np.matmul(frames[i], A[i], out=frames[i + 1])
     return frames
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of ``(n, 3)`` arrays (``np.cross`` is slow for small inputs)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 class Puma560:
@@ -97,7 +115,7 @@ class Puma560:
         z = frames[:-1, :3, 2]
         p = frames[:-1, :3, 3]
         J = np.empty((6, N_JOINTS))
-        J[:3] = np.cross(z, frames[-1, :3, 3] - p).T
+        J[:3] = _cross_rows(z, frames[-1, :3, 3] - p).T
         J[3:] = z.T
         return J
 
@@ -110,20 +128,22 @@ class Puma560:
     def camera_jacobian(self, q: np.ndarray, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Jacobian ``(6, 6)`` from joint rates to the camera twist *in the camera frame*.
 
-        The camera origin moves as ``v_c = v_6 + w x (p_c - p_6)``; both parts are then
-        expressed in the camera frame, ``[R^T v_c; R^T w]`` with ``R`` the camera rotation.
+        The camera origin moves as ``v_c = sum_i z_{i-1} x (p_c - p_{i-1}) dq_i/dt`` (the
+        flange formula with the camera origin as the point); both parts are then expressed
+        in the camera frame, ``[R^T v_c; R^T w]`` with ``R`` the camera rotation.
 
         Returns:
             ``(J_cam, T_world_camera)``.
         """
         if frames is None:
             frames = dh_frames(np.asarray(q, dtype=float))
-        J = self.jacobian(q, frames)
         T_c = frames[-1] @ self.flange_to_camera
-        r = T_c[:3, 3] - frames[-1, :3, 3]
-        Jv = J[:3] - np.cross(r, J[3:].T).T  # v + w x r = v - r x w
-        R_t = T_c[:3, :3].T
-        return np.vstack((R_t @ Jv, R_t @ J[3:])), T_c
+        z = frames[:-1, :3, 2]
+        R = T_c[:3, :3]
+        J = np.empty((6, N_JOINTS))
+        J[:3] = (_cross_rows(z, T_c[:3, 3] - frames[:-1, :3, 3]) @ R).T
+        J[3:] = (z @ R).T
+        return J, T_c
 
 
 def puma_urdf(camera_offset: np.ndarray, camera_rpy: np.ndarray = (0.0, 0.0, 0.0)) -> str:

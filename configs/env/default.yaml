@@ -1,0 +1,53 @@
+# Default environment of OcclusionIBVS-v0. The defaults live in occlusion_ibvs_env.config.EnvConfig;
+# this file restates them for reading (a test keeps the two equal). Copy it and change what you need:
+#   gym.make('OcclusionIBVS-v0', config='my.yaml', noise_std_px=0.0)
+# Units: metres, seconds, degrees, pixels.
+
+# --- camera
+image_width: 640
+image_height: 480
+focal_px: 800.0
+principal_point: null
+camera_offset: [0.0, 0.0, 0.06]
+camera_rpy_deg: [0.0, 0.0, -90.0]
+
+# --- control
+dt: 0.02
+max_linear_speed: 0.25
+max_angular_speed: 0.6
+joint_rate_limit: 2.0
+dls_damping: 0.01
+
+# --- scene
+desired_joint_angles_deg: [0.0, 45.0, -180.0, 0.0, 45.0, 0.0]
+initial_joint_angles_deg: [-6.6, 58.8, -216.9, -8.1, 72.3, 33.1]
+initial_joint_noise_deg: 2.0
+target_distance: 0.5
+target_size: 0.16
+
+# --- obstacle
+obstacle_radius: 0.025
+obstacle_start: [0.85, 0.05, 0.63]
+obstacle_end: [0.85, -0.4, 0.63]
+obstacle_speed: 0.12
+obstacle_motion: pingpong
+obstacle_start_jitter: 0.03
+obstacle_speed_jitter: 0.2
+
+# --- measurement
+noise_std_px: 3.1622776601683795  # sqrt(10): the paper's pixel variance of 10 px^2
+
+# --- episode
+max_steps: 500
+success_threshold_px: 5.0
+terminate_on_success: true
+reward_error_weight: 1.0
+reward_progress_weight: 10.0
+reward_occlusion_weight: 1.0
+reward_success_bonus: 10.0
+reward_failure_penalty: 10.0
+reward_action_weight: 0.01
+
+# --- rendering
+render_width: 480
+render_height: 360

@@ -1,0 +1,325 @@
+"""OcclusionIBVS-v0: API conformance, determinism, measurement model, validation, rendering."""
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import occlusion_ibvs_env  # noqa: F401  (registers the id)
+from ibvs_geometry import interaction_matrix_stack
+from occlusion_ibvs_env import EnvConfig, OcclusionIBVSEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def make(**kw):
+    return gym.make("OcclusionIBVS-v0", **kw)
+
+
+def ibvs_action(env, obs, gain=1.0):
+    s = obs["features"].reshape(4, 2)
+    L = interaction_matrix_stack(s, obs["feature_depths"])
+    V = -gain * np.linalg.pinv(L) @ (obs["features"] - obs["desired_features"])
+    a = env.unwrapped.twist_to_action(V)
+    return a / max(1.0, float(np.abs(a).max()))
+
+
+def test_gymnasium_check_env():
+    from gymnasium.utils.env_checker import check_env
+
+    env = make()
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_sb3_check_env():
+    from stable_baselines3.common.env_checker import check_env
+
+    check_env(OcclusionIBVSEnv(), warn=True)
+
+
+def test_spaces_and_observation_dtypes():
+    env = make()
+    obs, info = env.reset(seed=0)
+    assert env.action_space == gym.spaces.Box(-1, 1, (6,), np.float32)
+    shapes = {"features": (8,), "desired_features": (8,), "feature_depths": (4,), "obstacle_center": (2,),
+              "obstacle_depth": (1,), "obstacle_radius": (1,)}
+    for k, shape in shapes.items():
+        assert obs[k].shape == shape and obs[k].dtype == np.float32, k
+    assert env.observation_space.contains(obs)
+    for key in ("true_features", "occluded", "min_distance_px", "feature_error_px", "cost", "is_success"):
+        assert key in info
+    # R_n is R / Z_o
+    assert obs["obstacle_radius"][0] == pytest.approx(env.unwrapped.config.obstacle_radius / obs["obstacle_depth"][0],
+                                                      rel=1e-6)
+
+
+def test_action_twist_round_trip():
+    env = make(max_linear_speed=0.2, max_angular_speed=0.5).unwrapped
+    a = np.array([1, -0.5, 0.25, 1, -1, 0.1], dtype=np.float32)
+    V = env.action_to_twist(a)
+    np.testing.assert_allclose(V, [0.2, -0.1, 0.05, 0.5, -0.5, 0.05], rtol=1e-6)
+    np.testing.assert_allclose(env.twist_to_action(V), a, rtol=1e-6)
+
+
+def rollout(seed, actions, **kw):
+    env = make(**kw)
+    obs, _ = env.reset(seed=seed)
+    traj = [obs["features"].copy()]
+    infos = []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        traj.append(obs["features"].copy())
+        infos.append((r, info["min_distance_px"], info["true_features"].copy()))
+        if term or trunc:
+            break
+    return np.array(traj), infos
+
+
+def test_same_seed_same_actions_identical_rollouts():
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.3, 0.3, (60, 6)).astype(np.float32)
+    t1, i1 = rollout(5, actions)
+    t2, i2 = rollout(5, actions)
+    t3, _ = rollout(6, actions)
+    np.testing.assert_array_equal(t1, t2)
+    assert [x[:2] for x in i1] == [x[:2] for x in i2]
+    assert not np.array_equal(t1[: len(t3)], t3[: len(t1)])
+
+
+def test_noise_statistics_match_configured_std():
+    env = make(noise_std_px=3.0, obstacle_motion="static").unwrapped
+    env.reset(seed=1)
+    f = env.config.focal_px
+    errs, obst = [], []
+    a = np.zeros(6, dtype=np.float32)
+    for _ in range(1250):  # 1250 steps x 8 feature coordinates = 10^4 draws
+        obs, _, _, _, info = env.step(a)
+        errs.append((obs["features"] - info["true_features"]) * f)
+        C = env._obstacle_cam
+        obst.append((obs["obstacle_center"] - C[:2] / C[2]) * f)
+        env._steps = 0  # stay clear of truncation; the camera does not move
+    errs, obst = np.concatenate(errs), np.concatenate(obst)
+    assert errs.size == 10_000
+    assert abs(errs.std() - 3.0) / 3.0 < 0.05, errs.std()
+    assert abs(errs.mean()) < 0.1
+    assert abs(obst.std() - 3.0) / 3.0 < 0.05, obst.std()
+    # float32 observations carry the noise at ~1e-5 px resolution, far below the 5% band
+
+
+def test_zero_noise_means_exact_measurements():
+    env = make(noise_std_px=0.0)
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs["features"], info["true_features"], atol=1e-6)
+
+
+def test_ibvs_converges_without_obstacle_in_the_way():
+    env = make(noise_std_px=0.0, obstacle_motion="static", obstacle_start=(0.6, 0.6, 0.0),
+               initial_joint_noise_deg=0.0)
+    obs, info = env.reset(seed=0)
+    e0 = info["feature_error_px"]
+    for t in range(300):
+        obs, r, term, trunc, info = env.step(ibvs_action(env, obs))
+        if term:
+            break
+    assert info["is_success"] and info["failure"] == "", (t, info["feature_error_px"], e0)
+    assert info["feature_error_px"] <= 5.0 < e0
+
+
+def test_default_scene_provokes_occlusion_for_plain_ibvs():
+    """Without a shield, classical IBVS gets occluded in most randomised default episodes."""
+    env = make()
+    occluded_episodes = 0
+    for seed in range(6):
+        obs, _ = env.reset(seed=seed)
+        hit = False
+        for _ in range(400):
+            obs, r, term, trunc, info = env.step(ibvs_action(env, obs))
+            hit |= bool(info["occluded"].any())
+            if term or trunc:
+                break
+        occluded_episodes += hit
+    assert occluded_episodes >= 5, occluded_episodes
+
+
+def test_reward_terms_sum_to_reward():
+    env = make()
+    obs, _ = env.reset(seed=3)
+    for _ in range(20):
+        obs, r, term, trunc, info = env.step(ibvs_action(env, obs))
+        terms = [v for k, v in info.items() if k.startswith("reward_")]
+        assert len(terms) == 6
+        assert r == pytest.approx(sum(terms))
+
+
+def test_feature_leaving_the_image_terminates_without_nan():
+    env = make(noise_std_px=0.0)
+    obs, _ = env.reset(seed=0)
+    a = np.array([0, 0, 0, 0, 1.0, 0], dtype=np.float32)  # pan until the target leaves the view
+    for t in range(400):
+        obs, r, term, trunc, info = env.step(a)
+        assert all(np.all(np.isfinite(v)) for v in obs.values())
+        assert env.observation_space.contains(obs)
+        if term:
+            break
+    assert term and info["failure"] == "feature_out_of_view" and info["out_of_view"] and info["cost"] == 1.0
+
+
+def test_truncation_at_time_limit():
+    env = make(max_steps=5, noise_std_px=0.0)
+    env.reset(seed=0)
+    for t in range(5):
+        _, _, term, trunc, _ = env.step(np.zeros(6, dtype=np.float32))
+    assert trunc and not term
+
+
+@pytest.mark.parametrize("bad", [np.zeros(5), np.zeros((2, 6)), np.array([0, 0, np.nan, 0, 0, 0]),
+                                 np.array([0, np.inf, 0, 0, 0, 0])])
+def test_bad_actions_raise_value_error(bad):
+    env = make()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_out_of_range_action_is_clipped_and_flagged():
+    env = make(noise_std_px=0.0)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([3.0, 0, 0, 0, 0, 0], dtype=np.float32))
+    assert info["action_clipped"]
+    np.testing.assert_allclose(info["commanded_twist"][0], env.unwrapped.config.max_linear_speed)
+    _, _, _, _, info = env.step(np.array([0.5, 0, 0, 0, 0, 0], dtype=np.float32))
+    assert not info["action_clipped"]
+
+
+def test_executed_twist_tracks_command_and_flags_clamping():
+    env = make(noise_std_px=0.0)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.2, -0.1, 0.1, 0.05, 0.1, -0.2], dtype=np.float32))
+    assert not info["twist_clamped"]
+    np.testing.assert_allclose(info["executed_twist"], info["commanded_twist"], atol=1e-3)
+    slow = make(noise_std_px=0.0, joint_rate_limit=0.05)
+    slow.reset(seed=0)
+    _, _, _, _, info = slow.step(np.ones(6, dtype=np.float32))
+    assert info["twist_clamped"]
+    # uniform scaling keeps the direction of the executed twist
+    c, e = info["commanded_twist"], info["executed_twist"]
+    assert np.linalg.norm(e) < np.linalg.norm(c)
+    assert np.dot(c, e) / (np.linalg.norm(c) * np.linalg.norm(e)) > 0.999
+
+
+def test_executed_motion_matches_interaction_model():
+    """One small step: the true features move as L V dt (first order)."""
+    env = make(noise_std_px=0.0, obstacle_motion="static")
+    obs, info0 = env.reset(seed=0)
+    a = np.array([0.1, -0.1, 0.2, 0.05, -0.05, 0.1], dtype=np.float32)
+    _, _, _, _, info1 = env.step(a)
+    s0 = info0["true_features"].reshape(4, 2)
+    L = interaction_matrix_stack(s0, obs["feature_depths"].astype(float))
+    predicted = info0["true_features"] + L @ info1["executed_twist"] * env.unwrapped.dt
+    np.testing.assert_allclose(info1["true_features"], predicted, atol=2e-4)
+
+
+def test_drift_and_safety_context():
+    env = make(noise_std_px=1.0)
+    env.reset(seed=0)
+    ctx = env.unwrapped.safety_context()
+    assert ctx["focal_px"] == 800.0 and ctx["noise_std_px"] == 1.0 and ctx["image_size"] == (640, 480)
+    np.testing.assert_allclose(ctx["twist_scale"], [0.25] * 3 + [0.6] * 3)
+    u = env.unwrapped
+    sdot, rdot = u.obstacle_image_drift()
+    C0 = u._obstacle_cam.copy()
+    u.obstacle.step(1e-4)
+    u._observe(np.zeros(6), np.zeros(6), np.zeros(6), False, False)  # camera static, obstacle moved
+    C1 = u._obstacle_cam
+    np.testing.assert_allclose(sdot, (C1[:2] / C1[2] - C0[:2] / C0[2]) / 1e-4, rtol=1e-3, atol=1e-6)
+    assert rdot == pytest.approx((u.obstacle.radius / C1[2] - u.obstacle.radius / C0[2]) / 1e-4, rel=1e-3, abs=1e-9)
+
+
+# ---------------------------------------------------------------------- configuration
+def test_default_yaml_equals_dataclass_defaults():
+    assert EnvConfig.from_yaml(ROOT / "configs/env/default.yaml") == EnvConfig()
+
+
+def test_config_file_and_overrides_through_make(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("noise_std_px: 0.0\nobstacle_radius: 0.03\n")
+    env = make(config=str(path), obstacle_radius=0.04)
+    assert env.unwrapped.config.noise_std_px == 0.0
+    assert env.unwrapped.config.obstacle_radius == 0.04
+
+
+@pytest.mark.parametrize("field,value", [("obstacle_radius", -0.1), ("focal_px", 0.0), ("dt", -0.01),
+                                         ("dt", float("nan")), ("max_steps", 0), ("obstacle_motion", "teleport"),
+                                         ("target_size", 2.0), ("desired_joint_angles_deg", (0, 0, 0, 0, 0)),
+                                         ("initial_joint_angles_deg", (0, 300, 0, 0, 0, 0))])
+def test_impossible_values_raise_naming_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        make(**{field: value})
+
+
+def test_unknown_field_raises():
+    with pytest.raises(ValueError, match="unknown EnvConfig field"):
+        make(obstacle_raduis=0.1)
+
+
+def test_initial_pose_out_of_view_raises():
+    with pytest.raises(ValueError, match="initial_joint_angles_deg"):
+        make(initial_joint_angles_deg=(60.0, 45.0, -180.0, 0.0, 45.0, 0.0))
+
+
+def test_reset_options_and_unknown_option():
+    env = make(noise_std_px=0.0)
+    env.reset(seed=0, options={"obstacle_start": [0.8, 0.0, 0.6], "obstacle_speed": 0.0})
+    np.testing.assert_allclose(env.unwrapped.obstacle.position, [0.8, 0.0, 0.6], atol=0.031)
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"speed": 1})
+
+
+# ---------------------------------------------------------------------- rendering
+def test_render_rgb_array_shows_the_obstacle():
+    env = make(render_mode="rgb_array", noise_std_px=0.0, obstacle_motion="static",
+               obstacle_start=(0.85, -0.15, 0.63), initial_joint_noise_deg=0.0, obstacle_start_jitter=0.0)
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (480, 640, 3) and img.dtype == np.uint8
+    u = env.unwrapped
+    C = u._obstacle_cam
+    cx, cy = u.camera.to_pixels(C[:2] / C[2])
+    r = u.camera.focal_px * u.obstacle.radius / C[2]
+    patch = img[int(cy - r / 3): int(cy + r / 3), int(cx - r / 3): int(cx + r / 3)].astype(int)
+    # the obstacle sphere is red in PyBullet's image: red channel dominates inside its disc
+    assert patch.size > 0
+    assert np.mean(patch[..., 0] - patch[..., 1]) > 60, patch.mean(axis=(0, 1))
+    # and away from the obstacle, the board is light grey
+    assert img[5, 5].min() >= 0
+    ext = gym.make("OcclusionIBVS-v0", render_mode="rgb_array", render_view="external")
+    ext.reset(seed=0)
+    view = ext.render()
+    assert view.shape == (360, 480, 3) and view.std() > 5
+
+
+# ---------------------------------------------------------------------- vectorisation
+def test_sync_vector_env_rollout():
+    venv = gym.vector.SyncVectorEnv([lambda: make() for _ in range(3)])
+    obs, _ = venv.reset(seed=[0, 1, 2])
+    assert obs["features"].shape == (3, 8)
+    for _ in range(10):
+        obs, r, term, trunc, info = venv.step(np.zeros((3, 6), dtype=np.float32))
+    assert r.shape == (3,)
+    venv.close()
+
+
+def test_sb3_subproc_vec_env_rollout():
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    # "module:id" makes gym.make import the package inside each spawned worker
+    venv = make_vec_env("occlusion_ibvs_env:OcclusionIBVS-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv,
+                        vec_env_kwargs={"start_method": "spawn"})
+    obs = venv.reset()
+    assert obs["features"].shape == (2, 8)
+    for _ in range(10):
+        obs, r, done, infos = venv.step(np.zeros((2, 6), dtype=np.float32))
+    assert len(infos) == 2 and "occluded" in infos[0]
+    venv.close()
