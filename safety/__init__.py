@@ -1,0 +1,59 @@
+"""Probabilistic occlusion-free safety shield for image-based visual servoing.
+
+Layers (DESIGN.md §6), each in its own module:
+
+* :mod:`safety.barriers` -- the maths: :class:`ImageState`, CBC rows, PrCBC coefficients
+  and the variants beyond the paper (pure numpy);
+* :mod:`safety.constraints` -- the certificates as concave functions for the solver;
+* :mod:`safety.solver` -- exact dual active-set QP and SQP projection;
+* :mod:`safety.filter` -- :class:`SafetyFilter`, :class:`FilterResult`, :data:`FILTER_MODES`;
+* :mod:`safety.wrapper` -- :class:`PrCBCSafetyWrapper`, the Gymnasium adapter (imported
+  lazily, so the filter can guard a real robot without Gymnasium).
+
+The image geometry (:func:`point_interaction_matrix` and friends) lives in
+:mod:`ibvs_geometry`, shared with the environment, and is re-exported here.
+"""
+
+from ibvs_geometry import point_interaction_matrix, radius_interaction_row
+from safety.barriers import (
+    ImageState,
+    barrier_values,
+    cbc_rows,
+    confidence_halfwidth,
+    disc_confidence_radius,
+    fov_rows,
+    prcbc_coefficients,
+    robust_coefficients,
+    tight_coefficients,
+)
+from safety.exceptions import ConfigError, InputError, ShieldError
+from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
+
+__all__ = [
+    "FILTER_MODES",
+    "ConfigError",
+    "FilterResult",
+    "ImageState",
+    "InputError",
+    "PrCBCSafetyWrapper",
+    "SafetyFilter",
+    "ShieldError",
+    "barrier_values",
+    "cbc_rows",
+    "confidence_halfwidth",
+    "disc_confidence_radius",
+    "fov_rows",
+    "point_interaction_matrix",
+    "prcbc_coefficients",
+    "radius_interaction_row",
+    "robust_coefficients",
+    "tight_coefficients",
+]
+
+
+def __getattr__(name):
+    if name == "PrCBCSafetyWrapper":
+        from safety.wrapper import PrCBCSafetyWrapper
+
+        return PrCBCSafetyWrapper
+    raise AttributeError(f"module 'safety' has no attribute {name!r}")

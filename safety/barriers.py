@@ -1,0 +1,667 @@
+"""Control barrier certificates for occlusion-free IBVS: the maths, in pure numpy.
+
+This module turns one (measured) image state into the coefficients of the shield's
+constraints on the camera twist ``V = [vx, vy, vz, wx, wy, wz]`` (camera frame, m/s and
+rad/s). It has no solver and no Gymnasium dependency; :mod:`safety.constraints` wraps the
+coefficients as concave functions ``f(V) >= 0`` for the solver, and
+:mod:`safety.filter` picks which ones to use. The image geometry itself (projection,
+``L(x, y, Z)``, the radius rows, the cone radius) is imported from :mod:`ibvs_geometry`,
+which the environment imports too, so the shield and the ground truth share one copy of
+every formula (DESIGN.md §6).
+
+Notation (DESIGN.md §3): feature ``i`` is ``s_i = (x_i, y_i)`` (normalized), the obstacle
+centre is ``s_o``, ``Ds_i = s_i - s_o``, ``DL_i = L(x_i, y_i, Z_i) - L(x_o, y_o, Z_o)``, the
+obstacle's image radius is ``R_n`` with rate row ``dR_n/dt = L_r V``, and ``gamma > 0`` is
+the class-K gain. With an optional obstacle drift (the image motion caused by the
+obstacle's *own* velocity, ``ds_o/dt = L_o V + sdot_d`` and ``dR_n/dt = L_r V + Rdot_d``)
+the relative image velocity and radius rate are the affine maps
+
+.. math::
+
+    a_i(V) = DL_i V + a_0, \\quad a_0 = -\\dot s_d, \\qquad
+    \\ell(V) = L_r V + \\ell_0, \\quad \\ell_0 = \\dot R_d .
+
+Without drift ``a_0 = 0`` and ``ell_0 = 0``, which is the paper's model.
+
+Barrier and certificate (CBC, exact measurements)::
+
+    h_i = ||Ds_i||^2 - R_n^2
+    dh_i/dt = 2 Ds_i^T a_i(V) - 2 R_n l(V)
+    CBC_i(V) = dh_i/dt + gamma h_i >= 0                      (one affine row per feature)
+
+Radius models (``radius_model``): ``"disc"`` is the paper's ``R_n = R / Z_o`` with
+:func:`ibvs_geometry.radius_interaction_row`; ``"cone"`` uses the radius ``R_c`` of the
+smallest image disc around ``s_o`` that holds the sphere's whole view cone
+(:func:`ibvs_geometry.sphere_image_radius` with ``model="cone"`` and
+:func:`ibvs_geometry.cone_radius_interaction_row`). ``||Ds_i|| >= R_c`` proves that the 3-D
+line of sight to feature ``i`` misses the sphere; ``||Ds_i|| >= R / Z_o`` does not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import norm
+
+from ibvs_geometry import (
+    SPHERE_RADIUS_MODELS,
+    cone_radius_interaction_row,
+    point_interaction_matrix,
+    radius_interaction_row,
+    sphere_image_radius,
+)
+
+RADIUS_MODELS = SPHERE_RADIUS_MODELS
+
+#: Cone radius used when the true one is infinite (camera inside the sphere, or the view
+#: cone reaching the horizon). 10 normalized units is far outside any image, so every
+#: certificate is then violated and the filter reports the state as infeasible.
+CONE_RADIUS_CAP = 10.0
+
+#: Central-difference step (normalized units) for the derivatives of the cone radius with
+#: respect to the obstacle centre, used only by the robust variant with ``"cone"``.
+_CONE_FD_STEP = 1e-6
+
+
+def _as_float_array(name: str, value, shape: tuple) -> np.ndarray:
+    arr = np.array(value, dtype=float)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape} (value {value!r})")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr!r}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _as_positive_float(name: str, value) -> float:
+    try:
+        out = float(np.asarray(value, dtype=float).reshape(()))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be a positive scalar, got {value!r}") from e
+    if not np.isfinite(out) or out <= 0.0:
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return out
+
+
+@dataclass(frozen=True)
+class ImageState:
+    """One measured image state, everything the shield needs at one control step.
+
+    Attributes:
+        features: ``(m, 2)`` normalized feature coordinates ``s_i`` (measured, noisy).
+        depths: ``(m,)`` feature depths ``Z_i`` in metres (> 0).
+        obstacle_center: ``(2,)`` normalized obstacle centre ``s_o`` (measured, noisy).
+        obstacle_depth: depth ``Z_o`` of the obstacle centre, metres (> 0).
+        obstacle_radius: *metric* sphere radius ``R`` in metres (> 0); the paper's
+            normalized radius is ``R_n = R / Z_o``.
+        focal_px: focal length in pixels, or ``None``. Only used to convert to pixels.
+        image_bounds: ``(x_min, x_max, y_min, y_max)`` in normalized coordinates, needed by
+            the field-of-view barriers; ``None`` if unknown.
+        obstacle_image_velocity: ``(2,)`` image velocity ``sdot_d`` of the obstacle centre
+            caused by the obstacle's own motion (1/s), or ``None``.
+        obstacle_radius_rate: rate ``Rdot_d`` of ``R_n = R / Z_o`` caused by the
+            obstacle's own motion (1/s), or ``None``. Given together with
+            ``obstacle_image_velocity`` or not at all.
+
+    Raises:
+        ValueError: on a wrong shape, a non-finite value or a non-positive depth, radius or
+            focal length; the message names the field and the value.
+    """
+
+    features: np.ndarray
+    depths: np.ndarray
+    obstacle_center: np.ndarray
+    obstacle_depth: float
+    obstacle_radius: float
+    focal_px: float | None = None
+    image_bounds: tuple[float, float, float, float] | None = None
+    obstacle_image_velocity: np.ndarray | None = None
+    obstacle_radius_rate: float | None = None
+
+    def __post_init__(self):
+        feats = np.array(self.features, dtype=float)
+        if feats.ndim != 2 or feats.shape[1] != 2 or feats.shape[0] < 1:
+            raise ValueError(f"features must have shape (m, 2) with m >= 1, got {feats.shape}")
+        m = feats.shape[0]
+        object.__setattr__(self, "features", _as_float_array("features", feats, (m, 2)))
+        depths = _as_float_array("depths", self.depths, (m,))
+        if np.any(depths <= 0.0):
+            raise ValueError(f"depths must be > 0, got {depths!r}")
+        object.__setattr__(self, "depths", depths)
+        object.__setattr__(self, "obstacle_center", _as_float_array("obstacle_center", self.obstacle_center, (2,)))
+        object.__setattr__(self, "obstacle_depth", _as_positive_float("obstacle_depth", self.obstacle_depth))
+        object.__setattr__(self, "obstacle_radius", _as_positive_float("obstacle_radius", self.obstacle_radius))
+        if self.focal_px is not None:
+            object.__setattr__(self, "focal_px", _as_positive_float("focal_px", self.focal_px))
+        if self.image_bounds is not None:
+            b = _as_float_array("image_bounds", self.image_bounds, (4,))
+            if not (b[0] < b[1] and b[2] < b[3]):
+                raise ValueError(f"image_bounds must be (x_min, x_max, y_min, y_max) with min < max, got {tuple(b)}")
+            object.__setattr__(self, "image_bounds", tuple(float(v) for v in b))
+        has_v = self.obstacle_image_velocity is not None
+        has_r = self.obstacle_radius_rate is not None
+        if has_v != has_r:
+            raise ValueError(
+                "obstacle_image_velocity and obstacle_radius_rate must be given together, got "
+                f"{self.obstacle_image_velocity!r} and {self.obstacle_radius_rate!r}"
+            )
+        if has_v:
+            object.__setattr__(
+                self,
+                "obstacle_image_velocity",
+                _as_float_array("obstacle_image_velocity", self.obstacle_image_velocity, (2,)),
+            )
+            rate = float(np.asarray(self.obstacle_radius_rate, dtype=float).reshape(()))
+            if not np.isfinite(rate):
+                raise ValueError(f"obstacle_radius_rate must be finite, got {self.obstacle_radius_rate!r}")
+            object.__setattr__(self, "obstacle_radius_rate", rate)
+
+    @property
+    def num_features(self) -> int:
+        return self.features.shape[0]
+
+    @property
+    def has_drift(self) -> bool:
+        return self.obstacle_image_velocity is not None
+
+    @property
+    def normalized_radius(self) -> float:
+        """The paper's ``R_n = R / Z_o``."""
+        return self.obstacle_radius / self.obstacle_depth
+
+
+@dataclass(frozen=True)
+class BarrierTerms:
+    """The per-feature quantities every certificate is built from (see module docstring).
+
+    ``Ds (m, 2)``, ``DL (m, 2, 6)``, ``a0 (2,)``, ``R_n``, ``L_r (6,)``, ``l0``,
+    ``L (m, 2, 6)`` (features), ``L_o (2, 6)``, ``h (m,)``.
+    """
+
+    Ds: np.ndarray
+    DL: np.ndarray
+    a0: np.ndarray
+    R_n: float
+    L_r: np.ndarray
+    l0: float
+    L: np.ndarray
+    L_o: np.ndarray
+    h: np.ndarray
+
+
+def _check_radius_model(radius_model: str) -> None:
+    if radius_model not in RADIUS_MODELS:
+        raise ValueError(f"unknown radius_model {radius_model!r}; expected one of {RADIUS_MODELS}")
+
+
+def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tuple[float, np.ndarray]:
+    """``(R_n, L_r)``: the obstacle's image radius under ``radius_model`` and its rate row.
+
+    ``"disc"``: ``R_n = R / Z_o``, ``L_r = [0, 0, R/Z_o^2, R y_o/Z_o, -R x_o/Z_o, 0]``.
+    ``"cone"``: ``R_c`` and ``L_c`` from :mod:`ibvs_geometry.sphere`; an infinite ``R_c``
+    is replaced by :data:`CONE_RADIUS_CAP` with a zero row.
+    """
+    _check_radius_model(radius_model)
+    x_o, y_o = state.obstacle_center
+    Z_o, R = state.obstacle_depth, state.obstacle_radius
+    if radius_model == "disc":
+        return R / Z_o, radius_interaction_row(x_o, y_o, Z_o, R)
+    R_c = sphere_image_radius(x_o, y_o, Z_o, R, "cone")
+    if not np.isfinite(R_c) or R_c > CONE_RADIUS_CAP:
+        return CONE_RADIUS_CAP, np.zeros(6)
+    return float(R_c), cone_radius_interaction_row(x_o, y_o, Z_o, R)
+
+
+def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, float]:
+    """``(a0, l0) = (-sdot_d, Rdot_d)`` in the chosen radius model.
+
+    The state carries ``Rdot_d`` for ``R_n = R / Z_o``. For the cone model the obstacle's
+    own motion changes ``R_c(x_o, y_o, Z_o)`` through all three arguments: with
+    ``Zdot_o = -Z_o^2 Rdot_d / R`` (from ``R_n = R / Z_o``),
+    ``Rdot_c = dR_c/dx_o xdot + dR_c/dy_o ydot + dR_c/dZ_o Zdot_o`` (central differences).
+    """
+    if not state.has_drift:
+        raise ValueError("obstacle drift requested but the ImageState carries no obstacle_image_velocity")
+    sdot = state.obstacle_image_velocity
+    rdot = state.obstacle_radius_rate
+    if radius_model == "cone":
+        x_o, y_o = state.obstacle_center
+        Z_o, R = state.obstacle_depth, state.obstacle_radius
+        z_dot = -(Z_o**2) * rdot / R
+        hstep = _CONE_FD_STEP
+        hz = _CONE_FD_STEP * Z_o
+
+        def rc(x, y, z):
+            return min(sphere_image_radius(x, y, z, R, "cone"), CONE_RADIUS_CAP)
+
+        dx = (rc(x_o + hstep, y_o, Z_o) - rc(x_o - hstep, y_o, Z_o)) / (2 * hstep)
+        dy = (rc(x_o, y_o + hstep, Z_o) - rc(x_o, y_o - hstep, Z_o)) / (2 * hstep)
+        dz = (rc(x_o, y_o, Z_o + hz) - rc(x_o, y_o, Z_o - hz)) / (2 * hz)
+        rdot = dx * sdot[0] + dy * sdot[1] + dz * z_dot
+        if not np.isfinite(rdot):
+            rdot = 0.0
+    return -sdot, float(rdot)
+
+
+def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = False) -> BarrierTerms:
+    """Compute ``Ds``, ``DL``, ``R_n``, ``L_r``, the drift offsets and ``h`` for ``state``.
+
+    One call of :func:`ibvs_geometry.point_interaction_matrix` evaluates ``L`` at the
+    ``m`` features and the obstacle centre together.
+    """
+    R_n, L_r = obstacle_radius_terms(state, radius_model)
+    pts = np.empty((state.num_features + 1, 2))
+    pts[:-1] = state.features
+    pts[-1] = state.obstacle_center
+    z = np.empty(state.num_features + 1)
+    z[:-1] = state.depths
+    z[-1] = state.obstacle_depth
+    L_all = point_interaction_matrix(pts[:, 0], pts[:, 1], z)
+    L, L_o = L_all[:-1], L_all[-1]
+    Ds = pts[:-1] - pts[-1]
+    DL = L - L_o
+    if drift:
+        a0, l0 = _drift_terms(state, radius_model)
+    else:
+        a0, l0 = np.zeros(2), 0.0
+    h = np.einsum("ij,ij->i", Ds, Ds) - R_n * R_n
+    return BarrierTerms(Ds=Ds, DL=DL, a0=a0, R_n=R_n, L_r=L_r, l0=l0, L=L, L_o=L_o, h=h)
+
+
+def barrier_values(state: ImageState, radius_model: str = "disc") -> np.ndarray:
+    """``h_i = ||s_i - s_o||^2 - R_n^2`` for every feature, ``(m,)``; ``h_i >= 0`` is safe."""
+    R_n, _ = obstacle_radius_terms(state, radius_model)
+    Ds = state.features - state.obstacle_center
+    return np.einsum("ij,ij->i", Ds, Ds) - R_n * R_n
+
+
+def _cbc_from_terms(t: BarrierTerms, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    G = 2.0 * np.einsum("ij,ijk->ik", t.Ds, t.DL) - 2.0 * t.R_n * t.L_r
+    g = -gamma * t.h - 2.0 * (t.Ds @ t.a0) + 2.0 * t.R_n * t.l0
+    return G, g
+
+
+def _check_gamma(gamma: float) -> float:
+    gamma = float(gamma)
+    if not np.isfinite(gamma) or gamma <= 0.0:
+        raise ValueError(f"gamma must be finite and > 0, got {gamma!r}")
+    return gamma
+
+
+def cbc_rows(
+    state: ImageState, gamma: float, radius_model: str = "disc", drift: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Control barrier certificate rows ``G V >= g`` (DESIGN.md §3, the paper's CBC).
+
+    .. math::
+
+        \\dot h_i + \\gamma h_i
+            = 2 \\Delta s_i^T (\\Delta L_i V + a_0) - 2 R_n (L_r V + \\ell_0)
+              + \\gamma (\\|\\Delta s_i\\|^2 - R_n^2) \\ge 0
+
+    so ``G_i = 2 Ds_i^T DL_i - 2 R_n L_r`` and
+    ``g_i = -gamma h_i - 2 Ds_i^T a_0 + 2 R_n l_0`` (``a_0 = l_0 = 0`` without drift).
+
+    Args:
+        state: the image state.
+        gamma: class-K gain (1/s), > 0.
+        radius_model: ``"disc"`` (paper, ``R / Z_o``) or ``"cone"`` (conservative).
+        drift: include the obstacle's own image motion carried by ``state``.
+
+    Returns:
+        ``G (m, 6)``, ``g (m,)``.
+    """
+    gamma = _check_gamma(gamma)
+    return _cbc_from_terms(barrier_terms(state, radius_model, drift), gamma)
+
+
+def confidence_halfwidth(sigma: float, std: float) -> float:
+    """Half-width ``e`` of the centred square holding an isotropic 2-D Gaussian w.p. ``sigma``.
+
+    The two axes are independent, so ``Pr(|w_x| <= e)^2 = sigma`` and
+
+    .. math::  e = s \\, \\Phi^{-1}\\left(\\frac{1 + \\sqrt{\\sigma}}{2}\\right)
+
+    with ``s`` the per-axis standard deviation (``sqrt(2)`` times the per-measurement std
+    for the difference ``w_i - w_o``, DESIGN.md §3).
+    """
+    sigma = float(sigma)
+    std = float(std)
+    if not 0.0 < sigma < 1.0:
+        raise ValueError(f"sigma must lie in (0, 1), got {sigma!r}")
+    if not np.isfinite(std) or std < 0.0:
+        raise ValueError(f"std must be finite and >= 0, got {std!r}")
+    return std * float(norm.ppf((1.0 + np.sqrt(sigma)) / 2.0))
+
+
+def disc_confidence_radius(prob: float, std: float) -> float:
+    """Radius ``r`` of the centred disc holding an isotropic 2-D Gaussian w.p. ``prob``.
+
+    ``||w|| / s`` is Rayleigh distributed, ``Pr(||w|| <= r) = 1 - exp(-r^2 / (2 s^2))``, so
+
+    .. math::  r = s \\sqrt{-2 \\ln(1 - p)} .
+    """
+    prob = float(prob)
+    std = float(std)
+    if not 0.0 < prob < 1.0:
+        raise ValueError(f"prob must lie in (0, 1), got {prob!r}")
+    if not np.isfinite(std) or std < 0.0:
+        raise ValueError(f"std must be finite and >= 0, got {std!r}")
+    return std * float(np.sqrt(-2.0 * np.log1p(-prob)))
+
+
+def fov_quantile_shift(sigma: float, std: float) -> float:
+    """Shift ``q = std * Phi^-1(sigma)`` of a field-of-view barrier for confidence ``sigma``.
+
+    For ``h = x_max - x`` with ``x = x_hat - w``, ``w ~ N(0, std^2)`` and ``L`` at the
+    estimate, the measured certificate ``-L_x V + gamma (x_max - x_hat - q) >= 0`` implies
+    the true one whenever ``w >= -q``, which has probability ``Phi(q / std) = sigma``.
+    """
+    if not 0.0 < float(sigma) < 1.0:
+        raise ValueError(f"sigma must lie in (0, 1), got {sigma!r}")
+    return float(std) * float(norm.ppf(float(sigma)))
+
+
+def fov_rows(state: ImageState, gamma: float, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Field-of-view certificates ``G V >= g``: four linear rows per feature.
+
+    Barriers ``h = x_max - x_i - q``, ``x_i - x_min - q``, ``y_max - y_i - q``,
+    ``y_i - y_min - q`` (``q = shift``), with ``dx_i/dt = L_x,i V``, ``dy_i/dt = L_y,i V``;
+    the certificate ``dh/dt + gamma h >= 0`` gives, for the first,
+    ``-L_x,i V >= -gamma (x_max - x_i - q)``.
+
+    Returns:
+        ``G (4m, 6)``, ``g (4m,)``, rows ordered feature by feature.
+
+    Raises:
+        ValueError: if ``state.image_bounds`` is ``None``.
+    """
+    gamma = _check_gamma(gamma)
+    if state.image_bounds is None:
+        raise ValueError("field-of-view barriers need state.image_bounds, got None")
+    x_min, x_max, y_min, y_max = state.image_bounds
+    f = state.features
+    L = point_interaction_matrix(f[:, 0], f[:, 1], state.depths)
+    m = f.shape[0]
+    G = np.empty((m, 4, 6))
+    G[:, 0] = -L[:, 0]
+    G[:, 1] = L[:, 0]
+    G[:, 2] = -L[:, 1]
+    G[:, 3] = L[:, 1]
+    h = np.stack([x_max - f[:, 0], f[:, 0] - x_min, y_max - f[:, 1], f[:, 1] - y_min], axis=1) - shift
+    return G.reshape(4 * m, 6), (-gamma * h).reshape(4 * m)
+
+
+def prcbc_coefficients(
+    state: ImageState, gamma: float, e: float, radius_model: str = "disc", drift: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The paper's PrCBC, one convex quadratic ``V^T A_i V + b_i V + c_i <= 0`` per feature.
+
+    Derivation (DESIGN.md §3, with the paper's typo in ``b`` corrected). Divide the CBC by
+    ``gamma`` and complete the square, ``a = DL V + a_0``, ``l = L_r V + l_0``:
+
+    .. math::
+
+        \\|\\Delta s + a/\\gamma\\|^2 \\ge R_n^2 + \\tfrac{2}{\\gamma} R_n \\ell
+            + \\|a\\|^2/\\gamma^2 .
+
+    The true ``Ds = Ds_hat - w``, and ``||x - w||^2 >= ||x||^2 / 2 - ||w||^2``. Inside the
+    confidence square ``[-e, e]^2`` (probability ``sigma``), ``||w||^2 <= 2 e^2``, so
+
+    .. math::
+
+        \\tfrac12 \\|\\hat{\\Delta s} + a/\\gamma\\|^2 - 2 e^2
+            \\ge R_n^2 + \\tfrac{2}{\\gamma} R_n \\ell + \\|a\\|^2/\\gamma^2
+
+    is sufficient. Multiplying by 2 and expanding ``||x||^2`` gives
+
+    .. math::
+
+        A_i = \\frac{\\Delta L_i^T \\Delta L_i}{\\gamma^2}, \\quad
+        b_i = -\\frac{2}{\\gamma}(\\hat{\\Delta s}_i^T \\Delta L_i - 2 R_n L_r)
+              - \\frac{2}{\\gamma^2} a_0^T \\Delta L_i, \\\\
+        c_i = 2 R_n^2 + 4 e^2 - \\|\\hat{\\Delta s}_i\\|^2
+              + \\frac{\\|a_0\\|^2}{\\gamma^2} + \\frac{4}{\\gamma} R_n \\ell_0
+              - \\frac{2}{\\gamma} \\hat{\\Delta s}_i^T a_0 .
+
+    Without drift these are the paper's ``A`` and ``c`` and DESIGN.md's corrected ``b``.
+    ``DL``, ``L_r`` and ``s_o`` are evaluated at the measurement (the paper's assumption).
+
+    Returns:
+        ``A (m, 6, 6)``, ``b (m, 6)``, ``c (m,)``.
+    """
+    gamma = _check_gamma(gamma)
+    t = barrier_terms(state, radius_model, drift)
+    return _prcbc_from_terms(t, gamma, float(e))
+
+
+def _prcbc_from_terms(t: BarrierTerms, gamma: float, e: float):
+    DL, Ds, a0 = t.DL, t.Ds, t.a0
+    A = np.einsum("mki,mkj->mij", DL, DL) / gamma**2
+    b = -(2.0 / gamma) * (np.einsum("mk,mkj->mj", Ds, DL) - 2.0 * t.R_n * t.L_r)
+    b -= (2.0 / gamma**2) * np.einsum("k,mkj->mj", a0, DL)
+    c = 2.0 * t.R_n**2 + 4.0 * e * e - np.einsum("mk,mk->m", Ds, Ds)
+    c += (a0 @ a0) / gamma**2 + (4.0 / gamma) * t.R_n * t.l0 - (2.0 / gamma) * (Ds @ a0)
+    return A, b, c
+
+
+@dataclass(frozen=True)
+class TightCoefficients:
+    """Robust CBC over the noise disc ``||w|| <= r``: ``phi_i(V) = g0_i(V) + psi(u_i(V)) >= 0``.
+
+    ``g0_i(V) = q_i V + c0_i`` (the measured CBC), ``u_i(V) = P_i V + p_i`` with
+    ``P_i = DL_i`` and ``p_i = gamma Ds_hat_i + a_0``, and the negative Huber function
+
+    ``psi(u) = gamma r^2 - 2 r ||u||`` if ``||u|| >= gamma r``, else ``-||u||^2 / gamma``.
+    """
+
+    q: np.ndarray
+    c0: np.ndarray
+    P: np.ndarray
+    p: np.ndarray
+    gamma: float
+    r: float
+
+
+def tight_coefficients(
+    state: ImageState, gamma: float, r: float, radius_model: str = "disc", drift: bool = False
+) -> TightCoefficients:
+    """The exact robust CBC set for the difference noise ``w = w_i - w_o`` in a disc.
+
+    Derivation. With ``Ds = Ds_hat - w`` and ``L`` at the estimate, the CBC is
+
+    .. math::
+
+        C(V, w) = g_0(V) - 2 w^T u(V) + \\gamma \\|w\\|^2, \\quad
+        u = \\gamma \\hat{\\Delta s} + a(V), \\\\
+        g_0(V) = \\gamma\\|\\hat{\\Delta s}\\|^2 + 2 \\hat{\\Delta s}^T a(V)
+                 - 2 R_n \\ell(V) - \\gamma R_n^2 .
+
+    For every fixed ``w`` it is affine in ``V``, so ``{V : C(V, w) >= 0 for all ||w|| <= r}``
+    is an intersection of half-spaces: convex. The minimum over the disc is attained with
+    ``w`` along ``u``, ``w = t u / ||u||``: ``min_{0<=t<=r} gamma t^2 - 2 t ||u||`` is
+    ``-||u||^2 / gamma`` at ``t = ||u|| / gamma`` when that is ``<= r``, else
+    ``gamma r^2 - 2 r ||u||`` at ``t = r``. So ``phi(V) = g0(V) + psi(u(V))`` with ``psi``
+    the negative Huber function, concave and ``C^1``. Equivalently (DESIGN.md §3)
+    ``(||x|| - r)_+^2 >= ||a||^2/gamma^2 + R_n^2 + (2/gamma) R_n l`` with
+    ``x = Ds_hat + a/gamma``. As a second-order cone program it is the inf-convolution
+    ``-psi(u) = min_{p+q=u} ||p||^2/gamma + 2 r ||q||``.
+
+    With ``r = s_w sqrt(-2 ln(1 - sigma))`` (:func:`disc_confidence_radius` with the
+    difference std ``s_w = sqrt(2) std``) the disc has probability exactly ``sigma``; the
+    paper's square-based bound needs ``||w|| <= sqrt(2) e`` and also loses the factor 1/2 of
+    ``||x - w||^2 >= ||x||^2/2 - ||w||^2``, so this set contains the paper's.
+    """
+    gamma = _check_gamma(gamma)
+    t = barrier_terms(state, radius_model, drift)
+    q, g = _cbc_from_terms(t, gamma)
+    return TightCoefficients(q=q, c0=-g, P=t.DL, p=gamma * t.Ds + t.a0, gamma=gamma, r=float(r))
+
+
+def interaction_matrix_gradients(x, y, Z) -> tuple[np.ndarray, np.ndarray]:
+    """Partial derivatives of ``L(x, y, Z)`` with respect to ``x`` and ``y``.
+
+    .. math::
+
+        \\partial_x L = \\begin{bmatrix} 0 & 0 & 1/Z & y & -2x & 0 \\\\
+                                         0 & 0 & 0 & 0 & -y & -1 \\end{bmatrix}, \\quad
+        \\partial_y L = \\begin{bmatrix} 0 & 0 & 0 & x & 0 & 1 \\\\
+                                         0 & 0 & 1/Z & 2y & -x & 0 \\end{bmatrix}
+
+    so the 2x2 Jacobian of the image velocity, ``J(V) = d(L V)/d(x, y)``, has columns
+    ``dLdx V`` and ``dLdy V``: it is linear in ``V``. Second derivatives of ``L V`` do not
+    involve ``Z`` and third derivatives vanish (``L V`` is quadratic in ``x, y``).
+
+    Returns:
+        ``dLdx``, ``dLdy``, each ``S + (2, 6)`` for inputs of shape ``S``.
+    """
+    x, y, Z = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(Z, float))
+    dx = np.zeros(x.shape + (2, 6))
+    dy = np.zeros(x.shape + (2, 6))
+    inv_z = 1.0 / Z
+    dx[..., 0, 2] = inv_z
+    dx[..., 0, 3] = y
+    dx[..., 0, 4] = -2.0 * x
+    dx[..., 1, 4] = -y
+    dx[..., 1, 5] = -1.0
+    dy[..., 0, 3] = x
+    dy[..., 0, 5] = 1.0
+    dy[..., 1, 2] = inv_z
+    dy[..., 1, 3] = 2.0 * y
+    dy[..., 1, 4] = -x
+    return dx, dy
+
+
+def _radius_gradients(state: ImageState, radius_model: str) -> tuple[np.ndarray, np.ndarray]:
+    """``grad R_n`` (2,) and ``d(L_r V)/d(x_o, y_o)`` as a ``(2, 6)`` matrix ``JLr``.
+
+    Disc: ``grad R_n = 0`` and ``JLr = [[0, 0, 0, 0, -R/Z_o, 0], [0, 0, 0, R/Z_o, 0, 0]]``
+    (``L_r`` is linear in ``s_o``). Cone: central differences of the
+    :mod:`ibvs_geometry` functions.
+    """
+    x_o, y_o = state.obstacle_center
+    Z_o, R = state.obstacle_depth, state.obstacle_radius
+    if radius_model == "disc":
+        JLr = np.zeros((2, 6))
+        JLr[0, 4] = -R / Z_o
+        JLr[1, 3] = R / Z_o
+        return np.zeros(2), JLr
+    grad = np.zeros(2)
+    JLr = np.zeros((2, 6))
+    hstep = _CONE_FD_STEP
+    for k, (dx, dy) in enumerate(((hstep, 0.0), (0.0, hstep))):
+        rp = sphere_image_radius(x_o + dx, y_o + dy, Z_o, R, "cone")
+        rm = sphere_image_radius(x_o - dx, y_o - dy, Z_o, R, "cone")
+        if not (np.isfinite(rp) and np.isfinite(rm)):
+            return np.zeros(2), np.zeros((2, 6))
+        grad[k] = (rp - rm) / (2 * hstep)
+        JLr[k] = (
+            cone_radius_interaction_row(x_o + dx, y_o + dy, Z_o, R)
+            - cone_radius_interaction_row(x_o - dx, y_o - dy, Z_o, R)
+        ) / (2 * hstep)
+    return grad, JLr
+
+
+@dataclass(frozen=True)
+class NormSumCoefficients:
+    """Constraints ``f_i(V) = q_i V + c0_i - sum_k alpha_ik ||M_ik V + n_ik||_eps >= 0``.
+
+    ``q (m, 6)``, ``c0 (m,)``, ``M (m, K, 4, 6)``, ``n (m, K, 4)``, ``alpha (m, K)``;
+    ``||z||_eps = sqrt(||z||^2 + eps^2) >= ||z||`` keeps the function smooth and only
+    makes it more conservative (by at most ``eps sum_k alpha_k``).
+    """
+
+    q: np.ndarray
+    c0: np.ndarray
+    M: np.ndarray
+    n: np.ndarray
+    alpha: np.ndarray
+    eps: float
+
+
+#: Smoothing of the norms in the robust variant (normalized image units per second).
+ROBUST_NORM_EPS = 1e-9
+
+
+def robust_coefficients(
+    state: ImageState, gamma: float, r1: float, radius_model: str = "disc", drift: bool = False
+) -> NormSumCoefficients:
+    """CBC robust to the noise of *both* measurements, ``L`` included (SOC constraints).
+
+    The true state is ``s_i = s_hat_i - w_i``, ``s_o = s_hat_o - w_o`` with
+    ``||w_i||, ||w_o|| <= r1``; with ``r1 = std sqrt(-2 ln(1 - sqrt(sigma)))``
+    (:func:`disc_confidence_radius` at probability ``sqrt(sigma)``) and independent noises,
+    both discs hold together with probability exactly ``sigma``. Write the true CBC as a
+    function ``C(V; s_i, s_o)`` of the state, with ``DL``, ``L_r`` and ``R_n`` evaluated at
+    the state. Its gradients at the measurement are affine in ``V``:
+
+    .. math::
+
+        g_i(V) = \\partial C/\\partial s_i
+               = 2 a(V) + 2 \\gamma \\Delta s + 2 J_i(V)^T \\Delta s, \\\\
+        g_o(V) = \\partial C/\\partial s_o
+               = -2 a(V) - 2 \\gamma \\Delta s - 2 J_o(V)^T \\Delta s
+                 - 2 R_n J_r(V) - 2 (\\ell(V) + \\gamma R_n) \\nabla R_n
+
+    with ``J(V) = d(L V)/d(x, y)`` (:func:`interaction_matrix_gradients`),
+    ``J_r(V) = d(L_r V)/d(x_o, y_o)`` (``[-R wy/Z_o, R wx/Z_o]`` for the disc) and
+    ``grad R_n = 0`` for the disc. Then ``C(V; s) >= C_hat(V) - r1 (||g_i|| + ||g_o||) - rem``.
+
+    Second-order remainder (disc model, rigorous). ``L V`` is quadratic in ``(x, y)`` with
+    Hessians ``H1 = [[-2 wy, wx], [wx, 0]]``, ``H2 = [[0, -wy], [-wy, 2 wx]]`` (rows x, y of
+    ``L V``) that depend on ``(wx, wy)`` only, so ``||(w^T H1 w, w^T H2 w)||
+    <= kappa ||w||^2`` with ``kappa = sqrt(6) ||(wx, wy)||`` (Frobenius bound). The
+    ``L_r`` term is linear in ``s_o`` and ``gamma ||Ds||^2`` has a non-negative second-order
+    term, so, with ``||Ds - Ds_hat|| <= 2 r1`` and ``||J||_2 <= ||J||_F``, the exact Taylor
+    remainder of ``2 Ds^T a(V; s)`` (a cubic) satisfies
+
+    .. math::
+
+        |rem| \\le 4 r_1^2 (\\|J_i(V)\\|_F + \\|J_o(V)\\|_F)
+                 + \\kappa (2 r_1^2 \\|\\hat{\\Delta s}\\| + 4 r_1^3).
+
+    All five terms are norms of affine functions of ``V``, so the constraint
+    ``C_hat(V) - sum_k alpha_k ||M_k V + n_k|| >= 0`` is a second-order cone constraint
+    that holds for *every* noise in the two discs: per-feature probability ``>= sigma``.
+    For ``"cone"`` the derivatives of ``R_c`` and ``L_c`` are central differences and the
+    remainder of the radius terms is not bounded (checked by Monte Carlo only).
+
+    Returns:
+        :class:`NormSumCoefficients` with ``K = 5`` terms per feature, in the order
+        ``g_i, g_o, J_i, J_o, (wx, wy)``.
+    """
+    gamma = _check_gamma(gamma)
+    r1 = float(r1)
+    t = barrier_terms(state, radius_model, drift)
+    q, g = _cbc_from_terms(t, gamma)
+    m = state.num_features
+    Ds = t.Ds
+    f = state.features
+    dLx_i, dLy_i = interaction_matrix_gradients(f[:, 0], f[:, 1], state.depths)
+    x_o, y_o = state.obstacle_center
+    dLx_o, dLy_o = interaction_matrix_gradients(x_o, y_o, state.obstacle_depth)
+    gradR, JLr = _radius_gradients(state, radius_model)
+    # K_i = J_i(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
+    K_i = np.stack([np.einsum("mk,mkj->mj", Ds, dLx_i), np.einsum("mk,mkj->mj", Ds, dLy_i)], axis=1)
+    K_o = np.stack([Ds @ dLx_o, Ds @ dLy_o], axis=1)
+    M = np.zeros((m, 5, 4, 6))
+    n = np.zeros((m, 5, 4))
+    M[:, 0, :2] = 2.0 * t.DL + 2.0 * K_i
+    n[:, 0, :2] = 2.0 * t.a0 + 2.0 * gamma * Ds
+    M[:, 1, :2] = -2.0 * t.DL - 2.0 * K_o - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
+    n[:, 1, :2] = -2.0 * t.a0 - 2.0 * gamma * Ds - 2.0 * (t.l0 + gamma * t.R_n) * gradR
+    M[:, 2, :2] = dLx_i
+    M[:, 2, 2:] = dLy_i
+    M[:, 3, :2] = dLx_o
+    M[:, 3, 2:] = dLy_o
+    M[:, 4, 0, 3] = 1.0
+    M[:, 4, 1, 4] = 1.0
+    ds_norm = np.sqrt(np.einsum("mk,mk->m", Ds, Ds))
+    alpha = np.empty((m, 5))
+    alpha[:, 0] = r1
+    alpha[:, 1] = r1
+    alpha[:, 2] = 4.0 * r1 * r1
+    alpha[:, 3] = 4.0 * r1 * r1
+    alpha[:, 4] = np.sqrt(6.0) * (2.0 * r1 * r1 * ds_norm + 4.0 * r1**3)
+    return NormSumCoefficients(q=q, c0=-g, M=M, n=n, alpha=alpha, eps=ROBUST_NORM_EPS)

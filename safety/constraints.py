@@ -1,0 +1,172 @@
+"""Certificate coefficients as concave constraint functions ``f(V) >= 0`` for the solver.
+
+Each block holds the coefficients of ``m`` constraints (one per feature, or per image
+bound) and evaluates, at a twist ``V``:
+
+* ``values(V) -> f (m,)`` and ``gradients -> (m, 6)`` (:meth:`evaluate`);
+* ``curvature(lam) -> (6, 6)``: ``sum_j lam_j (-Hess f_j(V))``, the block's contribution
+  to the Lagrangian Hessian of ``min ||V - V_ref||^2`` (positive semi-definite because every
+  ``f_j`` is concave and ``lam >= 0``).
+
+All functions are concave, so every feasible set is convex and the projection has a
+unique solution. Pure numpy; the formulas come from :mod:`safety.barriers`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safety.barriers import NormSumCoefficients, TightCoefficients
+
+
+class LinearBlock:
+    """``f(V) = G V - g``: the CBC and field-of-view rows."""
+
+    nonlinear = False
+
+    def __init__(self, G: np.ndarray, g: np.ndarray):
+        self.G = np.ascontiguousarray(G, dtype=float)
+        self.g = np.ascontiguousarray(g, dtype=float)
+        self.count = self.G.shape[0]
+
+    def evaluate(self, V: np.ndarray):
+        return self.G @ V - self.g, self.G
+
+    def values(self, V: np.ndarray) -> np.ndarray:
+        return self.G @ V - self.g
+
+
+class QuadraticBlock:
+    """``f(V) = -(V^T A V + b V + c)``: the paper's PrCBC (``A`` positive semi-definite).
+
+    ``grad f = -(2 A V + b)``, ``-Hess f = 2 A``: the quadratic model is exact.
+    """
+
+    nonlinear = True
+
+    def __init__(self, A: np.ndarray, b: np.ndarray, c: np.ndarray):
+        self.A = np.ascontiguousarray(A, dtype=float)
+        self.b = np.ascontiguousarray(b, dtype=float)
+        self.c = np.ascontiguousarray(c, dtype=float)
+        self.count = self.c.shape[0]
+        self._A2 = 2.0 * self.A.reshape(self.count, 36)
+
+    def evaluate(self, V: np.ndarray):
+        AV = self.A @ V
+        f = -(AV @ V + self.b @ V + self.c)
+        return f, -(2.0 * AV + self.b)
+
+    def values(self, V: np.ndarray) -> np.ndarray:
+        return -((self.A @ V) @ V + self.b @ V + self.c)
+
+    def curvature(self, lam: np.ndarray) -> np.ndarray:
+        return (lam @ self._A2).reshape(6, 6)
+
+
+class HuberBlock:
+    """``f(V) = q V + c0 + psi(P V + p)``, ``psi`` the negative Huber function (tight PrCBC).
+
+    With ``u = P V + p``, ``nu = ||u||`` and threshold ``gamma r``:
+
+    * ``nu < gamma r``: ``psi = -nu^2/gamma``, ``grad psi = -2 u / gamma``,
+      ``-Hess psi = (2/gamma) I``;
+    * ``nu >= gamma r``: ``psi = gamma r^2 - 2 r nu``, ``grad psi = -2 r u / nu``,
+      ``-Hess psi = 2 r (I - u u^T / nu^2) / nu``.
+
+    ``psi`` is ``C^1``; its Hessian jumps at the threshold, where the semismooth Newton steps
+    of the solver still converge.
+    """
+
+    nonlinear = True
+
+    def __init__(self, coeffs: TightCoefficients):
+        self.q = coeffs.q
+        self.c0 = coeffs.c0
+        self.P = coeffs.P
+        self.p = coeffs.p
+        self.gamma = coeffs.gamma
+        self.r = coeffs.r
+        self.count = self.c0.shape[0]
+        self._u = None
+        self._nu = None
+
+    def _psi(self, V):
+        u = self.P @ V + self.p
+        nu = np.sqrt(np.einsum("mk,mk->m", u, u))
+        thr = self.gamma * self.r
+        lin = nu >= thr
+        psi = np.where(lin, self.gamma * self.r * self.r - 2.0 * self.r * nu, -(nu * nu) / self.gamma)
+        return u, nu, lin, psi
+
+    def evaluate(self, V: np.ndarray):
+        u, nu, lin, psi = self._psi(V)
+        self._u, self._nu, self._lin = u, nu, lin
+        scale = np.where(lin, -2.0 * self.r / np.where(lin, nu, 1.0), -2.0 / self.gamma)
+        dpsi = scale[:, None] * u
+        grad = self.q + np.einsum("mk,mkj->mj", dpsi, self.P)
+        return self.q @ V + self.c0 + psi, grad
+
+    def values(self, V: np.ndarray) -> np.ndarray:
+        return self.q @ V + self.c0 + self._psi(V)[3]
+
+    def curvature(self, lam: np.ndarray) -> np.ndarray:
+        u, nu, lin = self._u, self._nu, self._lin
+        H = np.zeros((6, 6))
+        for j in np.flatnonzero(lam > 0.0):
+            Pj = self.P[j]
+            if lin[j]:
+                uh = u[j] / nu[j]
+                W = (2.0 * self.r / nu[j]) * (np.eye(2) - np.outer(uh, uh))
+            else:
+                W = (2.0 / self.gamma) * np.eye(2)
+            H += lam[j] * (Pj.T @ W @ Pj)
+        return H
+
+
+class NormSumBlock:
+    """``f(V) = q V + c0 - sum_k alpha_k sqrt(||M_k V + n_k||^2 + eps^2)`` (robust PrCBC).
+
+    With ``z_k = M_k V + n_k`` and ``nz_k = sqrt(||z_k||^2 + eps^2)``:
+    ``grad f = q - sum_k alpha_k M_k^T z_k / nz_k`` and
+    ``-Hess f = sum_k alpha_k (M_k^T M_k / nz_k - M_k^T z_k z_k^T M_k / nz_k^3)``.
+    """
+
+    nonlinear = True
+
+    def __init__(self, coeffs: NormSumCoefficients):
+        self.q = coeffs.q
+        self.c0 = coeffs.c0
+        self.M = coeffs.M
+        self.n = coeffs.n
+        self.alpha = coeffs.alpha
+        self.eps2 = coeffs.eps**2
+        self.count = self.c0.shape[0]
+        self._z = None
+        self._nz = None
+
+    def _norms(self, V):
+        z = self.M @ V + self.n
+        nz = np.sqrt(np.einsum("mkl,mkl->mk", z, z) + self.eps2)
+        return z, nz
+
+    def evaluate(self, V: np.ndarray):
+        z, nz = self._norms(V)
+        self._z, self._nz = z, nz
+        w = self.alpha / nz
+        grad = self.q - np.einsum("mk,mkl,mklj->mj", w, z, self.M)
+        return self.q @ V + self.c0 - np.einsum("mk,mk->m", self.alpha, nz), grad
+
+    def values(self, V: np.ndarray) -> np.ndarray:
+        return self.q @ V + self.c0 - np.einsum("mk,mk->m", self.alpha, self._norms(V)[1])
+
+    def curvature(self, lam: np.ndarray) -> np.ndarray:
+        z, nz = self._z, self._nz
+        idx = np.flatnonzero(lam > 0.0)
+        if idx.size == 0:
+            return np.zeros((6, 6))
+        M = self.M[idx]
+        w = lam[idx, None] * self.alpha[idx] / nz[idx]
+        MtM = np.einsum("mk,mklj,mkli->ij", w, M, M)
+        Mz = np.einsum("mkl,mklj->mkj", z[idx], M)
+        w3 = w / (nz[idx] ** 2)
+        return MtM - np.einsum("mk,mki,mkj->ij", w3, Mz, Mz)
