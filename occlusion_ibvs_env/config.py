@@ -51,7 +51,10 @@ class EnvConfig:
         10 px^2; 0 means exact). Depths are exact.
     Episode
         ``max_steps`` (truncation), ``success_threshold_px`` (mean true pixel error),
-        ``terminate_on_success``, and the reward weights ``reward_*``.
+        ``terminate_on_success`` (default ``False``: the episode runs on after convergence,
+        so the obstacle's later passes still test the shield, as in the paper's runs),
+        and the reward weights ``reward_*`` (``reward_success_bonus`` is paid on every
+        step spent within the success threshold).
     """
 
     # camera
@@ -84,13 +87,13 @@ class EnvConfig:
     # measurement
     noise_std_px: float = math.sqrt(10.0)
     # episode
-    max_steps: int = 500
+    max_steps: int = 400
     success_threshold_px: float = 5.0
-    terminate_on_success: bool = True
+    terminate_on_success: bool = False
     reward_error_weight: float = 1.0
     reward_progress_weight: float = 10.0
     reward_occlusion_weight: float = 1.0
-    reward_success_bonus: float = 10.0
+    reward_success_bonus: float = 0.1
     reward_failure_penalty: float = 10.0
     reward_action_weight: float = 0.01
     # rendering

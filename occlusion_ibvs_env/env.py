@@ -59,7 +59,8 @@ class OcclusionIBVSEnv(gym.Env):
     Returned per term in ``info`` (``reward_error``, ``reward_progress``, ``reward_occlusion``,
     ``reward_success``, ``reward_failure``, ``reward_action``) and summed:
     ``-w_e E/100 + w_p (E_prev - E)/100 - w_o n_occ/4 + bonus*success - penalty*failure - w_a ||a||^2``
-    with ``E`` the mean true pixel error and ``n_occ`` the number of occluded features.
+    with ``E`` the mean true pixel error, ``n_occ`` the number of occluded features, and
+    ``success`` true on every step with ``E <= success_threshold_px``.
 
     ## Starting State
     Joint angles ``initial_joint_angles_deg`` plus a uniform perturbation of
@@ -70,13 +71,16 @@ class OcclusionIBVSEnv(gym.Env):
     ``obstacle_speed`` to override them. All randomness comes from ``self.np_random``.
 
     ## Episode End
-    *Terminated* on success (mean true pixel error ``<= success_threshold_px``, when
-    ``terminate_on_success``) or failure: a true feature leaves the image or passes
-    behind the camera, or the camera centre enters the obstacle (``info["failure"]`` names
-    it). *Truncated* after ``max_steps`` steps.
+    *Terminated* on failure, and on success (mean true pixel error
+    ``<= success_threshold_px``) only when ``terminate_on_success`` is set (default off:
+    the episode runs on, so the obstacle's later passes still test the shield). Failure
+    is a true feature leaving the image or passing behind the camera, or the camera centre
+    entering the obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
+    steps.
 
     ## Info (every step and at reset)
-    ``true_features`` (8,), ``occluded`` (4 bools, 3-D line-of-sight test),
+    ``true_features`` (8,), ``true_obstacle_center`` (2-tuple; ``(10, 10)`` when behind
+    the camera), ``occluded`` (4 bools, 3-D line-of-sight test),
     ``min_distance_px`` (the paper's ``Dis``: ``min_i ||q_i - q_o|| - f R / Z_o`` on true
     values; ``inf`` when the obstacle is behind the camera), ``feature_error_px``,
     ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
@@ -407,6 +411,7 @@ class OcclusionIBVSEnv(gym.Env):
         cx, cy, cz = float(C[0]), float(C[1]), float(C[2])
         if cz > MIN_DEPTH:
             xo, yo = cx / cz, cy / cz
+            true_center = (xo, yo)
             b = _OBSTACLE_BOUND
             obstacle_center = np.array([min(max(xo + noise[8], -b), b), min(max(yo + noise[9], -b), b)],
                                        dtype=np.float32)
@@ -415,6 +420,7 @@ class OcclusionIBVSEnv(gym.Env):
             min_dist_px = f * (math.sqrt(float((dx * dx + dy * dy).min())) - radius_n)
         else:
             obstacle_center = np.full(2, _OBSTACLE_BOUND, dtype=np.float32)
+            true_center = (_OBSTACLE_BOUND, _OBSTACLE_BOUND)
             radius_n = 0.0
             min_dist_px = math.inf
         occluded = segment_sphere_occluded(P, C, R_obs) if not behind else np.ones(N_FEATURES, dtype=bool)
@@ -441,6 +447,7 @@ class OcclusionIBVSEnv(gym.Env):
         }
         info = {
             "true_features": flat,
+            "true_obstacle_center": true_center,
             "occluded": occluded,
             "n_occluded": n_occ,
             "min_distance_px": min_dist_px,

@@ -38,13 +38,13 @@ obstacle_speed_jitter: 0.2
 noise_std_px: 3.1622776601683795  # sqrt(10): the paper's pixel variance of 10 px^2
 
 # --- episode
-max_steps: 500
+max_steps: 400
 success_threshold_px: 5.0
-terminate_on_success: true
+terminate_on_success: false
 reward_error_weight: 1.0
 reward_progress_weight: 10.0
 reward_occlusion_weight: 1.0
-reward_success_bonus: 10.0
+reward_success_bonus: 0.1
 reward_failure_penalty: 10.0
 reward_action_weight: 0.01
 

@@ -1,0 +1,361 @@
+"""Evaluation runner: episodes of any controller, behind any shield, through the env API.
+
+:class:`EvalConfig` is the typed configuration (``configs/eval/*.yaml`` hold overrides);
+:func:`run_evaluation` runs the episodes (in parallel over processes when ``workers > 1``),
+writes ``episodes.csv`` row by row as episodes finish (a crash never loses finished
+episodes), then ``summary.json``, the resolved config and the paper-style plots of the
+first episode. ``evaluate.py`` at the top level is a thin command line over this module.
+
+Definitions used in the summary (``Dis`` is the paper's eq. (16), ``info["min_distance_px"]``,
+on the true state):
+
+* ``occlusion_episodes``: episodes with at least one step where the 3-D ground truth has a
+  feature occluded; ``occluded_step_fraction``: such steps over all steps.
+* ``min_distance_px_min``: the smallest ``Dis`` over all steps of all episodes;
+  ``min_distance_px_mean`` / ``_var``: mean and variance of ``Dis`` pooled over all steps
+  (steps with the obstacle behind the camera, ``Dis = inf``, are left out).
+* ``steps_to_success_mean``: over the episodes that succeeded, the first successful step.
+* ``intervention_rate``: fraction of steps where the shield changed the action;
+  ``infeasible_steps``: steps where its problem was infeasible (a flagged least-violation
+  twist was applied); ``filter_time_us_median`` and ``controller_time_us_median``: medians
+  over all steps.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+CONTROLLERS = ("ibvs", "mpc", "ppo")
+SUMMARY_KEYS = (
+    "episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
+    "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
+    "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median",
+    "controller_time_us_median",
+)
+EPISODE_FIELDS = (
+    "episode", "seed", "steps", "success", "steps_to_success", "final_error_px", "occluded_steps",
+    "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
+    "infeasible_steps", "return", "filter_time_us_median", "controller_time_us_median", "wall_time_s",
+)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Settings of an evaluation run.
+
+    ``controller`` is ``"ibvs"``, ``"mpc"`` or ``"ppo:PATH"``; ``controller_params`` go to
+    its ``from_env``. ``shield`` is ``"none"`` or a ``safety.FILTER_MODES`` name;
+    ``shield_params`` go to ``safety.PrCBCSafetyWrapper``. ``env_config`` is a YAML path
+    (relative paths resolve against the working directory) and ``env_overrides`` replace
+    its fields. Episode ``i`` resets with ``seed + i`` and, when ``reset_options`` is a
+    non-empty list, with ``reset_options[i % len(reset_options)]``. ``workers``: processes
+    (``0`` = all cores). ``max_steps`` overrides the env's episode length when set.
+    """
+
+    episodes: int = 50
+    seed: int = 0
+    controller: str = "mpc"
+    controller_params: dict = field(default_factory=dict)
+    shield: str = "prcbc"
+    shield_params: dict = field(default_factory=dict)
+    env_config: str | None = "configs/env/default.yaml"
+    env_overrides: dict = field(default_factory=dict)
+    reset_options: list = field(default_factory=list)
+    workers: int = 1
+    max_steps: int | None = None
+    plot_episode: int = 0
+    early_step: int = 11
+    name: str = ""
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"EvalConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
+
+        for name in ("episodes",):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                bad(name, "must be a positive integer")
+        for name in ("seed", "workers", "plot_episode", "early_step"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                bad(name, "must be an integer >= 0")
+        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps <= 0):
+            bad("max_steps", "must be a positive integer or null")
+        kind = self.controller.split(":", 1)[0]
+        if kind not in CONTROLLERS:
+            bad("controller", f"must be one of 'ibvs', 'mpc', 'ppo:PATH'")
+        if kind == "ppo" and not self.controller.split(":", 1)[1:]:
+            bad("controller", "ppo needs a model path, as 'ppo:PATH'")
+        from safety import FILTER_MODES
+
+        if self.shield not in FILTER_MODES:
+            bad("shield", f"must be one of {list(FILTER_MODES)}")
+        for name in ("controller_params", "shield_params", "env_overrides"):
+            if not isinstance(getattr(self, name), dict):
+                bad(name, "must be a mapping")
+        if not isinstance(self.reset_options, list) or not all(isinstance(o, dict) for o in self.reset_options):
+            bad("reset_options", "must be a list of mappings")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, **overrides) -> "EvalConfig":
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"eval config file {str(path)!r} does not exist")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"eval config file {str(path)!r} must hold a mapping")
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        return cls.from_dict(data)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "EvalConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown EvalConfig key(s) {unknown}; valid keys are {sorted(names)}")
+        return cls(**data)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @property
+    def label(self) -> str:
+        """``name``, or ``<controller>+<shield>`` when no name is set."""
+        return self.name or f"{self.controller}+{self.shield}"
+
+
+# ---------------------------------------------------------------------- building blocks
+def make_env(cfg: EvalConfig, render_mode: str | None = None):
+    """The env of ``cfg``, wrapped in the shield unless ``cfg.shield == "none"``."""
+    import gymnasium as gym
+
+    import occlusion_ibvs_env  # noqa: F401
+
+    overrides = dict(cfg.env_overrides)
+    if cfg.max_steps is not None:
+        overrides["max_steps"] = cfg.max_steps
+    env = gym.make("OcclusionIBVS-v0", config=cfg.env_config, render_mode=render_mode, **overrides)
+    if cfg.shield != "none":
+        from safety import PrCBCSafetyWrapper
+
+        env = PrCBCSafetyWrapper(env, mode=cfg.shield, **cfg.shield_params)
+    return env
+
+
+def make_controller(cfg: EvalConfig, env):
+    """The controller named by ``cfg.controller``, built for ``env``."""
+    kind, _, path = cfg.controller.partition(":")
+    if kind == "ibvs":
+        from agents.ibvs import IBVSController
+
+        return IBVSController.from_env(env, **cfg.controller_params)
+    if kind == "mpc":
+        from agents.mpc import MPCController
+
+        return MPCController.from_env(env, **cfg.controller_params)
+    from agents.policy import load_policy
+
+    return load_policy(path, **cfg.controller_params)
+
+
+def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, Any]:
+    """Run episode ``index`` of ``cfg``; returns its CSV row, and the trace when ``record``."""
+    env = make_env(cfg)
+    controller = make_controller(cfg, env)
+    seed = cfg.seed + index
+    options = cfg.reset_options[index % len(cfg.reset_options)] if cfg.reset_options else None
+    t_start = time.perf_counter()
+    obs, info = env.reset(seed=seed, options=options)
+    if hasattr(controller, "reset"):
+        controller.reset()
+    dis, ctrl_t, filt_t, trace = [], [], [], []
+    occluded_steps = interventions = infeasible = 0
+    steps_to_success = None
+    total_reward = 0.0
+    out_of_view = False
+    if record:
+        trace.append(_trace_row(env, obs, info))
+    step = 0
+    while True:
+        t0 = time.perf_counter()
+        action = controller.act(obs)
+        ctrl_t.append(time.perf_counter() - t0)
+        obs, reward, terminated, truncated, info = env.step(action)
+        step += 1
+        total_reward += float(reward)
+        occluded_steps += int(np.any(info["occluded"]))
+        out_of_view |= bool(info["out_of_view"])
+        if math.isfinite(info["min_distance_px"]):
+            dis.append(info["min_distance_px"])
+        if info["is_success"] and steps_to_success is None:
+            steps_to_success = step
+        shield = info.get("safety")
+        if shield is not None:
+            interventions += int(shield["intervened"])
+            infeasible += int(not shield["feasible"])
+            filt_t.append(shield["solve_time_s"])
+        if record:
+            trace.append(_trace_row(env, obs, info))
+        if terminated or truncated:
+            break
+    env.close()
+    dis_arr = np.asarray(dis)
+    row = {
+        "episode": index,
+        "seed": seed,
+        "steps": step,
+        "success": bool(steps_to_success is not None),
+        "steps_to_success": steps_to_success if steps_to_success is not None else "",
+        "final_error_px": float(info["feature_error_px"]),
+        "occluded_steps": occluded_steps,
+        "any_occlusion": occluded_steps > 0,
+        "out_of_view": out_of_view,
+        "failure": info["failure"],
+        "dis_min_px": float(dis_arr.min()) if dis_arr.size else math.inf,
+        "dis_mean_px": float(dis_arr.mean()) if dis_arr.size else math.inf,
+        "dis_var_px": float(dis_arr.var()) if dis_arr.size else 0.0,
+        "interventions": interventions,
+        "infeasible_steps": infeasible,
+        "return": total_reward,
+        "filter_time_us_median": float(np.median(filt_t) * 1e6) if filt_t else "",
+        "controller_time_us_median": float(np.median(ctrl_t) * 1e6),
+        "wall_time_s": time.perf_counter() - t_start,
+    }
+    # pooled statistics travel beside the row, not in the CSV
+    extras = {"dis": dis_arr, "controller_times": np.asarray(ctrl_t), "filter_times": np.asarray(filt_t)}
+    return {"row": row, "extras": extras, "trace": _stack_trace(trace) if record else None}
+
+
+def _trace_row(env, obs, info) -> dict:
+    return {
+        "true_features": np.asarray(info["true_features"], float).copy(),
+        "features": np.asarray(obs["features"], float).copy(),
+        "desired_features": np.asarray(obs["desired_features"], float).copy(),
+        "obstacle_center": np.asarray(info["true_obstacle_center"], float),
+        "obstacle_radius": float(obs["obstacle_radius"][0]),
+        "min_distance_px": float(info["min_distance_px"]),
+        "feature_error_px": float(info["feature_error_px"]),
+        "occluded": np.asarray(info["occluded"], bool).copy(),
+    }
+
+
+def _stack_trace(rows: list[dict]) -> dict[str, np.ndarray]:
+    return {k: np.asarray([r[k] for r in rows]) for k in rows[0]}
+
+
+def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
+    """The summary of finished episodes (see the module docstring for the definitions)."""
+    n = len(rows)
+    steps = sum(r["steps"] for r in rows)
+    dis = np.concatenate([e["dis"] for e in extras]) if extras else np.zeros(0)
+    ctrl = np.concatenate([e["controller_times"] for e in extras]) if extras else np.zeros(0)
+    filt = np.concatenate([e["filter_times"] for e in extras]) if extras else np.zeros(0)
+    succ = [r["steps_to_success"] for r in rows if r["success"]]
+    return {
+        "episodes": n,
+        "success_rate": sum(r["success"] for r in rows) / n if n else 0.0,
+        "occlusion_episodes": int(sum(r["any_occlusion"] for r in rows)),
+        "occluded_step_fraction": sum(r["occluded_steps"] for r in rows) / steps if steps else 0.0,
+        "out_of_view_episodes": int(sum(r["out_of_view"] for r in rows)),
+        "min_distance_px_min": float(dis.min()) if dis.size else None,
+        "min_distance_px_mean": float(dis.mean()) if dis.size else None,
+        "min_distance_px_var": float(dis.var()) if dis.size else None,
+        "final_error_px_mean": float(np.mean([r["final_error_px"] for r in rows])) if n else None,
+        "steps_to_success_mean": float(np.mean(succ)) if succ else None,
+        "intervention_rate": sum(r["interventions"] for r in rows) / steps if steps else 0.0,
+        "infeasible_steps": int(sum(r["infeasible_steps"] for r in rows)),
+        "filter_time_us_median": float(np.median(filt) * 1e6) if filt.size else None,
+        "controller_time_us_median": float(np.median(ctrl) * 1e6) if ctrl.size else None,
+        "total_steps": int(steps),
+    }
+
+
+def _episode_job(args):
+    cfg_dict, index, record = args
+    return run_episode(EvalConfig(**cfg_dict), index, record)
+
+
+def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | None = None,
+                   progress: bool = True, plots: bool = True) -> dict[str, Any]:
+    """Run all episodes of ``cfg``, write the run folder, return the summary."""
+    from tqdm.auto import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    (out / "command.txt").write_text((command_line or " ".join(sys.argv)) + "\n")
+    workers = cfg.workers or os.cpu_count() or 1
+    workers = max(1, min(workers, cfg.episodes))
+    jobs = [(cfg.to_dict(), i, i == cfg.plot_episode) for i in range(cfg.episodes)]
+    rows, extras, trace = [], [], None
+    with open(out / "episodes.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=EPISODE_FIELDS)
+        writer.writeheader()
+        fh.flush()
+        bar = tqdm(total=cfg.episodes, desc=cfg.label, disable=not progress, unit="ep")
+
+        def consume(result):
+            nonlocal trace
+            writer.writerow(result["row"])
+            fh.flush()
+            rows.append(result["row"])
+            extras.append(result["extras"])
+            if result["trace"] is not None:
+                trace = result["trace"]
+            bar.update(1)
+            bar.set_postfix(occl=sum(r["any_occlusion"] for r in rows), succ=sum(r["success"] for r in rows))
+
+        if workers == 1:
+            for job in jobs:
+                consume(_episode_job(job))
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                for result in pool.map(_episode_job, jobs):
+                    consume(result)
+        bar.close()
+    order = np.argsort([r["episode"] for r in rows])
+    rows = [rows[i] for i in order]
+    extras = [extras[i] for i in order]
+    summary = summarize(rows, extras)
+    summary["config"] = cfg.to_dict()
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    if trace is not None:
+        np.savez_compressed(out / "trace_episode.npz", **trace)
+        if plots:
+            from agents.plots import plot_episode
+
+            env = make_env(cfg)
+            ctx = env.unwrapped.safety_context()
+            env.close()
+            plot_episode(trace, out, ctx, early_step=cfg.early_step, title=cfg.label)
+    return summary
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else (None if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj

@@ -1,0 +1,114 @@
+"""Paper-style figures (matplotlib, ``Agg`` backend): Fig. 2-4 equivalents.
+
+* :func:`plot_episode` -- image-plane trajectories at an early step and at the end, with the
+  obstacle circle; the minimum feature-obstacle distance ``Dis`` against time with the
+  zero safety line; the feature error against time.
+* :func:`plot_trials` -- the multi-trial summary of ``Dis`` (mean and spread per trial).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COLORS = ("tab:red", "tab:green", "tab:purple", "tab:orange")
+
+
+def _pixels(s: np.ndarray, ctx: dict) -> np.ndarray:
+    return s * ctx["focal_px"] + np.asarray(ctx["principal_point"])
+
+
+def plot_image_plane(ax, trace: dict, ctx: dict, step: int, title: str = "") -> None:
+    """Feature trajectories up to ``step`` in pixels, with the obstacle disc at ``step``."""
+    step = int(min(step, len(trace["feature_error_px"]) - 1))
+    f = ctx["focal_px"]
+    q = _pixels(trace["true_features"].reshape(len(trace["true_features"]), 4, 2), ctx)
+    qd = _pixels(trace["desired_features"][0].reshape(4, 2), ctx)
+    w, h = ctx["image_size"]
+    for i in range(4):
+        ax.plot(q[: step + 1, i, 0], q[: step + 1, i, 1], color=COLORS[i], lw=1.2)
+        ax.plot(*q[0, i], "s", mfc="none", mec="red", ms=9)
+        ax.plot(*qd[i], "s", mfc="none", mec="blue", ms=9)
+        ax.annotate(str(i + 1), q[step, i], color=COLORS[i], fontsize=11, weight="bold",
+                    xytext=(4, 4), textcoords="offset points")
+        if trace["occluded"][step, i]:
+            ax.plot(*q[step, i], "x", color="k", ms=10, mew=2)
+    c = _pixels(trace["obstacle_center"][step], ctx)
+    ax.add_patch(plt.Circle(c, f * trace["obstacle_radius"][step], fill=False, color="k", lw=2))
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    ax.set_title(title or f"step {step}")
+
+
+def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 11, title: str = "") -> list[Path]:
+    """Write ``trajectories.png``, ``min_distance.png`` and ``feature_error.png`` into ``out_dir``."""
+    out = Path(out_dir)
+    paths = []
+    T = len(trace["feature_error_px"])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    plot_image_plane(axes[0], trace, ctx, early_step, f"{title}: step {min(early_step, T - 1)}")
+    plot_image_plane(axes[1], trace, ctx, T - 1, f"{title}: step {T - 1} (end)")
+    fig.tight_layout()
+    paths.append(out / "trajectories.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+
+    t = np.arange(T)
+    dis = np.where(np.isfinite(trace["min_distance_px"]), trace["min_distance_px"], np.nan)
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(t, dis, color="tab:blue", label="Dis (true state)")
+    ax.axhline(0.0, color="red", ls="--", label="occlusion-free safety line")
+    occ = trace["occluded"].any(axis=1)
+    if occ.any():
+        ax.plot(t[occ], dis[occ], ".", color="k", ms=4, label="3-D occluded")
+    ax.set_xlabel("step")
+    ax.set_ylabel("min feature-obstacle distance (px)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "min_distance.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    e = (trace["true_features"] - trace["desired_features"]).reshape(T, 4, 2) * ctx["focal_px"]
+    for i in range(4):
+        ax.plot(t, e[:, i, 0], color=COLORS[i], lw=1, label=f"u{i + 1}")
+        ax.plot(t, e[:, i, 1], color=COLORS[i], lw=1, ls="--", label=f"v{i + 1}")
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("step")
+    ax.set_ylabel("feature error (px)")
+    ax.set_title(title)
+    ax.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    paths.append(out / "feature_error.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+    return paths
+
+
+def plot_trials(labels: list[str], dis_means: list[float], dis_stds: list[float], dis_mins: list[float],
+                path: str | Path, title: str = "") -> Path:
+    """Bar chart of the per-trial mean ``Dis`` with its spread, and the per-trial minimum."""
+    fig, ax = plt.subplots(figsize=(max(6, 0.18 * len(labels)), 3.5))
+    x = np.arange(len(labels))
+    ax.bar(x, dis_means, yerr=dis_stds, color="tab:blue", alpha=0.7, capsize=2, label="mean Dis +- std")
+    ax.plot(x, dis_mins, "v", color="k", ms=4, label="min Dis")
+    ax.axhline(0.0, color="red", ls="--", label="safety line")
+    ax.set_xticks(x[:: max(1, len(x) // 10)])
+    ax.set_xlabel("trial")
+    ax.set_ylabel("Dis (px)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return Path(path)

@@ -1,0 +1,65 @@
+"""Raw environment throughput: steps per second without rendering.
+
+    python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--out benchmarks/results/env.json]
+
+Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
+and times them with ``time.perf_counter``; the JSON holds every repeat and the median.
+The machine is shared and noisy, so quote the median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import occlusion_ibvs_env  # noqa: F401
+
+
+def time_steps(env, steps: int, seed: int) -> float:
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-1, 1, (steps, 6)).astype(np.float32)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for a in actions:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "env.json"))
+    args = ap.parse_args(argv)
+    results = {}
+    for label, wrap in (("raw_unwrapped", False), ("gym_make_with_checkers", True)):
+        env = gym.make("OcclusionIBVS-v0")
+        target = env if wrap else env.unwrapped
+        rates = [time_steps(target, args.steps, seed) for seed in range(args.repeats)]
+        results[label] = {"steps_per_s_median": float(np.median(rates)), "steps_per_s_all": rates}
+        print(f"{label:28s} median {np.median(rates):9.0f} steps/s  (min {min(rates):.0f}, max {max(rates):.0f})")
+        env.close()
+    out = {
+        "benchmark": "env_steps_per_second",
+        "steps_per_repeat": args.steps,
+        "repeats": args.repeats,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "processor_count": __import__("os").cpu_count(),
+        "results": results,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""evaluate.py and agents.evaluation: the summary, the run folder and the command line."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.evaluation import SUMMARY_KEYS, EvalConfig, summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _row(i, steps, success, occ, inter=0, infeas=0, err=3.0, sts=""):
+    return {"episode": i, "steps": steps, "success": success, "steps_to_success": sts, "any_occlusion": occ > 0,
+            "occluded_steps": occ, "out_of_view": False, "interventions": inter, "infeasible_steps": infeas,
+            "final_error_px": err}
+
+
+def test_summarize_on_a_hand_made_case():
+    rows = [_row(0, 10, True, 0, inter=5, sts=8), _row(1, 30, False, 3, inter=1, infeas=2, err=9.0)]
+    extras = [{"dis": np.array([5.0, 1.0]), "controller_times": np.array([1e-4]), "filter_times": np.array([2e-5])},
+              {"dis": np.array([-2.0, 4.0]), "controller_times": np.array([3e-4]), "filter_times": np.array([4e-5])}]
+    s = summarize(rows, extras)
+    assert s["episodes"] == 2 and s["success_rate"] == 0.5
+    assert s["occlusion_episodes"] == 1 and s["occluded_step_fraction"] == pytest.approx(3 / 40)
+    assert s["min_distance_px_min"] == -2.0
+    assert s["min_distance_px_mean"] == pytest.approx(2.0) and s["min_distance_px_var"] == pytest.approx(7.5)
+    assert s["intervention_rate"] == pytest.approx(6 / 40) and s["infeasible_steps"] == 2
+    assert s["steps_to_success_mean"] == 8 and s["final_error_px_mean"] == 6.0
+    assert s["filter_time_us_median"] == pytest.approx(30.0) and s["controller_time_us_median"] == pytest.approx(200.0)
+
+
+def test_eval_config_validation():
+    with pytest.raises(ValueError, match="controller"):
+        EvalConfig(controller="lqr")
+    with pytest.raises(ValueError, match="shield"):
+        EvalConfig(shield="magic")
+    with pytest.raises(ValueError, match="episodes"):
+        EvalConfig(episodes=0)
+    with pytest.raises(ValueError, match="unknown EvalConfig key"):
+        EvalConfig.from_dict({"episode": 3})
+    EvalConfig.from_yaml(ROOT / "configs/eval/default.yaml")
+
+
+def _run(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "evaluate.py", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_evaluate_subprocess_writes_every_summary_key(tmp_path):
+    out = tmp_path / "run"
+    r = _run("--episodes", "2", "--controller", "ibvs", "--shield", "prcbc", "--workers", "1",
+             "--max-steps", "120", "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    missing = [k for k in SUMMARY_KEYS if k not in summary]
+    assert not missing, missing
+    assert summary["episodes"] == 2 and summary["config"]["shield"] == "prcbc"
+    lines = (out / "episodes.csv").read_text().strip().splitlines()
+    assert len(lines) == 3
+    for name in ("trajectories.png", "min_distance.png", "feature_error.png", "config.yaml", "command.txt"):
+        assert (out / name).is_file(), name
+    assert math.isfinite(summary["filter_time_us_median"])
+
+
+def test_bad_controller_exits_nonzero_with_one_line_message(tmp_path):
+    r = _run("--controller", "lqr", "--episodes", "1", "--out", str(tmp_path / "x"))
+    assert r.returncode != 0
+    assert "controller" in r.stderr and "lqr" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_bad_shield_and_missing_config_exit_nonzero(tmp_path):
+    r = _run("--shield", "bogus", "--out", str(tmp_path / "x"))
+    assert r.returncode != 0 and "shield" in r.stderr
+    r = _run("--config", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "x"))
+    assert r.returncode != 0 and "does not exist" in r.stderr
