@@ -63,6 +63,9 @@ CONE_RADIUS_CAP = 10.0
 #: respect to the obstacle centre, used only by the robust variant with ``"cone"``.
 _CONE_FD_STEP = 1e-6
 
+_ZERO2 = np.zeros(2)
+_ZERO2.setflags(write=False)
+
 
 def _as_float_array(name: str, value, shape: tuple) -> np.ndarray:
     arr = np.array(value, dtype=float)
@@ -157,6 +160,16 @@ class ImageState:
                 raise ValueError(f"obstacle_radius_rate must be finite, got {self.obstacle_radius_rate!r}")
             object.__setattr__(self, "obstacle_radius_rate", rate)
 
+        # Stacked layout for one call of point_interaction_matrix (features, then obstacle).
+        pts = np.empty((m + 1, 2))
+        pts[:m] = self.features
+        pts[m] = self.obstacle_center
+        zs = np.empty(m + 1)
+        zs[:m] = self.depths
+        zs[m] = self.obstacle_depth
+        object.__setattr__(self, "_points", pts)
+        object.__setattr__(self, "_point_depths", zs)
+
     @property
     def num_features(self) -> int:
         return self.features.shape[0]
@@ -203,10 +216,11 @@ def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tupl
     is replaced by :data:`CONE_RADIUS_CAP` with a zero row.
     """
     _check_radius_model(radius_model)
-    x_o, y_o = state.obstacle_center
     Z_o, R = state.obstacle_depth, state.obstacle_radius
     if radius_model == "disc":
+        x_o, y_o = state._points[-1].tolist()
         return R / Z_o, radius_interaction_row(x_o, y_o, Z_o, R)
+    x_o, y_o = state.obstacle_center
     R_c = sphere_image_radius(x_o, y_o, Z_o, R, "cone")
     if not np.isfinite(R_c) or R_c > CONE_RADIUS_CAP:
         return CONE_RADIUS_CAP, np.zeros(6)
@@ -251,20 +265,15 @@ def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = F
     ``m`` features and the obstacle centre together.
     """
     R_n, L_r = obstacle_radius_terms(state, radius_model)
-    pts = np.empty((state.num_features + 1, 2))
-    pts[:-1] = state.features
-    pts[-1] = state.obstacle_center
-    z = np.empty(state.num_features + 1)
-    z[:-1] = state.depths
-    z[-1] = state.obstacle_depth
-    L_all = point_interaction_matrix(pts[:, 0], pts[:, 1], z)
+    pts = state._points
+    L_all = point_interaction_matrix(pts[:, 0], pts[:, 1], state._point_depths)
     L, L_o = L_all[:-1], L_all[-1]
     Ds = pts[:-1] - pts[-1]
     DL = L - L_o
     if drift:
         a0, l0 = _drift_terms(state, radius_model)
     else:
-        a0, l0 = np.zeros(2), 0.0
+        a0, l0 = _ZERO2, 0.0
     h = np.einsum("ij,ij->i", Ds, Ds) - R_n * R_n
     return BarrierTerms(Ds=Ds, DL=DL, a0=a0, R_n=R_n, L_r=L_r, l0=l0, L=L, L_o=L_o, h=h)
 
@@ -277,7 +286,9 @@ def barrier_values(state: ImageState, radius_model: str = "disc") -> np.ndarray:
 
 
 def _cbc_from_terms(t: BarrierTerms, gamma: float) -> tuple[np.ndarray, np.ndarray]:
-    G = 2.0 * np.einsum("ij,ijk->ik", t.Ds, t.DL) - 2.0 * t.R_n * t.L_r
+    G = 2.0 * np.einsum("ij,ijk->ik", t.Ds, t.DL) - (2.0 * t.R_n) * t.L_r
+    if t.a0 is _ZERO2 and t.l0 == 0.0:
+        return G, -gamma * t.h
     g = -gamma * t.h - 2.0 * (t.Ds @ t.a0) + 2.0 * t.R_n * t.l0
     return G, g
 
@@ -494,9 +505,12 @@ def tight_coefficients(
     ``||x - w||^2 >= ||x||^2/2 - ||w||^2``, so this set contains the paper's.
     """
     gamma = _check_gamma(gamma)
-    t = barrier_terms(state, radius_model, drift)
+    return _tight_from_terms(barrier_terms(state, radius_model, drift), gamma, float(r))
+
+
+def _tight_from_terms(t: BarrierTerms, gamma: float, r: float) -> TightCoefficients:
     q, g = _cbc_from_terms(t, gamma)
-    return TightCoefficients(q=q, c0=-g, P=t.DL, p=gamma * t.Ds + t.a0, gamma=gamma, r=float(r))
+    return TightCoefficients(q=q, c0=-g, P=t.DL, p=gamma * t.Ds + t.a0, gamma=gamma, r=r)
 
 
 def interaction_matrix_gradients(x, y, Z) -> tuple[np.ndarray, np.ndarray]:

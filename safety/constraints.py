@@ -1,7 +1,8 @@
 """Certificate coefficients as concave constraint functions ``f(V) >= 0`` for the solver.
 
-Each block holds the coefficients of ``m`` constraints (one per feature, or per image
-bound) and evaluates, at a twist ``V``:
+Linear rows (CBC, field of view) are passed to the solver as ``(G, g)`` with ``G V >= g``.
+Each nonlinear block holds the coefficients of ``m`` constraints (one per feature) and
+evaluates, at a twist ``V``:
 
 * ``values(V) -> f (m,)`` and ``gradients -> (m, 6)`` (:meth:`evaluate`);
 * ``curvature(lam) -> (6, 6)``: ``sum_j lam_j (-Hess f_j(V))``, the block's contribution
@@ -17,23 +18,6 @@ from __future__ import annotations
 import numpy as np
 
 from safety.barriers import NormSumCoefficients, TightCoefficients
-
-
-class LinearBlock:
-    """``f(V) = G V - g``: the CBC and field-of-view rows."""
-
-    nonlinear = False
-
-    def __init__(self, G: np.ndarray, g: np.ndarray):
-        self.G = np.ascontiguousarray(G, dtype=float)
-        self.g = np.ascontiguousarray(g, dtype=float)
-        self.count = self.G.shape[0]
-
-    def evaluate(self, V: np.ndarray):
-        return self.G @ V - self.g, self.G
-
-    def values(self, V: np.ndarray) -> np.ndarray:
-        return self.G @ V - self.g
 
 
 class QuadraticBlock:

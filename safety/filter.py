@@ -31,7 +31,7 @@ adds the obstacle's own image motion carried by the state.
 
 from __future__ import annotations
 
-import time
+from time import perf_counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,15 +41,15 @@ from safety.barriers import (
     ImageState,
     _cbc_from_terms,
     _prcbc_from_terms,
+    _tight_from_terms,
     barrier_terms,
     confidence_halfwidth,
     disc_confidence_radius,
     fov_quantile_shift,
     fov_rows,
     robust_coefficients,
-    tight_coefficients,
 )
-from safety.constraints import HuberBlock, LinearBlock, NormSumBlock, QuadraticBlock
+from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
 from safety.solver import project as _project
 
@@ -178,72 +178,82 @@ class SafetyFilter:
             f"radius_model={self.radius_model!r}, obstacle_drift={self.obstacle_drift})"
         )
 
-    def constraint_blocks(self, state: ImageState) -> list:
-        """The mode's constraints at ``state`` as solver blocks (each ``f(V) >= 0``)."""
+    def constraints(self, state: ImageState):
+        """The mode's certificates at ``state``: ``(G, g, block)``.
+
+        ``G V >= g`` are the linear rows (CBC and/or field of view; ``None`` if there are
+        none) and ``block`` the nonlinear certificate of :mod:`safety.constraints`
+        (``None`` for ``"cbc"``).
+        """
         mode = self.mode
-        blocks = []
         if mode == "none":
-            return blocks
+            return None, None, None
         terms = barrier_terms(state, self.radius_model, self.obstacle_drift)
+        G = g = block = None
         if mode == "cbc":
             G, g = _cbc_from_terms(terms, self.gamma)
-            blocks.append(LinearBlock(G, g))
         elif mode == "prcbc":
-            blocks.append(QuadraticBlock(*_prcbc_from_terms(terms, self.gamma, self.halfwidth)))
+            block = QuadraticBlock(*_prcbc_from_terms(terms, self.gamma, self.halfwidth))
         elif mode == "prcbc_tight":
-            blocks.append(
-                HuberBlock(tight_coefficients(state, self.gamma, self.tight_radius, self.radius_model, self.obstacle_drift))
-            )
+            block = HuberBlock(_tight_from_terms(terms, self.gamma, self.tight_radius))
         else:
-            blocks.append(
-                NormSumBlock(
-                    robust_coefficients(state, self.gamma, self.robust_radius, self.radius_model, self.obstacle_drift)
-                )
+            block = NormSumBlock(
+                robust_coefficients(state, self.gamma, self.robust_radius, self.radius_model, self.obstacle_drift)
             )
         if self.fov:
-            G, g = fov_rows(state, self.gamma, self.fov_shift)
-            if blocks[0].nonlinear:
-                blocks.insert(0, LinearBlock(G, g))
+            Gf, gf = fov_rows(state, self.gamma, self.fov_shift)
+            if G is None:
+                G, g = Gf, gf
             else:
-                blocks[0] = LinearBlock(np.vstack((blocks[0].G, G)), np.concatenate((blocks[0].g, g)))
-        return blocks
+                G, g = np.vstack((G, Gf)), np.concatenate((g, gf))
+        return G, g, block
 
     def project(self, state: ImageState, v_ref) -> FilterResult:
         """Return the certified twist closest to ``v_ref`` (see :class:`FilterResult`).
 
+        A ``v_ref`` that already satisfies every certificate and the box is returned
+        unchanged (``intervened=False``). An infeasible problem is not an error: the result
+        then has ``feasible=False`` and the slack problem's least-violating twist.
+
         Raises:
-            InputError: (a ``ValueError``) if ``v_ref`` is not 6 finite numbers or
-                ``state`` is not an :class:`ImageState`.
+            InputError: (a ``ValueError``) if ``v_ref`` is not 6 finite numbers,
+                ``state`` is not an :class:`ImageState`, or drift is requested and the
+                state carries none.
         """
-        t0 = time.perf_counter()
-        v = np.array(v_ref, dtype=float).reshape(-1)
-        if v.shape != (6,) or not np.all(np.isfinite(v)):
-            raise InputError(f"v_ref must be 6 finite numbers, got {v_ref!r}")
-        if not isinstance(state, ImageState):
+        t0 = perf_counter()
+        v = np.array(v_ref, dtype=float)
+        if v.shape != (6,):
+            v = v.reshape(-1)
+            if v.shape != (6,):
+                raise InputError(f"v_ref must have 6 entries, got shape {np.shape(v_ref)}: {v_ref!r}")
+        if not np.isfinite(v).all():
+            raise InputError(f"v_ref must be finite, got {v_ref!r}")
+        if type(state) is not ImageState and not isinstance(state, ImageState):
             raise InputError(f"state must be an ImageState, got {type(state).__name__}")
         if self.obstacle_drift and not state.has_drift:
             raise InputError("obstacle_drift=True but the ImageState carries no obstacle drift")
-        blocks = self.constraint_blocks(state)
-        in_box = bool(np.all(v >= self._lb) and np.all(v <= self._ub))
-        if not blocks:
-            return FilterResult(v, True, False, 0.0, 0.0, time.perf_counter() - t0, 0, self.mode)
-        f = np.concatenate([bk.values(v) for bk in blocks])
-        if in_box and f.min() >= 0.0:
-            return FilterResult(v, True, False, 0.0, 0.0, time.perf_counter() - t0, 0, self.mode)
-        res = _project(v, self._lb, self._ub, blocks, tol=self.tol)
+        if self.mode == "none":
+            return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, "none")
+        G, g, block = self.constraints(state)
+        ub = self._ub
+        safe = bool((np.abs(v) <= ub).all())
+        if safe and G is not None:
+            safe = bool((G @ v >= g).all())
+        if safe and block is not None:
+            safe = bool(block.values(v).min() >= 0.0)
+        if safe:
+            return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
+        res = _project(v, self._lb, ub, G, g, block, tol=self.tol)
         twist = res.twist
-        if not np.all(np.isfinite(twist)):  # defensive: never hand NaN to a robot
-            twist = np.clip(np.nan_to_num(twist), self._lb, self._ub)
-        twist = np.clip(twist, self._lb, self._ub)
-        f_out = np.concatenate([bk.values(twist) for bk in blocks])
-        viol = max(0.0, -float(f_out.min()))
+        if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot
+            twist = np.clip(np.nan_to_num(twist), self._lb, ub)
         return FilterResult(
             twist=twist,
             feasible=res.feasible,
-            intervened=bool(np.any(twist != v)),
+            intervened=True,
             slack=res.slack,
-            max_violation=viol,
-            solve_time_s=time.perf_counter() - t0,
+            max_violation=res.max_violation,
+            solve_time_s=perf_counter() - t0,
             iterations=res.iterations,
             mode=self.mode,
             kkt_residual=res.kkt_residual,

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from safety.filter import SafetyFilter
-from safety.barriers import (
+from safety.barriers import (  # noqa: I001
     ImageState,
     _cbc_from_terms,
     _prcbc_from_terms,

@@ -37,6 +37,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dposv, dpotrf, dpotrs
 
 _INF = np.inf
 
@@ -53,7 +54,9 @@ class QPResult:
     iterations: int
 
 
-def solve_qp(Hinv: np.ndarray, q: np.ndarray, C: np.ndarray, b: np.ndarray, max_iter: int = 200) -> QPResult:
+def solve_qp(
+    Hinv: np.ndarray, q: np.ndarray, C: np.ndarray, b: np.ndarray, guess: tuple = (), max_iter: int = 100
+) -> QPResult:
     """Goldfarb-Idnani dual active set for ``min 1/2 x^T H x + q^T x  s.t.  C x >= b``.
 
     Args:
@@ -61,6 +64,11 @@ def solve_qp(Hinv: np.ndarray, q: np.ndarray, C: np.ndarray, b: np.ndarray, max_
         q: ``(n,)`` linear term.
         C: ``(p, n)`` constraint normals; rows should have comparable scale.
         b: ``(p,)`` lower bounds.
+        guess: a predicted active set (e.g. the previous SQP iteration's). The
+            equality-constrained QP on it is solved first, ``x = x0 + H^-1 N lam`` with
+            ``(N^T H^-1 N) lam = b_A - N^T x0``; if ``lam >= 0`` and every other row holds,
+            that is the solution (KKT conditions), otherwise the dual method runs from
+            scratch.
 
     Returns:
         :class:`QPResult`. When ``feasible`` is False, ``x`` is the last (optimal for the
@@ -68,282 +76,316 @@ def solve_qp(Hinv: np.ndarray, q: np.ndarray, C: np.ndarray, b: np.ndarray, max_
     """
     x = -(Hinv @ q)
     nc = b.shape[0]
-    row_scale = np.abs(C).sum(axis=1) + 1.0
+    if guess:
+        A = list(guess)
+        N = C[A]
+        Bg = Hinv @ N.T
+        _, lam_g, info = dposv(N @ Bg, b[A] - N @ x)
+        if info == 0 and float(lam_g.min()) >= 0.0:
+            xg = x + Bg @ lam_g
+            s = C @ xg - b
+            s[A] = 0.0
+            if bool((s >= -1e-13 * (1.0 + np.abs(b))).all()):
+                lam = np.zeros(nc)
+                lam[A] = lam_g
+                return QPResult(xg, lam, tuple(A), True, 1)
     active: list[int] = []
-    u = np.zeros(0)
+    u: list[float] = []
     B = None
     M = None
     iters = 0
-    tol = 1e-13
+    big = np.inf
     while iters < max_iter:
-        s = (C @ x - b) / row_scale
+        s = C @ x - b
         if active:
-            s[active] = 0.0
-        p = int(np.argmin(s))
-        if s[p] >= -tol:
-            lam = np.zeros(nc)
-            if active:
-                lam[active] = u
-            return QPResult(x, lam, tuple(active), True, iters)
+            s[active] = big
+        p = int(s.argmin())
+        sp = float(s[p])
         n_p = C[p]
+        # scale-aware stopping test: violation relative to the row and the iterate
+        if sp >= -1e-13 * (1.0 + abs(float(b[p]))):
+            break
         up = 0.0
         while True:
             iters += 1
             Hn = Hinv @ n_p
             k = len(active)
             if k:
-                a = n_p @ B
-                r = M @ a
+                r = M @ (n_p @ B)
                 z = Hn - B @ r
+                r_l = r.tolist()
             else:
                 z = Hn
             zn = float(z @ n_p)
-            t1 = _INF
+            t1 = big
             drop = -1
             if k:
-                pos = r > 1e-14
-                if pos.any():
-                    ratios = np.where(pos, u / np.where(pos, r, 1.0), _INF)
-                    drop = int(np.argmin(ratios))
-                    t1 = float(ratios[drop])
+                for j in range(k):
+                    rj = r_l[j]
+                    if rj > 1e-14:
+                        tj = u[j] / rj
+                        if tj < t1:
+                            t1 = tj
+                            drop = j
             if zn > 1e-14 * float(n_p @ Hn):
-                t2 = -float(n_p @ x - b[p]) / zn
+                t2 = (float(b[p]) - float(n_p @ x)) / zn
             else:
-                t2 = _INF
+                t2 = big
             t = t1 if t1 < t2 else t2
-            if t == _INF:
-                lam = np.zeros(nc)
-                if active:
-                    lam[active] = u
-                return QPResult(x, lam, tuple(active), False, iters)
-            if t2 == _INF:
-                u = u - t * r
-                up += t
-            else:
+            if t == big:
+                return QPResult(x, _full_lam(nc, active, u), tuple(active), False, iters)
+            if k:
+                u = [uj - t * rj for uj, rj in zip(u, r_l)]
+            up += t
+            if t2 != big:
                 x = x + t * z
-                if k:
-                    u = u - t * r
-                up += t
                 if t2 <= t1:
                     # add p: bordered inverse of N^T H^-1 N
                     if k:
                         Mn = np.empty((k + 1, k + 1))
-                        Mn[:k, :k] = M + np.outer(r, r) / zn
-                        Mn[:k, k] = -r / zn
-                        Mn[k, :k] = -r / zn
+                        rz = r / zn
+                        Mn[:k, :k] = M + np.outer(r, rz)
+                        Mn[:k, k] = -rz
+                        Mn[k, :k] = -rz
                         Mn[k, k] = 1.0 / zn
                         M = Mn
                         B = np.column_stack((B, Hn))
-                        u = np.append(u, up)
                     else:
                         M = np.array([[1.0 / zn]])
-                        B = Hn.reshape(-1, 1).copy()
-                        u = np.array([up])
+                        B = Hn.reshape(-1, 1)
+                    u.append(up)
                     active.append(p)
                     break
-            # drop the blocking constraint and retry p
+            # drop the blocking constraint (Schur downdate) and retry p
             j = drop
-            keep = [i for i in range(k) if i != j]
-            Mk = M[np.ix_(keep, keep)] - np.outer(M[keep, j], M[j, keep]) / M[j, j]
-            M = Mk
-            B = B[:, keep]
-            u = u[keep]
-            active.pop(j)
-            if not active:
+            if k == 1:
                 B = None
                 M = None
+            else:
+                keep = [i for i in range(k) if i != j]
+                Mj = M[keep, j]
+                M = M[np.ix_(keep, keep)] - np.outer(Mj, Mj) / M[j, j]
+                B = B[:, keep]
+            del u[j]
+            del active[j]
+    else:
+        return QPResult(x, _full_lam(nc, active, u), tuple(active), False, iters)
+    return QPResult(x, _full_lam(nc, active, u), tuple(active), True, iters)
+
+
+def _full_lam(nc, active, u):
     lam = np.zeros(nc)
     if active:
         lam[active] = u
-    return QPResult(x, lam, tuple(active), False, iters)
+    return lam
 
 
 @dataclass(frozen=True)
 class ProjectionResult:
-    """Output of :func:`project` (the filter wraps it into a ``FilterResult``)."""
+    """Output of :func:`project` (the filter wraps it into a ``FilterResult``).
+
+    ``multipliers`` are those of the certificate rows (linear rows first, then the
+    nonlinear block), ``box_multipliers`` those of ``V >= lb`` and ``-V >= -ub``.
+    """
 
     twist: np.ndarray
     feasible: bool
     slack: float
     iterations: int
     kkt_residual: float
+    max_violation: float
     multipliers: np.ndarray
+    box_multipliers: np.ndarray
 
 
-class _Problem:
-    """Constraint blocks plus the box, evaluated jointly (optionally with a slack column)."""
-
-    def __init__(self, blocks, lb, ub, slack: bool):
-        self.blocks = blocks
-        self.nonlinear = [bk for bk in blocks if bk.nonlinear]
-        self.count = sum(bk.count for bk in blocks)
-        self.slack = slack
-        self.n = 7 if slack else 6
-        self.lb = lb
-        self.ub = ub
-
-    def evaluate(self, z):
-        V = z[:6]
-        fs = []
-        gs = []
-        for bk in self.blocks:
-            f, g = bk.evaluate(V)
-            fs.append(f)
-            gs.append(g)
-        f = np.concatenate(fs) if len(fs) > 1 else fs[0]
-        g = np.concatenate(gs) if len(gs) > 1 else gs[0]
-        if self.slack:
-            f = f + z[6]
-            g = np.hstack((g, np.ones((g.shape[0], 1))))
-        return f, g
-
-    def values(self, z):
-        V = z[:6]
-        f = np.concatenate([bk.values(V) for bk in self.blocks])
-        return f + z[6] if self.slack else f
-
-    def curvature(self, lam):
-        H = np.zeros((self.n, self.n))
-        start = 0
-        for bk in self.blocks:
-            if bk.nonlinear:
-                H[:6, :6] += bk.curvature(lam[start : start + bk.count])
-            start += bk.count
-        return H
-
-    def box_rows(self, z):
-        """Rows ``C_box d >= b_box`` keeping ``z + d`` in the box (and ``t >= 0``)."""
-        n = self.n
-        if self.slack:
-            C = np.zeros((13, 7))
-            C[:6, :6] = np.eye(6)
-            C[6:12, :6] = -np.eye(6)
-            C[12, 6] = 1.0
-            b = np.concatenate((self.lb - z[:6], z[:6] - self.ub, [-z[6]]))
-        else:
-            C = np.vstack((np.eye(n), -np.eye(n)))
-            b = np.concatenate((self.lb - z, z - self.ub))
-        return C, b
-
-
-def _max_violation(f: np.ndarray) -> float:
-    return float(max(0.0, -float(f.min()))) if f.size else 0.0
+_BOX6 = np.vstack((np.eye(6), -np.eye(6)))
+_BOX7 = np.zeros((13, 7))
+_BOX7[:6, :6] = np.eye(6)
+_BOX7[6:12, :6] = -np.eye(6)
+_BOX7[12, 6] = 1.0
 
 
 def project(
     v_ref: np.ndarray,
     lb: np.ndarray,
     ub: np.ndarray,
-    blocks: list,
+    G: np.ndarray | None,
+    g: np.ndarray | None,
+    block=None,
     tol: float = 1e-10,
-    max_iter: int = 60,
-    slack_weight: float | None = None,
+    max_iter: int = 50,
+    slack_weight: float = 1e8,
 ) -> ProjectionResult:
-    """``min ||V - v_ref||^2  s.t.  f_j(V) >= 0 (every block), lb <= V <= ub``.
+    """``min ||V - v_ref||^2  s.t.  G V >= g,  f_j(V) >= 0 (block),  lb <= V <= ub``.
+
+    Args:
+        v_ref: ``(6,)`` reference twist.
+        lb, ub: ``(6,)`` box, ``lb < 0 < ub``.
+        G, g: linear rows (or None).
+        block: a nonlinear block of :mod:`safety.constraints` (or None).
+        tol: stopping tolerance on the constraint violation (constraint units) and on the
+            KKT stationarity residual.
+        slack_weight: ``W`` of the slack problem.
 
     Returns the exact minimiser with ``feasible=True``, or, when the constraints cannot all
     hold inside the box, the slack problem's least-violating twist with ``feasible=False``
     and ``slack`` its worst violation. Never raises on a well-formed problem, never returns
     NaN.
     """
-    res = _solve(v_ref, lb, ub, blocks, tol, max_iter, slack=False)
+    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, 0.0)
     if res is not None:
         return res
-    t0 = 1.0
-    weight = slack_weight if slack_weight is not None else 1e8
-    res = _solve(v_ref, lb, ub, blocks, tol, max_iter, slack=True, slack_weight=weight)
-    if res is None:  # should not happen: the slack problem is always feasible
-        V = np.clip(v_ref, lb, ub)
-        f = np.concatenate([bk.values(V) for bk in blocks])
-        return ProjectionResult(V, False, max(t0, _max_violation(f)), max_iter, _INF, np.zeros(f.size))
-    return res
+    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, slack_weight)
+    if res is not None:
+        return res
+    # The slack problem is always feasible; reaching this means SQP stalled. Return the
+    # box-clipped reference flagged as infeasible with its true violation.
+    V = np.clip(v_ref, lb, ub)
+    viol = _violation(V, G, g, block)
+    return ProjectionResult(V, False, viol, max_iter, np.inf, viol, np.zeros(0), np.zeros(12))
 
 
-def _solve(v_ref, lb, ub, blocks, tol, max_iter, slack, slack_weight=1.0):
-    prob = _Problem(blocks, lb, ub, slack)
-    n = prob.n
-    ref = np.zeros(n)
-    ref[:6] = v_ref
-    hdiag = np.full(n, 2.0)
-    if slack:
-        hdiag[6] = 2.0 * slack_weight
-    z = np.zeros(n)
-    z[:6] = np.clip(v_ref, lb, ub)
-    f, G = prob.evaluate(z)
-    if slack:
-        z[6] = _max_violation(f[:] - 0.0)
-        f = f + z[6]
+def _violation(V, G, g, block) -> float:
+    worst = 0.0
+    if G is not None and G.shape[0]:
+        worst = max(worst, float((g - G @ V).max()))
+    if block is not None:
+        worst = max(worst, -float(block.values(V).min()))
+    return worst
 
-    if not prob.nonlinear:
-        # One QP in V directly: min 1/2 z^T diag(h) z - (h * ref)^T z.
-        C_box, b_box = prob.box_rows(np.zeros(n))
-        C = np.vstack((G, C_box))
-        f0, _ = prob.evaluate(np.zeros(n))
-        b = np.concatenate((-f0, b_box))
-        qp = solve_qp(np.diag(1.0 / hdiag), -hdiag * ref, C, b)
-        if not qp.feasible:
-            return None
-        zs = qp.x
+
+def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight):
+    slack = weight > 0.0
+    n = 7 if slack else 6
+    kl = 0 if G is None else G.shape[0]
+    m = 0 if block is None else block.count
+    nrow = kl + m + (13 if slack else 12)
+    C = np.empty((nrow, n))
+    b = np.empty(nrow)
+    C[kl + m :] = _BOX7 if slack else _BOX6
+    if kl:
+        C[:kl, :6] = G
         if slack:
-            zs[6] = max(zs[6], 0.0)
-        lam = qp.lam[: G.shape[0]]
-        kkt = _kkt(hdiag, zs, ref, G, qp.lam, C)
-        return ProjectionResult(
-            zs[:6].copy(), not slack, float(zs[6]) if slack else 0.0, qp.iterations, kkt, lam
-        )
+            C[:kl, 6] = 1.0
+    if slack and m:
+        C[kl : kl + m, 6] = 1.0
+    if slack:
+        hdiag = np.full(7, 2.0)
+        hdiag[6] = 2.0 * weight
+        ref = np.zeros(7)
+        ref[:6] = v_ref
+    else:
+        hdiag = 2.0
+        ref = v_ref
 
-    lam = np.zeros(prob.count)
-    rho = 1.0
-    total_qp_iters = 0
-    for it in range(1, max_iter + 1):
-        H = np.diag(hdiag) + prob.curvature(lam)
-        Hinv = np.linalg.inv(H)
-        grad_obj = hdiag * (z - ref)
-        C_box, b_box = prob.box_rows(z)
-        C = np.vstack((G, C_box))
-        b = np.concatenate((-f, b_box))
-        qp = solve_qp(Hinv, grad_obj, C, b)
-        total_qp_iters += qp.iterations
+    if block is None:
+        # One QP in V directly: min 1/2 hdiag ||z||^2 - (hdiag ref)^T z.
+        b[:kl] = g
+        b[kl : kl + 6] = lb
+        b[kl + 6 : kl + 12] = -ub
+        if slack:
+            b[kl + 12] = 0.0
+            Hinv = np.diag(1.0 / hdiag)
+        else:
+            Hinv = _HALF_EYE6
+        qp = solve_qp(Hinv, -hdiag * ref, C, b)
         if not qp.feasible:
             return None
-        d = qp.x
-        lam_new = qp.lam[: prob.count]
-        viol = np.maximum(0.0, -f).sum()
-        rho = max(rho, 1.5 * float(lam_new.max(initial=0.0)) + 1e-12)
-        obj = 0.5 * float(hdiag @ (z - ref) ** 2)
-        merit = obj + rho * viol
-        dderiv = float(grad_obj @ d) - rho * viol
-        step = 1.0
-        small = float(np.abs(d).max()) <= 1e-4 * (1.0 + float(np.abs(z).max()))
-        while True:
-            z_new = z + step * d
-            f_new, G_new = prob.evaluate(z_new)
-            if small or step < 1e-3:
-                break
-            merit_new = 0.5 * float(hdiag @ (z_new - ref) ** 2) + rho * np.maximum(0.0, -f_new).sum()
-            if merit_new <= merit + 1e-4 * step * min(dderiv, 0.0) + 1e-15 * (1.0 + abs(merit)):
-                break
-            step *= 0.5
-        z, f, G = z_new, f_new, G_new
-        lam = lam_new if step == 1.0 else lam + step * (lam_new - lam)
-        if slack and z[6] < 0.0:
-            z[6] = 0.0
-            f, G = prob.evaluate(z)
-        dmax = float(np.abs(step * d).max())
-        if dmax <= tol * (1.0 + float(np.abs(z).max())) and _max_violation(f) <= tol:
-            C_box, _ = prob.box_rows(z)
-            kkt = _kkt(hdiag, z, ref, G, np.concatenate((lam, qp.lam[prob.count :])), np.vstack((G, C_box)))
-            if kkt <= 1e-7 * (1.0 + float(np.abs(hdiag * (z - ref)).max())):
-                return ProjectionResult(
-                    z[:6].copy(), not slack, float(z[6]) if slack else 0.0, it, kkt, lam
-                )
-    # no convergence: report as infeasible so the caller uses the slack path / flags it
+        z = qp.x
+        lam = qp.lam
+        r = hdiag * (z - ref) - C.T @ lam
+        t = max(float(z[6]), 0.0) if slack else 0.0
+        V = np.minimum(np.maximum(z[:6], lb), ub)
+        viol = _violation(V, G, g, None)
+        return ProjectionResult(V, not slack, t, qp.iterations, float(np.abs(r).max()), viol, lam[:kl], lam[kl : kl + 12])
+
+    z = np.zeros(n)
+    z[:6] = np.minimum(np.maximum(v_ref, lb), ub)
+    f, J = block.evaluate(z[:6])
     if slack:
-        return ProjectionResult(z[:6].copy(), False, float(max(z[6], _max_violation(prob.values(z) - z[6]))), max_iter, _INF, lam)
+        z[6] = max(0.0, -float(f.min()), float((g - G @ z[:6]).max()) if kl else 0.0)
+    lam_nl = np.zeros(m)
+    H0 = np.diag(hdiag * np.ones(n)) if slack else _TWO_EYE6
+    rho = 1.0
+    guess = ()
+    for it in range(1, max_iter + 1):
+        V = z[:6]
+        C[kl : kl + m, :6] = J
+        if kl:
+            b[:kl] = g - G @ V
+            if slack:
+                b[:kl] -= z[6]
+        b[kl : kl + m] = -f
+        if slack:
+            b[kl : kl + m] -= z[6]
+        b[kl + m : kl + m + 6] = lb - V
+        b[kl + m + 6 : kl + m + 12] = V - ub
+        if slack:
+            b[-1] = -z[6]
+        H = H0.copy()
+        H[:6, :6] += block.curvature(lam_nl)
+        chol, info = dpotrf(H)
+        if info != 0:  # cannot happen for concave blocks; be safe rather than sorry
+            return None
+        Hinv = dpotrs(chol, _EYE[n])[0]
+        grad_obj = hdiag * (z - ref)
+        qp = solve_qp(Hinv, grad_obj, C, b, guess)
+        if not qp.feasible:
+            return None
+        guess = qp.active
+        d = qp.x
+        lam = qp.lam
+        step = 1.0
+        z_new = z + d
+        f_new, J_new = block.evaluate(z_new[:6])
+        if float(np.abs(d).max()) > 1e-4 * (1.0 + float(np.abs(z).max())):
+            # l1 merit line search, only far from the solution (full steps near it)
+            viol = float(np.maximum(b[: kl + m], 0.0).sum())
+            rho = max(rho, 1.5 * float(lam[: kl + m].max(initial=0.0)))
+            merit = 0.5 * float(np.sum(hdiag * (z - ref) ** 2)) + rho * viol
+            slope = min(float(grad_obj @ d) - rho * viol, 0.0)
+            while step > 1e-3:
+                cv = _aug_violation_sum(z_new, f_new, G, g, slack)
+                merit_new = 0.5 * float(np.sum(hdiag * (z_new - ref) ** 2)) + rho * cv
+                if merit_new <= merit + 1e-4 * step * slope + 1e-14 * (1.0 + abs(merit)):
+                    break
+                step *= 0.5
+                z_new = z + step * d
+                f_new, J_new = block.evaluate(z_new[:6])
+        z, f, J = z_new, f_new, J_new
+        lam_nl = lam[kl : kl + m] if step == 1.0 else lam_nl + step * (lam[kl : kl + m] - lam_nl)
+        # convergence: primal feasibility and stationarity at the new point
+        fmin = float(f.min()) + (z[6] if slack else 0.0)
+        viol = max(0.0, -fmin)
+        if kl:
+            glin = G @ z[:6] - g
+            if slack:
+                glin = glin + z[6]
+            viol = max(viol, -float(glin.min()))
+        if viol <= tol and step == 1.0:
+            C[kl : kl + m, :6] = J
+            r = hdiag * (z - ref) - C.T @ lam
+            kkt = float(np.abs(r).max())
+            if kkt <= tol * (1.0 + float(np.abs(grad_obj).max())):
+                V = np.minimum(np.maximum(z[:6], lb), ub)
+                t = max(float(z[6]), 0.0) if slack else 0.0
+                viol = _violation(V, G, g, block)
+                return ProjectionResult(V, not slack, t, it, kkt, viol, lam[: kl + m], lam[kl + m : kl + m + 12])
+    if slack:
+        V = np.minimum(np.maximum(z[:6], lb), ub)
+        viol = _violation(V, G, g, block)
+        return ProjectionResult(V, False, viol, max_iter, np.inf, viol, lam_nl, np.zeros(12))
     return None
 
 
-def _kkt(hdiag, z, ref, G, lam_all, C):
-    """Stationarity residual ``||H0 (z - ref) - C^T lam||_inf`` of the (local) problem."""
-    r = hdiag * (z - ref) - C.T @ lam_all
-    return float(np.abs(r).max())
+def _aug_violation_sum(z, f, G, g, slack):
+    t = z[6] if slack else 0.0
+    total = float(np.maximum(-(f + t), 0.0).sum())
+    if G is not None and G.shape[0]:
+        total += float(np.maximum(g - G @ z[:6] - t, 0.0).sum())
+    return total
+
+
+_EYE = {6: np.eye(6), 7: np.eye(7)}
+_HALF_EYE6 = 0.5 * np.eye(6)
+_TWO_EYE6 = 2.0 * np.eye(6)
