@@ -34,7 +34,7 @@ def main(argv=None) -> int:
         if args.suite is not None:
             from agents.suite import run_suite
 
-            run_suite(args.suite, args.out, episodes=args.episodes, workers=args.workers,
+            run_suite(args.suite, args.out, episodes=args.episodes, workers=args.workers, max_steps=args.max_steps,
                       progress=not args.no_progress, command_line=command)
             return 0
         from agents.evaluation import EvalConfig, run_evaluation

@@ -1,0 +1,354 @@
+"""PPO behind the safety shield: configuration, environment stack, callbacks, comparison.
+
+The environment stack of one worker, from the inside out::
+
+    OcclusionIBVS-v0 -> PrCBCSafetyWrapper (projects the executed action)
+                     -> ResidualIBVSWrapper (optional: action = IBVS law + scale * policy)
+                     -> Monitor (episode statistics and the safety info keywords)
+
+so the shield always sees the action that will be executed, residual or not. Training
+uses stable-baselines3's PPO with ``MultiInputPolicy`` on the Dict observation,
+``SubprocVecEnv`` over ``n_envs`` workers and ``VecNormalize`` (saved beside the model).
+:class:`SafetyMetricsCallback` writes the safety metrics to TensorBoard; an
+``EvalCallback`` on a separate environment and a ``CheckpointCallback`` run alongside.
+At the end :func:`compare_with_mpc` evaluates the final policy and the MPC expert on the
+same seeded episodes through :mod:`agents.evaluation`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import yaml
+
+MONITOR_KEYWORDS = ("episode_occluded_steps", "episode_success", "safety_intervention_rate",
+                    "safety_infeasible_steps", "safety_mean_correction")
+
+PPO_DEFAULTS = {
+    "learning_rate": 3e-4, "n_steps": 1024, "batch_size": 256, "n_epochs": 10, "gamma": 0.98,
+    "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5, "max_grad_norm": 0.5,
+    "log_std_init": -1.0, "net_arch": [128, 128],
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of ``train.py``; ``configs/train/*.yaml`` hold overrides, validated here.
+
+    ``shield``/``shield_params`` configure :class:`safety.PrCBCSafetyWrapper` (its
+    ``penalty`` is the reward penalty on the correction norm). ``residual`` adds the
+    policy's action, scaled by ``residual_scale``, to the IBVS law with ``ibvs_params``.
+    ``ppo`` overrides :data:`PPO_DEFAULTS`. ``compare_episodes`` seeded episodes (seed
+    ``compare_seed + i``) compare the final policy with the MPC expert.
+    """
+
+    total_timesteps: int = 300_000
+    n_envs: int = 2
+    seed: int = 0
+    device: str = "cpu"
+    env_config: str | None = "configs/env/default.yaml"
+    env_overrides: dict = field(default_factory=dict)
+    shield: str = "prcbc"
+    shield_params: dict = field(default_factory=lambda: {"confidence": 0.9, "penalty": 0.1})
+    residual: bool = True
+    residual_scale: float = 0.5
+    ibvs_params: dict = field(default_factory=lambda: {"gain": 1.0})
+    vecnormalize: bool = True
+    ppo: dict = field(default_factory=dict)
+    eval_freq: int = 20_000
+    eval_episodes: int = 5
+    checkpoint_freq: int = 50_000
+    compare_episodes: int = 50
+    compare_seed: int = 10_000
+    compare_workers: int = 0
+    mpc_params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
+
+        for name in ("total_timesteps", "n_envs", "eval_freq", "eval_episodes", "checkpoint_freq"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                bad(name, "must be a positive integer")
+        for name in ("seed", "compare_episodes", "compare_seed", "compare_workers"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                bad(name, "must be an integer >= 0")
+        if self.device not in ("cpu", "cuda", "auto"):
+            bad("device", "must be 'cpu', 'cuda' or 'auto'")
+        if not (isinstance(self.residual_scale, (int, float)) and math.isfinite(self.residual_scale)
+                and self.residual_scale > 0):
+            bad("residual_scale", "must be a finite number > 0")
+        from safety import FILTER_MODES
+
+        if self.shield not in FILTER_MODES:
+            bad("shield", f"must be one of {list(FILTER_MODES)}")
+        for name in ("env_overrides", "shield_params", "ibvs_params", "ppo", "mpc_params"):
+            if not isinstance(getattr(self, name), dict):
+                bad(name, "must be a mapping")
+        unknown = sorted(set(self.ppo) - set(PPO_DEFAULTS))
+        if unknown:
+            raise ValueError(f"TrainConfig.ppo has unknown key(s) {unknown}; valid: {sorted(PPO_DEFAULTS)}")
+        from occlusion_ibvs_env import EnvConfig
+
+        env_cfg = EnvConfig.from_yaml(self.env_config) if self.env_config else EnvConfig()
+        env_cfg.replace(**self.env_overrides)  # raises ValueError naming a bad field
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, **overrides) -> "TrainConfig":
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"train config file {str(path)!r} does not exist")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"train config file {str(path)!r} must hold a mapping")
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig key(s) {unknown}; valid keys are {sorted(names)}")
+        return cls(**data)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def ppo_params(self) -> dict:
+        return {**PPO_DEFAULTS, **self.ppo}
+
+
+class ResidualIBVSWrapper(gym.ActionWrapper):
+    """``action = clip(a_IBVS(obs) + scale * a_policy, -1, 1)``: PPO learns a correction.
+
+    The IBVS law (:class:`agents.ibvs.IBVSController`) is evaluated on the latest
+    observation, the same noisy measurement the policy sees.
+    """
+
+    def __init__(self, env, scale: float = 0.5, ibvs_params: dict | None = None):
+        super().__init__(env)
+        from agents.ibvs import IBVSController
+
+        self.scale = float(scale)
+        self.base = IBVSController.from_env(env, **(ibvs_params or {}))
+        self._obs = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._obs = obs
+        self.base.reset()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(self.action(action))
+        self._obs = obs
+        return obs, reward, terminated, truncated, info
+
+    def action(self, action):
+        a = np.asarray(action, dtype=np.float32)
+        if a.shape != (6,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"residual action must be 6 finite numbers, got {action!r}")
+        return np.clip(self.base.act(self._obs) + self.scale * a, -1.0, 1.0).astype(np.float32)
+
+
+class EpisodeStatsWrapper(gym.Wrapper):
+    """Adds flat per-episode keys to the final step's ``info`` for ``Monitor(info_keywords=...)``.
+
+    ``episode_occluded_steps`` (ground-truth occluded steps), ``episode_success`` (reached
+    the success threshold at some step), and the shield's ``safety_*`` statistics (zeros
+    without a shield).
+    """
+
+    def reset(self, **kwargs):
+        self._occluded = 0
+        self._success = False
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._occluded += int(np.any(info["occluded"]))
+        self._success |= bool(info["is_success"])
+        if terminated or truncated:
+            info["episode_occluded_steps"] = self._occluded
+            info["episode_success"] = float(self._success)
+            for key in ("safety_intervention_rate", "safety_infeasible_steps", "safety_mean_correction"):
+                info.setdefault(key, 0.0)
+        return obs, reward, terminated, truncated, info
+
+
+def make_train_env(cfg: TrainConfig, rank: int = 0, monitor_dir: str | None = None):
+    """One worker's environment stack (module docstring); picklable for ``SubprocVecEnv``."""
+    import occlusion_ibvs_env  # noqa: F401
+    from stable_baselines3.common.monitor import Monitor
+
+    env = gym.make("OcclusionIBVS-v0", config=cfg.env_config, **cfg.env_overrides)
+    if cfg.shield != "none":
+        from safety import PrCBCSafetyWrapper
+
+        env = PrCBCSafetyWrapper(env, mode=cfg.shield, **cfg.shield_params)
+    if cfg.residual:
+        env = ResidualIBVSWrapper(env, cfg.residual_scale, cfg.ibvs_params)
+    env = EpisodeStatsWrapper(env)
+    filename = None if monitor_dir is None else str(Path(monitor_dir) / f"worker{rank}")
+    return Monitor(env, filename=filename, info_keywords=MONITOR_KEYWORDS)
+
+
+class _EnvFactory:
+    """A picklable ``() -> env`` for ``SubprocVecEnv``."""
+
+    def __init__(self, cfg: TrainConfig, rank: int, monitor_dir: str | None):
+        self.cfg, self.rank, self.monitor_dir = cfg, rank, monitor_dir
+
+    def __call__(self):
+        return make_train_env(self.cfg, self.rank, self.monitor_dir)
+
+
+def make_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | None = None):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    factories = [_EnvFactory(cfg, i, monitor_dir) for i in range(n_envs)]
+    venv = SubprocVecEnv(factories, start_method="spawn") if n_envs > 1 else DummyVecEnv(factories)
+    venv.seed(seed)
+    return venv
+
+
+def safety_metrics_callback():
+    """A callback that logs the safety metrics of finished episodes to TensorBoard."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class SafetyMetricsCallback(BaseCallback):
+        """Per finished episode: occlusions, success, and the shield's statistics.
+
+        Logged as ``safety/*`` means over the episodes finished since the last dump.
+        """
+
+        def _on_step(self) -> bool:
+            for info, done in zip(self.locals["infos"], self.locals["dones"]):
+                if not done or "episode_occluded_steps" not in info:
+                    continue
+                self.logger.record_mean("safety/occlusion_episode", float(info["episode_occluded_steps"] > 0))
+                self.logger.record_mean("safety/occluded_steps", float(info["episode_occluded_steps"]))
+                self.logger.record_mean("safety/success_rate", float(info["episode_success"]))
+                self.logger.record_mean("safety/intervention_rate", float(info["safety_intervention_rate"]))
+                self.logger.record_mean("safety/infeasible_steps", float(info["safety_infeasible_steps"]))
+                self.logger.record_mean("safety/correction_norm", float(info["safety_mean_correction"]))
+            return True
+
+    return SafetyMetricsCallback()
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", progress_bar: bool = True,
+          compare: bool = True) -> dict[str, Any]:
+    """Train PPO behind the shield; returns paths and timings. Ctrl-C still saves the model."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda was requested but no CUDA GPU is available (torch.cuda.is_available() "
+                         "is False); use --device cpu")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    (out / "command.txt").write_text(command_line + "\n")
+    (out / "monitor").mkdir(exist_ok=True)
+    torch.set_num_threads(1)
+
+    venv = make_vec_env(cfg, cfg.n_envs, cfg.seed, str(out / "monitor"))
+    eval_env = make_vec_env(cfg, 1, cfg.seed + 1_000_000)
+    if cfg.vecnormalize:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=cfg.ppo_params()["gamma"])
+        eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, clip_obs=10.0, training=False)
+    params = cfg.ppo_params()
+    policy_kwargs = {"log_std_init": params.pop("log_std_init"), "net_arch": list(params.pop("net_arch"))}
+    model = PPO("MultiInputPolicy", venv, seed=cfg.seed, device=cfg.device, verbose=0,
+                tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **params)
+    callbacks = CallbackList([
+        safety_metrics_callback(),
+        EvalCallback(eval_env, n_eval_episodes=cfg.eval_episodes, eval_freq=max(cfg.eval_freq // cfg.n_envs, 1),
+                     best_model_save_path=str(out / "best"), log_path=str(out / "eval"), deterministic=True,
+                     verbose=0),
+        CheckpointCallback(save_freq=max(cfg.checkpoint_freq // cfg.n_envs, 1), save_path=str(out / "checkpoints"),
+                           name_prefix="ppo", save_vecnormalize=cfg.vecnormalize),
+    ])
+    t0 = time.perf_counter()
+    interrupted = False
+    try:
+        model.learn(total_timesteps=cfg.total_timesteps, callback=callbacks, progress_bar=progress_bar,
+                    tb_log_name="ppo")
+    except KeyboardInterrupt:
+        interrupted = True
+    wall = time.perf_counter() - t0
+    model_path = save_policy(model, venv if cfg.vecnormalize else None, cfg, out / "model")
+    venv.close()
+    eval_env.close()
+    result = {"model": str(model_path), "wall_time_s": wall, "timesteps": int(model.num_timesteps),
+              "interrupted": interrupted, "steps_per_s": model.num_timesteps / wall if wall > 0 else None}
+    if compare and not interrupted and cfg.compare_episodes > 0:
+        result["comparison"] = compare_with_mpc(cfg, model_path, out)
+    (out / "train_result.json").write_text(json.dumps(result, indent=2, default=str))
+    return result
+
+
+def save_policy(model, vecnormalize, cfg: TrainConfig, stem: Path) -> Path:
+    """``stem.zip`` plus ``stem_vecnormalize.pkl`` and ``stem_policy.yaml`` (read by
+    :func:`agents.policy.load_policy`)."""
+    stem = Path(stem)
+    model.save(str(stem))
+    if vecnormalize is not None:
+        vecnormalize.save(str(stem.with_name(stem.name + "_vecnormalize.pkl")))
+    meta = {"residual": cfg.residual, "residual_scale": cfg.residual_scale, "ibvs_params": cfg.ibvs_params,
+            "shield": cfg.shield, "shield_params": cfg.shield_params}
+    if cfg.residual:
+        from occlusion_ibvs_env import EnvConfig
+
+        env_cfg = EnvConfig.from_yaml(cfg.env_config) if cfg.env_config else EnvConfig()
+        meta["twist_scale"] = env_cfg.replace(**cfg.env_overrides).twist_scale.tolist()
+    stem.with_name(stem.name + "_policy.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return stem.with_suffix(".zip")
+
+
+def compare_with_mpc(cfg: TrainConfig, model_path: Path, out: Path, episodes: int | None = None,
+                     progress: bool = True) -> dict[str, Any]:
+    """Evaluate the policy and the MPC expert on the same seeded episodes, behind the same shield.
+
+    Writes ``comparison.md`` and ``comparison.json`` into ``out`` and returns the table.
+    """
+    from agents.evaluation import EvalConfig, run_evaluation
+
+    n = cfg.compare_episodes if episodes is None else episodes
+    common = dict(episodes=n, seed=cfg.compare_seed, shield=cfg.shield,
+                  shield_params={k: v for k, v in cfg.shield_params.items() if k != "penalty"},
+                  env_config=cfg.env_config, env_overrides=cfg.env_overrides, workers=cfg.compare_workers)
+    rows = {}
+    for label, controller, params in (("ppo", f"ppo:{model_path}", {}), ("mpc", "mpc", cfg.mpc_params)):
+        ecfg = EvalConfig(controller=controller, controller_params=params, name=f"{label}+{cfg.shield}", **common)
+        rows[label] = run_evaluation(ecfg, out / f"compare_{label}", progress=progress, plots=True,
+                                     command_line=f"compare_with_mpc({label})")
+    keys = ("success_rate", "occlusion_episodes", "min_distance_px_min", "steps_to_success_mean",
+            "intervention_rate", "final_error_px_mean")
+    table = {label: {k: rows[label][k] for k in keys} for label in rows}
+    lines = [f"# PPO vs MPC behind `{cfg.shield}` ({n} seeded episodes, seeds {cfg.compare_seed}..)", "",
+             "| controller | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    for label, vals in table.items():
+        lines.append(f"| {label} | " + " | ".join(_fmt(vals[k]) for k in keys) + " |")
+    (out / "comparison.md").write_text("\n".join(lines) + "\n")
+    (out / "comparison.json").write_text(json.dumps(table, indent=2, default=str))
+    print("\n".join(lines))
+    return table
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)

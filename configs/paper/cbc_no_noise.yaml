@@ -1,0 +1,11 @@
+# Paper run 1: the MPC expert behind CBC with exact measurements.
+# Paper claim: no occlusion, and convergence (their Fig. 2c: step 247).
+name: cbc_no_noise
+episodes: 1
+seed: 0
+controller: mpc
+shield: cbc
+shield_params: {}
+env_config: configs/paper/_scene.yaml
+env_overrides: {noise_std_px: 0.0}
+workers: 1

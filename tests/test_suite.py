@@ -1,0 +1,50 @@
+"""The paper configs and the suite runner."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agents.evaluation import EvalConfig, run_evaluation
+from agents.suite import PAPER_RUNS, paper_claims, paper_configs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", PAPER_RUNS)
+def test_each_paper_config_loads_and_runs_one_short_episode(name, tmp_path):
+    cfg = EvalConfig.from_yaml(ROOT / "configs" / "paper" / f"{name}.yaml", episodes=1, workers=1, max_steps=15)
+    summary = run_evaluation(cfg, tmp_path, progress=False, plots=False)
+    assert summary["episodes"] == 1 and summary["total_steps"] == 15
+
+
+def test_fifty_trial_config_is_five_starts_by_ten_seeds():
+    cfg = [c for c in paper_configs() if c.name == "prcbc_50_trials"][0]
+    assert cfg.episodes == 50 and len(cfg.reset_options) == 5
+    assert cfg.shield_params["confidence"] == 0.9
+    starts = [tuple(cfg.reset_options[i % 5]["obstacle_start"]) for i in range(50)]
+    assert all(starts.count(s) == 10 for s in set(starts))
+
+
+def test_claims_logic_on_synthetic_results():
+    results = {"cbc_no_noise": {"occlusion_episodes": 0, "success_rate": 1.0, "steps_to_success_mean": 200},
+               "cbc_noise": {"occlusion_episodes": 0, "episodes": 10},
+               "no_shield_noise": {"occlusion_episodes": 9, "episodes": 10}}
+    claims = {c["claim"]: c["reproduced"] for c in paper_claims(results)}
+    assert claims["CBC without noise never occludes"] is True
+    assert claims["CBC with noise gets occluded"] is False
+    assert claims["Without a shield the scene provokes occlusion"] is True
+    assert not any("PrCBC" in c for c in claims)  # runs that did not run are not judged
+
+
+def test_suite_subprocess_writes_results(tmp_path):
+    r = subprocess.run([sys.executable, "evaluate.py", "--suite", "paper", "--episodes", "1", "--max-steps", "10",
+                        "--workers", "1", "--out", str(tmp_path), "--no-progress"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads((tmp_path / "paper_results.json").read_text())
+    assert set(doc["results"]) == set(PAPER_RUNS)
+    assert (tmp_path / "paper_results.md").read_text().count("|") > 20
+    assert (tmp_path / "trials_50.png").is_file()

@@ -1,0 +1,70 @@
+"""train.py: tiny-budget run as a subprocess, config validation, save/load round trip."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.training import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_train_config_validation(tmp_path):
+    TrainConfig.from_yaml(ROOT / "configs/train/ppo_prcbc.yaml")
+    with pytest.raises(ValueError, match="unknown TrainConfig key"):
+        p = tmp_path / "bad.yaml"
+        p.write_text("total_timestep: 10\n")
+        TrainConfig.from_yaml(p)
+    with pytest.raises(ValueError, match="n_envs"):
+        TrainConfig(n_envs=0)
+    with pytest.raises(ValueError, match="shield"):
+        TrainConfig(shield="bogus")
+    with pytest.raises(ValueError, match="ppo has unknown key"):
+        TrainConfig(ppo={"lr": 1.0})
+    with pytest.raises(ValueError, match="obstacle_radius"):
+        TrainConfig(env_overrides={"obstacle_radius": -1.0})
+
+
+def _train(tmp_path, *extra):
+    return subprocess.run([sys.executable, "train.py", "--total-timesteps", "2048", "--n-envs", "2",
+                           "--compare-episodes", "2", "--out", str(tmp_path), "--no-progress", *extra],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+
+
+def test_train_subprocess_tiny_budget(tmp_path):
+    r = _train(tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for name in ("model.zip", "model_vecnormalize.pkl", "model_policy.yaml", "config.yaml", "command.txt",
+                 "comparison.md", "comparison.json", "train_result.json"):
+        assert (tmp_path / name).is_file(), name
+    assert list((tmp_path / "tb").rglob("events.out.tfevents*")), "no TensorBoard log"
+    table = json.loads((tmp_path / "comparison.json").read_text())
+    assert set(table) == {"ppo", "mpc"}
+    # the saved policy loads and acts deterministically, identically after a reload
+    from agents.policy import load_policy
+    import gymnasium as gym
+    import occlusion_ibvs_env  # noqa: F401
+
+    env = gym.make("OcclusionIBVS-v0")
+    obs, _ = env.reset(seed=0)
+    a1 = load_policy(tmp_path / "model.zip").act(obs)
+    a2 = load_policy(tmp_path / "model.zip").act(obs)
+    np.testing.assert_array_equal(a1, a2)
+    assert a1.shape == (6,) and np.all(np.abs(a1) <= 1.0)
+
+
+def test_train_bad_config_and_cuda_request_exit_with_message(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("n_envs: -3\n")
+    r = subprocess.run([sys.executable, "train.py", "--config", str(bad), "--out", str(tmp_path / "x")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "n_envs" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    import torch
+
+    if not torch.cuda.is_available():
+        r = _train(tmp_path / "cuda", "--device", "cuda")
+        assert r.returncode != 0 and "CUDA" in r.stderr
