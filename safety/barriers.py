@@ -431,7 +431,7 @@ def prcbc_coefficients(
 
         A_i = \\frac{\\Delta L_i^T \\Delta L_i}{\\gamma^2}, \\quad
         b_i = -\\frac{2}{\\gamma}(\\hat{\\Delta s}_i^T \\Delta L_i - 2 R_n L_r)
-              - \\frac{2}{\\gamma^2} a_0^T \\Delta L_i, \\\\
+              + \\frac{2}{\\gamma^2} a_0^T \\Delta L_i, \\\\
         c_i = 2 R_n^2 + 4 e^2 - \\|\\hat{\\Delta s}_i\\|^2
               + \\frac{\\|a_0\\|^2}{\\gamma^2} + \\frac{4}{\\gamma} R_n \\ell_0
               - \\frac{2}{\\gamma} \\hat{\\Delta s}_i^T a_0 .
@@ -451,7 +451,7 @@ def _prcbc_from_terms(t: BarrierTerms, gamma: float, e: float):
     DL, Ds, a0 = t.DL, t.Ds, t.a0
     A = np.einsum("mki,mkj->mij", DL, DL) / gamma**2
     b = -(2.0 / gamma) * (np.einsum("mk,mkj->mj", Ds, DL) - 2.0 * t.R_n * t.L_r)
-    b -= (2.0 / gamma**2) * np.einsum("k,mkj->mj", a0, DL)
+    b += (2.0 / gamma**2) * np.einsum("k,mkj->mj", a0, DL)
     c = 2.0 * t.R_n**2 + 4.0 * e * e - np.einsum("mk,mk->m", Ds, Ds)
     c += (a0 @ a0) / gamma**2 + (4.0 / gamma) * t.R_n * t.l0 - (2.0 / gamma) * (Ds @ a0)
     return A, b, c

@@ -75,7 +75,7 @@ def solve_qp(
         active subset) iterate and the problem has no solution.
     """
     x = -(Hinv @ q)
-    nc = b.shape[0]
+    nc, n = C.shape
     if guess:
         A = list(guess)
         N = C[A]
@@ -127,7 +127,7 @@ def solve_qp(
                         if tj < t1:
                             t1 = tj
                             drop = j
-            if zn > 1e-14 * float(n_p @ Hn):
+            if k < n and zn > 1e-10 * float(n_p @ Hn):
                 t2 = (float(b[p]) - float(n_p @ x)) / zn
             else:
                 t2 = big
@@ -163,12 +163,16 @@ def solve_qp(
                 M = None
             else:
                 keep = [i for i in range(k) if i != j]
-                Mj = M[keep, j]
-                M = M[np.ix_(keep, keep)] - np.outer(Mj, Mj) / M[j, j]
                 B = B[:, keep]
+                # recompute (N^T H^-1 N)^-1 instead of downdating: drops are rare and
+                # this keeps M exact when the active normals are nearly dependent
+                act = [active[i] for i in keep]
+                M = np.linalg.inv(C[act] @ B)
             del u[j]
             del active[j]
     else:
+        return QPResult(x, _full_lam(nc, active, u), tuple(active), False, iters)
+    if not np.isfinite(x).all():
         return QPResult(x, _full_lam(nc, active, u), tuple(active), False, iters)
     return QPResult(x, _full_lam(nc, active, u), tuple(active), True, iters)
 

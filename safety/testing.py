@@ -67,3 +67,99 @@ def with_measurement(state: ImageState, features, obstacle_center) -> ImageState
         obstacle_image_velocity=state.obstacle_image_velocity,
         obstacle_radius_rate=state.obstacle_radius_rate,
     )
+
+
+def _radius_row_affine(Z_o: float, R: float):
+    """``L_r(x_o, y_o) = r0 + x_o rx + y_o ry`` (exactly, ``L_r`` is affine in ``s_o``)."""
+    from ibvs_geometry import radius_interaction_row
+
+    r0 = radius_interaction_row(0.0, 0.0, Z_o, R)
+    rx = radius_interaction_row(1.0, 0.0, Z_o, R) - r0
+    ry = radius_interaction_row(0.0, 1.0, Z_o, R) - r0
+    return r0, rx, ry
+
+
+def true_cbc_values(
+    state_hat: ImageState,
+    V: np.ndarray,
+    w_features: np.ndarray,
+    w_obstacle: np.ndarray,
+    gamma: float,
+    interaction_at: str = "true",
+) -> np.ndarray:
+    """The exact CBC ``dh_i/dt + gamma h_i`` at the true states ``s = s_hat - w`` (disc model).
+
+    Args:
+        state_hat: the measured state.
+        V: ``(6,)`` twist.
+        w_features: ``(N, m, 2)`` noise draws of the features.
+        w_obstacle: ``(N, 2)`` noise draws of the obstacle centre.
+        gamma: class-K gain.
+        interaction_at: ``"true"`` evaluates ``DL`` and ``L_r`` at each true state (the
+            physical truth); ``"estimate"`` keeps them at the measurement (the paper's
+            assumption; only ``Ds`` and ``h`` use the true state).
+
+    Returns:
+        ``(N, m)``; ``>= 0`` where the certificate truly holds.
+    """
+    from ibvs_geometry import point_interaction_matrix
+
+    s_i = state_hat.features[None] - w_features
+    s_o = state_hat.obstacle_center[None] - w_obstacle
+    Z_o, R = state_hat.obstacle_depth, state_hat.obstacle_radius
+    R_n = R / Z_o
+    Ds = s_i - s_o[:, None, :]
+    r0, rx, ry = _radius_row_affine(Z_o, R)
+    if interaction_at == "true":
+        Li = point_interaction_matrix(s_i[..., 0], s_i[..., 1], state_hat.depths[None])
+        Lo = point_interaction_matrix(s_o[:, 0], s_o[:, 1], Z_o)
+        a = Li @ V - (Lo @ V)[:, None, :]
+        lr = r0 @ V + s_o[:, 0] * (rx @ V) + s_o[:, 1] * (ry @ V)
+    elif interaction_at == "estimate":
+        Li = point_interaction_matrix(state_hat.features[:, 0], state_hat.features[:, 1], state_hat.depths)
+        x_o, y_o = state_hat.obstacle_center
+        Lo = point_interaction_matrix(x_o, y_o, Z_o)
+        a = (Li @ V - Lo @ V)[None]
+        lr = np.full(s_o.shape[0], r0 @ V + x_o * (rx @ V) + y_o * (ry @ V))
+    else:
+        raise ValueError(f"interaction_at must be 'true' or 'estimate', got {interaction_at!r}")
+    h = np.einsum("nmk,nmk->nm", Ds, Ds) - R_n**2
+    return 2.0 * np.einsum("nmk,nmk->nm", Ds, a) - 2.0 * R_n * lr[:, None] + gamma * h
+
+
+def monte_carlo_success(
+    state_hat: ImageState,
+    V: np.ndarray,
+    noise_std: float,
+    gamma: float,
+    draws: int,
+    rng: np.random.Generator,
+    interaction_at: str = "true",
+) -> np.ndarray:
+    """Per-feature fraction of noise draws for which the true CBC holds at ``V``, ``(m,)``."""
+    m = state_hat.num_features
+    w_i = rng.normal(0.0, noise_std, size=(draws, m, 2))
+    w_o = rng.normal(0.0, noise_std, size=(draws, 2))
+    vals = true_cbc_values(state_hat, V, w_i, w_o, gamma, interaction_at)
+    return (vals >= 0.0).mean(axis=0)
+
+
+def probe_twists(filt, state: ImageState, rng: np.random.Generator, count: int = 3) -> list:
+    """Twists a reviewer would test: the filter's outputs for random and extreme references.
+
+    The first reference is uniform in the box; the others point far outside it along a
+    random direction, so the projection lands on the boundary of the certified set (an
+    extreme point, often with the largest admissible speed). Infeasible results are
+    dropped.
+    """
+    out = []
+    for k in range(count):
+        if k == 0:
+            v_ref = rng.uniform(-1.0, 1.0, 6) * filt.v_max
+        else:
+            d = rng.normal(size=6)
+            v_ref = 20.0 * filt.v_max * d / np.linalg.norm(d)
+        res = filt.project(state, v_ref)
+        if res.feasible:
+            out.append(res.twist)
+    return out

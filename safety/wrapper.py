@@ -1,0 +1,216 @@
+"""Gymnasium adapter: shield any policy's action with a :class:`~safety.filter.SafetyFilter`.
+
+The wrapper is thin: it turns the latest observation into an :class:`ImageState`, converts
+the normalized action to a twist, projects it, and converts back. All maths lives in
+:mod:`safety.barriers`, all solving in :mod:`safety.solver`. It imports nothing from the
+environment package (DESIGN.md §6): what it needs comes from the wrapped env at run time.
+
+Env protocol
+------------
+The wrapped env's ``unwrapped`` object must provide
+
+``safety_context() -> dict`` with
+    ``"focal_px"`` (float, pixels), ``"principal_point"`` ``(px, py)`` (pixels),
+    ``"image_size"`` ``(width, height)`` (pixels), ``"noise_std_px"`` (float, the pixel
+    standard deviation of each measured coordinate, features and obstacle centre alike),
+    ``"twist_scale"`` ``(6,)`` (``twist = action * twist_scale``, m/s and rad/s) and
+    ``"dt"`` (s, informative);
+
+``obstacle_image_drift() -> (sdot_o (2,), Rn_dot)``
+    only when ``obstacle_drift=True``: the image velocity of the obstacle centre and the
+    rate of ``R_n = R / Z_o`` caused by the obstacle's own motion;
+
+and its observations must be a ``Dict`` with ``features`` (8,) ``[x1, y1, ..., x4, y4]``
+(measured, normalized), ``feature_depths`` (4,), ``obstacle_center`` (2,) (measured),
+``obstacle_depth`` (1,) and ``obstacle_radius`` (1,) (``R_n``; the metric radius is
+``R_n * Z_o``). ``OcclusionIBVS-v0`` provides all of this; so can a real robot's driver.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from safety.barriers import ImageState
+from safety.exceptions import ConfigError
+from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
+
+_CONTEXT_KEYS = ("focal_px", "principal_point", "image_size", "noise_std_px", "twist_scale")
+
+#: Flat episode-statistics keys added to the final step's ``info`` (for ``Monitor``).
+EPISODE_INFO_KEYS = (
+    "safety_steps",
+    "safety_intervention_rate",
+    "safety_infeasible_steps",
+    "safety_mean_correction_norm",
+)
+
+
+class PrCBCSafetyWrapper(gym.ActionWrapper):
+    """Project every action onto the certified (occlusion-free, optionally in-view) set.
+
+    ## Behaviour
+    At each ``step(action)`` the wrapper builds an :class:`ImageState` from the *latest
+    observation* (the noisy measurement: all that a real robot has) and the env's camera
+    constants, maps ``action`` to the twist ``V_ref = action * twist_scale``, calls
+    :meth:`SafetyFilter.project`, and steps the env with ``twist / twist_scale`` (float32,
+    clipped to ``[-1, 1]``). The twist bounds of the filter are ``twist_scale``, i.e. the
+    action box. If the obstacle is not in front of the camera (``obstacle_depth <= 0`` or
+    ``obstacle_radius <= 0``) there is nothing to avoid and the action passes unchanged.
+
+    ## Info
+    ``info["safety"]``: the :class:`FilterResult` fields as a dict (``twist``,
+    ``feasible``, ``intervened``, ``slack``, ``max_violation``, ``solve_time_s``,
+    ``iterations``, ``mode``, ``kkt_residual``) plus ``correction_norm`` (action units).
+    On the step that ends an episode (terminated or truncated), the flat keys
+    :data:`EPISODE_INFO_KEYS` hold the episode's statistics, ready for
+    ``Monitor(env, info_keywords=EPISODE_INFO_KEYS)``.
+
+    ## Arguments
+    - ``mode``: one of :data:`safety.FILTER_MODES`; ``"none"`` passes actions through
+      (a baseline behind the same API).
+    - ``confidence``, ``gamma``, ``fov``, ``radius_model``, ``obstacle_drift``: as in
+      :class:`SafetyFilter`. ``noise_std`` (normalized) defaults to
+      ``noise_std_px / focal_px`` from the env's context.
+    - ``penalty``: reward penalty ``penalty * ||a_safe - a||_2`` (action units) for
+      shield-aware training; 0 disables it.
+
+    The wrapper pickles (for ``SubprocVecEnv``) whenever the wrapped env does.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        mode: str = "prcbc",
+        confidence: float = 0.9,
+        gamma: float = 1.0,
+        fov: bool = False,
+        radius_model: str = "disc",
+        obstacle_drift: bool = False,
+        noise_std: float | None = None,
+        penalty: float = 0.0,
+    ):
+        super().__init__(env)
+        if mode not in FILTER_MODES:
+            raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
+        penalty = float(penalty)
+        if not np.isfinite(penalty) or penalty < 0.0:
+            raise ConfigError(f"penalty must be finite and >= 0, got {penalty!r}")
+        base = env.unwrapped
+        if not hasattr(base, "safety_context"):
+            raise ConfigError(
+                f"{type(base).__name__} has no safety_context(); see the PrCBCSafetyWrapper docstring for the protocol"
+            )
+        ctx = base.safety_context()
+        missing = [k for k in _CONTEXT_KEYS if k not in ctx]
+        if missing:
+            raise ConfigError(f"safety_context() lacks keys {missing}; got {sorted(ctx)}")
+        if obstacle_drift and not hasattr(base, "obstacle_image_drift"):
+            raise ConfigError(f"obstacle_drift=True but {type(base).__name__} has no obstacle_image_drift()")
+        self.focal_px = float(ctx["focal_px"])
+        px, py = (float(v) for v in ctx["principal_point"])
+        width, height = (float(v) for v in ctx["image_size"])
+        self.image_bounds = (-px / self.focal_px, (width - px) / self.focal_px, -py / self.focal_px, (height - py) / self.focal_px)
+        self.twist_scale = np.array(ctx["twist_scale"], dtype=float)
+        if self.twist_scale.shape != (6,) or np.any(self.twist_scale <= 0.0):
+            raise ConfigError(f"safety_context()['twist_scale'] must be 6 positive values, got {ctx['twist_scale']!r}")
+        if noise_std is None:
+            noise_std = float(ctx["noise_std_px"]) / self.focal_px
+        self.mode = mode
+        self.penalty = penalty
+        self.filter = SafetyFilter(
+            mode=mode,
+            confidence=confidence,
+            gamma=gamma,
+            noise_std=noise_std,
+            v_max=self.twist_scale,
+            fov=fov,
+            radius_model=radius_model,
+            obstacle_drift=obstacle_drift,
+        )
+        self._last_obs = None
+        self._last_result: FilterResult | None = None
+        self._reset_stats()
+
+    # ------------------------------------------------------------------ helpers
+    def _reset_stats(self):
+        self._n_steps = 0
+        self._n_interventions = 0
+        self._n_infeasible = 0
+        self._sum_correction = 0.0
+
+    def image_state(self, obs) -> ImageState | None:
+        """The :class:`ImageState` of an observation, or None when no obstacle is in front."""
+        Z_o = float(np.asarray(obs["obstacle_depth"]).reshape(-1)[0])
+        R_n = float(np.asarray(obs["obstacle_radius"]).reshape(-1)[0])
+        if not (Z_o > 0.0 and R_n > 0.0):
+            return None
+        drift_v = drift_r = None
+        if self.filter.obstacle_drift:
+            sdot, rdot = self.env.unwrapped.obstacle_image_drift()
+            drift_v, drift_r = np.asarray(sdot, dtype=float), float(rdot)
+        return ImageState(
+            features=np.asarray(obs["features"], dtype=float).reshape(-1, 2),
+            depths=np.asarray(obs["feature_depths"], dtype=float).reshape(-1),
+            obstacle_center=np.asarray(obs["obstacle_center"], dtype=float).reshape(2),
+            obstacle_depth=Z_o,
+            obstacle_radius=R_n * Z_o,
+            focal_px=self.focal_px,
+            image_bounds=self.image_bounds,
+            obstacle_image_velocity=drift_v,
+            obstacle_radius_rate=drift_r,
+        )
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._last_obs = obs
+        self._last_result = None
+        self._reset_stats()
+        return obs, info
+
+    def action(self, action):
+        """Shielded action for ``action`` given the latest observation."""
+        if self._last_obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        a = np.asarray(action, dtype=float).reshape(-1)
+        v_ref = a * self.twist_scale
+        state = None if self.mode == "none" else self.image_state(self._last_obs)
+        if state is None:
+            res = FilterResult(v_ref, True, False, 0.0, 0.0, 0.0, 0, self.mode)
+            if not np.all(np.isfinite(v_ref)):
+                raise ValueError(f"action must be finite, got {action!r}")
+        else:
+            res = self.filter.project(state, v_ref)
+        self._last_result = res
+        return np.clip(res.twist / self.twist_scale, -1.0, 1.0).astype(np.float32)
+
+    def step(self, action):
+        safe_action = self.action(action)
+        obs, reward, terminated, truncated, info = self.env.step(safe_action)
+        self._last_obs = obs
+        res = self._last_result
+        correction = float(np.linalg.norm(safe_action - np.asarray(action, dtype=float).reshape(-1)))
+        if self.penalty > 0.0:
+            reward = float(reward) - self.penalty * correction
+        safety = res.as_info()
+        safety["correction_norm"] = correction
+        info = dict(info)
+        info["safety"] = safety
+        self._n_steps += 1
+        self._n_interventions += int(res.intervened)
+        self._n_infeasible += int(not res.feasible)
+        self._sum_correction += correction
+        if terminated or truncated:
+            info.update(self.episode_statistics())
+        return obs, reward, terminated, truncated, info
+
+    def episode_statistics(self) -> dict:
+        """The current episode's statistics under the :data:`EPISODE_INFO_KEYS` names."""
+        n = max(self._n_steps, 1)
+        return {
+            "safety_steps": self._n_steps,
+            "safety_intervention_rate": self._n_interventions / n,
+            "safety_infeasible_steps": self._n_infeasible,
+            "safety_mean_correction_norm": self._sum_correction / n,
+        }
