@@ -1,0 +1,522 @@
+"""The paper's MPC IBVS expert (§2.2), as a condensed QP solved by proxsuite.
+
+Prediction model and cost (the paper's eqs. 4-5), with ``V(k) = D u(k)``,
+``D = diag(twist_scale)`` and ``u(k)`` the normalized action:
+
+.. math::
+
+    e(k+1) = e(k) + \\Delta t\\, L_k V(k), \\qquad e(0) = s - s^*
+
+    \\min_{u(0..N-1) \\in [-1, 1]^6}\\;
+        \\sum_{k=1}^{N-1} e(k)^T Q e(k) + e(N)^T F e(N) + \\sum_{k=0}^{N-1} V(k)^T R V(k)
+
+(``e(0)^T Q e(0)`` is a constant and dropped). Stacking ``E = [e(1); ...; e(N)]`` gives
+``E = 1 \\otimes e(0) + B U`` with the block lower-triangular ``B_{kj} = \\Delta t L_j D``
+(``j < k``), and the condensed QP over ``U = [u(0); ...; u(N-1)]``
+
+.. math::
+
+    \\min_U \\tfrac12 U^T H U + g^T U, \\quad
+    H = 2 (B^T \\bar Q B + \\bar R), \\quad g = 2 B^T \\bar Q (1 \\otimes e(0)), \\quad
+    -1 \\le U \\le 1
+
+with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
+
+``linearization``:
+
+``"frozen"`` (the paper)
+    ``L_k = L(s(0), Z(0))`` for every ``k``.
+``"relinearize"``
+    ``L_k = L(s_nom(k), Z_nom(k))`` along a nominal trajectory, predicted from the nominal
+    plan with the nonlinear point kinematics, depths included:
+    ``s(k+1) = s(k) + dt L(s(k), Z(k)) V(k)``,
+    ``Z(k+1) = Z(k) + dt (-v_z - Z(k) (w_x y(k) - w_y x(k)))``. The nominal plan starts
+    as the shifted previous solution; each QP solution becomes the next nominal plan, for
+    up to ``sqp_iterations`` QPs or until the plan moves less than ``sqp_tol``
+    (``sqp_iterations=1`` is the real-time-iteration scheme). This is the
+    linear-time-varying (LTV) fixed-point form of sequential QP: ``L_k`` is re-evaluated,
+    but its derivative with respect to the state is not included.
+
+``occlusion_constraints=True`` (beyond the paper; MPC-CBF)
+    The control barrier certificate of DESIGN.md §3 at every step of the horizon,
+    ``G_i(k) V(k) + gamma h_i(k) + xi_{k,i} >= 0`` with slack ``xi >= 0``, where
+    ``h_i = ||s_i - s_o||^2 - R_n^2`` and ``G_i = 2 Ds_i^T (L_i - L_o) - 2 R_n L_r``.
+    The obstacle is assumed static in the world: its image is predicted with ``L_o V`` and
+    its radius with ``L_r V`` (frozen or along the nominal, like the features). ``h_i(k)``
+    is linearised in ``U`` around the nominal plan,
+    ``h_i(k) ~ h_i^nom(k) + dt sum_{j<k} G_i(k, j) D (u(j) - u_nom(j))``, so the
+    constraint at step ``k > 0`` sees how the earlier inputs move the features; ``G_i(k)``
+    itself is held at the nominal. The slack enters the cost as
+    ``slack_weight * sum(xi) + slack_quadratic / 2 * ||xi||^2`` (an exact penalty), so the
+    QP is always feasible. At ``k = 0`` the row is exactly the shield's CBC row.
+    ``radius_model`` chooses the paper's disc ``R_n = R / Z_o`` or the conservative cone
+    radius of :mod:`ibvs_geometry.sphere`.
+
+Fallback (never raises mid-episode): when the QP is not solved (proxsuite status other
+than ``PROXQP_SOLVED``, or a non-finite result) the controller plays the next input of the
+shifted previous plan (``fallback="previous_plan"``) and counts ``"qp_failed"``; with no
+previous plan left, or ``fallback="zero"``, it holds still (zero twist). A malformed
+observation takes the same fallback, counted ``"bad_observation"``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from proxsuite import proxqp
+
+from agents.base import Controller, validate_positive
+from ibvs_geometry import (
+    cone_radius_interaction_row,
+    interaction_matrix_stack,
+    point_interaction_matrix,
+    radius_interaction_row,
+    sphere_image_radius,
+)
+
+LINEARIZATIONS = ("frozen", "relinearize")
+FALLBACKS = ("previous_plan", "zero")
+RADIUS_MODELS = ("disc", "cone")
+WARM_STARTS = ("previous", "shifted", "none")
+N_FEATURES = 4
+#: Depth floor used only inside the *prediction* (a predicted depth can cross zero for a
+#: wild nominal plan; the measured depths are validated instead).
+_MIN_PREDICTED_DEPTH = 1e-3
+_SLACK_UPPER = 1e20
+
+
+def _weight_matrix(name: str, value, dim: int) -> np.ndarray:
+    """Scalar, diagonal ``(dim,)`` or full symmetric PSD ``(dim, dim)`` weight -> ``(dim, dim)``."""
+    W = np.asarray(value, dtype=float)
+    if W.ndim == 0:
+        W = W * np.eye(dim)
+    elif W.shape == (dim,):
+        W = np.diag(W)
+    if W.shape != (dim, dim) or not np.all(np.isfinite(W)):
+        raise ValueError(f"{name} must be a number, a ({dim},) diagonal or a ({dim}, {dim}) matrix, got {value!r}")
+    if not np.allclose(W, W.T) or np.min(np.linalg.eigvalsh(W)) < -1e-12:
+        raise ValueError(f"{name} must be symmetric positive semidefinite, got {value!r}")
+    return W
+
+
+@dataclass(frozen=True)
+class MPCQP:
+    """One condensed QP: ``min 1/2 z^T H z + g^T z`` s.t. ``l <= C z <= u``, ``lb <= z <= ub``.
+
+    ``z = [U; xi]``: ``6 N`` normalized inputs, then one slack per occlusion row (none
+    without occlusion constraints). ``C`` has zero rows without occlusion constraints.
+    """
+
+    H: np.ndarray
+    g: np.ndarray
+    C: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    n_inputs: int
+
+
+@dataclass(frozen=True)
+class MPCSolution:
+    """Result of one control step.
+
+    Attributes:
+        found: the QP (all SQP iterations) was solved.
+        plan: ``(N, 6)`` normalized input plan (the fallback plan when not found).
+        predicted_features: ``(N + 1, 8)`` features predicted from ``plan`` with the
+            controller's own model (frozen or along the nominal).
+        max_slack: largest occlusion slack (0 without occlusion constraints).
+        qp_iterations: proxsuite iterations, summed over the SQP iterations.
+        sqp_iterations: number of QPs solved.
+        solve_time_s: wall time of building and solving all QPs.
+        status: proxsuite status name of the last QP.
+    """
+
+    found: bool
+    plan: np.ndarray
+    predicted_features: np.ndarray
+    max_slack: float
+    qp_iterations: int
+    sqp_iterations: int
+    solve_time_s: float
+    status: str
+
+
+@dataclass(frozen=True)
+class _Nominal:
+    """Nominal trajectory and the matrices evaluated along it (k = 0..N)."""
+
+    s: np.ndarray  # (N+1, 4, 2) features
+    so: np.ndarray  # (N+1, 2) obstacle centre
+    rn: np.ndarray  # (N+1,) obstacle image radius
+    L: np.ndarray  # (N, 8, 6) feature interaction used for step k -> k+1
+    Lo: np.ndarray  # (N, 2, 6)
+    Lr: np.ndarray  # (N, 6)
+
+
+class ProxQPWorkspace:
+    """A proxsuite dense QP kept across control steps (one per episode / per vectorized env).
+
+    The first solve (or one whose dimensions changed, or after a failure) builds the solver
+    with ``init`` (Ruiz preconditioner computed) and a primal warm start. Later solves call
+    ``update`` with the new problem data, keeping the preconditioner, and warm-start with
+
+    ``"previous"`` (default): proxsuite's ``WARM_START_WITH_PREVIOUS_RESULT``, the previous
+        primal *and dual* solution; measured here at 2-3 iterations per closed-loop step;
+    ``"shifted"``: the shifted previous plan as primal guess, duals cleared (the classic
+        MPC warm start; about 10 iterations, since proxsuite 0.8's Python API takes no box
+        duals);
+    ``"none"``: a cold start.
+
+    The linearisation point of the QP is the shifted previous plan in every mode.
+    """
+
+    def __init__(self, eps_abs: float, max_iter: int, mode: str = "previous") -> None:
+        if mode not in WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {mode!r}")
+        self.eps_abs, self.max_iter, self.mode = eps_abs, max_iter, mode
+        self._solver = None
+        self._dims: tuple[int, int] | None = None
+
+    def _fresh(self, qp: MPCQP, n: int, n_in: int):
+        solver = proxqp.dense.QP(n, 0, n_in, True)
+        solver.settings.eps_abs = self.eps_abs
+        solver.settings.eps_rel = 0.0
+        solver.settings.max_iter = self.max_iter
+        solver.settings.verbose = False
+        C, l, u = (qp.C, qp.l, qp.u) if n_in else (None, None, None)
+        solver.init(qp.H, qp.g, None, None, C, l, u, qp.lb, qp.ub, True)
+        return solver
+
+    def solve(self, qp: MPCQP, warm_start: np.ndarray | None = None):
+        """``(z, status_name, iterations)``; ``z`` is ``None`` unless proxsuite reports SOLVED."""
+        n, n_in = qp.H.shape[0], qp.C.shape[0]
+        guess = None if warm_start is None else np.asarray(warm_start, dtype=float)
+        if self._solver is None or self._dims != (n, n_in):
+            solver = self._fresh(qp, n, n_in)
+            self._solver, self._dims = solver, (n, n_in)
+            if guess is not None and self.mode != "none":
+                solver.settings.initial_guess = proxqp.InitialGuess.WARM_START
+                # Primal only: proxsuite 0.8 crashes on zero-size dual arrays with box constraints.
+                solver.solve(guess, None, None)
+            else:
+                solver.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
+                solver.solve()
+        else:
+            solver = self._solver
+            C, l, u = (qp.C, qp.l, qp.u) if n_in else (None, None, None)
+            solver.update(qp.H, qp.g, None, None, C, l, u, qp.lb, qp.ub, False)
+            if self.mode == "previous":
+                solver.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                solver.solve()
+            elif self.mode == "shifted" and guess is not None:
+                solver.settings.initial_guess = proxqp.InitialGuess.WARM_START
+                solver.solve(guess, None, None)
+            else:
+                solver.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
+                solver.solve()
+        res = solver.results
+        status = res.info.status
+        name = getattr(status, "name", str(status))
+        if status != proxqp.QPSolverOutput.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
+            self._solver = None  # rebuild from scratch next time
+            return None, name, int(res.info.iter)
+        return np.array(res.x), name, int(res.info.iter)
+
+
+class MPCController(Controller):
+    """Condensed-QP MPC for IBVS (module docstring), returning the first input of the plan.
+
+    Args:
+        twist_scale: ``(6,)`` ``[v_max]*3 + [w_max]*3`` (m/s, rad/s), or one number.
+        dt: control period, seconds.
+        horizon: ``N`` (steps).
+        Q, R, F: weights on ``e`` (8x8), on ``V`` (6x6, physical units) and on ``e(N)``;
+            each a number, a diagonal or a full PSD matrix. ``F=None`` uses ``Q``.
+        linearization: ``"frozen"`` or ``"relinearize"``.
+        sqp_iterations: most QPs per control step when the QP depends on the nominal
+            plan (``"relinearize"`` or occlusion constraints); 1 otherwise. The default 1
+            is the real-time iteration: one QP per step, linearised along the shifted
+            previous plan, so the linearisation converges over the closed loop.
+        sqp_tol: stop the SQP when the plan moves less than this (normalized units).
+        occlusion_constraints: add the CBC rows along the horizon (MPC-CBF).
+        cbf_gamma: class-K gain ``gamma`` of the certificates, 1/s.
+        radius_model: ``"disc"`` (``R/Z_o``, the paper) or ``"cone"`` (conservative).
+        slack_weight, slack_quadratic: linear and quadratic penalty on the slacks.
+        fallback: ``"previous_plan"`` or ``"zero"`` (module docstring).
+        warm_start: ``"previous"``, ``"shifted"`` or ``"none"`` (:class:`ProxQPWorkspace`).
+        eps_abs: proxsuite absolute tolerance.
+        max_iter: proxsuite iteration limit.
+    """
+
+    def __init__(
+        self,
+        twist_scale,
+        dt: float,
+        horizon: int = 10,
+        Q=1.0,
+        R=1e-3,
+        F=None,
+        linearization: str = "frozen",
+        sqp_iterations: int = 1,
+        sqp_tol: float = 1e-3,
+        occlusion_constraints: bool = False,
+        cbf_gamma: float = 1.0,
+        radius_model: str = "disc",
+        slack_weight: float = 1e3,
+        slack_quadratic: float = 1e3,
+        fallback: str = "previous_plan",
+        warm_start: str = "previous",
+        eps_abs: float = 1e-9,
+        max_iter: int = 1000,
+    ) -> None:
+        super().__init__(twist_scale)
+        self.dt = validate_positive("dt", dt)
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, (int, np.integer)) or sqp_iterations < 1:
+            raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        if linearization not in LINEARIZATIONS:
+            raise ValueError(f"linearization must be one of {LINEARIZATIONS}, got {linearization!r}")
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        if radius_model not in RADIUS_MODELS:
+            raise ValueError(f"radius_model must be one of {RADIUS_MODELS}, got {radius_model!r}")
+        self.horizon = int(horizon)
+        self.Q = _weight_matrix("Q", Q, 2 * N_FEATURES)
+        self.R = _weight_matrix("R", R, 6)
+        self.F = self.Q.copy() if F is None else _weight_matrix("F", F, 2 * N_FEATURES)
+        self.linearization = linearization
+        self.sqp_iterations = int(sqp_iterations)
+        self.sqp_tol = validate_positive("sqp_tol", sqp_tol)
+        self.occlusion_constraints = bool(occlusion_constraints)
+        self.cbf_gamma = validate_positive("cbf_gamma", cbf_gamma)
+        self.radius_model = radius_model
+        self.slack_weight = validate_positive("slack_weight", slack_weight)
+        self.slack_quadratic = validate_positive("slack_quadratic", slack_quadratic)
+        self.fallback = fallback
+        if warm_start not in WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {warm_start!r}")
+        self.warm_start = warm_start
+        self.eps_abs = validate_positive("eps_abs", eps_abs)
+        self.max_iter = int(max_iter)
+
+        N, m2 = self.horizon, 2 * N_FEATURES
+        self._D = np.diag(self.twist_scale)
+        blocks = [self.Q] * (N - 1) + [self.F]
+        self._Qbar = np.zeros((N * m2, N * m2))
+        for k, W in enumerate(blocks):
+            self._Qbar[k * m2 : (k + 1) * m2, k * m2 : (k + 1) * m2] = W
+        self._Rbar = np.kron(np.eye(N), self._D @ self.R @ self._D)
+        self._tril = np.tril(np.ones((N, N), bool))  # [k, j]: e(k+1) depends on u(j)
+        self._strict = np.tril(np.ones((N, N), bool), -1)  # [k, j]: j < k
+        self._plan: np.ndarray | None = None
+        self._plan_age = 0  # fallback steps taken since _plan was solved
+        self._workspace = ProxQPWorkspace(self.eps_abs, self.max_iter, self.warm_start)
+        self.last_solution: MPCSolution | None = None
+
+    @classmethod
+    def from_env(cls, env, **kwargs: Any) -> "MPCController":
+        """Build from ``env.unwrapped.safety_context()`` (``twist_scale``, ``dt``); ``kwargs`` override."""
+        ctx = cls.safety_context(env)
+        kwargs.setdefault("dt", ctx["dt"])
+        return cls(twist_scale=ctx["twist_scale"], **kwargs)
+
+    # ------------------------------------------------------------------ memory
+    def _reset_memory(self) -> None:
+        self._plan = None
+        self._plan_age = 0
+        self._workspace = ProxQPWorkspace(self.eps_abs, self.max_iter, self.warm_start)
+
+    def _get_memory(self):
+        plan = None if self._plan is None else self._plan.copy()
+        return (plan, self._plan_age, self._workspace)
+
+    def _set_memory(self, memory) -> None:
+        plan, self._plan_age, self._workspace = memory
+        self._plan = None if plan is None else np.array(plan, dtype=float)
+
+    def shifted_plan(self) -> np.ndarray | None:
+        """The previous plan shifted by one step (last input repeated), or ``None``."""
+        if self._plan is None:
+            return None
+        return np.vstack([self._plan[1:], self._plan[-1:]])
+
+    def fallback_action(self) -> np.ndarray:
+        """Next input of the shifted previous plan, else zero (module docstring).
+
+        Each fallback step shifts the stored plan once more; after ``N - 1`` consecutive
+        fallbacks the plan is used up and the controller holds still.
+        """
+        if self.fallback == "previous_plan" and self._plan is not None and self._plan_age < self.horizon - 1:
+            self._plan = self.shifted_plan()
+            self._plan_age += 1
+            return self._plan[0].copy()
+        self._plan = None
+        return np.zeros(6)
+
+    # ------------------------------------------------------------------ model
+    @property
+    def _needs_nominal(self) -> bool:
+        return self.linearization == "relinearize" or self.occlusion_constraints
+
+    def _radius_and_row(self, so: np.ndarray, Zo: float, R_metric: float) -> tuple[float, np.ndarray]:
+        if self.radius_model == "disc":
+            return R_metric / Zo, radius_interaction_row(so[0], so[1], Zo, R_metric)
+        return (
+            sphere_image_radius(so[0], so[1], Zo, R_metric, "cone"),
+            cone_radius_interaction_row(so[0], so[1], Zo, R_metric),
+        )
+
+    def nominal(self, obs: dict[str, np.ndarray], plan: np.ndarray) -> _Nominal:
+        """Predict features, obstacle image and radius under ``plan`` ``(N, 6)`` (normalized)."""
+        N = self.horizon
+        V = plan * self.twist_scale
+        s0 = obs["features"].reshape(N_FEATURES, 2)
+        Z = obs["feature_depths"].copy()
+        so = obs["obstacle_center"].copy()
+        Zo = float(obs["obstacle_depth"][0])
+        R_metric = float(obs["obstacle_radius"][0]) * Zo
+        s_traj = np.empty((N + 1, N_FEATURES, 2))
+        so_traj = np.empty((N + 1, 2))
+        rn_traj = np.empty(N + 1)
+        Ls = np.empty((N, 2 * N_FEATURES, 6))
+        Los = np.empty((N, 2, 6))
+        Lrs = np.empty((N, 6))
+        s = s0.copy()
+        rn, Lr = self._radius_and_row(so, Zo, R_metric)
+        L = interaction_matrix_stack(s, Z)
+        Lo = point_interaction_matrix(so[0], so[1], Zo)
+        if self.linearization == "frozen":
+            # Linear prediction with frozen matrices: cumulative sums, no loop.
+            zero = np.zeros((1, 6))
+            cum = self.dt * np.cumsum(np.vstack([zero, V]), axis=0)  # (N+1, 6)
+            s_traj = s0[None] + (cum @ L.T).reshape(N + 1, N_FEATURES, 2)
+            so_traj = so[None] + cum @ Lo.T
+            rn_traj = rn + cum @ Lr
+            return _Nominal(
+                s_traj, so_traj, rn_traj, np.broadcast_to(L, (N,) + L.shape),
+                np.broadcast_to(Lo, (N, 2, 6)), np.broadcast_to(Lr, (N, 6)),
+            )
+        for k in range(N):
+            if k > 0:
+                L = interaction_matrix_stack(s, Z)
+                Lo = point_interaction_matrix(so[0], so[1], Zo)
+                rn, Lr = self._radius_and_row(so, Zo, R_metric)
+            s_traj[k], so_traj[k], rn_traj[k] = s, so, rn
+            Ls[k], Los[k], Lrs[k] = L, Lo, Lr
+            v = V[k]
+            rot = v[3] * s[:, 1] - v[4] * s[:, 0]
+            rot_o = v[3] * so[1] - v[4] * so[0]
+            s = s + self.dt * (L @ v).reshape(N_FEATURES, 2)
+            so = so + self.dt * (Lo @ v)
+            Z = np.maximum(Z + self.dt * (-v[2] - Z * rot), _MIN_PREDICTED_DEPTH)
+            Zo = max(Zo + self.dt * (-v[2] - Zo * rot_o), _MIN_PREDICTED_DEPTH)
+        rn, _ = self._radius_and_row(so, Zo, R_metric)
+        s_traj[N], so_traj[N], rn_traj[N] = s, so, rn
+        return _Nominal(s_traj, so_traj, rn_traj, Ls, Los, Lrs)
+
+    def build_qp(self, obs: dict[str, np.ndarray], nominal_plan: np.ndarray | None = None) -> MPCQP:
+        """The condensed QP (module docstring) for an unpacked observation.
+
+        Args:
+            obs: float arrays as returned by :func:`agents.base.unpack_observation`.
+            nominal_plan: ``(N, 6)`` normalized plan to linearise around (``"relinearize"``
+                and occlusion rows); ``None`` uses zeros.
+        """
+        N, m2 = self.horizon, 2 * N_FEATURES
+        plan = np.zeros((N, 6)) if nominal_plan is None else np.asarray(nominal_plan, float)
+        nom = self.nominal(obs, plan)
+        e0 = obs["features"] - obs["desired_features"]
+        cols = self.dt * nom.L @ self._D  # (N, 8, 6): effect of u(j) on e(k+1), k >= j
+        B = np.where(self._tril[:, :, None, None], cols[None], 0.0).transpose(0, 2, 1, 3).reshape(N * m2, N * 6)
+        QB = self._Qbar @ B
+        H = 2.0 * (B.T @ QB + self._Rbar)
+        g = 2.0 * QB.T @ np.tile(e0, N)
+        n_u = 6 * N
+        if not self.occlusion_constraints:
+            return MPCQP(H, g, np.zeros((0, n_u)), np.zeros(0), np.zeros(0), -np.ones(n_u), np.ones(n_u), n_u)
+
+        gamma, dt = self.cbf_gamma, self.dt
+        ds = nom.s[:N] - nom.so[:N, None, :]  # (N, 4, 2) nominal Ds_i(k)
+        h = np.einsum("kia,kia->ki", ds, ds) - nom.rn[:N, None] ** 2  # (N, 4)
+        DL = nom.L.reshape(N, N_FEATURES, 2, 6) - nom.Lo[:, None]  # (N_j, 4, 2, 6)
+        # G_i(k, j) = 2 Ds_i(k)^T (L_i(j) - L_o(j)) - 2 R_n(k) L_r(j), shape (k, j, i, 6)
+        G = 2.0 * np.einsum("kia,jiac->kjic", ds, DL) - 2.0 * nom.rn[:N, None, None, None] * nom.Lr[None, :, None, :]
+        GD = G @ self._D
+        # Row (k, i): G(k,k,i) D u(k) + gamma dt sum_{j<k} G(k,j,i) D u(j)
+        coef = np.where(self._strict[:, :, None, None], gamma * dt * GD, 0.0)
+        idx = np.arange(N)
+        coef[idx, idx] = GD[idx, idx]
+        C_u = coef.transpose(0, 2, 1, 3).reshape(N * N_FEATURES, n_u)  # rows (k, i), cols (j, c)
+        shift = gamma * dt * np.einsum("kjic,jc->ki", np.where(self._strict[:, :, None, None], GD, 0.0), plan)
+        lower = (-gamma * (h - shift)).reshape(-1)
+        n_xi = N * N_FEATURES
+        C = np.hstack([C_u, np.eye(n_xi)])
+        Hx = np.zeros((n_u + n_xi, n_u + n_xi))
+        Hx[:n_u, :n_u] = H
+        Hx[n_u:, n_u:] = self.slack_quadratic * np.eye(n_xi)
+        gx = np.concatenate([g, self.slack_weight * np.ones(n_xi)])
+        lb = np.concatenate([-np.ones(n_u), np.zeros(n_xi)])
+        ub = np.concatenate([np.ones(n_u), np.full(n_xi, _SLACK_UPPER)])
+        return MPCQP(Hx, gx, C, lower, np.full(n_xi, _SLACK_UPPER), lb, ub, n_u)
+
+    # ------------------------------------------------------------------ solver
+    def solve_qp(self, qp: MPCQP, warm_start: np.ndarray | None = None, workspace: "ProxQPWorkspace | None" = None):
+        """Solve ``qp`` with proxsuite's dense backend (box constraints native).
+
+        Args:
+            qp: the problem.
+            warm_start: primal guess ``z`` (used by a fresh solver, or with
+                ``warm_start="shifted"``).
+            workspace: a :class:`ProxQPWorkspace` to reuse (``None``: a fresh one).
+
+        Returns:
+            ``(z, status_name, iterations)``; ``z`` is ``None`` unless solved.
+        """
+        ws = workspace if workspace is not None else ProxQPWorkspace(self.eps_abs, self.max_iter, self.warm_start)
+        return ws.solve(qp, warm_start)
+
+    def plan(self, obs: dict[str, np.ndarray]) -> MPCSolution:
+        """Solve the (sequential) QP for an unpacked observation; does not touch the memory."""
+        t0 = time.perf_counter()
+        N = self.horizon
+        nominal = self.shifted_plan()
+        if nominal is None:
+            nominal = np.zeros((N, 6))
+        n_qp = self.sqp_iterations if self._needs_nominal else 1
+        total_iter, done, status, z = 0, 0, "PROXQP_NOT_RUN", None
+        found = False
+        for _ in range(n_qp):
+            qp = self.build_qp(obs, nominal)
+            n_xi = qp.H.shape[0] - qp.n_inputs
+            warm = np.concatenate([nominal.reshape(-1), np.zeros(n_xi)])
+            z, status, iters = self._workspace.solve(qp, warm)
+            total_iter += iters
+            done += 1
+            if z is None:
+                found = False
+                break
+            found = True
+            new_plan = z[: qp.n_inputs].reshape(N, 6).clip(-1.0, 1.0)
+            moved = float(np.max(np.abs(new_plan - nominal)))
+            nominal = new_plan
+            if moved < self.sqp_tol:
+                break
+        max_slack = float(np.max(z[qp.n_inputs :], initial=0.0)) if found else float("nan")
+        predicted = self.nominal(obs, nominal).s.reshape(N + 1, -1)
+        return MPCSolution(found, nominal, predicted, max_slack, total_iter, done, time.perf_counter() - t0, status)
+
+    def _compute(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, str | None]:
+        sol = self.plan(obs)
+        self.last_solution = sol
+        if not sol.found:
+            return self.fallback_action(), "qp_failed"
+        self._plan, self._plan_age = sol.plan, 0
+        return sol.plan[0].copy(), None

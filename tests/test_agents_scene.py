@@ -1,0 +1,186 @@
+"""A kinematic camera scene and a tiny Gymnasium env for the agents' tests, plus their own checks.
+
+The scene is independent of the controllers' model: 4 static 3-D points, a camera pose
+integrated under the twist with the exact SE(3) exponential (``scipy.linalg.expm`` of the
+twist's 4x4 matrix), and pinhole reprojection. Other ``test_agents_*`` files import it.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from scipy.linalg import expm
+from scipy.spatial.transform import Rotation
+
+from ibvs_geometry import interaction_matrix_stack, project_points
+
+TARGET_POINTS = np.array([[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]])
+TWIST_SCALE = np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6])
+DT = 0.05
+
+
+def camera_pose(position, rotvec) -> np.ndarray:
+    """4x4 world pose of a camera at ``position`` with orientation ``Rotation.from_rotvec``,
+    composed with a base orientation that looks along world +z (camera z = world z)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = position
+    return T
+
+
+def twist_hat(V: np.ndarray) -> np.ndarray:
+    """4x4 matrix of the camera-frame twist ``(v, w)``."""
+    v, w = V[:3], V[3:]
+    M = np.zeros((4, 4))
+    M[:3, :3] = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    M[:3, 3] = v
+    return M
+
+
+class KinematicScene:
+    """Static target points seen by a free-flying camera (the camera moves, points do not)."""
+
+    def __init__(self, T_wc: np.ndarray, T_wc_desired: np.ndarray, points_w: np.ndarray = TARGET_POINTS):
+        self.T_wc = np.array(T_wc, dtype=float)
+        self.points_w = np.array(points_w, dtype=float)
+        self.desired_features, self.desired_depths = self._view(T_wc_desired)
+        # An obstacle far off the image (obstacle-free scene): centre at (3, 3), tiny radius.
+        self.obstacle_center = np.array([3.0, 3.0])
+        self.obstacle_depth = 0.3
+        self.obstacle_radius = 1e-3
+
+    def _view(self, T_wc):
+        T_cw = np.linalg.inv(T_wc)
+        P = self.points_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+        return project_points(P).reshape(-1), P[:, 2].copy()
+
+    def points_cam(self) -> np.ndarray:
+        T_cw = np.linalg.inv(self.T_wc)
+        return self.points_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+
+    def features(self) -> np.ndarray:
+        return self._view(self.T_wc)[0]
+
+    def depths(self) -> np.ndarray:
+        return self._view(self.T_wc)[1]
+
+    def step(self, V: np.ndarray, dt: float) -> None:
+        """``T_wc <- T_wc exp(dt [V])``: the camera-frame twist held for ``dt``."""
+        self.T_wc = self.T_wc @ expm(dt * twist_hat(np.asarray(V, float)))
+
+    def error(self) -> float:
+        return float(np.max(np.abs(self.features() - self.desired_features)))
+
+    def obs(self) -> dict[str, np.ndarray]:
+        return {
+            "features": self.features().astype(np.float32),
+            "desired_features": self.desired_features.astype(np.float32),
+            "feature_depths": self.depths().astype(np.float32),
+            "obstacle_center": self.obstacle_center.astype(np.float32),
+            "obstacle_depth": np.array([self.obstacle_depth], np.float32),
+            "obstacle_radius": np.array([self.obstacle_radius], np.float32),
+        }
+
+
+def default_scene(variant: int = 0) -> KinematicScene:
+    """Desired camera 0.5 m in front of the target; the start is offset and rotated."""
+    desired = camera_pose([0.0, 0.0, -0.5], [0.0, 0.0, 0.0])
+    starts = [
+        camera_pose([0.08, -0.05, -0.7], [0.15, -0.1, 0.5]),
+        camera_pose([-0.1, 0.06, -0.6], [-0.1, 0.2, -0.4]),
+    ]
+    return KinematicScene(starts[variant], desired)
+
+
+def run_closed_loop(controller, scene: KinematicScene, steps: int, tol: float = 1e-3) -> int | None:
+    """Step the scene under ``controller.act``; return the first step with error < ``tol``."""
+    controller.reset()
+    for k in range(steps):
+        if scene.error() < tol:
+            return k
+        a = controller.act(scene.obs())
+        scene.step(a.astype(float) * TWIST_SCALE, DT)
+    return steps if scene.error() < tol else None
+
+
+class FakeIBVSEnv(gym.Env):
+    """The agents' view of ``OcclusionIBVS-v0``: same spaces and ``safety_context``, kinematic physics."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, max_steps: int = 40, tol: float = 2e-3):
+        self.max_steps = max_steps
+        self.tol = tol
+
+        def box(n, lo=-np.inf, hi=np.inf):
+            return spaces.Box(lo, hi, (n,), np.float32)
+
+        self.observation_space = spaces.Dict(
+            {
+                "features": box(8),
+                "desired_features": box(8),
+                "feature_depths": box(4, 0.0),
+                "obstacle_center": box(2),
+                "obstacle_depth": box(1, 0.0),
+                "obstacle_radius": box(1, 0.0),
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+        self.scene = default_scene()
+
+    def safety_context(self) -> dict:
+        return {"twist_scale": TWIST_SCALE.copy(), "dt": DT}
+
+    def action_to_twist(self, a):
+        return np.asarray(a, float) * TWIST_SCALE
+
+    def twist_to_action(self, V):
+        return (np.asarray(V, float) / TWIST_SCALE).astype(np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.scene = default_scene(int(self.np_random.integers(2)))
+        self.t = 0
+        return self.scene.obs(), {}
+
+    def step(self, action):
+        self.scene.step(self.action_to_twist(np.clip(action, -1, 1)), DT)
+        self.t += 1
+        err = self.scene.error()
+        success = err < self.tol
+        return self.scene.obs(), -err, success, self.t >= self.max_steps, {"is_success": success}
+
+
+# ---------------------------------------------------------------------------- checks of the helper
+def test_scene_feature_rates_match_interaction_matrix():
+    """Central differences of the reprojected features equal ``L V`` (the scene is exact kinematics)."""
+    rng = np.random.default_rng(0)
+    scene = default_scene()
+    L = interaction_matrix_stack(scene.features().reshape(4, 2), scene.depths())
+    V = rng.normal(size=6) * TWIST_SCALE
+    h = 1e-6
+    T0 = scene.T_wc.copy()
+    scene.step(V, h)
+    s_plus = scene.features()
+    scene.T_wc = T0 @ expm(-h * twist_hat(V))
+    s_minus = scene.features()
+    np.testing.assert_allclose((s_plus - s_minus) / (2 * h), L @ V, rtol=1e-6, atol=1e-8)
+
+
+def test_scene_start_is_far_from_goal_and_in_view():
+    scene = default_scene()
+    assert scene.error() > 0.05
+    assert np.all(scene.depths() > 0.3)
+    assert np.all(np.abs(scene.features()) < 0.6)
+
+
+def test_fake_env_passes_gymnasium_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(FakeIBVSEnv(), skip_render_check=True)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    pytest.main([__file__])
