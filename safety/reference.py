@@ -30,7 +30,18 @@ from safety.barriers import (  # noqa: I001
     tight_coefficients,
 )
 
-CLARABEL_TIGHT = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400}
+#: Clarabel settings for reference answers. Clarabel stops slightly inside the feasible set,
+#: so its twist is accurate to about the square root of its gap tolerance; these settings
+#: give about 1e-7 and are sometimes reported as "optimal_inaccurate".
+CLARABEL_TIGHT = {
+    "tol_gap_abs": 1e-11,
+    "tol_gap_rel": 1e-11,
+    "tol_feas": 1e-11,
+    "tol_ktratio": 1e-9,
+    "static_regularization_constant": 1e-11,
+    "iterative_refinement_max_iter": 50,
+    "max_iter": 400,
+}
 
 
 def _cp():

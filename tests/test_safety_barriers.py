@@ -1,0 +1,380 @@
+"""The shield's maths: finite differences, derivation identities and validation."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from ibvs_geometry import (
+    cone_radius_interaction_row,
+    point_interaction_matrix,
+    point_velocity_camera,
+    project_points,
+    radius_interaction_row,
+    segment_sphere_occluded,
+    sphere_image_radius,
+)
+from safety import (
+    ImageState,
+    cbc_rows,
+    confidence_halfwidth,
+    disc_confidence_radius,
+    fov_rows,
+    prcbc_coefficients,
+    robust_coefficients,
+    tight_coefficients,
+)
+from safety.barriers import barrier_terms, barrier_values, interaction_matrix_gradients
+from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
+from safety.testing import random_state, true_cbc_values, with_measurement
+
+H = 1e-6  # central-difference step (s)
+
+
+def _scene(rng):
+    """Random 3-D scene in the camera frame: 4 points on a target, a sphere in front."""
+    Z = rng.uniform(0.8, 2.0)
+    pts = np.column_stack([rng.uniform(-0.2, 0.2, (4, 2)) * Z, Z + rng.uniform(-0.1, 0.1, 4)])
+    C = np.array([*rng.uniform(-0.1, 0.1, 2), rng.uniform(0.3, 0.6) * Z])
+    R = rng.uniform(0.02, 0.08)
+    return pts, C, R
+
+
+def _moved(points, V, t):
+    """Points after the camera moves with constant twist V for time t (first order is enough
+    for a central difference of step H: the O(t^2) terms cancel)."""
+    P = np.atleast_2d(points)
+    return P + t * point_velocity_camera(P, V)
+
+
+def _state_of(pts, C, R):
+    s = project_points(pts)
+    c = project_points(C[None])[0]
+    return ImageState(features=s, depths=pts[:, 2], obstacle_center=c, obstacle_depth=C[2], obstacle_radius=R)
+
+
+def test_interaction_matrices_match_finite_differences_of_projection():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pts, C, R = _scene(rng)
+        V = rng.normal(size=6)
+        # exact motion: dP/dt = -v - w x P is linear, so integrate with a tiny step both ways
+        sp = project_points(_moved(pts, V, H))
+        sm = project_points(_moved(pts, V, -H))
+        fd = (sp - sm) / (2 * H)
+        s = project_points(pts)
+        L = point_interaction_matrix(s[:, 0], s[:, 1], pts[:, 2])
+        np.testing.assert_allclose(L @ V, fd, rtol=1e-6, atol=1e-8)
+        # normalized radius R / Z_o against L_r
+        Cp, Cm = _moved(C, V, H)[0], _moved(C, V, -H)[0]
+        fd_r = (R / Cp[2] - R / Cm[2]) / (2 * H)
+        c = project_points(C[None])[0]
+        np.testing.assert_allclose(radius_interaction_row(c[0], c[1], C[2], R) @ V, fd_r, rtol=1e-6, atol=1e-9)
+
+
+def test_cone_radius_row_matches_finite_differences():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        _, C, R = _scene(rng)
+        V = rng.normal(size=6)
+
+        def rc(P):
+            s = P[:2] / P[2]
+            return sphere_image_radius(s[0], s[1], P[2], R, "cone")
+
+        fd = (rc(_moved(C, V, H)[0]) - rc(_moved(C, V, -H)[0])) / (2 * H)
+        c = C[:2] / C[2]
+        np.testing.assert_allclose(cone_radius_interaction_row(c[0], c[1], C[2], R) @ V, fd, rtol=1e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("radius_model", ["disc", "cone"])
+def test_cbc_rows_are_dh_dt_plus_gamma_h(radius_model):
+    rng = np.random.default_rng(2)
+    gamma = 1.7
+    for _ in range(20):
+        pts, C, R = _scene(rng)
+        V = rng.normal(size=6)
+        G, g = cbc_rows(_state_of(pts, C, R), gamma, radius_model)
+        hp = barrier_values(_state_of(_moved(pts, V, H), _moved(C, V, H)[0], R), radius_model)
+        hm = barrier_values(_state_of(_moved(pts, V, -H), _moved(C, V, -H)[0], R), radius_model)
+        h = barrier_values(_state_of(pts, C, R), radius_model)
+        np.testing.assert_allclose(G @ V, (hp - hm) / (2 * H), rtol=1e-5, atol=1e-8)
+        np.testing.assert_allclose(g, -gamma * h, rtol=1e-12)
+
+
+@pytest.mark.parametrize("radius_model", ["disc", "cone"])
+def test_drift_term_matches_a_moving_obstacle(radius_model):
+    """With the obstacle moving at u (camera frame), dh/dt = G V - 2 Ds^T sdot_d - 2 R Rdot_d."""
+    rng = np.random.default_rng(3)
+    gamma = 2.0
+    for _ in range(20):
+        pts, C, R = _scene(rng)
+        V = rng.normal(size=6)
+        u = rng.normal(size=3) * 0.3
+        x, y, Z = C[0] / C[2], C[1] / C[2], C[2]
+        sdot = np.array([(u[0] - x * u[2]) / Z, (u[1] - y * u[2]) / Z])
+        rdot = -R * u[2] / Z**2
+        st = _state_of(pts, C, R)
+        st = ImageState(
+            features=st.features, depths=st.depths, obstacle_center=st.obstacle_center,
+            obstacle_depth=st.obstacle_depth, obstacle_radius=R,
+            obstacle_image_velocity=sdot, obstacle_radius_rate=rdot,
+        )
+        G, g = cbc_rows(st, gamma, radius_model, drift=True)
+        h = barrier_values(st, radius_model)
+
+        def h_at(t):
+            Cm = _moved(C, V, t)[0] + t * u
+            return barrier_values(_state_of(_moved(pts, V, t), Cm, R), radius_model)
+
+        dh = (h_at(H) - h_at(-H)) / (2 * H)
+        # certificate value G V - g equals dh/dt + gamma h
+        np.testing.assert_allclose(G @ V - g, dh + gamma * h, rtol=1e-5, atol=1e-7)
+
+
+def test_fov_rows_match_finite_differences():
+    rng = np.random.default_rng(4)
+    gamma = 1.3
+    bounds = (-0.4, 0.4, -0.3, 0.3)
+    for _ in range(10):
+        pts, C, R = _scene(rng)
+        V = rng.normal(size=6)
+        st = replace(_state_of(pts, C, R), image_bounds=bounds)
+        G, g = fov_rows(st, gamma, shift=0.01)
+
+        def hv(P):
+            s = project_points(P)
+            return np.stack([bounds[1] - s[:, 0], s[:, 0] - bounds[0], bounds[3] - s[:, 1], s[:, 1] - bounds[2]], 1).ravel() - 0.01
+
+        dh = (hv(_moved(pts, V, H)) - hv(_moved(pts, V, -H))) / (2 * H)
+        np.testing.assert_allclose(G @ V, dh, rtol=1e-5, atol=1e-8)
+        np.testing.assert_allclose(g, -gamma * hv(pts), rtol=1e-12)
+
+
+def test_interaction_matrix_gradients_match_finite_differences():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        x, y, Z = rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3), rng.uniform(0.3, 2)
+        dx, dy = interaction_matrix_gradients(x, y, Z)
+        e = 1e-6
+        fdx = (point_interaction_matrix(x + e, y, Z) - point_interaction_matrix(x - e, y, Z)) / (2 * e)
+        fdy = (point_interaction_matrix(x, y + e, Z) - point_interaction_matrix(x, y - e, Z)) / (2 * e)
+        np.testing.assert_allclose(dx, fdx, atol=1e-8)
+        np.testing.assert_allclose(dy, fdy, atol=1e-8)
+
+
+def test_prcbc_coefficients_follow_design_formula():
+    rng = np.random.default_rng(6)
+    gamma, e = 1.5, 0.01
+    st = random_state(rng)
+    A, b, c = prcbc_coefficients(st, gamma, e)
+    L = point_interaction_matrix(st.features[:, 0], st.features[:, 1], st.depths)
+    Lo = point_interaction_matrix(*st.obstacle_center, st.obstacle_depth)
+    Rn = st.obstacle_radius / st.obstacle_depth
+    Lr = radius_interaction_row(*st.obstacle_center, st.obstacle_depth, st.obstacle_radius)
+    for i in range(4):
+        DL = L[i] - Lo
+        Ds = st.features[i] - st.obstacle_center
+        np.testing.assert_allclose(A[i], DL.T @ DL / gamma**2, atol=1e-15)
+        np.testing.assert_allclose(b[i], -(2 / gamma) * (Ds @ DL - 2 * Rn * Lr), atol=1e-14)
+        np.testing.assert_allclose(c[i], 2 * Rn**2 + 4 * e**2 - Ds @ Ds, atol=1e-15)
+
+
+def test_prcbc_identity_with_cbc_including_drift():
+    """At e = 0 the PrCBC quadratic equals K(V) - CBC(V)/gamma, K = R^2 + 2 R l/gamma + ||a||^2/gamma^2."""
+    rng = np.random.default_rng(7)
+    gamma = 0.8
+    for _ in range(10):
+        st0 = random_state(rng)
+        st = replace(st0, obstacle_image_velocity=rng.normal(size=2) * 0.1, obstacle_radius_rate=0.02)
+        A, b, c = prcbc_coefficients(st, gamma, 0.0, drift=True)
+        G, g = cbc_rows(st, gamma, drift=True)
+        t = barrier_terms(st, drift=True)
+        for _ in range(5):
+            V = rng.normal(size=6)
+            a = t.DL @ V + t.a0
+            ell = t.L_r @ V + t.l0
+            K = t.R_n**2 + 2 * t.R_n * ell / gamma + np.einsum("mk,mk->m", a, a) / gamma**2
+            Q = np.einsum("i,mij,j->m", V, A, V) + b @ V + c
+            np.testing.assert_allclose(Q, K - (G @ V - g) / gamma, atol=1e-12)
+
+
+def test_confidence_sets_have_their_probability():
+    rng = np.random.default_rng(8)
+    std, sigma = 0.004, 0.9
+    w = rng.normal(0, std, size=(400_000, 2))
+    e = confidence_halfwidth(sigma, std)
+    assert e == pytest.approx(std * norm.ppf((1 + np.sqrt(sigma)) / 2))
+    p_box = np.mean(np.all(np.abs(w) <= e, axis=1))
+    r = disc_confidence_radius(sigma, std)
+    p_disc = np.mean(np.linalg.norm(w, axis=1) <= r)
+    assert abs(p_box - sigma) < 3e-3, p_box
+    assert abs(p_disc - sigma) < 3e-3, p_disc
+
+
+def test_tight_constraint_is_the_minimum_over_the_noise_disc():
+    """phi(V) = min_{||w||<=r} CBC(V, w) with L at the estimate; checked on a fine grid."""
+    rng = np.random.default_rng(9)
+    gamma, r = 1.2, 0.02
+    ang = np.linspace(0, 2 * np.pi, 721)
+    rad = np.linspace(0, r, 201)
+    W = (rad[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)[None]).reshape(-1, 2)
+    for _ in range(10):
+        st = random_state(rng)
+        blk = HuberBlock(tight_coefficients(st, gamma, r))
+        for _ in range(4):
+            V = rng.normal(size=6) * 0.5
+            vals = true_cbc_values(st, V, np.repeat(W[:, None, :], 4, 1), np.zeros_like(W), gamma, "estimate")
+            phi = blk.values(V)
+            assert np.all(phi <= vals.min(axis=0) + 1e-12)
+            np.testing.assert_allclose(phi, vals.min(axis=0), atol=1e-6 * (1 + np.abs(phi).max()))
+
+
+@pytest.mark.parametrize("block_kind", ["prcbc", "tight", "robust"])
+def test_block_gradients_and_curvature_match_finite_differences(block_kind):
+    rng = np.random.default_rng(10)
+    for _ in range(10):
+        st = random_state(rng)
+        if block_kind == "prcbc":
+            blk = QuadraticBlock(*prcbc_coefficients(st, 1.5, 0.01))
+        elif block_kind == "tight":
+            blk = HuberBlock(tight_coefficients(st, 1.5, 0.01))
+        else:
+            blk = NormSumBlock(robust_coefficients(st, 1.5, 0.01))
+        V = rng.normal(size=6) * 0.3
+        f, J = blk.evaluate(V)
+        e = 1e-6
+        fd = np.stack([(blk.values(V + e * d) - blk.values(V - e * d)) / (2 * e) for d in np.eye(6)], 1)
+        np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-7)
+        lam = rng.uniform(0, 1, size=4)
+        Hc = blk.curvature(lam)
+        fd_h = np.stack(
+            [-(lam @ (blk.evaluate(V + e * d)[1] - blk.evaluate(V - e * d)[1])) / (2 * e) for d in np.eye(6)], 1
+        )
+        blk.evaluate(V)
+        np.testing.assert_allclose(Hc, fd_h, rtol=1e-4, atol=1e-6)
+        assert np.linalg.eigvalsh(0.5 * (Hc + Hc.T)).min() >= -1e-10  # concave constraints
+
+
+def test_robust_gradients_are_the_true_cbc_state_gradients():
+    """g_i and g_o (the first two norm terms) are dC/ds_i and dC/ds_o of the true CBC."""
+    rng = np.random.default_rng(11)
+    gamma = 1.4
+    for _ in range(10):
+        st = random_state(rng)
+        rc = robust_coefficients(st, gamma, 0.01)
+        V = rng.normal(size=6) * 0.4
+        e = 1e-6
+        for i in range(4):
+            g_i = rc.M[i, 0, :2] @ V + rc.n[i, 0, :2]
+            g_o = rc.M[i, 1, :2] @ V + rc.n[i, 1, :2]
+            fd_i = np.zeros(2)
+            fd_o = np.zeros(2)
+            for k in range(2):
+                w = np.zeros((1, 4, 2))
+                w[0, i, k] = e
+                wo = np.zeros((1, 2))
+                # true state = s_hat - w, so dC/ds = -(C(w=+e) - C(w=-e)) / 2e
+                fd_i[k] = -(true_cbc_values(st, V, w, wo, gamma)[0, i] - true_cbc_values(st, V, -w, wo, gamma)[0, i]) / (2 * e)
+                wo2 = np.zeros((1, 2))
+                wo2[0, k] = e
+                z = np.zeros((1, 4, 2))
+                fd_o[k] = -(true_cbc_values(st, V, z, wo2, gamma)[0, i] - true_cbc_values(st, V, z, -wo2, gamma)[0, i]) / (2 * e)
+            np.testing.assert_allclose(g_i, fd_i, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(g_o, fd_o, rtol=1e-5, atol=1e-7)
+
+
+def test_robust_bound_holds_for_every_noise_in_the_discs():
+    """C_true(V; s_hat - w) >= robust f(V) for all ||w_i||, ||w_o|| <= r1 (disc model, rigorous)."""
+    rng = np.random.default_rng(12)
+    gamma, r1 = 1.0, 0.012  # r1 about 3x the default noise radius: stresses the remainder
+    worst = np.inf
+    for _ in range(40):
+        st = random_state(rng)
+        blk = NormSumBlock(robust_coefficients(st, gamma, r1))
+        for _ in range(3):
+            V = rng.normal(size=6) * np.array([0.5, 0.5, 0.5, 1, 1, 1])
+            f = blk.values(V)
+            n = 3000
+            a_i = rng.uniform(0, 2 * np.pi, (n, 4))
+            a_o = rng.uniform(0, 2 * np.pi, n)
+            rad_i = r1 * np.sqrt(rng.uniform(0, 1, (n, 4)))
+            rad_i[: n // 2] = r1  # half on the boundary, where the worst case lies
+            w_i = rad_i[..., None] * np.stack([np.cos(a_i), np.sin(a_i)], -1)
+            w_o = r1 * np.stack([np.cos(a_o), np.sin(a_o)], -1)
+            C = true_cbc_values(st, V, w_i, w_o, gamma)
+            gap = (C - f[None]).min()
+            worst = min(worst, gap)
+    assert worst >= -1e-12, f"robust bound violated by {worst:.3e}"
+
+
+def test_cone_model_is_conservative_and_disc_is_not():
+    """3-D truth: ||Ds|| >= R_c never occluded; the disc R/Z_o has counterexamples."""
+    rng = np.random.default_rng(13)
+    n_disc_fail = 0
+    n_cone_fail = 0
+    n_cone_checked = 0
+    for _ in range(20000):
+        C = np.array([*rng.uniform(-0.5, 0.5, 2), rng.uniform(0.3, 1.5)])
+        R = rng.uniform(0.03, 0.15)
+        if np.linalg.norm(C) <= R * 1.05:
+            continue
+        c = C[:2] / C[2]
+        R_c = sphere_image_radius(c[0], c[1], C[2], R, "cone")
+        R_d = R / C[2]
+        d = rng.uniform(0.8, 1.5) * R_c if np.isfinite(R_c) else 1.0
+        phi = rng.uniform(0, 2 * np.pi)
+        s = c + d * np.array([np.cos(phi), np.sin(phi)])
+        Zp = C[2] + rng.uniform(0.05, 1.0)  # the feature is behind the obstacle centre
+        P = np.array([s[0] * Zp, s[1] * Zp, Zp])
+        occ = segment_sphere_occluded(P[None], C, R)[0]
+        if np.isfinite(R_c) and d >= R_c:
+            n_cone_checked += 1
+            n_cone_fail += int(occ)
+        if d >= R_d and occ:
+            n_disc_fail += 1
+    assert n_cone_checked > 5000
+    assert n_cone_fail == 0, f"cone model missed {n_cone_fail} occlusions"
+    assert n_disc_fail > 0, "expected the disc model to miss some off-axis occlusions"
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("features", np.full((4, 2), np.nan)),
+        ("features", np.zeros((4, 3))),
+        ("depths", np.array([1.0, 1.0, -1.0, 1.0])),
+        ("depths", np.ones(3)),
+        ("obstacle_center", np.array([0.0, np.inf])),
+        ("obstacle_depth", 0.0),
+        ("obstacle_radius", np.nan),
+        ("image_bounds", (0.4, -0.4, -0.3, 0.3)),
+        ("obstacle_image_velocity", np.array([np.nan, 0.0])),
+    ],
+)
+def test_image_state_rejects_bad_values_naming_the_field(field, value):
+    kw = dict(
+        features=np.zeros((4, 2)) + 0.1,
+        depths=np.ones(4),
+        obstacle_center=np.zeros(2),
+        obstacle_depth=0.5,
+        obstacle_radius=0.02,
+    )
+    kw[field] = value
+    if field == "obstacle_image_velocity":
+        kw["obstacle_radius_rate"] = 0.0
+    with pytest.raises(ValueError, match=field):
+        ImageState(**kw)
+
+
+def test_image_state_is_immutable():
+    st = random_state(np.random.default_rng(14))
+    with pytest.raises(Exception):
+        st.obstacle_depth = 3.0
+    with pytest.raises(ValueError):
+        st.features[0, 0] = 1.0
+    st2 = with_measurement(st, st.features + 0.01, st.obstacle_center)
+    assert not np.allclose(st2.features, st.features)

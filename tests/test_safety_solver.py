@@ -1,0 +1,289 @@
+"""The projection solver and the filter: exactness against cvxpy/clarabel, KKT, edge cases."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from safety import FILTER_MODES, FilterResult, ImageState, SafetyFilter
+from safety.solver import solve_qp
+from safety.testing import DEFAULT_NOISE_STD, random_state
+
+VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+SOLVED_MODES = [m for m in FILTER_MODES if m != "none"]
+
+
+def _filter(mode, fov=False, radius_model="disc", drift=False, gamma=2.0):
+    return SafetyFilter(
+        mode=mode, confidence=0.9, gamma=gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+        fov=fov, radius_model=radius_model, obstacle_drift=drift,
+    )
+
+
+def _with_drift(st, rng):
+    return replace(st, obstacle_image_velocity=rng.normal(size=2) * 0.05, obstacle_radius_rate=float(rng.normal() * 0.01))
+
+
+def _kkt_check(filt, st, v_ref, res):
+    """Stationarity with non-negative multipliers on the active set, from scratch: solve
+    min ||2 (V - v_ref) - J_A^T lam||, lam >= 0 over the active rows, and require ~0."""
+    from scipy.optimize import nnls
+
+    V = res.twist
+    G, g, block = filt.constraints(st)
+    rows, vals = [], []
+    if G is not None:
+        rows.append(G)
+        vals.append(G @ V - g)
+    if block is not None:
+        f, J = block.evaluate(V)
+        rows.append(J)
+        vals.append(f)
+    rows.append(np.eye(6))
+    vals.append(V + VMAX)
+    rows.append(-np.eye(6))
+    vals.append(VMAX - V)
+    J = np.vstack(rows)
+    f = np.concatenate(vals)
+    assert f.min() >= -1e-7, f"constraint violated by {-f.min():.2e}"
+    act = np.abs(f) <= 1e-7 * (1 + np.abs(J).sum(1))
+    grad = 2.0 * (V - v_ref)
+    if not act.any():
+        return float(np.abs(grad).max())
+    lam, resid = nnls(J[act].T, grad)
+    return resid
+
+
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+@pytest.mark.parametrize("fov", [False, True])
+def test_matches_cvxpy_clarabel_and_satisfies_kkt(mode, fov):
+    pytest.importorskip("cvxpy")
+    from safety.reference import solve_rebuild
+
+    rng = np.random.default_rng(100 + SOLVED_MODES.index(mode) + 10 * fov)
+    filt = _filter(mode, fov=fov)
+    compared = 0
+    worst_err = 0.0
+    worst_kkt = 0.0
+    for _ in range(30):
+        st = random_state(rng)
+        v_ref = rng.uniform(-1.2, 1.2, 6) * VMAX
+        res = filt.project(st, v_ref)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            V, status = solve_rebuild(filt, st, v_ref)
+        if status == "infeasible":
+            assert not res.feasible, "cvxpy proves infeasibility but the filter reports feasible"
+            continue
+        if not res.feasible:
+            assert status != "optimal", f"filter reports infeasible, cvxpy found {V} ({status})"
+            continue
+        assert res.max_violation <= 1e-7
+        assert np.all(np.abs(res.twist) <= VMAX + 1e-12)
+        worst_kkt = max(worst_kkt, _kkt_check(filt, st, v_ref, res))
+        # never worse than the conic solver's (feasible) answer
+        G, g, block = filt.constraints(st)
+        parts = ([G @ V - g] if G is not None else []) + ([block.values(V)] if block is not None else [])
+        f_ref = np.concatenate(parts)
+        if f_ref.size == 0 or f_ref.min() >= 0:
+            assert np.sum((res.twist - v_ref) ** 2) <= np.sum((V - v_ref) ** 2) + 1e-10
+        if status == "optimal":
+            compared += 1
+            worst_err = max(worst_err, float(np.abs(V - res.twist).max()))
+    assert compared >= 10, f"only {compared} instances compared"
+    assert worst_err <= 1e-6, f"max |V - V_cvxpy| = {worst_err:.2e}"
+    assert worst_kkt <= 1e-7, f"KKT residual {worst_kkt:.2e}"
+
+
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+def test_cone_and_drift_variants_match_cvxpy(mode):
+    pytest.importorskip("cvxpy")
+    from safety.reference import solve_rebuild
+
+    rng = np.random.default_rng(200 + SOLVED_MODES.index(mode))
+    filt = _filter(mode, radius_model="cone", drift=True)
+    compared = 0
+    for _ in range(30):
+        st = _with_drift(random_state(rng), rng)
+        v_ref = rng.uniform(-1.2, 1.2, 6) * VMAX
+        res = filt.project(st, v_ref)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            V, status = solve_rebuild(filt, st, v_ref)
+        if res.feasible and status == "optimal":
+            compared += 1
+            np.testing.assert_allclose(res.twist, V, atol=1e-6)
+            assert res.max_violation <= 1e-7
+    assert compared >= 8
+
+
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+def test_safe_reference_is_returned_unchanged(mode):
+    rng = np.random.default_rng(300)
+    filt = _filter(mode)
+    n = 0
+    for _ in range(100):
+        st = random_state(rng, near_occlusion=0.0)
+        v_ref = rng.uniform(-0.05, 0.05, 6) * VMAX
+        G, g, block = filt.constraints(st)
+        ok = (G is None or np.all(G @ v_ref >= g)) and (block is None or block.values(v_ref).min() >= 0)
+        if not ok:
+            continue
+        res = filt.project(st, v_ref)
+        assert not res.intervened and res.feasible
+        assert np.array_equal(res.twist, v_ref)
+        n += 1
+    assert n > 30
+
+
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+def test_infeasible_problems_return_flagged_least_violation_twist(mode):
+    """The feature sits on the obstacle centre and the box is tiny: nothing can certify."""
+    st = ImageState(
+        features=np.array([[0.0, 0.0], [0.2, 0.2], [-0.2, 0.2], [0.2, -0.2]]),
+        depths=np.ones(4),
+        obstacle_center=np.array([0.001, 0.0]),
+        obstacle_depth=0.5,
+        obstacle_radius=0.05,
+    )
+    filt = SafetyFilter(mode=mode, confidence=0.9, gamma=5.0, noise_std=DEFAULT_NOISE_STD, v_max=np.full(6, 0.01))
+    v_ref = np.full(6, 0.01)
+    res = filt.project(st, v_ref)
+    assert isinstance(res, FilterResult)
+    assert not res.feasible and res.intervened
+    assert np.all(np.isfinite(res.twist)) and np.all(np.abs(res.twist) <= 0.01 + 1e-12)
+    assert res.slack > 0 and res.max_violation > 0
+    # least violating: no random box twist violates less
+    G, g, block = filt.constraints(st)
+    rng = np.random.default_rng(0)
+
+    def worst(V):
+        vals = []
+        if G is not None:
+            vals.append(G @ V - g)
+        if block is not None:
+            vals.append(block.values(V))
+        return -np.concatenate(vals).min()
+
+    others = [worst(rng.uniform(-0.01, 0.01, 6)) for _ in range(2000)]
+    assert res.max_violation <= min(others) * (1 + 1e-3) + 1e-12
+    assert not np.array_equal(res.twist, v_ref)
+
+
+def test_infeasible_linear_slack_matches_minimax_lp():
+    """For CBC rows, the slack twist's violation is the LP minimum of max violation."""
+    pytest.importorskip("scipy")
+    from scipy.optimize import linprog
+
+    rng = np.random.default_rng(400)
+    filt = SafetyFilter(mode="cbc", confidence=0.9, gamma=8.0, v_max=np.full(6, 0.02))
+    n = 0
+    for _ in range(200):
+        st = random_state(rng, near_occlusion=1.0)
+        res = filt.project(st, rng.uniform(-0.02, 0.02, 6))
+        if res.feasible:
+            continue
+        G, g, _ = filt.constraints(st)
+        # min t s.t. G V + t >= g, |V| <= 0.02
+        A = np.hstack([-G, -np.ones((G.shape[0], 1))])
+        lp = linprog(np.r_[np.zeros(6), 1.0], A_ub=A, b_ub=-g, bounds=[(-0.02, 0.02)] * 6 + [(0, None)])
+        assert res.max_violation <= lp.x[-1] * (1 + 1e-4) + 1e-12
+        n += 1
+    assert n >= 5
+
+
+@pytest.mark.parametrize("mode", FILTER_MODES)
+def test_nan_inputs_raise_value_error(mode):
+    filt = _filter(mode)
+    st = random_state(np.random.default_rng(500))
+    with pytest.raises(ValueError, match="nan"):
+        filt.project(st, np.array([0.0, np.nan, 0, 0, 0, 0]))
+    with pytest.raises(ValueError, match="features"):
+        ImageState(
+            features=np.array([[np.nan, 0.0]]), depths=[1.0], obstacle_center=[0, 0], obstacle_depth=1, obstacle_radius=0.1
+        )
+    with pytest.raises(ValueError):
+        filt.project(st, np.zeros(5))
+
+
+def test_bad_configuration_raises():
+    with pytest.raises(ValueError, match="mode"):
+        SafetyFilter(mode="magic")
+    with pytest.raises(ValueError, match="confidence"):
+        SafetyFilter(confidence=1.0)
+    with pytest.raises(ValueError, match="v_max"):
+        SafetyFilter(v_max=(1, 1, 1))
+    with pytest.raises(ValueError, match="radius_model"):
+        SafetyFilter(radius_model="ellipse")
+    filt = SafetyFilter(mode="cbc", obstacle_drift=True)
+    with pytest.raises(ValueError, match="drift"):
+        filt.project(random_state(np.random.default_rng(0)), np.zeros(6))
+
+
+def test_paper_configuration_keywords():
+    sigma, gamma, s = 0.8, 1.0, np.sqrt(10) / 800
+    filt = SafetyFilter(
+        mode="prcbc", confidence=sigma, gamma=gamma, noise_std=s, v_max=np.ones(6),
+        fov=False, radius_model="disc", obstacle_drift=False,
+    )
+    from safety import confidence_halfwidth
+
+    assert filt.halfwidth == pytest.approx(confidence_halfwidth(sigma, np.sqrt(2) * s))
+    assert "robust" in "prcbc_robust" and any("tight" in m for m in FILTER_MODES)
+
+
+def test_none_mode_passes_through():
+    filt = _filter("none")
+    v = np.full(6, 5.0)
+    res = filt.project(random_state(np.random.default_rng(1)), v)
+    assert np.array_equal(res.twist, v) and not res.intervened
+
+
+def test_solve_qp_matches_brute_force_active_sets():
+    """Dual active set vs enumeration of every active set on small random QPs."""
+    from itertools import combinations
+
+    rng = np.random.default_rng(600)
+    for _ in range(60):
+        n, p = 3, 6
+        Mh = rng.normal(size=(n, n))
+        Hm = Mh @ Mh.T + 0.5 * np.eye(n)
+        q = rng.normal(size=n)
+        C = rng.normal(size=(p, n))
+        b = rng.normal(size=p) - 0.5
+        res = solve_qp(np.linalg.inv(Hm), q, C, b)
+        best = None
+        for k in range(n + 1):
+            for A in combinations(range(p), k):
+                A = list(A)
+                K = np.block([[Hm, -C[A].T], [C[A], np.zeros((k, k))]]) if k else Hm
+                rhs = np.r_[-q, b[A]]
+                try:
+                    sol = np.linalg.solve(K, rhs)
+                except np.linalg.LinAlgError:
+                    continue
+                x, lam = sol[:n], sol[n:]
+                if np.all(lam >= -1e-10) and np.all(C @ x - b >= -1e-10):
+                    best = x
+        if best is None:
+            assert not res.feasible
+        else:
+            assert res.feasible
+            np.testing.assert_allclose(res.x, best, atol=1e-9)
+            lam = res.lam
+            np.testing.assert_allclose(Hm @ res.x + q - C.T @ lam, 0, atol=1e-9)
+            assert lam.min() >= 0 and np.all(C @ res.x - b >= -1e-9)
+
+
+def test_results_are_frozen_and_finite():
+    filt = _filter("prcbc_robust")
+    rng = np.random.default_rng(700)
+    for _ in range(50):
+        res = filt.project(random_state(rng), rng.uniform(-3, 3, 6))
+        assert np.all(np.isfinite(res.twist)) and np.isfinite(res.max_violation)
+        assert res.solve_time_s > 0
+    with pytest.raises(Exception):
+        res.feasible = True
