@@ -268,7 +268,7 @@ class MPCController(Controller):
         cbf_gamma: float = 1.0,
         radius_model: str = "disc",
         slack_weight: float = 1e3,
-        slack_quadratic: float = 1e3,
+        slack_quadratic: float = 1.0,
         fallback: str = "previous_plan",
         warm_start: str = "previous",
         eps_abs: float = 1e-9,
@@ -455,7 +455,7 @@ class MPCController(Controller):
         idx = np.arange(N)
         coef[idx, idx] = GD[idx, idx]
         C_u = coef.transpose(0, 2, 1, 3).reshape(N * N_FEATURES, n_u)  # rows (k, i), cols (j, c)
-        shift = gamma * dt * np.einsum("kjic,jc->ki", np.where(self._strict[:, :, None, None], GD, 0.0), plan)
+        shift = dt * np.einsum("kjic,jc->ki", np.where(self._strict[:, :, None, None], GD, 0.0), plan)
         lower = (-gamma * (h - shift)).reshape(-1)
         n_xi = N * N_FEATURES
         C = np.hstack([C_u, np.eye(n_xi)])

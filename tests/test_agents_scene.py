@@ -47,9 +47,31 @@ class KinematicScene:
         self.points_w = np.array(points_w, dtype=float)
         self.desired_features, self.desired_depths = self._view(T_wc_desired)
         # An obstacle far off the image (obstacle-free scene): centre at (3, 3), tiny radius.
+        # place_obstacle() puts a static sphere in the world instead.
         self.obstacle_center = np.array([3.0, 3.0])
         self.obstacle_depth = 0.3
         self.obstacle_radius = 1e-3
+        self.obstacle_w: np.ndarray | None = None
+        self.obstacle_R = 0.0
+
+    def place_obstacle(self, center_w, radius: float) -> None:
+        """A static sphere (world frame, metres); the obs then carries its image."""
+        self.obstacle_w, self.obstacle_R = np.asarray(center_w, float), float(radius)
+
+    def _update_obstacle(self) -> None:
+        if self.obstacle_w is None:
+            return
+        T_cw = np.linalg.inv(self.T_wc)
+        C = T_cw[:3, :3] @ self.obstacle_w + T_cw[:3, 3]
+        self.obstacle_center = C[:2] / C[2]
+        self.obstacle_depth = C[2]
+        self.obstacle_radius = self.obstacle_R / C[2]
+
+    def barriers(self) -> np.ndarray:
+        """``h_i = ||s_i - s_o||^2 - R_n^2`` on the true state (disc model)."""
+        self._update_obstacle()
+        d = self.features().reshape(4, 2) - self.obstacle_center
+        return np.einsum("ij,ij->i", d, d) - self.obstacle_radius**2
 
     def _view(self, T_wc):
         T_cw = np.linalg.inv(T_wc)
@@ -74,6 +96,7 @@ class KinematicScene:
         return float(np.max(np.abs(self.features() - self.desired_features)))
 
     def obs(self) -> dict[str, np.ndarray]:
+        self._update_obstacle()
         return {
             "features": self.features().astype(np.float32),
             "desired_features": self.desired_features.astype(np.float32),
