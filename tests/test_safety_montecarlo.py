@@ -1,0 +1,85 @@
+"""Monte Carlo check of the PrCBC derivations (DESIGN.md §3, "Known weakness").
+
+For each random *measured* state ``s_hat`` we take twists the filter certifies (its outputs
+for a random reference and for far-away references, i.e. points on the boundary of the
+certified set with large speed), draw thousands of noise vectors ``w`` and evaluate the
+exact CBC at the true state ``s_hat - w``. The per-feature success frequency must be at
+least ``sigma``:
+
+* paper / tight with ``L`` held at the estimate (the assumption they are derived under);
+* robust with ``L`` at the sampled true state (the physical truth).
+
+The worst cases are printed (``pytest -s``) and put in the assertion messages. The paper's
+bound with ``L`` at the true state is only measured: it can fall below ``sigma``. Plain CBC
+is the negative control that shows the test can fail.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safety import SafetyFilter
+from safety.testing import DEFAULT_NOISE_STD, monte_carlo_success, probe_twists, random_state
+
+SIGMA = 0.9
+VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+
+
+def _worst(mode, gamma, n_states, draws, seed, interaction_at):
+    rng = np.random.default_rng(seed)
+    filt = SafetyFilter(mode=mode, confidence=SIGMA, gamma=gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
+    worst = 1.0
+    n_twists = 0
+    for _ in range(n_states):
+        st = random_state(rng)
+        for V in probe_twists(filt, st, rng):
+            p = monte_carlo_success(st, V, DEFAULT_NOISE_STD, gamma, draws, rng, interaction_at).min()
+            worst = min(worst, float(p))
+            n_twists += 1
+    return worst, n_twists
+
+
+CASES = [
+    # mode, interaction_at, must hold
+    ("prcbc", "estimate", True),
+    ("prcbc_tight", "estimate", True),
+    ("prcbc_robust", "true", True),
+]
+
+
+@pytest.mark.parametrize("gamma", [0.5, 2.0])
+@pytest.mark.parametrize("mode, at, _", CASES)
+def test_certified_twists_hold_with_probability_sigma(mode, at, _, gamma):
+    worst, n = _worst(mode, gamma, n_states=200, draws=2000, seed=1, interaction_at=at)
+    print(f"\n{mode} gamma={gamma} L at {at}: worst per-feature success {worst:.4f} over {n} twists")
+    assert n >= 300, f"only {n} certified twists"
+    assert worst >= SIGMA, f"{mode} (gamma={gamma}, L at {at}): worst success {worst:.4f} < {SIGMA} over {n} twists"
+
+
+@pytest.mark.parametrize("gamma", [0.5, 2.0])
+def test_paper_bound_with_true_interaction_matrix_is_measured(gamma):
+    """The weakness DESIGN.md reports: with L at the true state the paper's bound can fail."""
+    worst, n = _worst("prcbc", gamma, n_states=200, draws=2000, seed=1, interaction_at="true")
+    worst_tight, _ = _worst("prcbc_tight", gamma, n_states=200, draws=2000, seed=1, interaction_at="true")
+    print(f"\npaper PrCBC gamma={gamma}, L at true state: worst {worst:.4f}; tight: {worst_tight:.4f} ({n} twists)")
+    assert 0.0 < worst <= 1.0
+    if gamma == 0.5:
+        # measured here: 0.55 (paper) and 0.47 (tight); the robust variant is the fix
+        assert worst < SIGMA, f"expected the paper's bound to break at gamma=0.5, worst {worst:.4f}"
+
+
+def test_plain_cbc_under_noise_fails_the_check():
+    """Negative control: the exact-measurement CBC applied to noisy measurements."""
+    worst, n = _worst("cbc", 2.0, n_states=100, draws=1000, seed=2, interaction_at="estimate")
+    print(f"\nplain CBC under noise: worst {worst:.4f}")
+    assert worst < SIGMA
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gamma", [0.5, 1.0, 2.0, 5.0])
+@pytest.mark.parametrize("mode, at, _", CASES)
+def test_certified_twists_hold_with_probability_sigma_large(mode, at, _, gamma):
+    worst, n = _worst(mode, gamma, n_states=1000, draws=10000, seed=3, interaction_at=at)
+    print(f"\n[slow] {mode} gamma={gamma} L at {at}: worst {worst:.4f} over {n} twists")
+    assert worst >= SIGMA, f"{mode} (gamma={gamma}, L at {at}): worst success {worst:.4f} < {SIGMA}"

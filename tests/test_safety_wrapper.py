@@ -1,0 +1,222 @@
+"""The Gymnasium wrapper: protocol, info, statistics, pickling, vector envs, and in the loop."""
+
+from __future__ import annotations
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from safety import PrCBCSafetyWrapper
+from safety.wrapper import EPISODE_INFO_KEYS
+
+F = 800.0
+#: vy > 0 moves the nearer obstacle (Z = 0.5) up twice as fast as the features (Z = 1):
+#: y_i - y_o grows from -0.2 towards 0, pushing feature 0 into the obstacle.
+PUSH = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], np.float32)
+
+
+class FakeIBVSEnv(gym.Env):
+    """Minimal env following the wrapper's protocol: a square of features, an obstacle below.
+
+    The obstacle centre starts 0.2 below feature 0 and drifts upwards, towards it, at
+    ``obstacle_speed`` (normalized units per second); everything also moves with ``L V``.
+    Ground truth ``occluded`` uses the disc test.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, obstacle_speed=0.0, max_steps=50):
+        self.observation_space = spaces.Dict(
+            {
+                "features": spaces.Box(-2, 2, (8,), np.float32),
+                "desired_features": spaces.Box(-2, 2, (8,), np.float32),
+                "feature_depths": spaces.Box(-10, 10, (4,), np.float32),
+                "obstacle_center": spaces.Box(-10, 10, (2,), np.float32),
+                "obstacle_depth": spaces.Box(-10, 10, (1,), np.float32),
+                "obstacle_radius": spaces.Box(0, 10, (1,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1, 1, (6,), np.float32)
+        self.twist_scale = np.array([0.2, 0.2, 0.2, 0.5, 0.5, 0.5])
+        self.dt = 0.02
+        self.obstacle_speed = obstacle_speed
+        self.max_steps = max_steps
+
+    def safety_context(self):
+        return {
+            "focal_px": F, "principal_point": (320.0, 240.0), "image_size": (640, 480),
+            "noise_std_px": 1.0, "twist_scale": self.twist_scale.copy(), "dt": self.dt,
+        }
+
+    def obstacle_image_drift(self):
+        return np.array([0.0, -self.obstacle_speed]), 0.0
+
+    def _obs(self):
+        return {
+            "features": self.s.astype(np.float32).ravel(),
+            "desired_features": np.zeros(8, np.float32),
+            "feature_depths": np.ones(4, np.float32),
+            "obstacle_center": self.s_o.astype(np.float32),
+            "obstacle_depth": np.array([0.5], np.float32),
+            "obstacle_radius": np.array([0.08], np.float32),
+        }
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.s = np.array([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1], [0.1, -0.1]])
+        self.s_o = np.array([0.1, 0.3])
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        from ibvs_geometry import point_interaction_matrix
+
+        V = np.asarray(action, float) * self.twist_scale
+        L = point_interaction_matrix(self.s[:, 0], self.s[:, 1], np.ones(4))
+        Lo = point_interaction_matrix(self.s_o[0], self.s_o[1], 0.5)
+        self.s = self.s + self.dt * (L @ V)
+        self.s_o = self.s_o + self.dt * (Lo @ V + np.array([0.0, -self.obstacle_speed]))
+        self.t += 1
+        occluded = np.linalg.norm(self.s - self.s_o, axis=1) < 0.08
+        return self._obs(), -1.0, False, self.t >= self.max_steps, {"occluded": occluded}
+
+
+def test_wrapper_projects_and_reports():
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(), mode="cbc", gamma=2.0)
+    env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(PUSH)
+    s = info["safety"]
+    for key in ("twist", "feasible", "intervened", "slack", "max_violation", "solve_time_s", "iterations", "mode"):
+        assert key in s
+    assert s["mode"] == "cbc" and s["feasible"]
+    assert env.image_bounds == pytest.approx((-0.4, 0.4, -0.3, 0.3))
+
+
+def test_wrapper_keeps_the_disc_clear_and_none_mode_does_not():
+    rates = {}
+    for mode in ("none", "cbc", "prcbc"):
+        env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=200), mode=mode, gamma=2.0)
+        env.reset(seed=0)
+        occ = 0
+        for _ in range(200):
+            _, _, term, trunc, info = env.step(PUSH)
+            occ += bool(info["occluded"].any())
+        rates[mode] = occ
+    assert rates["none"] > 20, rates
+    assert rates["cbc"] == 0 and rates["prcbc"] == 0, rates
+
+
+def test_drift_protects_against_a_moving_obstacle():
+    occ = {}
+    for drift in (False, True):
+        env = PrCBCSafetyWrapper(FakeIBVSEnv(obstacle_speed=0.5, max_steps=100), mode="cbc", gamma=1.0, obstacle_drift=drift)
+        env.reset(seed=0)
+        n = 0
+        for _ in range(100):
+            _, _, _, _, info = env.step(np.zeros(6, np.float32))
+            n += bool(info["occluded"].any())
+        occ[drift] = n
+    assert occ[True] == 0 and occ[False] > 0, occ
+
+
+def test_episode_statistics_and_penalty():
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=30), mode="prcbc", gamma=2.0, penalty=0.5)
+    env.reset(seed=0)
+    rewards = []
+    for _ in range(30):
+        _, r, term, trunc, info = env.step(PUSH)
+        rewards.append(r)
+    assert trunc
+    for k in EPISODE_INFO_KEYS:
+        assert k in info
+    assert info["safety_steps"] == 30
+    assert 0 < info["safety_intervention_rate"] <= 1
+    assert info["safety_mean_correction_norm"] > 0
+    assert min(rewards) < -1.0  # the penalty applied on intervened steps
+
+
+def test_monitor_info_keywords():
+    from gymnasium.wrappers import RecordEpisodeStatistics  # noqa: F401  (gym's own monitor)
+
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=10), mode="cbc"), info_keywords=EPISODE_INFO_KEYS)
+    env.reset(seed=0)
+    for _ in range(10):
+        _, _, term, trunc, info = env.step(env.action_space.sample())
+    assert "episode" in info and "safety_intervention_rate" in info
+
+
+def test_pickle_and_subproc_vec_env():
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(), mode="prcbc_robust")
+    env2 = pickle.loads(pickle.dumps(env))
+    env2.reset(seed=1)
+    env2.step(np.zeros(6, np.float32))
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    venv = SubprocVecEnv([lambda: PrCBCSafetyWrapper(FakeIBVSEnv(), mode="prcbc") for _ in range(2)])
+    try:
+        venv.reset()
+        _, _, _, infos = venv.step(np.zeros((2, 6), np.float32))
+        assert all("safety" in i for i in infos)
+    finally:
+        venv.close()
+
+
+def test_protocol_errors_are_clear():
+    class NoContext(gym.Env):
+        observation_space = spaces.Box(-1, 1, (1,))
+        action_space = spaces.Box(-1, 1, (6,))
+
+    with pytest.raises(ValueError, match="safety_context"):
+        PrCBCSafetyWrapper(NoContext())
+    with pytest.raises(ValueError, match="mode"):
+        PrCBCSafetyWrapper(FakeIBVSEnv(), mode="magic")
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(), mode="cbc")
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step(np.array([np.nan, 0, 0, 0, 0, 0], np.float32))
+
+
+# ---------------------------------------------------------------------- the real env
+def _occlusion_rate(mode, steps, seed=0, **kw):
+    pytest.importorskip("occlusion_ibvs_env")
+    import occlusion_ibvs_env  # noqa: F401  (registers the id)
+
+    env = PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0"), mode=mode, **kw)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    occ = infeasible = 0
+    for _ in range(steps):
+        _, _, term, trunc, info = env.step(rng.uniform(-1, 1, 6).astype(np.float32))
+        occ += bool(np.any(info["occluded"]))
+        infeasible += int(not info["safety"]["feasible"])
+        if term or trunc:
+            env.reset()
+    env.close()
+    return occ / steps, infeasible
+
+
+@pytest.mark.parametrize(
+    "mode, kw",
+    [
+        ("prcbc", {"radius_model": "cone", "obstacle_drift": True}),
+        ("prcbc_robust", {"radius_model": "cone", "obstacle_drift": True}),
+    ],
+)
+def test_random_policy_in_the_loop(mode, kw):
+    steps = 2000
+    unshielded, _ = _occlusion_rate("none", steps)
+    shielded, infeasible = _occlusion_rate(mode, steps, gamma=1.0, **kw)
+    paper, _ = _occlusion_rate("prcbc", steps, gamma=1.0)
+    print(
+        f"\n{mode} {kw}: occluded steps {100 * shielded:.2f}% (infeasible {infeasible}), "
+        f"unshielded {100 * unshielded:.2f}%, paper-exact PrCBC (disc, no drift) {100 * paper:.2f}%"
+    )
+    assert shielded < 0.01, f"shielded occlusion rate {shielded:.4f} (unshielded {unshielded:.4f})"
+    assert shielded <= unshielded / 5, f"shielded {shielded:.4f} not far below unshielded {unshielded:.4f}"
