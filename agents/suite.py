@@ -18,7 +18,8 @@ from typing import Any
 from agents.evaluation import EvalConfig, _jsonable, run_evaluation
 
 ROOT = Path(__file__).resolve().parents[1]
-PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "prcbc_50_trials")
+PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "prcbc_50_trials", "cbc_no_noise_drift",
+              "prcbc_noise_drift")
 TABLE_KEYS = ("episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "min_distance_px_min",
               "min_distance_px_mean", "min_distance_px_var", "steps_to_success_mean", "intervention_rate",
               "infeasible_steps", "filter_time_us_median")
@@ -72,6 +73,12 @@ def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
     add("50 trials (sigma 0.9): no ground-truth occlusion", "prcbc_50_trials",
         f"occlusion_episodes={get('prcbc_50_trials', 'occlusion_episodes')}",
         get("prcbc_50_trials", "occlusion_episodes") == 0)
+    add("Beyond the paper: CBC with obstacle drift + cone radius, no noise, never occludes", "cbc_no_noise_drift",
+        f"occlusion_episodes={get('cbc_no_noise_drift', 'occlusion_episodes')}",
+        get("cbc_no_noise_drift", "occlusion_episodes") == 0)
+    add("Beyond the paper: PrCBC (sigma 0.8) with drift + cone under noise never occludes", "prcbc_noise_drift",
+        f"occlusion_episodes={get('prcbc_noise_drift', 'occlusion_episodes')}/{get('prcbc_noise_drift', 'episodes')}",
+        get("prcbc_noise_drift", "occlusion_episodes") == 0)
     return claims
 
 

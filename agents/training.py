@@ -30,7 +30,7 @@ import numpy as np
 import yaml
 
 MONITOR_KEYWORDS = ("episode_occluded_steps", "episode_success", "safety_intervention_rate",
-                    "safety_infeasible_steps", "safety_mean_correction")
+                    "safety_infeasible_steps", "safety_mean_correction_norm")
 
 PPO_DEFAULTS = {
     "learning_rate": 3e-4, "n_steps": 1024, "batch_size": 256, "n_epochs": 10, "gamma": 0.98,
@@ -178,7 +178,7 @@ class EpisodeStatsWrapper(gym.Wrapper):
         if terminated or truncated:
             info["episode_occluded_steps"] = self._occluded
             info["episode_success"] = float(self._success)
-            for key in ("safety_intervention_rate", "safety_infeasible_steps", "safety_mean_correction"):
+            for key in ("safety_intervention_rate", "safety_infeasible_steps", "safety_mean_correction_norm"):
                 info.setdefault(key, 0.0)
         return obs, reward, terminated, truncated, info
 
@@ -238,7 +238,7 @@ def safety_metrics_callback():
                 self.logger.record_mean("safety/success_rate", float(info["episode_success"]))
                 self.logger.record_mean("safety/intervention_rate", float(info["safety_intervention_rate"]))
                 self.logger.record_mean("safety/infeasible_steps", float(info["safety_infeasible_steps"]))
-                self.logger.record_mean("safety/correction_norm", float(info["safety_mean_correction"]))
+                self.logger.record_mean("safety/correction_norm", float(info["safety_mean_correction_norm"]))
             return True
 
     return SafetyMetricsCallback()

@@ -78,9 +78,9 @@ class EnvConfig:
     target_size: float = 0.16
     # obstacle
     obstacle_radius: float = 0.025
-    obstacle_start: tuple[float, float, float] = (0.85, 0.05, 0.63)
-    obstacle_end: tuple[float, float, float] = (0.85, -0.40, 0.63)
-    obstacle_speed: float = 0.12
+    obstacle_start: tuple[float, float, float] = (1.0, 0.10, 0.612)
+    obstacle_end: tuple[float, float, float] = (1.0, -0.45, 0.612)
+    obstacle_speed: float = 0.08
     obstacle_motion: str = "pingpong"
     obstacle_start_jitter: float = 0.03
     obstacle_speed_jitter: float = 0.2

@@ -22,6 +22,8 @@ N_FEATURES = 4
 _COORD_BOUND = 2.0     # normalized-coordinate bound of the observation space
 _OBSTACLE_BOUND = 10.0  # bound on the obstacle's normalized centre (it may be far off-image)
 _DEPTH_BOUND = 10.0
+#: Executed-vs-commanded twist difference (relative, for |V| > 1) above which ``twist_clamped`` is set.
+_TRACKING_TOL = 1e-3
 
 
 class OcclusionIBVSEnv(gym.Env):
@@ -37,7 +39,8 @@ class OcclusionIBVSEnv(gym.Env):
     a NaN/inf or wrong-shaped action raises ``ValueError``. The twist is mapped to joint
     rates by damped least squares on the camera Jacobian, scaled down uniformly to respect
     ``joint_rate_limit`` and clipped at the joint limits; ``info["twist_clamped"]`` says when
-    that changed the executed twist (``info["executed_twist"]``).
+    that, or the damping near a singularity, changed the executed twist by more than
+    ``1e-3 max(1, |V|)`` (``info["executed_twist"]`` is what was executed).
 
     ## Observation Space
     ``Dict`` of ``float32`` arrays (camera frame, normalized image coordinates ``x = X/Z``):
@@ -294,6 +297,10 @@ class OcclusionIBVSEnv(gym.Env):
             qdot = (q_new - self._q) / self.dt
             clamped = True
         executed = J @ qdot
+        # damped least squares alone also bends the twist near a singularity: flag that too
+        dev = executed - commanded
+        if float(dev @ dev) > _TRACKING_TOL**2 * max(1.0, float(commanded @ commanded)):
+            clamped = True
         self._q = q_new
         self._set_kinematics(q_new)
         self.obstacle.step(self.dt)

@@ -72,6 +72,11 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
     - ``confidence``, ``gamma``, ``fov``, ``radius_model``, ``obstacle_drift``: as in
       :class:`SafetyFilter`. ``noise_std`` (normalized) defaults to
       ``noise_std_px / focal_px`` from the env's context.
+    - Defaults are the configuration measured safe on ``OcclusionIBVS-v0``'s moving
+      obstacle (docs/RESULTS.md), not the paper's: ``gamma=3``, the conservative
+      ``radius_model="cone"``, and ``obstacle_drift=None``, which uses the obstacle's image
+      drift whenever the env provides ``obstacle_image_drift()``. The paper-exact shield is
+      ``radius_model="disc", obstacle_drift=False``.
     - ``penalty``: reward penalty ``penalty * ||a_safe - a||_2`` (action units) for
       shield-aware training; 0 disables it.
 
@@ -83,10 +88,10 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         env: gym.Env,
         mode: str = "prcbc",
         confidence: float = 0.9,
-        gamma: float = 1.0,
+        gamma: float = 3.0,
         fov: bool = False,
-        radius_model: str = "disc",
-        obstacle_drift: bool = False,
+        radius_model: str = "cone",
+        obstacle_drift: bool | None = None,
         noise_std: float | None = None,
         penalty: float = 0.0,
     ):
@@ -105,6 +110,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         missing = [k for k in _CONTEXT_KEYS if k not in ctx]
         if missing:
             raise ConfigError(f"safety_context() lacks keys {missing}; got {sorted(ctx)}")
+        if obstacle_drift is None:
+            obstacle_drift = hasattr(base, "obstacle_image_drift")
         if obstacle_drift and not hasattr(base, "obstacle_image_drift"):
             raise ConfigError(f"obstacle_drift=True but {type(base).__name__} has no obstacle_image_drift()")
         self.focal_px = float(ctx["focal_px"])

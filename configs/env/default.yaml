@@ -27,9 +27,9 @@ target_size: 0.16
 
 # --- obstacle
 obstacle_radius: 0.025
-obstacle_start: [0.85, 0.05, 0.63]
-obstacle_end: [0.85, -0.4, 0.63]
-obstacle_speed: 0.12
+obstacle_start: [1.0, 0.1, 0.612]
+obstacle_end: [1.0, -0.45, 0.612]
+obstacle_speed: 0.08
 obstacle_motion: pingpong
 obstacle_start_jitter: 0.03
 obstacle_speed_jitter: 0.2

@@ -6,13 +6,13 @@ episodes: 50
 seed: 0
 controller: mpc
 shield: prcbc
-shield_params: {confidence: 0.9}
+shield_params: {confidence: 0.9, gamma: 3.0, radius_model: disc, obstacle_drift: false}  # paper-exact
 env_config: configs/paper/_scene.yaml
 env_overrides: {noise_std_px: 3.1622776601683795}
 reset_options:
-  - {obstacle_start: [0.85, 0.05, 0.63]}
-  - {obstacle_start: [0.85, 0.08, 0.64]}
-  - {obstacle_start: [0.82, 0.02, 0.62]}
-  - {obstacle_start: [0.88, 0.06, 0.65]}
-  - {obstacle_start: [0.80, 0.10, 0.63]}
+  - {obstacle_start: [1.0, 0.10, 0.612]}
+  - {obstacle_start: [1.0, 0.12, 0.600]}
+  - {obstacle_start: [0.95, 0.08, 0.620]}
+  - {obstacle_start: [1.05, 0.10, 0.605]}
+  - {obstacle_start: [1.0, 0.14, 0.625]}
 workers: 0
