@@ -17,7 +17,12 @@ on the true state):
 * ``steps_to_success_mean``: over the episodes that succeeded, the first successful step.
 * ``intervention_rate``: fraction of steps where the shield changed the action;
   ``infeasible_steps``: steps where its problem was infeasible (a flagged least-violation
-  twist was applied); ``filter_time_us_median`` and ``controller_time_us_median``: medians
+  twist was applied);
+* ``certificate_violation_rate``: over (step, feature) pairs with the obstacle in front,
+  the fraction where the shield's certificate, evaluated at the *true* state with the
+  executed twist (:func:`true_certificate_rows`), is violated; ``_active``: the same over
+  the steps where the shield intervened. This is the measured side of the chance
+  constraint ``Pr(certificate holds) >= sigma``; ``filter_time_us_median`` and ``controller_time_us_median``: medians
   over all steps.
 """
 
@@ -48,7 +53,7 @@ SUMMARY_KEYS = (
 EPISODE_FIELDS = (
     "episode", "seed", "steps", "success", "steps_to_success", "final_error_px", "occluded_steps",
     "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
-    "infeasible_steps", "return", "filter_time_us_median", "controller_time_us_median", "wall_time_s",
+    "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return", "filter_time_us_median", "controller_time_us_median", "wall_time_s",
 )
 
 
@@ -188,12 +193,23 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     out_of_view = False
     if record:
         trace.append(_trace_row(env, obs, info))
+    shield_filter = getattr(env, "filter", None) if cfg.shield != "none" else None
+    cert_pairs = cert_viol = cert_pairs_active = cert_viol_active = 0
     step = 0
     while True:
         t0 = time.perf_counter()
         action = controller.act(obs)
         ctrl_t.append(time.perf_counter() - t0)
+        rows = true_certificate_rows(env, obs, info, shield_filter) if shield_filter is not None else None
         obs, reward, terminated, truncated, info = env.step(action)
+        if rows is not None:
+            G, g = rows
+            violated = int(np.count_nonzero(G @ info["executed_twist"] < g - 1e-9))
+            cert_pairs += len(g)
+            cert_viol += violated
+            if info["safety"]["intervened"]:
+                cert_pairs_active += len(g)
+                cert_viol_active += violated
         step += 1
         total_reward += float(reward)
         occluded_steps += int(np.any(info["occluded"]))
@@ -229,6 +245,10 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         "dis_var_px": float(dis_arr.var()) if dis_arr.size else 0.0,
         "interventions": interventions,
         "infeasible_steps": infeasible,
+        "cert_pairs": cert_pairs,
+        "cert_violations": cert_viol,
+        "cert_pairs_active": cert_pairs_active,
+        "cert_violations_active": cert_viol_active,
         "return": total_reward,
         "filter_time_us_median": float(np.median(filt_t) * 1e6) if filt_t else "",
         "controller_time_us_median": float(np.median(ctrl_t) * 1e6),
@@ -237,6 +257,31 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     # pooled statistics travel beside the row, not in the CSV
     extras = {"dis": dis_arr, "controller_times": np.asarray(ctrl_t), "filter_times": np.asarray(filt_t)}
     return {"row": row, "extras": extras, "trace": _stack_trace(trace) if record else None}
+
+
+def true_certificate_rows(env, obs, info, shield_filter):
+    """The shield's certificate rows ``G V >= g`` evaluated at the *true* state (or ``None``).
+
+    Same barrier model as the shield (``gamma``, radius model, drift), but with the
+    noise-free features and obstacle centre from ``info`` and, for the drift, the
+    obstacle's true image motion. A row violated by the executed twist is a violation of
+    the chance constraint the PrCBC modes promise to keep with probability ``>= sigma``.
+    """
+    from safety import ImageState, cbc_rows
+
+    Z_o = float(obs["obstacle_depth"][0])
+    R_n = float(obs["obstacle_radius"][0])
+    if not (Z_o > 0.0 and R_n > 0.0):
+        return None
+    drift_v = drift_r = None
+    if shield_filter.obstacle_drift:
+        sdot, rdot = env.unwrapped.obstacle_image_drift()
+        drift_v, drift_r = np.asarray(sdot, float), float(rdot)
+    state = ImageState(features=np.asarray(info["true_features"], float).reshape(-1, 2),
+                       depths=np.asarray(obs["feature_depths"], float), obstacle_center=np.asarray(
+                           info["true_obstacle_center"], float), obstacle_depth=Z_o, obstacle_radius=R_n * Z_o,
+                       obstacle_image_velocity=drift_v, obstacle_radius_rate=drift_r)
+    return cbc_rows(state, shield_filter.gamma, shield_filter.radius_model, drift=shield_filter.obstacle_drift)
 
 
 def _trace_row(env, obs, info) -> dict:
@@ -277,10 +322,17 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "steps_to_success_mean": float(np.mean(succ)) if succ else None,
         "intervention_rate": sum(r["interventions"] for r in rows) / steps if steps else 0.0,
         "infeasible_steps": int(sum(r["infeasible_steps"] for r in rows)),
+        "certificate_violation_rate": _ratio(rows, "cert_violations", "cert_pairs"),
+        "certificate_violation_rate_active": _ratio(rows, "cert_violations_active", "cert_pairs_active"),
         "filter_time_us_median": float(np.median(filt) * 1e6) if filt.size else None,
         "controller_time_us_median": float(np.median(ctrl) * 1e6) if ctrl.size else None,
         "total_steps": int(steps),
     }
+
+
+def _ratio(rows, num, den):
+    d = sum(r.get(den, 0) for r in rows)
+    return sum(r.get(num, 0) for r in rows) / d if d else None
 
 
 def _episode_job(args):

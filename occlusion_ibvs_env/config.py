@@ -79,7 +79,7 @@ class EnvConfig:
     # obstacle
     obstacle_radius: float = 0.025
     obstacle_start: tuple[float, float, float] = (1.0, 0.10, 0.612)
-    obstacle_end: tuple[float, float, float] = (1.0, -0.45, 0.612)
+    obstacle_end: tuple[float, float, float] = (1.0, -0.30, 0.612)
     obstacle_speed: float = 0.08
     obstacle_motion: str = "pingpong"
     obstacle_start_jitter: float = 0.03

@@ -73,10 +73,11 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       :class:`SafetyFilter`. ``noise_std`` (normalized) defaults to
       ``noise_std_px / focal_px`` from the env's context.
     - Defaults are the configuration measured safe on ``OcclusionIBVS-v0``'s moving
-      obstacle (docs/RESULTS.md), not the paper's: ``gamma=3``, the conservative
+      obstacle (docs/RESULTS.md), not the paper's: ``gamma=3``, field-of-view barriers on
+      (``fov=True``), the conservative
       ``radius_model="cone"``, and ``obstacle_drift=None``, which uses the obstacle's image
       drift whenever the env provides ``obstacle_image_drift()``. The paper-exact shield is
-      ``radius_model="disc", obstacle_drift=False``.
+      ``fov=False, radius_model="disc", obstacle_drift=False``.
     - ``penalty``: reward penalty ``penalty * ||a_safe - a||_2`` (action units) for
       shield-aware training; 0 disables it.
 
@@ -89,7 +90,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         mode: str = "prcbc",
         confidence: float = 0.9,
         gamma: float = 3.0,
-        fov: bool = False,
+        fov: bool = True,
         radius_model: str = "cone",
         obstacle_drift: bool | None = None,
         noise_std: float | None = None,

@@ -28,7 +28,7 @@ target_size: 0.16
 # --- obstacle
 obstacle_radius: 0.025
 obstacle_start: [1.0, 0.1, 0.612]
-obstacle_end: [1.0, -0.45, 0.612]
+obstacle_end: [1.0, -0.3, 0.612]
 obstacle_speed: 0.08
 obstacle_motion: pingpong
 obstacle_start_jitter: 0.03
