@@ -188,8 +188,9 @@ class SafetyFilter:
         mode = self.mode
         if mode == "none":
             return None, None, None
-        terms = barrier_terms(state, self.radius_model, self.obstacle_drift)
         G = g = block = None
+        if mode != "prcbc_robust":  # robust_coefficients computes its own terms
+            terms = barrier_terms(state, self.radius_model, self.obstacle_drift)
         if mode == "cbc":
             G, g = _cbc_from_terms(terms, self.gamma)
         elif mode == "prcbc":
@@ -236,14 +237,11 @@ class SafetyFilter:
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, "none")
         G, g, block = self.constraints(state)
         ub = self._ub
-        safe = bool((np.abs(v) <= ub).all())
-        if safe and G is not None:
-            safe = bool((G @ v >= g).all())
-        if safe and block is not None:
-            safe = bool(block.values(v).min() >= 0.0)
-        if safe:
-            return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
+        # The solver checks the box-clipped reference first (exact fast path, no
+        # iterations): a safe ``v_ref`` comes back unchanged with ``iterations == 0``.
         res = _project(v, self._lb, ub, G, g, block, tol=self.tol)
+        if res.iterations == 0 and res.feasible and np.array_equal(res.twist, v):
+            return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
         twist = res.twist
         if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot
             twist = np.clip(np.nan_to_num(twist), self._lb, ub)

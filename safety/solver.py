@@ -37,9 +37,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv, dpotrf, dpotrs
+from scipy.linalg.lapack import dposv, dpotrf, dpotrs, dsyev
 
 _INF = np.inf
+
+
+def _dsyev(a):
+    w, v, info = dsyev(a)
+    return w, v, info
 
 
 @dataclass(frozen=True)
@@ -76,43 +81,47 @@ def solve_qp(
     """
     x = -(Hinv @ q)
     nc, n = C.shape
+    # scale-aware stopping test: violation relative to the row and the iterate
+    thr = -1e-13 * (1.0 + np.abs(b))
     if guess:
         A = list(guess)
         N = C[A]
         Bg = Hinv @ N.T
         _, lam_g, info = dposv(N @ Bg, b[A] - N @ x)
-        if info == 0 and float(lam_g.min()) >= 0.0:
+        if info == 0 and lam_g.min() >= 0.0:
             xg = x + Bg @ lam_g
             s = C @ xg - b
             s[A] = 0.0
-            if bool((s >= -1e-13 * (1.0 + np.abs(b))).all()):
+            if (s >= thr).all():
                 lam = np.zeros(nc)
                 lam[A] = lam_g
                 return QPResult(xg, lam, tuple(A), True, 1)
     active: list[int] = []
     u: list[float] = []
-    B = None
-    M = None
+    # B = H^-1 N (first k columns) and M = (N^T H^-1 N)^-1 (leading k x k block)
+    B = np.empty((n, n))
+    M = np.empty((n, n))
+    k = 0
     iters = 0
-    big = np.inf
+    big = _INF
+    thr_l = thr.tolist()
     while iters < max_iter:
         s = C @ x - b
-        if active:
+        if k:
             s[active] = big
         p = int(s.argmin())
-        sp = float(s[p])
-        n_p = C[p]
-        # scale-aware stopping test: violation relative to the row and the iterate
-        if sp >= -1e-13 * (1.0 + abs(float(b[p]))):
+        if s[p] >= thr_l[p]:
             break
+        n_p = C[p]
+        bp = float(b[p])
         up = 0.0
         while True:
             iters += 1
             Hn = Hinv @ n_p
-            k = len(active)
             if k:
-                r = M @ (n_p @ B)
-                z = Hn - B @ r
+                Bk = B[:, :k]
+                r = M[:k, :k] @ (n_p @ Bk)
+                z = Hn - Bk @ r
                 r_l = r.tolist()
             else:
                 z = Hn
@@ -128,7 +137,7 @@ def solve_qp(
                             t1 = tj
                             drop = j
             if k < n and zn > 1e-10 * float(n_p @ Hn):
-                t2 = (float(b[p]) - float(n_p @ x)) / zn
+                t2 = (bp - float(n_p @ x)) / zn
             else:
                 t2 = big
             t = t1 if t1 < t2 else t2
@@ -142,34 +151,27 @@ def solve_qp(
                 if t2 <= t1:
                     # add p: bordered inverse of N^T H^-1 N
                     if k:
-                        Mn = np.empty((k + 1, k + 1))
                         rz = r / zn
-                        Mn[:k, :k] = M + np.outer(r, rz)
-                        Mn[:k, k] = -rz
-                        Mn[k, :k] = -rz
-                        Mn[k, k] = 1.0 / zn
-                        M = Mn
-                        B = np.column_stack((B, Hn))
-                    else:
-                        M = np.array([[1.0 / zn]])
-                        B = Hn.reshape(-1, 1)
+                        Mk = M[:k, :k]
+                        Mk += r[:, None] * rz
+                        M[:k, k] = -rz
+                        M[k, :k] = -rz
+                    M[k, k] = 1.0 / zn
+                    B[:, k] = Hn
+                    k += 1
                     u.append(up)
                     active.append(p)
                     break
-            # drop the blocking constraint (Schur downdate) and retry p
+            # drop the blocking constraint and retry p
             j = drop
-            if k == 1:
-                B = None
-                M = None
-            else:
-                keep = [i for i in range(k) if i != j]
-                B = B[:, keep]
-                # recompute (N^T H^-1 N)^-1 instead of downdating: drops are rare and
-                # this keeps M exact when the active normals are nearly dependent
-                act = [active[i] for i in keep]
-                M = np.linalg.inv(C[act] @ B)
             del u[j]
             del active[j]
+            k -= 1
+            if k:
+                B[:, j:k] = B[:, j + 1 : k + 1].copy()
+                # recompute (N^T H^-1 N)^-1 instead of downdating: drops are rare and
+                # this keeps M exact when the active normals are nearly dependent
+                M[:k, :k] = np.linalg.inv(C[active] @ B[:, :k])
     else:
         return QPResult(x, _full_lam(nc, active, u), tuple(active), False, iters)
     if not np.isfinite(x).all():
@@ -235,18 +237,150 @@ def project(
     hold inside the box, the slack problem's least-violating twist with ``feasible=False``
     and ``slack`` its worst violation. Never raises on a well-formed problem, never returns
     NaN.
+
+    Fast paths (exact, not approximations): if the box-clipped reference satisfies every
+    certificate it is the minimiser (the projection onto the box is separable and the
+    certificates only shrink the set), returned with ``iterations=0``. For a
+    :class:`~safety.constraints.QuadraticBlock` the solution with one active quadratic and
+    a given set of box-fixed coordinates is found from the 1-D secular equation in its
+    multiplier; it is accepted only if the full KKT conditions hold (otherwise SQP runs).
     """
-    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, 0.0)
+    if G is not None and G.shape[0] == 0:
+        G = g = None
+    V0 = np.minimum(np.maximum(v_ref, lb), ub)
+    f0 = J0 = None
+    ok = True
+    if G is not None:
+        ok = bool((G @ V0 >= g).all())
+    if block is not None:
+        f0, J0 = block.evaluate(V0)
+        if ok:
+            ok = bool(f0.min() >= 0.0)
+    if ok:
+        d = 2.0 * (V0 - v_ref)
+        box = np.concatenate((np.maximum(d, 0.0), np.maximum(-d, 0.0)))
+        kl = 0 if G is None else G.shape[0]
+        m = 0 if block is None else block.count
+        return ProjectionResult(V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box)
+    if block is not None and getattr(block, "quadratic", False):
+        res = _secular(v_ref, lb, ub, G, g, block, V0, f0, tol)
+        if res is not None:
+            return res
+    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, 0.0, V0, f0, J0)
     if res is not None:
         return res
-    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, slack_weight)
+    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, slack_weight, V0, f0, J0)
     if res is not None:
         return res
     # The slack problem is always feasible; reaching this means SQP stalled. Return the
     # box-clipped reference flagged as infeasible with its true violation.
-    V = np.clip(v_ref, lb, ub)
+    V = V0
     viol = _violation(V, G, g, block)
     return ProjectionResult(V, False, viol, max_iter, np.inf, viol, np.zeros(0), np.zeros(12))
+
+
+def _secular(v_ref, lb, ub, G, g, block, V0, f0, tol, rounds: int = 6):
+    """One active quadratic ``q_i(V) = V^T A V + b V + c = 0`` plus box-fixed coordinates.
+
+    With ``F`` the fixed coordinates (at their bounds) and ``f`` the free ones, stationarity
+    gives ``(I + lam A_ff) V_f = r_f - lam w_f``, ``w = A_fF V_F + b_f / 2``. In the
+    eigenbasis ``A_ff = Q diag(s) Q^T`` (``s >= 0``), ``v_k = (rho_k - lam om_k) / (1 + lam
+    s_k)`` and ``phi(lam) = q_i(V(lam)) = sum_k s_k v_k^2 + 2 om_k v_k + c'`` is convex and
+    decreasing on ``lam >= 0`` (``phi' = -2 sum (s_k rho_k + om_k)^2 / (1 + lam s_k)^3``),
+    so Newton from ``lam = 0`` (where ``phi > 0``) increases monotonically to the root.
+    The box-fixed set is updated primal-dual style (free coordinates out of the box are
+    fixed, fixed ones with a wrong-sign multiplier freed). The result is returned only if
+    every KKT condition holds: all certificates and the box within ``tol``, the box
+    multipliers non-negative and stationarity to ``tol``. Otherwise None (SQP takes over).
+    """
+    i = int(f0.argmin())
+    A = block.A[i]
+    bi = block.b[i]
+    ci = float(block.c[i])
+    r = v_ref
+    lo = v_ref < lb
+    hi = v_ref > ub
+    for rnd in range(1, rounds + 1):
+        fixed = lo | hi
+        free = ~fixed
+        Vfix = np.where(lo, lb, np.where(hi, ub, 0.0))
+        AVf = A @ Vfix
+        cp = float(Vfix @ AVf) + float(bi @ Vfix) + ci
+        if fixed.any():
+            if not free.any():
+                return None
+            Aff = A[free][:, free]
+            w = AVf[free] + 0.5 * bi[free]
+            rf = r[free]
+        else:
+            Aff = A
+            w = 0.5 * bi
+            rf = r
+        s, Q, info = _dsyev(Aff)
+        if info != 0:
+            return None
+        rho = (rf @ Q).tolist()
+        om = (w @ Q).tolist()
+        s = s.tolist()
+        kap = [(sk * rk + ok) ** 2 for sk, rk, ok in zip(s, rho, om)]
+        phi = cp
+        for sk, rk, ok in zip(s, rho, om):
+            phi += (sk * rk + 2.0 * ok) * rk
+        if not phi > 0.0:
+            return None  # the quadratic is not violated at the free minimiser: wrong set
+        lam = 0.0
+        for _ in range(60):
+            dphi = 0.0
+            for sk, kk in zip(s, kap):
+                dk = 1.0 / (1.0 + lam * sk)
+                dphi -= 2.0 * kk * dk * dk * dk
+            if not dphi < 0.0:
+                return None
+            step = -phi / dphi
+            lam += step
+            if not lam < 1e12:  # unbounded multiplier: no solution on this active set
+                return None
+            phi = cp
+            for sk, rk, ok in zip(s, rho, om):
+                vk = (rk - lam * ok) / (1.0 + lam * sk)
+                phi += (sk * vk + 2.0 * ok) * vk
+            if phi <= 0.0 or step <= 1e-15 * lam:
+                break
+        else:
+            return None
+        vk = [(rk - lam * ok) / (1.0 + lam * sk) for sk, rk, ok in zip(s, rho, om)]
+        Vf = Q @ np.array(vk)
+        V = Vfix.copy()
+        V[free] = Vf
+        # box: free coordinates must lie inside it
+        out_lo = free & (V < lb)
+        out_hi = free & (V > ub)
+        f, J = block.evaluate(V)
+        gl = 2.0 * (V - r) - lam * J[i]  # gradient of the Lagrangian without box terms
+        wrong = (lo & (gl < 0.0)) | (hi & (gl > 0.0))
+        if out_lo.any() or out_hi.any() or wrong.any():
+            lo = (lo & ~wrong) | out_lo
+            hi = (hi & ~wrong) | out_hi
+            continue
+        if not np.isfinite(Vf).all():
+            return None
+        V = np.minimum(np.maximum(V, lb), ub)
+        f, J = block.evaluate(V)
+        viol = -float(f.min())
+        if G is not None:
+            viol = max(viol, float((g - G @ V).max()))
+        if not viol <= tol:
+            return None  # another certificate is violated (several active) or NaN: use SQP
+        viol = max(viol, 0.0)
+        gl = 2.0 * (V - r) - lam * J[i]
+        kkt = float(np.abs(np.where(free, gl, 0.0)).max())
+        if kkt > tol * (1.0 + float(np.abs(2.0 * (V - r)).max())):
+            return None
+        mult = np.zeros((0 if G is None else G.shape[0]) + block.count)
+        mult[mult.shape[0] - block.count + i] = lam
+        box = np.concatenate((np.where(lo, gl, 0.0), np.where(hi, -gl, 0.0)))
+        return ProjectionResult(V, True, 0.0, rnd, kkt, viol, mult, box)
+    return None
 
 
 def _violation(V, G, g, block) -> float:
@@ -258,7 +392,7 @@ def _violation(V, G, g, block) -> float:
     return worst
 
 
-def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight):
+def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight, V0, f0, J0):
     slack = weight > 0.0
     n = 7 if slack else 6
     kl = 0 if G is None else G.shape[0]
@@ -292,7 +426,11 @@ def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight):
             Hinv = np.diag(1.0 / hdiag)
         else:
             Hinv = _HALF_EYE6
-        qp = solve_qp(Hinv, -hdiag * ref, C, b)
+        guess = ()
+        if not slack:
+            # predicted active set: the most violated row and the coordinates clipped by the box
+            guess = (int((G @ V0 - g).argmin()),) + _box_guess(v_ref, lb, ub, kl)
+        qp = solve_qp(Hinv, -hdiag * ref, C, b, guess)
         if not qp.feasible:
             return None
         z = qp.x
@@ -304,14 +442,19 @@ def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight):
         return ProjectionResult(V, not slack, t, qp.iterations, float(np.abs(r).max()), viol, lam[:kl], lam[kl : kl + 12])
 
     z = np.zeros(n)
-    z[:6] = np.minimum(np.maximum(v_ref, lb), ub)
-    f, J = block.evaluate(z[:6])
+    z[:6] = V0
+    f, J = f0, J0
     if slack:
         z[6] = max(0.0, -float(f.min()), float((g - G @ z[:6]).max()) if kl else 0.0)
     lam_nl = np.zeros(m)
     H0 = np.diag(hdiag * np.ones(n)) if slack else _TWO_EYE6
     rho = 1.0
     guess = ()
+    if not slack:
+        # predicted active set: the violated certificates and the coordinates clipped by the box
+        guess = tuple((kl + np.flatnonzero(f < 0.0)).tolist()) + _box_guess(v_ref, lb, ub, kl + m)
+    bbox = np.concatenate((lb, -ub))
+    Hinv0 = np.diag(1.0 / (hdiag * np.ones(n)))
     for it in range(1, max_iter + 1):
         V = z[:6]
         C[kl : kl + m, :6] = J
@@ -322,16 +465,20 @@ def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight):
         b[kl : kl + m] = -f
         if slack:
             b[kl : kl + m] -= z[6]
-        b[kl + m : kl + m + 6] = lb - V
-        b[kl + m + 6 : kl + m + 12] = V - ub
+        np.subtract(bbox, _BOX6 @ V, out=b[kl + m : kl + m + 12])
         if slack:
             b[-1] = -z[6]
-        H = H0.copy()
-        H[:6, :6] += block.curvature(lam_nl)
-        chol, info = dpotrf(H)
-        if info != 0:  # cannot happen for concave blocks; be safe rather than sorry
-            return None
-        Hinv = dpotrs(chol, _EYE[n])[0]
+        if lam_nl.any():
+            if slack:
+                H = H0.copy()
+                H[:6, :6] += block.curvature(lam_nl)
+            else:
+                H = H0 + block.curvature(lam_nl)
+            _, Hinv, info = dposv(H, _EYE[n])
+            if info != 0:  # cannot happen for concave blocks; be safe rather than sorry
+                return None
+        else:
+            Hinv = Hinv0
         grad_obj = hdiag * (z - ref)
         qp = solve_qp(Hinv, grad_obj, C, b, guess)
         if not qp.feasible:
@@ -380,6 +527,13 @@ def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight):
         viol = _violation(V, G, g, block)
         return ProjectionResult(V, False, viol, max_iter, np.inf, viol, lam_nl, np.zeros(12))
     return None
+
+
+def _box_guess(v_ref, lb, ub, off):
+    """Row indices (offset ``off``) of the box rows the clipped reference sits on."""
+    lo = np.flatnonzero(v_ref < lb)
+    hi = np.flatnonzero(v_ref > ub)
+    return tuple((off + lo).tolist()) + tuple((off + 6 + hi).tolist())
 
 
 def _aug_violation_sum(z, f, G, g, slack):
