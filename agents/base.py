@@ -106,7 +106,7 @@ def unpack_observation(obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
 
     Raises:
         ObservationError: on a missing key, a wrong size, a non-finite value or a
-            non-positive depth, naming the key.
+            non-positive feature depth, naming the key.
     """
     out = {}
     for key, shape in OBS_SHAPES.items():
@@ -118,9 +118,10 @@ def unpack_observation(obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
         if not np.all(np.isfinite(arr)):
             raise ObservationError(f"observation {key!r} is not finite: {arr}")
         out[key] = arr
-    for key in ("feature_depths", "obstacle_depth"):
-        if np.any(out[key] <= 0.0):
-            raise ObservationError(f"observation {key!r} must be > 0, got {out[key]}")
+    if np.any(out["feature_depths"] <= 0.0):
+        raise ObservationError(f"observation 'feature_depths' must be > 0, got {out['feature_depths']}")
+    # obstacle_depth <= 0 is legal: the obstacle is beside or behind the camera and can
+    # occlude nothing (controllers that use it must handle that case).
     return out
 
 

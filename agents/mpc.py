@@ -41,6 +41,8 @@ with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
     The control barrier certificate of DESIGN.md §3 at every step of the horizon,
     ``G_i(k) V(k) + gamma h_i(k) + xi_{k,i} >= 0`` with slack ``xi >= 0``, where
     ``h_i = ||s_i - s_o||^2 - R_n^2`` and ``G_i = 2 Ds_i^T (L_i - L_o) - 2 R_n L_r``.
+    An obstacle with ``Z_o <= 1 mm`` (beside or behind the camera) occludes nothing: its
+    rows are kept (same QP size, same warm start) but cannot bind.
     The obstacle is assumed static in the world: its image is predicted with ``L_o V`` and
     its radius with ``L_r V`` (frozen or along the nominal, like the features). ``h_i(k)``
     is linearised in ``U`` around the nominal plan,
@@ -86,6 +88,8 @@ N_FEATURES = 4
 #: wild nominal plan; the measured depths are validated instead).
 _MIN_PREDICTED_DEPTH = 1e-3
 _SLACK_UPPER = 1e20
+#: Obstacle depth (m) below which the obstacle is treated as beside/behind the camera.
+_MIN_OBSTACLE_DEPTH = 1e-3
 
 
 def _weight_matrix(name: str, value, dim: int) -> np.ndarray:
@@ -381,8 +385,10 @@ class MPCController(Controller):
         s0 = obs["features"].reshape(N_FEATURES, 2)
         Z = obs["feature_depths"].copy()
         so = obs["obstacle_center"].copy()
-        Zo = float(obs["obstacle_depth"][0])
-        R_metric = float(obs["obstacle_radius"][0]) * Zo
+        # An obstacle at Z_o <= 0 occludes nothing and gets no rows (build_qp); clamp its
+        # depth here only so that its (unused) prediction stays finite.
+        Zo = max(float(obs["obstacle_depth"][0]), _MIN_OBSTACLE_DEPTH)
+        R_metric = abs(float(obs["obstacle_radius"][0])) * Zo
         s_traj = np.empty((N + 1, N_FEATURES, 2))
         so_traj = np.empty((N + 1, 2))
         rn_traj = np.empty(N + 1)
@@ -444,6 +450,12 @@ class MPCController(Controller):
             return MPCQP(H, g, np.zeros((0, n_u)), np.zeros(0), np.zeros(0), -np.ones(n_u), np.ones(n_u), n_u)
 
         gamma, dt = self.cbf_gamma, self.dt
+        n_xi = N * N_FEATURES
+        if float(obs["obstacle_depth"][0]) <= _MIN_OBSTACLE_DEPTH:
+            # Obstacle beside or behind the camera: it occludes nothing. Keep the QP's
+            # dimensions (and the warm start) with rows that cannot bind.
+            C_u, lower = np.zeros((n_xi, n_u)), np.full(n_xi, -_SLACK_UPPER)
+            return self._with_slack(H, g, C_u, lower)
         ds = nom.s[:N] - nom.so[:N, None, :]  # (N, 4, 2) nominal Ds_i(k)
         h = np.einsum("kia,kia->ki", ds, ds) - nom.rn[:N, None] ** 2  # (N, 4)
         DL = nom.L.reshape(N, N_FEATURES, 2, 6) - nom.Lo[:, None]  # (N_j, 4, 2, 6)
@@ -457,7 +469,11 @@ class MPCController(Controller):
         C_u = coef.transpose(0, 2, 1, 3).reshape(N * N_FEATURES, n_u)  # rows (k, i), cols (j, c)
         shift = dt * np.einsum("kjic,jc->ki", np.where(self._strict[:, :, None, None], GD, 0.0), plan)
         lower = (-gamma * (h - shift)).reshape(-1)
-        n_xi = N * N_FEATURES
+        return self._with_slack(H, g, C_u, lower)
+
+    def _with_slack(self, H: np.ndarray, g: np.ndarray, C_u: np.ndarray, lower: np.ndarray) -> MPCQP:
+        """Append one slack per occlusion row: ``C_u U + xi >= lower``, ``xi >= 0``, penalised."""
+        n_u, n_xi = C_u.shape[1], C_u.shape[0]
         C = np.hstack([C_u, np.eye(n_xi)])
         Hx = np.zeros((n_u + n_xi, n_u + n_xi))
         Hx[:n_u, :n_u] = H
