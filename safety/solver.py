@@ -83,12 +83,25 @@ def solve_qp(
     nc, n = C.shape
     # scale-aware stopping test: violation relative to the row and the iterate
     thr = -1e-13 * (1.0 + np.abs(b))
+    active: list[int] = []
+    u: list[float] = []
+    # B = H^-1 N (first k columns) and M = (N^T H^-1 N)^-1 (leading k x k block)
+    B = np.empty((n, n))
+    M = np.empty((n, n))
+    k = 0
     if guess:
-        A = list(guess)
-        N = C[A]
-        Bg = Hinv @ N.T
-        _, lam_g, info = dposv(N @ Bg, b[A] - N @ x)
-        if info == 0 and lam_g.min() >= 0.0:
+        A = list(guess)[:n]
+        while A:
+            N = C[A]
+            Bg = Hinv @ N.T
+            NB = N @ Bg
+            _, lam_g, info = dposv(NB, b[A] - N @ x)
+            if info != 0:
+                break
+            jmin = int(lam_g.argmin())
+            if lam_g[jmin] < 0.0:
+                del A[jmin]  # drop the most negative multiplier and re-solve
+                continue
             xg = x + Bg @ lam_g
             s = C @ xg - b
             s[A] = 0.0
@@ -96,12 +109,17 @@ def solve_qp(
                 lam = np.zeros(nc)
                 lam[A] = lam_g
                 return QPResult(xg, lam, tuple(A), True, 1)
-    active: list[int] = []
-    u: list[float] = []
-    # B = H^-1 N (first k columns) and M = (N^T H^-1 N)^-1 (leading k x k block)
-    B = np.empty((n, n))
-    M = np.empty((n, n))
-    k = 0
+            # xg is optimal on A with lam_g >= 0: a dual-feasible start for the dual method
+            _, Minv, info = dposv(NB, _EYE_K[len(A)])
+            if info != 0:
+                break
+            k = len(A)
+            active = A
+            u = lam_g.tolist()
+            B[:, :k] = Bg
+            M[:k, :k] = Minv
+            x = xg
+            break
     iters = 0
     big = _INF
     thr_l = thr.tolist()
@@ -262,6 +280,10 @@ def project(
         kl = 0 if G is None else G.shape[0]
         m = 0 if block is None else block.count
         return ProjectionResult(V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box)
+    if block is None and G is not None:
+        res = _linear_row(v_ref, lb, ub, G, g, V0)
+        if res is not None:
+            return res
     if block is not None and getattr(block, "quadratic", False):
         res = _secular(v_ref, lb, ub, G, g, block, V0, f0, tol)
         if res is not None:
@@ -277,6 +299,54 @@ def project(
     V = V0
     viol = _violation(V, G, g, block)
     return ProjectionResult(V, False, viol, max_iter, np.inf, viol, np.zeros(0), np.zeros(12))
+
+
+def _linear_row(v_ref, lb, ub, G, g, V0, rounds: int = 4):
+    """One active linear row ``a V >= g_p`` plus box-fixed coordinates, in closed form.
+
+    With the fixed coordinates ``F`` at their bounds and ``V0`` the clipped reference,
+    stationarity gives ``V = V0 + (lam / 2) a_f`` and ``a V = g_p`` gives
+    ``lam = 2 (g_p - a V0) / ||a_f||^2``. The fixed set is updated primal-dual style; the
+    point is returned only if every KKT condition holds (all rows to the dual method's
+    threshold, free coordinates in the box, box multipliers ``>= 0``), otherwise None.
+    """
+    gv = G @ V0 - g
+    p = int(gv.argmin())
+    a = G[p]
+    r = v_ref
+    lo = v_ref < lb
+    hi = v_ref > ub
+    thr = -1e-13 * (1.0 + np.abs(g))
+    for rnd in range(1, rounds + 1):
+        free = ~(lo | hi)
+        Vb = np.where(lo, lb, np.where(hi, ub, r))
+        af = np.where(free, a, 0.0)
+        nn = float(af @ af)
+        if not nn > 0.0:
+            return None
+        lam = 2.0 * (float(g[p]) - float(a @ Vb)) / nn
+        if not lam > 0.0:
+            return None
+        V = Vb + (0.5 * lam) * af
+        gl = 2.0 * (V - r) - lam * a
+        out_lo = free & (V < lb)
+        out_hi = free & (V > ub)
+        wrong = (lo & (gl < 0.0)) | (hi & (gl > 0.0))
+        if out_lo.any() or out_hi.any() or wrong.any():
+            lo = (lo & ~wrong) | out_lo
+            hi = (hi & ~wrong) | out_hi
+            continue
+        s = G @ V - g
+        if not (s >= thr).all():
+            return None  # another row is violated: several active, use the dual method
+        if not np.isfinite(V).all():
+            return None
+        mult = np.zeros(G.shape[0])
+        mult[p] = lam
+        kkt = float(np.abs(np.where(free, gl, 0.0)).max())
+        box = np.concatenate((np.where(lo, gl, 0.0), np.where(hi, -gl, 0.0)))
+        return ProjectionResult(V, True, 0.0, rnd, kkt, max(0.0, -float(s.min())), mult, box)
+    return None
 
 
 def _secular(v_ref, lb, ub, G, g, block, V0, f0, tol, rounds: int = 6):
@@ -545,5 +615,6 @@ def _aug_violation_sum(z, f, G, g, slack):
 
 
 _EYE = {6: np.eye(6), 7: np.eye(7)}
+_EYE_K = [np.eye(k) for k in range(8)]
 _HALF_EYE6 = 0.5 * np.eye(6)
 _TWO_EYE6 = 2.0 * np.eye(6)
