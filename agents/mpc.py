@@ -50,7 +50,8 @@ with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
     constraint at step ``k > 0`` sees how the earlier inputs move the features; ``G_i(k)``
     itself is held at the nominal. The slack enters the cost as
     ``slack_weight * sum(xi) + slack_quadratic / 2 * ||xi||^2`` (an exact penalty), so the
-    QP is always feasible. At ``k = 0`` the row is exactly the shield's CBC row.
+    QP is always feasible. At ``k = 0`` the row is exactly the shield's CBC row (rows with
+    a norm above 1 are normalised, which keeps the half-space).
     ``radius_model`` chooses the paper's disc ``R_n = R / Z_o`` or the conservative cone
     radius of :mod:`ibvs_geometry.sphere`.
 
@@ -176,7 +177,8 @@ class ProxQPWorkspace:
         duals);
     ``"none"``: a cold start.
 
-    The linearisation point of the QP is the shifted previous plan in every mode.
+    The linearisation point of the QP is the shifted previous plan in every mode. A failed
+    warm-started solve is retried once from scratch within the same call.
     """
 
     def __init__(self, eps_abs: float, max_iter: int, mode: str = "previous") -> None:
@@ -197,20 +199,14 @@ class ProxQPWorkspace:
         return solver
 
     def solve(self, qp: MPCQP, warm_start: np.ndarray | None = None):
-        """``(z, status_name, iterations)``; ``z`` is ``None`` unless proxsuite reports SOLVED."""
+        """``(z, status_name, iterations)``; ``z`` is ``None`` unless proxsuite reports SOLVED.
+
+        A warm-started solve that fails is retried once from a freshly built solver
+        (primal warm start only) before giving up; ``iterations`` counts both.
+        """
         n, n_in = qp.H.shape[0], qp.C.shape[0]
         guess = None if warm_start is None else np.asarray(warm_start, dtype=float)
-        if self._solver is None or self._dims != (n, n_in):
-            solver = self._fresh(qp, n, n_in)
-            self._solver, self._dims = solver, (n, n_in)
-            if guess is not None and self.mode != "none":
-                solver.settings.initial_guess = proxqp.InitialGuess.WARM_START
-                # Primal only: proxsuite 0.8 crashes on zero-size dual arrays with box constraints.
-                solver.solve(guess, None, None)
-            else:
-                solver.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
-                solver.solve()
-        else:
+        if self._solver is not None and self._dims == (n, n_in):
             solver = self._solver
             C, l, u = (qp.C, qp.l, qp.u) if n_in else (None, None, None)
             solver.update(qp.H, qp.g, None, None, C, l, u, qp.lb, qp.ub, False)
@@ -223,11 +219,31 @@ class ProxQPWorkspace:
             else:
                 solver.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
                 solver.solve()
+            z, name, iters = self._result(solver)
+            if z is not None:
+                return z, name, iters
+        else:
+            iters = 0
+        solver = self._fresh(qp, n, n_in)
+        self._solver, self._dims = solver, (n, n_in)
+        if guess is not None and self.mode != "none":
+            solver.settings.initial_guess = proxqp.InitialGuess.WARM_START
+            # Primal only: proxsuite 0.8 crashes on zero-size dual arrays with box constraints.
+            solver.solve(guess, None, None)
+        else:
+            solver.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
+            solver.solve()
+        z, name, more = self._result(solver)
+        if z is None:
+            self._solver = None  # rebuild from scratch next time
+        return z, name, iters + more
+
+    @staticmethod
+    def _result(solver):
         res = solver.results
         status = res.info.status
         name = getattr(status, "name", str(status))
         if status != proxqp.QPSolverOutput.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
-            self._solver = None  # rebuild from scratch next time
             return None, name, int(res.info.iter)
         return np.array(res.x), name, int(res.info.iter)
 
@@ -472,8 +488,15 @@ class MPCController(Controller):
         return self._with_slack(H, g, C_u, lower)
 
     def _with_slack(self, H: np.ndarray, g: np.ndarray, C_u: np.ndarray, lower: np.ndarray) -> MPCQP:
-        """Append one slack per occlusion row: ``C_u U + xi >= lower``, ``xi >= 0``, penalised."""
+        """Append one slack per occlusion row: ``C_u U + xi >= lower``, ``xi >= 0``, penalised.
+
+        Rows whose norm exceeds 1 are divided by it first (same half-space, better
+        conditioned): an obstacle predicted close to the camera plane has ``L_r ~ R/Z_o^2``
+        and would otherwise put 1e9-sized entries into the QP.
+        """
         n_u, n_xi = C_u.shape[1], C_u.shape[0]
+        scale = 1.0 / np.maximum(np.linalg.norm(C_u, axis=1), 1.0)
+        C_u, lower = C_u * scale[:, None], np.where(lower > -_SLACK_UPPER, lower * scale, lower)
         C = np.hstack([C_u, np.eye(n_xi)])
         Hx = np.zeros((n_u + n_xi, n_u + n_xi))
         Hx[:n_u, :n_u] = H

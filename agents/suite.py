@@ -1,5 +1,8 @@
 """Suites of evaluation configs: the paper's runs, with a results table and figures.
 
+``python evaluate.py --suite study --out DIR`` runs the study beyond the paper
+(:func:`study_configs`: calibration against sigma, conservatism against noise, baselines).
+
 ``python evaluate.py --suite paper --out DIR`` runs every ``configs/paper/*.yaml`` run (in
 the order of :data:`PAPER_RUNS`), each through :func:`agents.evaluation.run_evaluation`
 into ``DIR/<name>/``, then writes ``DIR/paper_results.md`` and ``DIR/paper_results.json``
@@ -14,6 +17,8 @@ import json
 import time
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from agents.evaluation import EvalConfig, _jsonable, run_evaluation
 
@@ -85,8 +90,11 @@ def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
 def run_suite(name: str, out_dir: str | Path, *, episodes: int | None = None, workers: int | None = None,
               max_steps: int | None = None, progress: bool = True, command_line: str = "") -> dict[str, Any]:
     """Run a named suite (``"paper"``) and write its results files; returns the results."""
+    if name == "study":
+        return run_study(out_dir, episodes=episodes or 50, workers=workers, max_steps=max_steps, progress=progress,
+                         command_line=command_line)
     if name != "paper":
-        raise ValueError(f"unknown suite {name!r}; available: ['paper']")
+        raise ValueError(f"unknown suite {name!r}; available: ['paper', 'study']")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -134,3 +142,128 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.3g}"
     return str(v)
+
+
+# ---------------------------------------------------------------------- beyond the paper
+STUDY_SIGMAS = (0.5, 0.8, 0.9, 0.95, 0.99)
+STUDY_NOISE_PX = (0.0, 1.0, 3.1622776601683795, 6.0)
+STUDY_VARIANTS = ("prcbc", "prcbc_tight", "prcbc_robust")
+STUDY_KEYS = ("episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
+              "min_distance_px_min", "steps_to_success_mean", "intervention_rate", "infeasible_steps",
+              "certificate_violation_rate", "certificate_violation_rate_active", "filter_time_us_median")
+
+
+def study_configs(episodes: int = 50, workers: int | None = None, max_steps: int | None = None) -> list[EvalConfig]:
+    """Calibration (sigma sweep), conservatism (noise sweep) and baselines, MPC expert throughout.
+
+    Every config uses the default randomised scene (``configs/env/default.yaml``), the
+    library's shield defaults (gamma 3, cone radius, obstacle drift, FoV barriers) and
+    seeds ``0..episodes-1``, so all points share the same episodes.
+    """
+    base = dict(episodes=episodes, seed=0, controller="mpc", workers=workers or 0, max_steps=max_steps)
+    cfgs = []
+    for variant in STUDY_VARIANTS:
+        for sigma in STUDY_SIGMAS:
+            cfgs.append(EvalConfig(name=f"calib_{variant}_s{sigma}", shield=variant,
+                                   shield_params={"confidence": sigma}, **base))
+        for noise in STUDY_NOISE_PX:
+            if noise == 3.1622776601683795:
+                continue  # the sigma = 0.9 point of the calibration sweep is this one
+            cfgs.append(EvalConfig(name=f"noise_{variant}_n{noise:g}", shield=variant,
+                                   shield_params={"confidence": 0.9}, env_overrides={"noise_std_px": noise}, **base))
+    cfgs.append(EvalConfig(name="baseline_mpc_none", shield="none", **base))
+    cfgs.append(EvalConfig(name="baseline_ibvs_none", shield="none", **{**base, "controller": "ibvs"}))
+    cfgs.append(EvalConfig(name="baseline_mpc_cbc", shield="cbc", **base))
+    cfgs.append(EvalConfig(name="baseline_mpc_cbc_paper", shield="cbc",
+                           shield_params={"fov": False, "radius_model": "disc", "obstacle_drift": False}, **base))
+    cfgs.append(EvalConfig(name="baseline_mpc_prcbc_paper", shield="prcbc",
+                           shield_params={"confidence": 0.9, "fov": False, "radius_model": "disc",
+                                          "obstacle_drift": False}, **base))
+    return cfgs
+
+
+def run_study(out_dir: str | Path, *, episodes: int = 50, workers: int | None = None, max_steps: int | None = None,
+              progress: bool = True, command_line: str = "") -> dict[str, Any]:
+    """Run :func:`study_configs`; write ``study_results.json``/``.md`` and the figures."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = {}
+    for cfg in study_configs(episodes, workers, max_steps):
+        summary = run_evaluation(cfg, out / cfg.name, progress=progress, plots=False, command_line=command_line)
+        results[cfg.name] = {k: summary.get(k) for k in STUDY_KEYS}
+    wall = time.perf_counter() - t0
+    doc = {"suite": "study", "wall_time_s": wall, "command": command_line, "results": results}
+    (out / "study_results.json").write_text(json.dumps(_jsonable(doc), indent=2))
+    lines = [f"# Study ({command_line or 'evaluate.py --suite study'}; wall time {wall:.0f} s)", "",
+             "| run | " + " | ".join(STUDY_KEYS) + " |", "|---" * (len(STUDY_KEYS) + 1) + "|"]
+    for run, vals in results.items():
+        lines.append(f"| {run} | " + " | ".join(_fmt(vals[k]) for k in STUDY_KEYS) + " |")
+    (out / "study_results.md").write_text("\n".join(lines) + "\n")
+    plot_study(results, out)
+    return doc
+
+
+def calibration_points(results: dict, variant: str) -> tuple[list[float], list[float | None], list[float]]:
+    """``(sigmas, measured certificate-violation rates on intervened steps, occlusion-episode rates)``."""
+    sig, viol, occ = [], [], []
+    for sigma in STUDY_SIGMAS:
+        r = results.get(f"calib_{variant}_s{sigma}")
+        if r is None:
+            continue
+        sig.append(sigma)
+        viol.append(r["certificate_violation_rate_active"])
+        occ.append(r["occlusion_episodes"] / r["episodes"])
+    return sig, viol, occ
+
+
+def plot_study(results: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    s = np.linspace(0.45, 1.0, 50)
+    axes[0].plot(s, 1 - s, "k--", label="ideal: 1 - sigma")
+    for variant in STUDY_VARIANTS:
+        sig, viol, occ = calibration_points(results, variant)
+        if sig:
+            axes[0].plot(sig, [np.nan if v is None else v for v in viol], "o-", label=variant)
+            axes[1].plot(sig, occ, "o-", label=variant)
+    axes[0].set_xlabel("confidence sigma")
+    axes[0].set_ylabel("P(true certificate violated | shield active)")
+    axes[0].set_yscale("symlog", linthresh=1e-3)
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("calibration of the chance constraint")
+    axes[1].set_xlabel("confidence sigma")
+    axes[1].set_ylabel("fraction of episodes with a 3-D occlusion")
+    axes[1].legend(fontsize=8)
+    axes[1].set_title("episode occlusion rate")
+    fig.tight_layout()
+    fig.savefig(out / "calibration.png", dpi=90)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for variant in STUDY_VARIANTS:
+        xs, steps, succ = [], [], []
+        for noise in STUDY_NOISE_PX:
+            name = (f"calib_{variant}_s0.9" if noise == 3.1622776601683795 else f"noise_{variant}_n{noise:g}")
+            r = results.get(name)
+            if r is None:
+                continue
+            xs.append(noise)
+            steps.append(np.nan if r["steps_to_success_mean"] is None else r["steps_to_success_mean"])
+            succ.append(r["success_rate"])
+        axes[0].plot(xs, steps, "o-", label=variant)
+        axes[1].plot(xs, succ, "o-", label=variant)
+    axes[0].set_xlabel("pixel noise std (px)")
+    axes[0].set_ylabel("steps to converge (mean)")
+    axes[1].set_xlabel("pixel noise std (px)")
+    axes[1].set_ylabel("success rate")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    fig.suptitle("conservatism at sigma = 0.9")
+    fig.tight_layout()
+    fig.savefig(out / "conservatism.png", dpi=90)
+    plt.close(fig)
