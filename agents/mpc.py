@@ -123,6 +123,7 @@ class MPCQP:
     lb: np.ndarray
     ub: np.ndarray
     n_inputs: int
+    L: np.ndarray  # (N, 8, 6) feature interaction matrices of the prediction model
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,7 @@ class MPCSolution:
         found: the QP (all SQP iterations) was solved.
         plan: ``(N, 6)`` normalized input plan (the fallback plan when not found).
         predicted_features: ``(N + 1, 8)`` features predicted from ``plan`` with the
-            controller's own model (frozen or along the nominal).
+            last QP's model ``s(k+1) = s(k) + dt L_k V(k)`` (frozen or along the nominal).
         max_slack: largest occlusion slack (0 without occlusion constraints).
         qp_iterations: proxsuite iterations, summed over the SQP iterations.
         sqp_iterations: number of QPs solved.
@@ -428,8 +429,11 @@ class MPCController(Controller):
             )
         for k in range(N):
             if k > 0:
-                L = interaction_matrix_stack(s, Z)
-                Lo = point_interaction_matrix(so[0], so[1], Zo)
+                # Features and obstacle centre in one call: rows 0-7 features, 8-9 obstacle.
+                Lall = point_interaction_matrix(
+                    np.append(s[:, 0], so[0]), np.append(s[:, 1], so[1]), np.append(Z, Zo)
+                ).reshape(-1, 6)
+                L, Lo = Lall[: 2 * N_FEATURES], Lall[2 * N_FEATURES :]
                 rn, Lr = self._radius_and_row(so, Zo, R_metric)
             s_traj[k], so_traj[k], rn_traj[k] = s, so, rn
             Ls[k], Los[k], Lrs[k] = L, Lo, Lr
@@ -463,7 +467,7 @@ class MPCController(Controller):
         g = 2.0 * QB.T @ np.tile(e0, N)
         n_u = 6 * N
         if not self.occlusion_constraints:
-            return MPCQP(H, g, np.zeros((0, n_u)), np.zeros(0), np.zeros(0), -np.ones(n_u), np.ones(n_u), n_u)
+            return MPCQP(H, g, np.zeros((0, n_u)), np.zeros(0), np.zeros(0), -np.ones(n_u), np.ones(n_u), n_u, nom.L)
 
         gamma, dt = self.cbf_gamma, self.dt
         n_xi = N * N_FEATURES
@@ -471,7 +475,7 @@ class MPCController(Controller):
             # Obstacle beside or behind the camera: it occludes nothing. Keep the QP's
             # dimensions (and the warm start) with rows that cannot bind.
             C_u, lower = np.zeros((n_xi, n_u)), np.full(n_xi, -_SLACK_UPPER)
-            return self._with_slack(H, g, C_u, lower)
+            return self._with_slack(H, g, C_u, lower, nom.L)
         ds = nom.s[:N] - nom.so[:N, None, :]  # (N, 4, 2) nominal Ds_i(k)
         h = np.einsum("kia,kia->ki", ds, ds) - nom.rn[:N, None] ** 2  # (N, 4)
         DL = nom.L.reshape(N, N_FEATURES, 2, 6) - nom.Lo[:, None]  # (N_j, 4, 2, 6)
@@ -485,9 +489,9 @@ class MPCController(Controller):
         C_u = coef.transpose(0, 2, 1, 3).reshape(N * N_FEATURES, n_u)  # rows (k, i), cols (j, c)
         shift = dt * np.einsum("kjic,jc->ki", np.where(self._strict[:, :, None, None], GD, 0.0), plan)
         lower = (-gamma * (h - shift)).reshape(-1)
-        return self._with_slack(H, g, C_u, lower)
+        return self._with_slack(H, g, C_u, lower, nom.L)
 
-    def _with_slack(self, H: np.ndarray, g: np.ndarray, C_u: np.ndarray, lower: np.ndarray) -> MPCQP:
+    def _with_slack(self, H: np.ndarray, g: np.ndarray, C_u: np.ndarray, lower: np.ndarray, L: np.ndarray) -> MPCQP:
         """Append one slack per occlusion row: ``C_u U + xi >= lower``, ``xi >= 0``, penalised.
 
         Rows whose norm exceeds 1 are divided by it first (same half-space, better
@@ -504,7 +508,7 @@ class MPCController(Controller):
         gx = np.concatenate([g, self.slack_weight * np.ones(n_xi)])
         lb = np.concatenate([-np.ones(n_u), np.zeros(n_xi)])
         ub = np.concatenate([np.ones(n_u), np.full(n_xi, _SLACK_UPPER)])
-        return MPCQP(Hx, gx, C, lower, np.full(n_xi, _SLACK_UPPER), lb, ub, n_u)
+        return MPCQP(Hx, gx, C, lower, np.full(n_xi, _SLACK_UPPER), lb, ub, n_u, L)
 
     # ------------------------------------------------------------------ solver
     def solve_qp(self, qp: MPCQP, warm_start: np.ndarray | None = None, workspace: "ProxQPWorkspace | None" = None):
@@ -534,6 +538,7 @@ class MPCController(Controller):
         found = False
         for _ in range(n_qp):
             qp = self.build_qp(obs, nominal)
+            qp_L = qp.L
             n_xi = qp.H.shape[0] - qp.n_inputs
             warm = np.concatenate([nominal.reshape(-1), np.zeros(n_xi)])
             z, status, iters = self._workspace.solve(qp, warm)
@@ -549,7 +554,9 @@ class MPCController(Controller):
             if moved < self.sqp_tol:
                 break
         max_slack = float(np.max(z[qp.n_inputs :], initial=0.0)) if found else float("nan")
-        predicted = self.nominal(obs, nominal).s.reshape(N + 1, -1)
+        # Prediction of the returned plan with the last QP's (linear time-varying) model.
+        steps = self.dt * np.einsum("kac,kc->ka", qp_L, nominal * self.twist_scale)
+        predicted = obs["features"][None] + np.vstack([np.zeros((1, 2 * N_FEATURES)), np.cumsum(steps, axis=0)])
         return MPCSolution(found, nominal, predicted, max_slack, total_iter, done, time.perf_counter() - t0, status)
 
     def _compute(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, str | None]:
