@@ -69,7 +69,7 @@ class EnvConfig:
     max_linear_speed: float = 0.25
     max_angular_speed: float = 0.6
     joint_rate_limit: float = 2.0
-    dls_damping: float = 0.01
+    dls_damping: float = 0.002
     # scene
     desired_joint_angles_deg: tuple[float, ...] = (0.0, 45.0, -180.0, 0.0, 45.0, 0.0)
     initial_joint_angles_deg: tuple[float, ...] = (-6.6, 58.8, -216.9, -8.1, 72.3, 33.1)
@@ -78,9 +78,9 @@ class EnvConfig:
     target_size: float = 0.16
     # obstacle
     obstacle_radius: float = 0.025
-    obstacle_start: tuple[float, float, float] = (1.0, 0.10, 0.612)
-    obstacle_end: tuple[float, float, float] = (1.0, -0.30, 0.612)
-    obstacle_speed: float = 0.08
+    obstacle_start: tuple[float, float, float] = (0.95, 0.10, 0.57)
+    obstacle_end: tuple[float, float, float] = (0.95, -0.30, 0.69)
+    obstacle_speed: float = 0.05
     obstacle_motion: str = "pingpong"
     obstacle_start_jitter: float = 0.03
     obstacle_speed_jitter: float = 0.2

@@ -127,19 +127,19 @@ def test_ibvs_converges_without_obstacle_in_the_way():
 
 
 def test_default_scene_provokes_occlusion_for_plain_ibvs():
-    """Without a shield, classical IBVS gets occluded in most randomised default episodes."""
+    """Without a shield, classical IBVS (gain 0.5) gets occluded in most randomised default episodes."""
     env = make()
     occluded_episodes = 0
-    for seed in range(6):
+    for seed in range(10):
         obs, _ = env.reset(seed=seed)
         hit = False
         for _ in range(400):
-            obs, r, term, trunc, info = env.step(ibvs_action(env, obs))
+            obs, r, term, trunc, info = env.step(ibvs_action(env, obs, gain=0.5))
             hit |= bool(info["occluded"].any())
             if term or trunc:
                 break
         occluded_episodes += hit
-    assert occluded_episodes >= 5, occluded_episodes
+    assert occluded_episodes >= 6, occluded_episodes  # "most" of 10
 
 
 def test_reward_terms_sum_to_reward():

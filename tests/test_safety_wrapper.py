@@ -205,15 +205,15 @@ def _occlusion_rate(mode, steps, seed=0, **kw):
 @pytest.mark.parametrize(
     "mode, kw",
     [
-        ("prcbc", {"radius_model": "cone", "obstacle_drift": True}),
-        ("prcbc_robust", {"radius_model": "cone", "obstacle_drift": True}),
+        ("prcbc", {}),  # the wrapper's defaults: gamma 3, cone radius, obstacle drift, FoV barriers
+        ("prcbc_robust", {}),
     ],
 )
 def test_random_policy_in_the_loop(mode, kw):
     steps = 2000
     unshielded, _ = _occlusion_rate("none", steps)
-    shielded, infeasible = _occlusion_rate(mode, steps, gamma=1.0, **kw)
-    paper, _ = _occlusion_rate("prcbc", steps, gamma=1.0)
+    shielded, infeasible = _occlusion_rate(mode, steps, **kw)
+    paper, _ = _occlusion_rate("prcbc", steps, gamma=3.0, fov=False, radius_model="disc", obstacle_drift=False)
     print(
         f"\n{mode} {kw}: occluded steps {100 * shielded:.2f}% (infeasible {infeasible}), "
         f"unshielded {100 * unshielded:.2f}%, paper-exact PrCBC (disc, no drift) {100 * paper:.2f}%"

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agents.evaluation import EvalConfig, run_evaluation
@@ -48,3 +49,35 @@ def test_suite_subprocess_writes_results(tmp_path):
     assert set(doc["results"]) == set(PAPER_RUNS)
     assert (tmp_path / "paper_results.md").read_text().count("|") > 20
     assert (tmp_path / "trials_50.png").is_file()
+
+
+def test_calibration_points_on_a_synthetic_case_with_known_answer():
+    """Hand-made results: the extracted curve must be exactly the numbers put in."""
+    from agents.suite import STUDY_SIGMAS, calibration_points
+
+    results = {f"calib_prcbc_s{s}": {"certificate_violation_rate_active": round(1 - s, 6),
+                                     "occlusion_episodes": i, "episodes": 50}
+               for i, s in enumerate(STUDY_SIGMAS)}
+    sig, viol, occ = calibration_points(results, "prcbc")
+    assert sig == list(STUDY_SIGMAS)
+    assert viol == [round(1 - s, 6) for s in STUDY_SIGMAS]
+    assert occ == [i / 50 for i in range(len(STUDY_SIGMAS))]
+    assert calibration_points(results, "prcbc_robust") == ([], [], [])
+
+
+def test_true_certificate_violation_is_counted_on_a_known_case():
+    """A twist pushing the feature into the obstacle violates the certificate at the true state."""
+    from types import SimpleNamespace
+
+    from agents.evaluation import true_certificate_rows
+
+    obs = {"obstacle_depth": np.array([0.3]), "obstacle_radius": np.array([0.025 / 0.3]),
+           "feature_depths": np.full(4, 0.5)}
+    info = {"true_features": np.array([0.2, 0.0, 0.3, 0.1, -0.3, 0.2, -0.2, -0.3]),
+            "true_obstacle_center": (0.0, 0.0)}
+    filt = SimpleNamespace(gamma=1.0, radius_model="disc", obstacle_drift=False)
+    G, g = true_certificate_rows(None, obs, info, filt)
+    assert np.all(G @ np.zeros(6) >= g)  # standing still is safe: every h_i > 0
+    # translating the camera so that the obstacle (closer) sweeps onto feature 1 fast
+    V = np.array([-0.5, 0, 0, 0, 0, 0])
+    assert (G @ V < g).sum() >= 1

@@ -16,7 +16,7 @@ dt: 0.02
 max_linear_speed: 0.25
 max_angular_speed: 0.6
 joint_rate_limit: 2.0
-dls_damping: 0.01
+dls_damping: 0.002
 
 # --- scene
 desired_joint_angles_deg: [0.0, 45.0, -180.0, 0.0, 45.0, 0.0]
@@ -27,9 +27,9 @@ target_size: 0.16
 
 # --- obstacle
 obstacle_radius: 0.025
-obstacle_start: [1.0, 0.1, 0.612]
-obstacle_end: [1.0, -0.3, 0.612]
-obstacle_speed: 0.08
+obstacle_start: [0.95, 0.1, 0.57]
+obstacle_end: [0.95, -0.3, 0.69]
+obstacle_speed: 0.05
 obstacle_motion: pingpong
 obstacle_start_jitter: 0.03
 obstacle_speed_jitter: 0.2

@@ -10,9 +10,9 @@ shield_params: {confidence: 0.9, gamma: 3.0, fov: false, radius_model: disc, obs
 env_config: configs/paper/_scene.yaml
 env_overrides: {noise_std_px: 3.1622776601683795}
 reset_options:
-  - {obstacle_start: [1.0, 0.10, 0.612]}
-  - {obstacle_start: [1.0, 0.12, 0.600]}
-  - {obstacle_start: [0.95, 0.08, 0.620]}
-  - {obstacle_start: [1.05, 0.10, 0.605]}
-  - {obstacle_start: [1.0, 0.14, 0.625]}
+  - {obstacle_start: [0.95, 0.10, 0.57]}
+  - {obstacle_start: [0.95, 0.12, 0.55]}
+  - {obstacle_start: [0.90, 0.08, 0.58]}
+  - {obstacle_start: [1.00, 0.10, 0.56]}
+  - {obstacle_start: [0.95, 0.14, 0.60]}
 workers: 0
