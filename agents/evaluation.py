@@ -398,6 +398,23 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | 
     return summary
 
 
+def fmt(v) -> str:
+    """Compact cell text for result tables (``-`` for missing values)."""
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def markdown_table(rows: dict[str, dict], keys, first: str = "run") -> list[str]:
+    """Lines of a Markdown table: one row per ``rows`` entry, one column per key."""
+    lines = [f"| {first} | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    for label, vals in rows.items():
+        lines.append(f"| {label} | " + " | ".join(fmt(vals.get(k)) for k in keys) + " |")
+    return lines
+
+
 def _jsonable(obj):
     if isinstance(obj, dict):
         return {k: _jsonable(v) for k, v in obj.items()}

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.evaluation import EvalConfig, _jsonable, run_evaluation
+from agents.evaluation import EvalConfig, _jsonable, markdown_table, run_evaluation
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "prcbc_50_trials", "cbc_no_noise_drift",
@@ -114,10 +114,8 @@ def run_suite(name: str, out_dir: str | Path, *, episodes: int | None = None, wo
 
 
 def results_markdown(results: dict, claims: list, wall: float, command: str) -> str:
-    lines = [f"# Paper runs ({command or 'evaluate.py --suite paper'}; wall time {wall:.0f} s)", "",
-             "| run | " + " | ".join(TABLE_KEYS) + " |", "|---" * (len(TABLE_KEYS) + 1) + "|"]
-    for run, vals in results.items():
-        lines.append(f"| {run} | " + " | ".join(_fmt(vals[k]) for k in TABLE_KEYS) + " |")
+    lines = [f"# Paper runs ({command or 'evaluate.py --suite paper'}; wall time {wall:.0f} s)", ""]
+    lines += markdown_table(results, TABLE_KEYS)
     lines += ["", "| paper claim | run | measured | reproduced |", "|---|---|---|---|"]
     for c in claims:
         lines.append(f"| {c['claim']} | {c['run']} | {c['measured']} | {'yes' if c['reproduced'] else 'NO'} |")
@@ -134,14 +132,6 @@ def plot_trials_csv(csv_path: Path, png_path: Path) -> Path:
     stds = [float(r["dis_var_px"]) ** 0.5 for r in rows]
     mins = [float(r["dis_min_px"]) for r in rows]
     return plot_trials(labels, means, stds, mins, png_path, title=f"PrCBC, {len(rows)} trials: Dis per trial")
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.3g}"
-    return str(v)
 
 
 # ---------------------------------------------------------------------- beyond the paper
@@ -195,10 +185,8 @@ def run_study(out_dir: str | Path, *, episodes: int = 50, workers: int | None = 
     wall = time.perf_counter() - t0
     doc = {"suite": "study", "wall_time_s": wall, "command": command_line, "results": results}
     (out / "study_results.json").write_text(json.dumps(_jsonable(doc), indent=2))
-    lines = [f"# Study ({command_line or 'evaluate.py --suite study'}; wall time {wall:.0f} s)", "",
-             "| run | " + " | ".join(STUDY_KEYS) + " |", "|---" * (len(STUDY_KEYS) + 1) + "|"]
-    for run, vals in results.items():
-        lines.append(f"| {run} | " + " | ".join(_fmt(vals[k]) for k in STUDY_KEYS) + " |")
+    lines = [f"# Study ({command_line or 'evaluate.py --suite study'}; wall time {wall:.0f} s)", ""]
+    lines += markdown_table(results, STUDY_KEYS)
     (out / "study_results.md").write_text("\n".join(lines) + "\n")
     plot_study(results, out)
     return doc

@@ -322,7 +322,7 @@ def compare_with_mpc(cfg: TrainConfig, model_path: Path, out: Path, episodes: in
 
     Writes ``comparison.md`` and ``comparison.json`` into ``out`` and returns the table.
     """
-    from agents.evaluation import EvalConfig, run_evaluation
+    from agents.evaluation import EvalConfig, markdown_table, run_evaluation
 
     n = cfg.compare_episodes if episodes is None else episodes
     common = dict(episodes=n, seed=cfg.compare_seed, shield=cfg.shield,
@@ -336,19 +336,9 @@ def compare_with_mpc(cfg: TrainConfig, model_path: Path, out: Path, episodes: in
     keys = ("success_rate", "occlusion_episodes", "min_distance_px_min", "steps_to_success_mean",
             "intervention_rate", "final_error_px_mean")
     table = {label: {k: rows[label][k] for k in keys} for label in rows}
-    lines = [f"# PPO vs MPC behind `{cfg.shield}` ({n} seeded episodes, seeds {cfg.compare_seed}..)", "",
-             "| controller | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    for label, vals in table.items():
-        lines.append(f"| {label} | " + " | ".join(_fmt(vals[k]) for k in keys) + " |")
+    lines = [f"# PPO vs MPC behind `{cfg.shield}` ({n} seeded episodes, seeds {cfg.compare_seed}..)", ""]
+    lines += markdown_table(table, keys, first="controller")
     (out / "comparison.md").write_text("\n".join(lines) + "\n")
     (out / "comparison.json").write_text(json.dumps(table, indent=2, default=str))
     print("\n".join(lines))
     return table
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.3g}"
-    return str(v)
