@@ -288,10 +288,16 @@ def project(
         res = _secular(v_ref, lb, ub, G, g, block, V0, f0, tol)
         if res is not None:
             return res
-    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, 0.0, V0, f0, J0)
+    warm = {}
+    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, 0.0, V0, f0, J0, warm)
     if res is not None:
         return res
-    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, slack_weight, V0, f0, J0)
+    # the slack SQP would retrace the failed solve's iterates (t stays at its lower
+    # bound while the linearisations are feasible): start it where that one stopped
+    res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, slack_weight, V0, f0, J0, warm)
+    if warm and (res is None or not res.kkt_residual < _INF):
+        # the warm start did not converge: run the slack problem cold from the clipped reference
+        res = _solve(v_ref, lb, ub, G, g, block, tol, max_iter, slack_weight, V0, f0, J0)
     if res is not None:
         return res
     # The slack problem is always feasible; reaching this means SQP stalled. Return the
@@ -462,7 +468,7 @@ def _violation(V, G, g, block) -> float:
     return worst
 
 
-def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight, V0, f0, J0):
+def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight, V0, f0, J0, warm=None):
     slack = weight > 0.0
     n = 7 if slack else 6
     kl = 0 if G is None else G.shape[0]
@@ -514,12 +520,17 @@ def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight, V0, f0, J0):
     z = np.zeros(n)
     z[:6] = V0
     f, J = f0, J0
-    if slack:
-        z[6] = max(0.0, -float(f.min()), float((g - G @ z[:6]).max()) if kl else 0.0)
     lam_nl = np.zeros(m)
-    H0 = np.diag(hdiag * np.ones(n)) if slack else _TWO_EYE6
     rho = 1.0
     guess = ()
+    if slack and warm:
+        z[:6] = warm["V"]
+        f, J = warm["f"], warm["J"]
+        lam_nl = warm["lam_nl"]
+        guess = warm["guess"]
+    if slack:
+        z[6] = max(0.0, -float(f.min()), float((g - G @ z[:6]).max()) if kl else 0.0)
+    H0 = np.diag(hdiag * np.ones(n)) if slack else _TWO_EYE6
     if not slack:
         # predicted active set: the violated certificates and the coordinates clipped by the box
         guess = tuple((kl + np.flatnonzero(f < 0.0)).tolist()) + _box_guess(v_ref, lb, ub, kl + m)
@@ -552,6 +563,8 @@ def _solve(v_ref, lb, ub, G, g, block, tol, max_iter, weight, V0, f0, J0):
         grad_obj = hdiag * (z - ref)
         qp = solve_qp(Hinv, grad_obj, C, b, guess)
         if not qp.feasible:
+            if warm is not None and not slack:
+                warm.update(V=z[:6].copy(), f=f, J=J, lam_nl=lam_nl, rho=rho, guess=guess)
             return None
         guess = qp.active
         d = qp.x
