@@ -651,31 +651,66 @@ def robust_coefficients(
     q, g = _cbc_from_terms(t, gamma)
     m = state.num_features
     Ds = t.Ds
-    f = state.features
-    dLx_i, dLy_i = interaction_matrix_gradients(f[:, 0], f[:, 1], state.depths)
-    x_o, y_o = state.obstacle_center
-    dLx_o, dLy_o = interaction_matrix_gradients(x_o, y_o, state.obstacle_depth)
+    pts = state._points
+    x_i = pts[:-1, 0]
+    y_i = pts[:-1, 1]
+    x_o, y_o = pts[-1].tolist()
     gradR, JLr = _radius_gradients(state, radius_model)
-    # K_i = J_i(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
-    K_i = np.stack([np.einsum("mk,mkj->mj", Ds, dLx_i), np.einsum("mk,mkj->mj", Ds, dLy_i)], axis=1)
-    K_o = np.stack([Ds @ dLx_o, Ds @ dLy_o], axis=1)
     M = np.zeros((m, 5, 4, 6))
     n = np.zeros((m, 5, 4))
-    M[:, 0, :2] = 2.0 * t.DL + 2.0 * K_i
-    n[:, 0, :2] = 2.0 * t.a0 + 2.0 * gamma * Ds
-    M[:, 1, :2] = -2.0 * t.DL - 2.0 * K_o - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
-    n[:, 1, :2] = -2.0 * t.a0 - 2.0 * gamma * Ds - 2.0 * (t.l0 + gamma * t.R_n) * gradR
-    M[:, 2, :2] = dLx_i
-    M[:, 2, 2:] = dLy_i
-    M[:, 3, :2] = dLx_o
-    M[:, 3, 2:] = dLy_o
+    # J_i and J_o blocks written in place (the entries of interaction_matrix_gradients):
+    # rows 0-1 of block k are d(L V)/dx, rows 2-3 d(L V)/dy.
+    Mi = M[:, 2]
+    Mi[:, 0, 2] = 1.0 / state.depths
+    Mi[:, 0, 3] = y_i
+    Mi[:, 0, 4] = -2.0 * x_i
+    Mi[:, 1, 4] = -y_i
+    Mi[:, 1, 5] = -1.0
+    Mi[:, 2, 3] = x_i
+    Mi[:, 2, 5] = 1.0
+    Mi[:, 3, 2] = Mi[:, 0, 2]
+    Mi[:, 3, 3] = 2.0 * y_i
+    Mi[:, 3, 4] = -x_i
+    Jo = np.zeros((4, 6))
+    Jo[0, 2] = 1.0 / state.obstacle_depth
+    Jo[0, 3] = y_o
+    Jo[0, 4] = -2.0 * x_o
+    Jo[1, 4] = -y_o
+    Jo[1, 5] = -1.0
+    Jo[2, 3] = x_o
+    Jo[2, 5] = 1.0
+    Jo[3, 2] = Jo[0, 2]
+    Jo[3, 3] = 2.0 * y_o
+    Jo[3, 4] = -x_o
+    M[:, 3] = Jo
     M[:, 4, 0, 3] = 1.0
     M[:, 4, 1, 4] = 1.0
+    # K_i = J_i(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
+    dx = Ds[:, 0, None, None]
+    dy = Ds[:, 1, None, None]
+    K_i = dx * Mi[:, 0::2] + dy * Mi[:, 1::2]
+    K_o = dx * Jo[0::2] + dy * Jo[1::2]
+    DL2 = 2.0 * t.DL
+    M[:, 0, :2] = DL2 + 2.0 * K_i
+    gDs2 = 2.0 * gamma * Ds
+    n[:, 0, :2] = 2.0 * t.a0 + gDs2
+    Mo = -DL2 - 2.0 * K_o
+    no = -2.0 * t.a0 - gDs2
+    if radius_model == "disc":
+        # JLr has two entries, gradR = 0
+        Mo[:, 0, 4] -= 2.0 * t.R_n * JLr[0, 4]
+        Mo[:, 1, 3] -= 2.0 * t.R_n * JLr[1, 3]
+    else:
+        Mo -= 2.0 * t.R_n * JLr + 2.0 * np.outer(gradR, t.L_r)
+        no -= 2.0 * (t.l0 + gamma * t.R_n) * gradR
+    M[:, 1, :2] = Mo
+    n[:, 1, :2] = no
     ds_norm = np.sqrt(np.einsum("mk,mk->m", Ds, Ds))
     alpha = np.empty((m, 5))
+    r12 = r1 * r1
     alpha[:, 0] = r1
     alpha[:, 1] = r1
-    alpha[:, 2] = 4.0 * r1 * r1
-    alpha[:, 3] = 4.0 * r1 * r1
-    alpha[:, 4] = np.sqrt(6.0) * (2.0 * r1 * r1 * ds_norm + 4.0 * r1**3)
+    alpha[:, 2] = 4.0 * r12
+    alpha[:, 3] = 4.0 * r12
+    alpha[:, 4] = np.sqrt(6.0) * (2.0 * r12 * ds_norm + 4.0 * r1**3)
     return NormSumCoefficients(q=q, c0=-g, M=M, n=n, alpha=alpha, eps=ROBUST_NORM_EPS)
