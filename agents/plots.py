@@ -1,7 +1,7 @@
 """Paper-style figures (matplotlib, ``Agg`` backend): Fig. 2-4 equivalents.
 
-* :func:`plot_episode` -- image-plane trajectories at an early step and at the end, with the
-  obstacle circle; the minimum feature-obstacle distance ``Dis`` against time with the
+* :func:`plot_episode` -- image-plane trajectories at an early step, at the closest
+  approach of the obstacle and at the end, with the obstacle circle; the minimum feature-obstacle distance ``Dis`` against time with the
   zero safety line; the feature error against time.
 * :func:`plot_trials` -- the multi-trial summary of ``Dis`` (mean and spread per trial).
 """
@@ -53,9 +53,12 @@ def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 
     out = Path(out_dir)
     paths = []
     T = len(trace["feature_error_px"])
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    dis_all = np.where(np.isfinite(trace["min_distance_px"]), trace["min_distance_px"], np.inf)
+    closest = int(np.argmin(dis_all))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     plot_image_plane(axes[0], trace, ctx, early_step, f"{title}: step {min(early_step, T - 1)}")
-    plot_image_plane(axes[1], trace, ctx, T - 1, f"{title}: step {T - 1} (end)")
+    plot_image_plane(axes[1], trace, ctx, closest, f"closest approach: step {closest}, Dis {dis_all[closest]:.0f} px")
+    plot_image_plane(axes[2], trace, ctx, T - 1, f"step {T - 1} (end)")
     fig.tight_layout()
     paths.append(out / "trajectories.png")
     fig.savefig(paths[-1], dpi=90)
