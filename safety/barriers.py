@@ -689,7 +689,9 @@ def robust_coefficients(
     dx = Ds[:, 0, None, None]
     dy = Ds[:, 1, None, None]
     K_i = dx * Mi[:, 0::2] + dy * Mi[:, 1::2]
-    K_o = dx * Jo[0::2] + dy * Jo[1::2]
+    K_o = np.empty((m, 2, 6))
+    K_o[:, 0] = Ds @ Jo[:2]
+    K_o[:, 1] = Ds @ Jo[2:]
     DL2 = 2.0 * t.DL
     M[:, 0, :2] = DL2 + 2.0 * K_i
     gDs2 = 2.0 * gamma * Ds
@@ -701,7 +703,7 @@ def robust_coefficients(
         Mo[:, 0, 4] -= 2.0 * t.R_n * JLr[0, 4]
         Mo[:, 1, 3] -= 2.0 * t.R_n * JLr[1, 3]
     else:
-        Mo -= 2.0 * t.R_n * JLr + 2.0 * np.outer(gradR, t.L_r)
+        Mo = Mo - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
         no -= 2.0 * (t.l0 + gamma * t.R_n) * gradR
     M[:, 1, :2] = Mo
     n[:, 1, :2] = no
