@@ -115,3 +115,41 @@ def plot_trials(labels: list[str], dis_means: list[float], dis_stds: list[float]
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return Path(path)
+
+
+def read_scalars(run_dir: str | Path, tags: tuple[str, ...]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{tag: (steps, values)}`` from the TensorBoard event files under ``run_dir``."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out: dict[str, tuple[list, list]] = {t: ([], []) for t in tags}
+    for events in sorted(Path(run_dir).rglob("events.out.tfevents*")):
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        acc.Reload()
+        for tag in tags:
+            if tag in acc.Tags().get("scalars", []):
+                for e in acc.Scalars(tag):
+                    out[tag][0].append(e.step)
+                    out[tag][1].append(e.value)
+    return {t: (np.asarray(s), np.asarray(v)) for t, (s, v) in out.items()}
+
+
+def plot_learning_curves(runs: dict[str, str | Path], path: str | Path,
+                         tags: tuple[str, ...] = ("safety/success_rate", "safety/intervention_rate",
+                                                  "safety/occlusion_episode")) -> Path:
+    """One panel per tag, one line per run (``{label: run_dir}``), against timesteps."""
+    fig, axes = plt.subplots(1, len(tags), figsize=(4.2 * len(tags), 3.3))
+    for label, run_dir in runs.items():
+        data = read_scalars(run_dir, tags)
+        for ax, tag in zip(np.atleast_1d(axes), tags):
+            steps, values = data[tag]
+            if steps.size:
+                ax.plot(steps, values, label=label, lw=1.2)
+    for ax, tag in zip(np.atleast_1d(axes), tags):
+        ax.set_xlabel("timesteps")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+        ax.set_title(tag.split("/")[-1].replace("_", " "))
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return Path(path)

@@ -68,3 +68,15 @@ def test_train_bad_config_and_cuda_request_exit_with_message(tmp_path):
     if not torch.cuda.is_available():
         r = _train(tmp_path / "cuda", "--device", "cuda")
         assert r.returncode != 0 and "CUDA" in r.stderr
+
+
+def test_shipped_policy_passes_a_short_evaluation(tmp_path):
+    """models/ppo_prcbc.zip behind the PrCBC shield: 5 seeded episodes, no 3-D occlusion."""
+    from agents.evaluation import EvalConfig, run_evaluation
+
+    cfg = EvalConfig(episodes=5, seed=0, controller=f"ppo:{ROOT / 'models/ppo_prcbc.zip'}", shield="prcbc",
+                     shield_params={"confidence": 0.9}, env_config=str(ROOT / "configs/env/default.yaml"),
+                     workers=1)
+    summary = run_evaluation(cfg, tmp_path, progress=False, plots=False)
+    assert summary["occlusion_episodes"] == 0, summary
+    assert summary["success_rate"] >= 0.8, summary
