@@ -20,7 +20,9 @@ on the true state):
   twist was applied);
 * ``certificate_violation_rate``: over (step, feature) pairs with the obstacle in front,
   the fraction where the shield's certificate, evaluated at the *true* state with the
-  executed twist (:func:`true_certificate_rows`), is violated; ``_active``: the same over
+  shield's twist (:func:`true_certificate_rows`), is violated by more than
+  :data:`CERTIFICATE_TOL` (whether the arm then executed that twist is reported apart, by
+  ``info["twist_clamped"]``); ``_active``: the same over
   the steps where the shield intervened. This is the measured side of the chance
   constraint ``Pr(certificate holds) >= sigma``; ``filter_time_us_median`` and ``controller_time_us_median``: medians
   over all steps.
@@ -44,6 +46,9 @@ import numpy as np
 import yaml
 
 CONTROLLERS = ("ibvs", "mpc", "ppo")
+#: Slack (normalized^2 / s) below which a certificate counts as held; float32 observations
+#: alone move an active certificate by ~1e-8, while gamma h is of order 1e-2 here.
+CERTIFICATE_TOL = 1e-6
 SUMMARY_KEYS = (
     "episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
@@ -101,7 +106,7 @@ class EvalConfig:
             bad("max_steps", "must be a positive integer or null")
         kind = self.controller.split(":", 1)[0]
         if kind not in CONTROLLERS:
-            bad("controller", f"must be one of 'ibvs', 'mpc', 'ppo:PATH'")
+            bad("controller", "must be one of 'ibvs', 'mpc', 'ppo:PATH'")
         if kind == "ppo" and not self.controller.split(":", 1)[1:]:
             bad("controller", "ppo needs a model path, as 'ppo:PATH'")
         from safety import FILTER_MODES
@@ -204,7 +209,7 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         obs, reward, terminated, truncated, info = env.step(action)
         if rows is not None:
             G, g = rows
-            violated = int(np.count_nonzero(G @ info["executed_twist"] < g - 1e-9))
+            violated = int(np.count_nonzero(G @ np.asarray(info["safety"]["twist"]) < g - CERTIFICATE_TOL))
             cert_pairs += len(g)
             cert_viol += violated
             if info["safety"]["intervened"]:
