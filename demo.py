@@ -39,9 +39,12 @@ def main(argv=None):
     controller = IBVSController.from_env(env, gain=1.0)
     obs, info = env.reset(seed=args.seed)
     occluded_steps = 0
+    converged_at = None
     for t in range(env.unwrapped.config.max_steps):
         obs, reward, terminated, truncated, info = env.step(controller.act(obs))
         occluded_steps += int(info["occluded"].any())
+        if info["is_success"] and converged_at is None:
+            converged_at = t + 1
         if t + 1 == args.early_step:
             plt.imsave(out / "camera_early.png", env.render())
         if terminated or truncated:
@@ -49,7 +52,7 @@ def main(argv=None):
     plt.imsave(out / "camera_final.png", env.render())
     env.unwrapped.render_view = "external"
     plt.imsave(out / "external.png", env.render())
-    print(f"steps={t + 1} success={info['is_success']} final_error_px={info['feature_error_px']:.2f} "
+    print(f"steps={t + 1} converged_at_step={converged_at} final_error_px={info['feature_error_px']:.2f} "
           f"occluded_steps={occluded_steps} shield={args.shield} -> pictures in {out}/")
 
 

@@ -232,26 +232,24 @@ def plot_study(results: dict, out: Path) -> None:
     fig.savefig(out / "calibration.png", dpi=90)
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    # conservatism: how much the shield acts, and how far it keeps the obstacle, per noise level
+    panels = (("intervention_rate", "intervention rate"), ("min_distance_px_min", "min Dis over 50 episodes (px)"),
+              ("steps_to_success_mean", "steps to converge (mean)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6))
     for variant in STUDY_VARIANTS:
-        xs, steps, succ = [], [], []
+        rows = []
         for noise in STUDY_NOISE_PX:
             name = (f"calib_{variant}_s0.9" if noise == 3.1622776601683795 else f"noise_{variant}_n{noise:g}")
-            r = results.get(name)
-            if r is None:
-                continue
-            xs.append(noise)
-            steps.append(np.nan if r["steps_to_success_mean"] is None else r["steps_to_success_mean"])
-            succ.append(r["success_rate"])
-        axes[0].plot(xs, steps, "o-", label=variant)
-        axes[1].plot(xs, succ, "o-", label=variant)
-    axes[0].set_xlabel("pixel noise std (px)")
-    axes[0].set_ylabel("steps to converge (mean)")
-    axes[1].set_xlabel("pixel noise std (px)")
-    axes[1].set_ylabel("success rate")
+            if name in results:
+                rows.append((noise, results[name]))
+        for ax, (key, label) in zip(axes, panels):
+            ax.plot([n for n, _ in rows], [np.nan if r[key] is None else r[key] for _, r in rows], "o-",
+                    label=variant)
+            ax.set_xlabel("pixel noise std (px)")
+            ax.set_ylabel(label)
     for ax in axes:
         ax.legend(fontsize=8)
-    fig.suptitle("conservatism at sigma = 0.9")
+    fig.suptitle("conservatism at sigma = 0.9 (MPC expert, 50 episodes per point)")
     fig.tight_layout()
     fig.savefig(out / "conservatism.png", dpi=90)
     plt.close(fig)
