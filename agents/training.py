@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,6 +208,9 @@ class _EnvFactory:
         self.cfg, self.rank, self.monitor_dir = cfg, rank, monitor_dir
 
     def __call__(self):
+        # workers leave Ctrl-C to the main process, which saves the model and closes them
+        # (with DummyVecEnv this runs in the main process, where train() sets the handler later)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         return make_train_env(self.cfg, self.rank, self.monitor_dir)
 
 
@@ -281,15 +285,24 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
     ])
     t0 = time.perf_counter()
     interrupted = False
+    # raise KeyboardInterrupt on Ctrl-C even when SIGINT was inherited as ignored (a job
+    # started in the background by a non-interactive shell)
+    previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         model.learn(total_timesteps=cfg.total_timesteps, callback=callbacks, progress_bar=progress_bar,
                     tb_log_name="ppo")
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
     wall = time.perf_counter() - t0
     model_path = save_policy(model, venv if cfg.vecnormalize else None, cfg, out / "model")
-    venv.close()
-    eval_env.close()
+    for env in (venv, eval_env):
+        try:
+            env.close()
+        except (EOFError, BrokenPipeError, ConnectionResetError):
+            if not interrupted:  # after Ctrl-C the workers may already be gone
+                raise
     result = {"model": str(model_path), "wall_time_s": wall, "timesteps": int(model.num_timesteps),
               "interrupted": interrupted, "steps_per_s": model.num_timesteps / wall if wall > 0 else None}
     if compare and not interrupted and cfg.compare_episodes > 0:

@@ -44,17 +44,48 @@ def test_train_subprocess_tiny_budget(tmp_path):
     assert list((tmp_path / "tb").rglob("events.out.tfevents*")), "no TensorBoard log"
     table = json.loads((tmp_path / "comparison.json").read_text())
     assert set(table) == {"ppo", "mpc"}
-    # the saved policy loads and acts deterministically, identically after a reload
-    from agents.policy import load_policy
-    import gymnasium as gym
-    import occlusion_ibvs_env  # noqa: F401
+    # save/load round trip: a loaded model, saved again and reloaded, gives identical actions
+    import shutil
 
+    import gymnasium as gym
+
+    import occlusion_ibvs_env  # noqa: F401
+    from agents.policy import load_policy
+
+    policy = load_policy(tmp_path / "model.zip")
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    policy.model.save(str(copy / "model"))
+    for side in ("model_vecnormalize.pkl", "model_policy.yaml"):
+        shutil.copy(tmp_path / side, copy / side)
+    reloaded = load_policy(copy / "model.zip")
     env = gym.make("OcclusionIBVS-v0")
     obs, _ = env.reset(seed=0)
-    a1 = load_policy(tmp_path / "model.zip").act(obs)
-    a2 = load_policy(tmp_path / "model.zip").act(obs)
-    np.testing.assert_array_equal(a1, a2)
-    assert a1.shape == (6,) and np.all(np.abs(a1) <= 1.0)
+    for _ in range(20):
+        a1, a2 = policy.act(obs), reloaded.act(obs)
+        np.testing.assert_array_equal(a1, a2)
+        assert a1.shape == (6,) and np.all(np.abs(a1) <= 1.0)
+        obs, *_ = env.step(a1)
+
+
+def test_ctrl_c_still_saves_the_model_and_logs(tmp_path):
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "train.py", "--total-timesteps", "1000000", "--n-envs", "2",
+                             "--out", str(tmp_path), "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list((tmp_path / "tb").rglob("events.out.tfevents*")):
+        time.sleep(1)
+    time.sleep(3)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=240)
+    assert proc.returncode == 0, err[-3000:]
+    assert (tmp_path / "model.zip").is_file() and (tmp_path / "model_vecnormalize.pkl").is_file()
+    result = json.loads((tmp_path / "train_result.json").read_text())
+    assert result["interrupted"] is True and 0 < result["timesteps"] < 1_000_000
+    assert "interrupted" in out
 
 
 def test_train_bad_config_and_cuda_request_exit_with_message(tmp_path):
