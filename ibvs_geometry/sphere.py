@@ -40,6 +40,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ibvs_geometry.interaction import point_interaction_matrix
+
 SPHERE_RADIUS_MODELS = ("disc", "cone")
 
 #: Smoothing of ``rho`` in the cone model (normalized units; 1e-4 is 0.08 px at f = 800).
@@ -89,8 +91,6 @@ def cone_radius_interaction_row(x_o: float, y_o: float, Z_o: float, R: float) ->
         ``(6,)`` row; all zeros when the radius is infinite (the caller must treat that
         state as unsafe).
     """
-    from ibvs_geometry.interaction import point_interaction_matrix
-
     t, tau, _, denom = _cone_terms(x_o, y_o, Z_o, R)
     if not np.isfinite(tau) or denom <= 0.0:
         return np.zeros(6)

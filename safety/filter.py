@@ -243,11 +243,13 @@ class SafetyFilter:
         if res.iterations == 0 and res.feasible and np.array_equal(res.twist, v):
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
         twist = res.twist
-        if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot
+        feasible = res.feasible
+        if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot, and say so
             twist = np.clip(np.nan_to_num(twist), self._lb, ub)
+            feasible = False
         return FilterResult(
             twist=twist,
-            feasible=res.feasible,
+            feasible=feasible,
             intervened=True,
             slack=res.slack,
             max_violation=res.max_violation,

@@ -7,6 +7,8 @@ obstacle's disc) with the obstacle between the camera and the target.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from safety.barriers import ImageState
@@ -55,18 +57,8 @@ def random_state(rng: np.random.Generator, near_occlusion: float = 0.6, num_feat
 
 
 def with_measurement(state: ImageState, features, obstacle_center) -> ImageState:
-    """A copy of ``state`` with other feature and obstacle-centre coordinates."""
-    return ImageState(
-        features=features,
-        depths=state.depths,
-        obstacle_center=obstacle_center,
-        obstacle_depth=state.obstacle_depth,
-        obstacle_radius=state.obstacle_radius,
-        focal_px=state.focal_px,
-        image_bounds=state.image_bounds,
-        obstacle_image_velocity=state.obstacle_image_velocity,
-        obstacle_radius_rate=state.obstacle_radius_rate,
-    )
+    """A copy of ``state`` with other feature and obstacle-centre coordinates (validated)."""
+    return dataclasses.replace(state, features=features, obstacle_center=obstacle_center)
 
 
 def _radius_row_affine(Z_o: float, R: float):
