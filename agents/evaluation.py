@@ -121,22 +121,12 @@ class EvalConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "EvalConfig":
-        path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"eval config file {str(path)!r} does not exist")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"eval config file {str(path)!r} must hold a mapping")
-        data.update({k: v for k, v in overrides.items() if v is not None})
-        return cls.from_dict(data)
+        """Load ``path``; keyword ``overrides`` that are not ``None`` replace its keys."""
+        return cls.from_dict(load_yaml_overrides(path, "eval", overrides))
 
     @classmethod
     def from_dict(cls, data: dict) -> "EvalConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown EvalConfig key(s) {unknown}; valid keys are {sorted(names)}")
-        return cls(**data)
+        return dataclass_from_dict(cls, data)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -145,6 +135,31 @@ class EvalConfig:
     def label(self) -> str:
         """``name``, or ``<controller>+<shield>`` when no name is set."""
         return self.name or f"{self.controller}+{self.shield}"
+
+
+def load_yaml_overrides(path: str | Path, kind: str, overrides: dict) -> dict:
+    """The mapping in the YAML file ``path``, updated with the non-``None`` ``overrides``.
+
+    Raises:
+        ValueError: if the file is missing or does not hold a mapping.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{kind} config file {str(path)!r} does not exist")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{kind} config file {str(path)!r} must hold a mapping")
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    return data
+
+
+def dataclass_from_dict(cls, data: dict):
+    """``cls(**data)``, refusing keys that are not fields of ``cls`` with a message naming them."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} key(s) {unknown}; valid keys are {sorted(names)}")
+    return cls(**data)
 
 
 # ---------------------------------------------------------------------- building blocks

@@ -106,18 +106,10 @@ class TrainConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "TrainConfig":
-        path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"train config file {str(path)!r} does not exist")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"train config file {str(path)!r} must hold a mapping")
-        data.update({k: v for k, v in overrides.items() if v is not None})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig key(s) {unknown}; valid keys are {sorted(names)}")
-        return cls(**data)
+        """Load ``path``; keyword ``overrides`` that are not ``None`` replace its keys."""
+        from agents.evaluation import dataclass_from_dict, load_yaml_overrides
+
+        return dataclass_from_dict(cls, load_yaml_overrides(path, "train", overrides))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
