@@ -289,18 +289,31 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
         signal.signal(signal.SIGINT, previous_handler)
     wall = time.perf_counter() - t0
     model_path = save_policy(model, venv if cfg.vecnormalize else None, cfg, out / "model")
-    for env in (venv, eval_env):
-        try:
-            env.close()
-        except (EOFError, BrokenPipeError, ConnectionResetError):
-            if not interrupted:  # after Ctrl-C the workers may already be gone
-                raise
+    if interrupted:
+        # Ctrl-C may land between two workers' replies: a graceful close would wait for a
+        # reply that never comes, so the workers are terminated instead
+        _terminate_workers(venv)
+        _terminate_workers(eval_env)
+    else:
+        venv.close()
+        eval_env.close()
     result = {"model": str(model_path), "wall_time_s": wall, "timesteps": int(model.num_timesteps),
               "interrupted": interrupted, "steps_per_s": model.num_timesteps / wall if wall > 0 else None}
     if compare and not interrupted and cfg.compare_episodes > 0:
         result["comparison"] = compare_with_mpc(cfg, model_path, out)
     (out / "train_result.json").write_text(json.dumps(result, indent=2, default=str))
     return result
+
+
+def _terminate_workers(vec_env) -> None:
+    """Kill the worker processes under (possibly wrapped) ``SubprocVecEnv`` ``vec_env``."""
+    while vec_env is not None and not hasattr(vec_env, "processes"):
+        vec_env = getattr(vec_env, "venv", None)
+    for proc in getattr(vec_env, "processes", []):
+        proc.terminate()
+        proc.join(timeout=5)
+    if vec_env is not None:
+        vec_env.closed = True
 
 
 def save_policy(model, vecnormalize, cfg: TrainConfig, stem: Path) -> Path:
