@@ -94,14 +94,8 @@ class EvalConfig:
         def bad(name, why):
             raise ValueError(f"EvalConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
 
-        for name in ("episodes",):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                bad(name, "must be a positive integer")
-        for name in ("seed", "workers", "plot_episode", "early_step"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                bad(name, "must be an integer >= 0")
+        check_integer_fields(self, positive=("episodes",), nonnegative=("seed", "workers", "plot_episode",
+                                                                      "early_step"))
         if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps <= 0):
             bad("max_steps", "must be a positive integer or null")
         kind = self.controller.split(":", 1)[0]
@@ -135,6 +129,17 @@ class EvalConfig:
     def label(self) -> str:
         """``name``, or ``<controller>+<shield>`` when no name is set."""
         return self.name or f"{self.controller}+{self.shield}"
+
+
+def check_integer_fields(cfg, positive=(), nonnegative=()) -> None:
+    """Raise ``ValueError`` naming the first field of ``cfg`` that is not a positive
+    (resp. non-negative) integer; booleans do not count as integers."""
+    for names, ok, why in ((positive, lambda v: v > 0, "a positive integer"),
+                           (nonnegative, lambda v: v >= 0, "an integer >= 0")):
+        for name in names:
+            v = getattr(cfg, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not ok(v):
+                raise ValueError(f"{type(cfg).__name__}.{name} = {v!r} is invalid: must be {why}")
 
 
 def load_yaml_overrides(path: str | Path, kind: str, overrides: dict) -> dict:

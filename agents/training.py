@@ -76,14 +76,11 @@ class TrainConfig:
         def bad(name, why):
             raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
 
-        for name in ("total_timesteps", "n_envs", "eval_freq", "eval_episodes", "checkpoint_freq"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                bad(name, "must be a positive integer")
-        for name in ("seed", "compare_episodes", "compare_seed", "compare_workers"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                bad(name, "must be an integer >= 0")
+        from agents.evaluation import check_integer_fields
+
+        check_integer_fields(self, positive=("total_timesteps", "n_envs", "eval_freq", "eval_episodes",
+                                             "checkpoint_freq"),
+                             nonnegative=("seed", "compare_episodes", "compare_seed", "compare_workers"))
         if self.device not in ("cpu", "cuda", "auto"):
             bad("device", "must be 'cpu', 'cuda' or 'auto'")
         if not (isinstance(self.residual_scale, (int, float)) and math.isfinite(self.residual_scale)
