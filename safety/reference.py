@@ -12,7 +12,8 @@ directly from its definition in :mod:`safety.barriers` as a disciplined convex p
 
 Two builds are offered: :func:`solve_rebuild` constructs a fresh problem each call (what
 typical research code does) and :class:`DPPProjector` builds a parametrised problem once
-and only updates parameter values (cvxpy's DPP fast path).
+per filter and feature count and only updates parameter values (cvxpy's DPP fast path);
+it covers every mode, with or without FoV rows, either radius model and obstacle drift.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from safety.filter import SafetyFilter
 from safety.barriers import (  # noqa: I001
+    ROBUST_NORM_EPS,
     ImageState,
     _cbc_from_terms,
     _prcbc_from_terms,
@@ -42,6 +44,13 @@ CLARABEL_TIGHT = {
     "iterative_refinement_max_iter": 50,
     "max_iter": 400,
 }
+
+
+#: Modes :class:`DPPProjector` builds (every mode the filter solves).
+_DPP_MODES = ("cbc", "prcbc", "prcbc_tight", "prcbc_robust")
+
+#: Norm terms per feature in :func:`safety.barriers.robust_coefficients`.
+_ROBUST_TERMS = 5
 
 
 def _cp():
@@ -105,50 +114,137 @@ def solve_rebuild(filt: SafetyFilter, state: ImageState, v_ref, solver_opts: dic
 
 
 class DPPProjector:
-    """A parametrised (DPP) cvxpy problem for one mode and feature count, built once.
+    """A parametrised (DPP) cvxpy problem for one filter and feature count, built once.
 
-    Supported modes: ``cbc`` and ``prcbc`` (the paper's two), with ``fov=False`` and no
-    drift; parameters are the certificate data and ``v_ref``.
+    Every solved mode of :data:`safety.filter.FILTER_MODES` (``cbc``, ``prcbc``,
+    ``prcbc_tight``, ``prcbc_robust``), with or without the field-of-view rows, either
+    radius model and with or without obstacle drift. The problem's structure depends only
+    on the mode, ``fov`` and ``num_features``; the certificate data and ``v_ref`` are
+    :class:`cvxpy.Parameter` values set by :meth:`solve` (drift and the radius model only
+    change those values). Written, like :func:`_constraints`, from the definitions in
+    :mod:`safety.barriers`:
+
+    * ``cbc`` / FoV: ``G V >= g`` with ``G``, ``g`` parameters;
+    * ``prcbc``: ``||P_i V||^2 + b_i V + c_i <= 0`` with ``P_i = DL_i / gamma``;
+    * ``prcbc_tight``: ``p + q = P_i V + p_i``,
+      ``||p||^2 / gamma + 2 r ||q|| <= q_i V + c0_i`` (``gamma``, ``r`` filter constants);
+    * ``prcbc_robust``: epigraph variables ``s_ik >= ||(M_ik V + n_ik, eps)||`` and
+      ``q_i V + c0_i >= sum_k alpha_ik s_ik`` with ``alpha >= 0`` a parameter.
+      ``alpha_ik * norm(M_ik V + ...)`` with both ``alpha`` and ``M`` parameters is not DPP;
+      the epigraph form is (a parameter times a variable) and is equivalent because
+      ``alpha >= 0``. The other DPP form, the scaled norm
+      ``||(alpha M V + alpha n, alpha eps)||`` with the products as parameters, gave
+      clarabel ``NumericalError`` on 12 of 60 states of :func:`safety.testing.random_state`
+      under :data:`CLARABEL_TIGHT` (its cone rows are scaled by ``alpha``, 1e-5 to 1e-2),
+      the epigraph form on none; it is also how cvxpy canonicalises
+      :func:`solve_rebuild`'s constant ``alpha`` times a norm.
     """
 
     def __init__(self, filt: SafetyFilter, num_features: int, solver_opts: dict | None = None):
         cp = _cp()
-        if filt.mode not in ("cbc", "prcbc") or filt.fov or filt.obstacle_drift:
-            raise ValueError("DPPProjector supports mode 'cbc' or 'prcbc' without fov or drift")
+        mode = filt.mode
+        if mode not in _DPP_MODES:
+            raise ValueError(f"DPPProjector supports modes {_DPP_MODES}, got {mode!r}")
+        m = int(num_features)
+        if m < 1:
+            raise ValueError(f"num_features must be >= 1, got {num_features!r}")
         self.cp = cp
         self.filt = filt
-        m = num_features
-        self.V = cp.Variable(6)
+        self.num_features = m
+        V = self.V = cp.Variable(6)
         self.v_ref = cp.Parameter(6)
-        cons = [self.V <= filt.v_max, self.V >= -filt.v_max]
-        if filt.mode == "cbc":
+        cons = [V <= filt.v_max, V >= -filt.v_max]
+        if mode == "cbc":
             self.G = cp.Parameter((m, 6))
             self.g = cp.Parameter(m)
-            cons.append(self.G @ self.V >= self.g)
-        else:
-            self.DLs = [cp.Parameter((2, 6)) for _ in range(m)]
+            cons.append(self.G @ V >= self.g)
+        elif mode == "prcbc":
+            self.P = [cp.Parameter((2, 6)) for _ in range(m)]
             self.b = cp.Parameter((m, 6))
             self.c = cp.Parameter(m)
             for i in range(m):
-                cons.append(cp.sum_squares(self.DLs[i] @ self.V) + self.b[i] @ self.V + self.c[i] <= 0)
-        self.prob = cp.Problem(cp.Minimize(cp.sum_squares(self.V - self.v_ref)), cons)
+                cons.append(cp.sum_squares(self.P[i] @ V) + self.b[i] @ V + self.c[i] <= 0)
+        elif mode == "prcbc_tight":
+            gamma, r = filt.gamma, filt.tight_radius
+            self.P = [cp.Parameter((2, 6)) for _ in range(m)]
+            self.p = cp.Parameter((m, 2))
+            self.q = cp.Parameter((m, 6))
+            self.c0 = cp.Parameter(m)
+            for i in range(m):
+                pv = cp.Variable(2)
+                qv = cp.Variable(2)
+                cons += [
+                    pv + qv == self.P[i] @ V + self.p[i],
+                    cp.sum_squares(pv) / gamma + 2.0 * r * cp.norm(qv) <= self.q[i] @ V + self.c0[i],
+                ]
+        else:  # prcbc_robust
+            K = _ROBUST_TERMS
+            eps = np.array([ROBUST_NORM_EPS])
+            self.M = [[cp.Parameter((4, 6)) for _ in range(K)] for _ in range(m)]
+            self.n = [[cp.Parameter(4) for _ in range(K)] for _ in range(m)]
+            self.alpha = cp.Parameter((m, K), nonneg=True)
+            self.q = cp.Parameter((m, 6))
+            self.c0 = cp.Parameter(m)
+            s = cp.Variable((m, K))
+            for i in range(m):
+                for k in range(K):
+                    cons.append(cp.norm(cp.hstack([self.M[i][k] @ V + self.n[i][k], eps])) <= s[i, k])
+                cons.append(self.q[i] @ V + self.c0[i] >= self.alpha[i] @ s[i])
+        if filt.fov:
+            self.G_fov = cp.Parameter((4 * m, 6))
+            self.g_fov = cp.Parameter(4 * m)
+            cons.append(self.G_fov @ V >= self.g_fov)
+        self.prob = cp.Problem(cp.Minimize(cp.sum_squares(V - self.v_ref)), cons)
         self.opts = CLARABEL_TIGHT if solver_opts is None else solver_opts
 
-    def solve(self, state: ImageState, v_ref):
-        cp = self.cp
+    def set_parameters(self, state: ImageState, v_ref) -> None:
+        """Write the certificate data of ``state`` and ``v_ref`` into the parameters."""
         f = self.filt
-        t = barrier_terms(state, f.radius_model, False)
-        self.v_ref.value = np.asarray(v_ref, float)
-        if f.mode == "cbc":
-            G, g = _cbc_from_terms(t, f.gamma)
+        m = self.num_features
+        if state.num_features != m:
+            raise ValueError(f"this DPPProjector was built for {m} features, the state has {state.num_features}")
+        self.v_ref.value = np.asarray(v_ref, float).reshape(6)
+        mode = f.mode
+        if mode == "cbc":
+            G, g = _cbc_from_terms(barrier_terms(state, f.radius_model, f.obstacle_drift), f.gamma)
             self.G.value = G
             self.g.value = g
-        else:
+        elif mode == "prcbc":
+            t = barrier_terms(state, f.radius_model, f.obstacle_drift)
             _, b, c = _prcbc_from_terms(t, f.gamma, f.halfwidth)
-            for i, P in enumerate(self.DLs):
-                P.value = t.DL[i] / f.gamma
+            for i in range(m):
+                self.P[i].value = t.DL[i] / f.gamma
             self.b.value = b
             self.c.value = c
+        elif mode == "prcbc_tight":
+            tc = tight_coefficients(state, f.gamma, f.tight_radius, f.radius_model, f.obstacle_drift)
+            for i in range(m):
+                self.P[i].value = tc.P[i]
+            self.p.value = tc.p
+            self.q.value = tc.q
+            self.c0.value = tc.c0
+        else:
+            rc = robust_coefficients(state, f.gamma, f.robust_radius, f.radius_model, f.obstacle_drift)
+            if rc.alpha.shape[1] != _ROBUST_TERMS:
+                raise ValueError(f"expected {_ROBUST_TERMS} robust terms per feature, got {rc.alpha.shape[1]}")
+            if rc.eps != ROBUST_NORM_EPS:
+                raise ValueError(f"robust eps {rc.eps!r} differs from the {ROBUST_NORM_EPS!r} built in")
+            for i in range(m):
+                for k in range(_ROBUST_TERMS):
+                    self.M[i][k].value = rc.M[i, k]
+                    self.n[i][k].value = rc.n[i, k]
+            self.alpha.value = rc.alpha  # cvxpy rejects a negative value (nonneg=True)
+            self.q.value = rc.q
+            self.c0.value = rc.c0
+        if f.fov:
+            Gf, gf = fov_rows(state, f.gamma, f.fov_shift)
+            self.G_fov.value = Gf
+            self.g_fov.value = gf
+
+    def solve(self, state: ImageState, v_ref):
+        """Solve at ``state``; returns ``(V, status)`` like :func:`solve_rebuild`."""
+        cp = self.cp
+        self.set_parameters(state, v_ref)
         try:
             self.prob.solve(solver=cp.CLARABEL, **self.opts)
         except cp.error.SolverError:

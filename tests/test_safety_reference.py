@@ -1,0 +1,91 @@
+"""safety.reference: the parametrised (DPP) cvxpy problem agrees with the per-call rebuild."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from safety import FILTER_MODES, SafetyFilter
+from safety.testing import DEFAULT_NOISE_STD, random_state
+
+pytest.importorskip("cvxpy")
+pytest.importorskip("clarabel")
+
+from safety.reference import DPPProjector, solve_rebuild  # noqa: E402
+
+VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+SOLVED_MODES = [m for m in FILTER_MODES if m != "none"]
+#: Each case draws states until ``WANT`` of them are solved to "optimal" by both builds
+#: (clarabel reports about half of these near-occlusion states "optimal_inaccurate" under
+#: CLARABEL_TIGHT), giving up after ``MAX_STATES``.
+WANT = 3
+MAX_STATES = 30
+
+
+def _filter(mode, fov=False, radius_model="disc", drift=False):
+    return SafetyFilter(
+        mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+        fov=fov, radius_model=radius_model, obstacle_drift=drift,
+    )
+
+
+def _with_drift(st, rng):
+    return replace(st, obstacle_image_velocity=rng.normal(size=2) * 0.05, obstacle_radius_rate=float(rng.normal() * 0.01))
+
+
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+@pytest.mark.parametrize("fov", [False, True], ids=["nofov", "fov"])
+@pytest.mark.parametrize(
+    "radius_model, drift", [("disc", False), ("disc", True), ("cone", False), ("cone", True)],
+    ids=["disc", "disc-drift", "cone", "cone-drift"],
+)
+def test_dpp_matches_rebuild(mode, fov, radius_model, drift):
+    filt = _filter(mode, fov=fov, radius_model=radius_model, drift=drift)
+    dpp = DPPProjector(filt, 4)
+    assert dpp.prob.is_dpp()
+    seed = 1000 + 100 * SOLVED_MODES.index(mode) + 10 * fov + 2 * (radius_model == "cone") + drift
+    rng = np.random.default_rng(seed)
+    compared = tried = 0
+    while compared < WANT and tried < MAX_STATES:
+        tried += 1
+        st = random_state(rng)
+        if drift:
+            st = _with_drift(st, rng)
+        v_ref = rng.uniform(-1.2, 1.2, 6) * VMAX
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            V, status = solve_rebuild(filt, st, v_ref)
+            Vd, status_d = dpp.solve(st, v_ref)  # the same problem object, re-parametrised
+        # a proof of infeasibility from one build must not meet an optimum of the other
+        assert {status, status_d} != {"optimal", "infeasible"}, (status, status_d)
+        if status == "optimal" and status_d == "optimal":
+            compared += 1
+            np.testing.assert_allclose(Vd, V, rtol=0, atol=1e-6)
+    assert compared >= WANT, f"only {compared} of {tried} states solved to 'optimal' by both builds"
+
+
+def test_dpp_other_feature_count_and_errors():
+    filt = _filter("prcbc_robust", fov=True)
+    dpp = DPPProjector(filt, 3)
+    assert dpp.prob.is_dpp()
+    rng = np.random.default_rng(7)
+    compared = tried = 0
+    while compared < 2 and tried < MAX_STATES:
+        tried += 1
+        st = random_state(rng, num_features=3)
+        v_ref = rng.uniform(-1.2, 1.2, 6) * VMAX
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            V, status = solve_rebuild(filt, st, v_ref)
+            Vd, status_d = dpp.solve(st, v_ref)
+        if status == "optimal" and status_d == "optimal":
+            compared += 1
+            np.testing.assert_allclose(Vd, V, rtol=0, atol=1e-6)
+    assert compared >= 2, f"only {compared} of {tried} states solved to 'optimal' by both builds"
+    with pytest.raises(ValueError, match="features"):
+        dpp.solve(random_state(rng, num_features=4), np.zeros(6))
+    with pytest.raises(ValueError, match="modes"):
+        DPPProjector(_filter("none"), 4)
