@@ -1,31 +1,65 @@
-"""Shield benchmark: median ``SafetyFilter.project`` time per mode vs cvxpy (clarabel).
+"""Shield benchmark: ``SafetyFilter.project`` time per mode vs cvxpy (clarabel).
 
 Usage::
 
-    python benchmarks/bench_shield.py [--states 300] [--cvxpy-states 60] [--seed 0] [--out benchmarks/results/shield.json]
+    python benchmarks/bench_shield.py [--states 300] [--cvxpy-states 100] [--repeats 3] [--seed 0]
+        [--rollout-episodes 2] [--rollout-states 200] [--out benchmarks/results/shield.json]
 
-For seeded random states (:func:`safety.testing.random_state`, 60% near occlusion) and
-references uniform in 1.2x the twist box, it times ``project`` for each mode. In the same
-run it solves the same problems with cvxpy + clarabel, built from scratch per call
-("rebuild", what typical research code does) and, for the paper's two modes, as a
-parametrised DPP problem built once ("dpp"), checks that the answers agree, and writes
-medians and speed-up ratios to JSON. Medians are reported over all calls and over the calls
-where the shield intervened (the reference was unsafe and a solve was needed).
+What is measured (all times are wall-clock ``time.perf_counter`` around one call, in one
+process, one thread; ``project`` includes building the constraints from the state):
+
+Shield alone (``median_us``, ``median_intervened_us``, ``p90_us``)
+    For every state, ``filt.project(state, v_ref)`` is called ``--repeats`` times in a
+    row and the per-state time is the minimum. ``median_us`` / ``p90_us`` are over all
+    states, ``median_intervened_us`` over the states where the shield intervened (the
+    reference was unsafe and a solve was needed).
+
+Shield vs cvxpy (the first ``--cvxpy-states`` states of the same list)
+    The same problem solved with cvxpy + clarabel (:data:`safety.reference.CLARABEL_TIGHT`)
+    two ways, both written independently from the mode definitions
+    (:mod:`safety.reference`): ``rebuild`` constructs a fresh problem per call (what
+    typical research code does); ``dpp`` is a parametrised :class:`DPPProjector` built once
+    per filter and feature count, which only updates parameter values per call (cvxpy's
+    fast path). The DPP problem is built and solved once on the subset's first state
+    before timing, so its one-off canonicalisation is not in the per-call time (it is
+    recorded as ``cvxpy_dpp_setup_ms``). Then, for each state, ``--repeats`` rounds of
+    ``project``, ``rebuild``, ``dpp`` are interleaved (one schedule for all three, so
+    changes in machine load hit them alike) and each one's per-state time is the minimum
+    over the rounds: the same statistic as the shield-alone loop. Over those same states:
+
+    * ``shield_median_us_on_cvxpy_subset``, ``cvxpy_rebuild_median_us``,
+      ``cvxpy_dpp_median_us``: medians of the per-state times;
+      ``shield_alone_median_us_on_cvxpy_subset`` is the median, over the same states, of
+      the shield-alone loop's times (repeats back to back, not interleaved);
+    * ``ratio_rebuild`` / ``ratio_dpp``: median(cvxpy per-state time) / median(shield
+      per-state time), the ratio of the medians;
+    * ``ratio_rebuild_per_state_median`` / ``ratio_dpp_per_state_median``: median over the
+      states of (cvxpy time / shield time) for the same state;
+    * ``back_to_back``: the same medians and ratios from a second schedule on the same
+      states, where each function's ``--repeats`` calls run in a row (min) before the next
+      function's. Interleaving puts every shield call right after a cvxpy call, which
+      costs the shield (tens of microseconds against milliseconds) a larger share of
+      cold caches than it costs cvxpy; the two schedules bracket the effect;
+    * ``max_abs_twist_difference``: the largest ``max_j |V_j - V_cvxpy,j|`` over both cvxpy
+      answers, taken where the shield reports feasible and clarabel "optimal"
+      (``max_abs_twist_difference_rebuild`` / ``_dpp`` separately; ``compared`` and
+      ``compared_dpp`` count those states); ``cvxpy_status_counts`` lists clarabel's
+      statuses (near-occlusion states are often "optimal_inaccurate" under the tight
+      tolerances, and are then not compared).
 
 Two state distributions, both in the JSON:
 
 ``"modes"`` (``random``)
-    the seeded random states above: deliberately hard (60% near occlusion, references up
-    to 1.2x the box, many infeasible), with the paper-exact filter settings
-    (``fov=False``, disc radius, no drift), so cvxpy DPP applies to cbc/prcbc.
+    seeded random states (:func:`safety.testing.random_state`, 60% near occlusion) with
+    references uniform in 1.2x the twist box: deliberately hard (many infeasible), with
+    the paper-exact filter settings (``fov=False``, disc radius, no drift).
 ``"closed_loop"``
     states recorded from seeded closed-loop rollouts of ``OcclusionIBVS-v0`` with
     ``agents.MPCController.from_env(env)`` behind ``safety.PrCBCSafetyWrapper(env,
     mode=...)`` at its default settings (fov rows, cone radius, obstacle drift): at every
     step where the obstacle is in front, the ``ImageState`` the wrapper builds
-    (``wrapper.image_state(obs)``) and the ``v_ref`` it receives. Timed with the
-    wrapper's own filter. cvxpy DPP does not support fov/drift, so only the rebuild ratio
-    is reported there.
+    (``wrapper.image_state(obs)``) and the ``v_ref`` it receives, ``--rollout-states`` of
+    them evenly spaced. Timed with the wrapper's own filter, against both cvxpy builds.
 """
 
 from __future__ import annotations
@@ -36,6 +70,7 @@ import platform
 import sys
 import time
 import warnings
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +120,11 @@ def _record_closed_loop(mode, args):
     return wrapper.filter, recorded
 
 
-def _bench(filt, problems, dpp, args, tqdm, label) -> dict:
+def _us(x):
+    return 1e6 * float(x)
+
+
+def _bench(filt, problems, args, tqdm, label) -> dict:
     times, t_int, n_inf = [], [], 0
     for st, v in tqdm(problems, desc=f"{label:13s} shield", leave=False):
         best = np.inf
@@ -98,62 +137,143 @@ def _bench(filt, problems, dpp, args, tqdm, label) -> dict:
         n_inf += int(not res.feasible)
     rec = {
         "states": len(problems),
-        "median_us": 1e6 * float(np.median(times)),
-        "median_intervened_us": 1e6 * float(np.median(t_int)) if t_int else None,
-        "p90_us": 1e6 * float(np.percentile(times, 90)),
+        "median_us": _us(np.median(times)),
+        "median_intervened_us": _us(np.median(t_int)) if t_int else None,
+        "p90_us": _us(np.percentile(times, 90)),
         "intervened_fraction": len(t_int) / len(times),
         "infeasible": n_inf,
     }
-    # cvxpy, same problems (a subset: it is slow)
-    t_rb, t_dpp, t_sh, errs = [], [], [], []
-    for st, v in tqdm(problems[: args.cvxpy_states], desc=f"{label:13s} cvxpy", leave=False):
-        res, dt = _timed(filt.project, st, v)
-        t_sh.append(dt)
-        (V, status), dt = _timed(solve_rebuild, filt, st, v)
-        t_rb.append(dt)
-        if dpp is not None:
+    sub = problems[: args.cvxpy_states]
+    if not sub:
+        return rec
+    # cvxpy on the same problems (a subset: it is slow). One DPP problem per feature count,
+    # built and solved once before timing (its canonicalisation is a one-off cost).
+    dpps, setup = {}, []
+    for st, v in sub:
+        m = st.num_features
+        if m not in dpps:
+            t0 = time.perf_counter()
+            dpps[m] = DPPProjector(filt, m)
+            dpps[m].solve(st, v)
+            setup.append(time.perf_counter() - t0)
+    t_sh, t_rb, t_dpp = [], [], []
+    err_rb, err_dpp = [], []
+    statuses_rb, statuses_dpp = Counter(), Counter()
+    for st, v in tqdm(sub, desc=f"{label:13s} cvxpy", leave=False):
+        dpp = dpps[st.num_features]
+        b_sh = b_rb = b_dpp = np.inf
+        for _ in range(args.repeats):  # interleaved rounds, min of each
+            res, dt = _timed(filt.project, st, v)
+            b_sh = min(b_sh, dt)
+            (V, status), dt = _timed(solve_rebuild, filt, st, v)
+            b_rb = min(b_rb, dt)
             (Vd, status_d), dt = _timed(dpp.solve, st, v)
-            t_dpp.append(dt)
-        if status == "optimal" and res.feasible:
-            errs.append(float(np.abs(V - res.twist).max()))
+            b_dpp = min(b_dpp, dt)
+        t_sh.append(b_sh)
+        t_rb.append(b_rb)
+        t_dpp.append(b_dpp)
+        statuses_rb[status] += 1
+        statuses_dpp[status_d] += 1
+        if res.feasible and status == "optimal":
+            err_rb.append(float(np.abs(V - res.twist).max()))
+        if res.feasible and status_d == "optimal":
+            err_dpp.append(float(np.abs(Vd - res.twist).max()))
+    # Second schedule, back to back: for each state, --repeats calls of one function in a
+    # row (min), then the next function. Each function then runs on its own warm caches;
+    # in the interleaved rounds above every shield call follows a cvxpy call.
+    b2b = {"shield": [], "rebuild": [], "dpp": []}
+    fns = {"shield": filt.project, "rebuild": lambda st, v: solve_rebuild(filt, st, v)}
+    for st, v in tqdm(sub, desc=f"{label:13s} cvxpy b2b", leave=False):
+        for name, fn in (*fns.items(), ("dpp", dpps[st.num_features].solve)):
+            b2b[name].append(min(_timed(fn, st, v)[1] for _ in range(args.repeats)))
+    t_sh, t_rb, t_dpp = np.array(t_sh), np.array(t_rb), np.array(t_dpp)
     shield_sub = float(np.median(t_sh))
-    rec["cvxpy_rebuild_median_us"] = 1e6 * float(np.median(t_rb))
+    rec["cvxpy_states"] = len(sub)
+    rec["cvxpy_repeats"] = args.repeats
+    rec["shield_median_us_on_cvxpy_subset"] = _us(shield_sub)
+    # the same states' times from the shield-alone loop (back-to-back repeats), to show
+    # what the interleaving itself costs the shield
+    rec["shield_alone_median_us_on_cvxpy_subset"] = _us(np.median(times[: len(sub)]))
+    rec["cvxpy_rebuild_median_us"] = _us(np.median(t_rb))
+    rec["cvxpy_dpp_median_us"] = _us(np.median(t_dpp))
     rec["ratio_rebuild"] = float(np.median(t_rb)) / shield_sub
-    if t_dpp:
-        rec["cvxpy_dpp_median_us"] = 1e6 * float(np.median(t_dpp))
-        rec["ratio_dpp"] = float(np.median(t_dpp)) / shield_sub
-    rec["shield_median_us_on_cvxpy_subset"] = 1e6 * shield_sub
+    rec["ratio_dpp"] = float(np.median(t_dpp)) / shield_sub
+    rec["ratio_rebuild_per_state_median"] = float(np.median(t_rb / t_sh))
+    rec["ratio_dpp_per_state_median"] = float(np.median(t_dpp / t_sh))
+    bs, br, bd = (np.array(b2b[k]) for k in ("shield", "rebuild", "dpp"))
+    rec["back_to_back"] = {
+        "shield_median_us": _us(np.median(bs)),
+        "cvxpy_rebuild_median_us": _us(np.median(br)),
+        "cvxpy_dpp_median_us": _us(np.median(bd)),
+        "ratio_rebuild": float(np.median(br) / np.median(bs)),
+        "ratio_dpp": float(np.median(bd) / np.median(bs)),
+        "ratio_rebuild_per_state_median": float(np.median(br / bs)),
+        "ratio_dpp_per_state_median": float(np.median(bd / bs)),
+    }
+    rec["cvxpy_dpp_setup_ms"] = 1e3 * float(max(setup))
+    errs = err_rb + err_dpp
     rec["max_abs_twist_difference"] = max(errs) if errs else None
-    rec["compared"] = len(errs)
+    rec["max_abs_twist_difference_rebuild"] = max(err_rb) if err_rb else None
+    rec["max_abs_twist_difference_dpp"] = max(err_dpp) if err_dpp else None
+    rec["compared"] = len(err_rb)
+    rec["compared_dpp"] = len(err_dpp)
+    rec["cvxpy_status_counts"] = {"rebuild": dict(statuses_rb), "dpp": dict(statuses_dpp)}
     return rec
 
 
 def _print_table(title, modes):
     print(title)
-    print(f"{'mode':14s} {'median':>9s} {'med.int':>9s} {'rebuild':>10s} {'x':>6s} {'dpp':>9s} {'x':>6s} {'max|dV|':>9s} {'infeas':>7s}")
+    print(
+        f"{'mode':14s} {'median':>9s} {'med.int':>9s} {'subset':>9s} {'rebuild':>10s} {'x':>6s} {'x/st':>6s} "
+        f"{'dpp':>9s} {'x':>6s} {'x/st':>6s} {'max|dV|':>9s} {'cmp':>5s} {'infeas':>7s}"
+    )
     for mode, r in modes.items():
-        dpp = f"{r['cvxpy_dpp_median_us']:9.0f} {r['ratio_dpp']:6.1f}" if "ratio_dpp" in r else f"{'-':>9s} {'-':>6s}"
         mi = r["median_intervened_us"]
         mi = f"{mi:8.1f}u" if mi is not None else f"{'-':>9s}"
-        dv = r["max_abs_twist_difference"]
-        dv = f"{dv:9.1e}" if dv is not None else f"{'-':>9s}"
-        print(
-            f"{mode:14s} {r['median_us']:8.1f}u {mi} {r['cvxpy_rebuild_median_us']:9.0f}u {r['ratio_rebuild']:6.1f} "
-            f"{dpp} {dv} {r['infeasible']:3d}/{r['states']}"
-        )
+        if "ratio_rebuild" in r:
+            cv = (
+                f"{r['shield_median_us_on_cvxpy_subset']:8.1f}u "
+                f"{r['cvxpy_rebuild_median_us']:9.0f}u {r['ratio_rebuild']:6.1f} {r['ratio_rebuild_per_state_median']:6.1f} "
+                f"{r['cvxpy_dpp_median_us']:8.0f}u {r['ratio_dpp']:6.1f} {r['ratio_dpp_per_state_median']:6.1f}"
+            )
+            dv = r["max_abs_twist_difference"]
+            dv = f"{dv:9.1e}" if dv is not None else f"{'-':>9s}"
+            cmp_ = f"{r['compared']:2d}/{r['compared_dpp']:<2d}"
+        else:
+            cv = " ".join(f"{'-':>{w}s}" for w in (9, 10, 6, 6, 9, 6, 6))
+            dv, cmp_ = f"{'-':>9s}", f"{'-':>5s}"
+        print(f"{mode:14s} {r['median_us']:8.1f}u {mi} {cv} {dv} {cmp_} {r['infeasible']:3d}/{r['states']}")
+    print(
+        "  median/med.int: shield alone, all states / intervened; subset: shield median on the cvxpy subset, "
+        "interleaved with the cvxpy calls; x = ratio of medians, x/st = median per-state ratio; "
+        "cmp = states compared (rebuild/dpp)"
+    )
+    bb = [(mode, r["back_to_back"]) for mode, r in modes.items() if "back_to_back" in r]
+    if bb:
+        print("  back to back (each function's repeats in a row) on the same subset:")
+        for mode, b in bb:
+            print(
+                f"  {mode:14s} shield {b['shield_median_us']:8.1f}u  rebuild {b['cvxpy_rebuild_median_us']:7.0f}u "
+                f"x{b['ratio_rebuild']:6.1f}  dpp {b['cvxpy_dpp_median_us']:6.0f}u x{b['ratio_dpp']:6.1f}"
+            )
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=300)
-    ap.add_argument("--cvxpy-states", type=int, default=60)
-    ap.add_argument("--repeats", type=int, default=3, help="timing repeats per state (min taken)")
+    ap.add_argument("--cvxpy-states", type=int, default=100, help="states (the first ones) also solved with cvxpy")
+    ap.add_argument(
+        "--repeats", type=int, default=3,
+        help="timing repeats per state (min taken); interleaved shield/rebuild/dpp rounds on the cvxpy subset",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--gamma", type=float, default=2.0)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "shield.json")
     ap.add_argument("--rollout-episodes", type=int, default=2, help="closed-loop episodes per mode (0: skip)")
     ap.add_argument("--rollout-states", type=int, default=200, help="closed-loop states kept per mode (evenly spaced)")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
@@ -167,6 +287,13 @@ def main(argv=None) -> dict:
         "python": platform.python_version(),
         "states": args.states,
         "cvxpy_states": args.cvxpy_states,
+        "repeats": args.repeats,
+        "timing": (
+            "per-state time = min over --repeats calls; on the cvxpy subset shield, rebuild and dpp calls are "
+            "interleaved in each round; ratio_* = median(cvxpy per-state) / median(shield per-state) on the same "
+            "states, ratio_*_per_state_median = median of per-state ratios; back_to_back: the same with each "
+            "function's repeats run in a row; DPP built and solved once before timing"
+        ),
         "gamma": args.gamma,
         "v_max": VMAX.tolist(),
         "modes": {},
@@ -174,8 +301,7 @@ def main(argv=None) -> dict:
     warnings.simplefilter("ignore")
     for mode in [m for m in FILTER_MODES if m != "none"]:
         filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
-        dpp = DPPProjector(filt, 4) if mode in ("cbc", "prcbc") else None
-        results["modes"][mode] = _bench(filt, problems, dpp, args, tqdm, mode)
+        results["modes"][mode] = _bench(filt, problems, args, tqdm, mode)
     if args.rollout_episodes > 0:
         results["closed_loop"] = {
             "description": "states from seeded MPC rollouts of OcclusionIBVS-v0 behind PrCBCSafetyWrapper(mode) defaults, obstacle in front",
@@ -185,7 +311,7 @@ def main(argv=None) -> dict:
         }
         for mode in [m for m in FILTER_MODES if m != "none"]:
             filt, cl = _record_closed_loop(mode, args)
-            rec = _bench(filt, cl, None, args, tqdm, mode + " (loop)")
+            rec = _bench(filt, cl, args, tqdm, mode + " (loop)")
             rec["filter"] = repr(filt)
             results["closed_loop"]["modes"][mode] = rec
 
