@@ -401,6 +401,9 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | 
         else:
             import multiprocessing as mp
 
+            from safety.solver import warmup
+
+            warmup()  # compile the shield once here; the workers then load it from the cache
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
                 for result in pool.map(_episode_job, jobs):
                     consume(result)

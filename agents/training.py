@@ -207,6 +207,10 @@ def make_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | No
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     factories = [_EnvFactory(cfg, i, monitor_dir) for i in range(n_envs)]
+    if n_envs > 1:
+        from safety.solver import warmup
+
+        warmup()  # compile the shield once here; the workers then load it from the cache
     venv = SubprocVecEnv(factories, start_method="spawn") if n_envs > 1 else DummyVecEnv(factories)
     venv.seed(seed)
     return venv

@@ -11,6 +11,10 @@ evaluates, at a twist ``V``:
 
 All functions are concave, so every feasible set is convex and the projection has a
 unique solution. Pure numpy; the formulas come from :mod:`safety.barriers`.
+
+``kernel_data`` is the same block as the flat record the compiled solver
+(:mod:`safety._kernels`) evaluates; ``tests/test_safety_solver.py`` checks that both
+evaluations agree.
 """
 
 from __future__ import annotations
@@ -18,6 +22,17 @@ from __future__ import annotations
 import numpy as np
 
 from safety.barriers import NormSumCoefficients, TightCoefficients
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+# placeholders for the kernel record's unused arrays (fixed dimensions: one compiled version)
+_NO_A3 = np.zeros((0, 6, 6))
+_NO4 = np.zeros((0, 1, 1, 6))
+_NO3 = np.zeros((0, 1, 1))
+_NO2 = np.zeros((0, 1))
 
 
 class QuadraticBlock:
@@ -36,6 +51,7 @@ class QuadraticBlock:
         self.c = np.ascontiguousarray(c, dtype=float)
         self.count = self.c.shape[0]
         self._A2 = 2.0 * self.A.reshape(self.count, 36)
+        self.kernel_data = (0, self.A, self.b, self.c, _NO4, _NO3, _NO2, 0.0, 0.0)
 
     def evaluate(self, V: np.ndarray):
         AV = self.A @ V
@@ -74,6 +90,11 @@ class HuberBlock:
         self.r = coeffs.r
         self.count = self.c0.shape[0]
         self._u = None
+        m = self.count
+        self.kernel_data = (
+            1, _NO_A3, _f64(self.q), _f64(self.c0), _f64(self.P).reshape(m, 1, 2, 6),
+            _f64(self.p).reshape(m, 1, 2), _NO2, float(self.gamma), float(self.r),
+        )
         self._nu = None
 
     def _psi(self, V):
@@ -128,6 +149,10 @@ class NormSumBlock:
         self.eps2 = coeffs.eps**2
         self.count = self.c0.shape[0]
         self._z = None
+        self.kernel_data = (
+            2, _NO_A3, _f64(self.q), _f64(self.c0), _f64(self.M), _f64(self.n), _f64(self.alpha),
+            float(self.eps2), 0.0,
+        )
         self._nz = None
 
     def _norms(self, V):

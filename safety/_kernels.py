@@ -1,0 +1,944 @@
+"""Compiled kernels of :mod:`safety.solver` (numba, ``nopython``; compiled once, cached on disk).
+
+The algorithms are documented in :mod:`safety.solver`; this module is their loop-level
+implementation. The shield problem has 6 (7 with the slack) variables and a few dozen
+rows, so an interpreted implementation spends nearly all its time in Python and numpy call
+overhead (about 100 us per SQP iteration, measured); compiled, one SQP iteration takes a
+few microseconds. Every dense operation is written as explicit loops over these tiny
+dimensions, and the only factorisation needed, of small symmetric positive-definite
+matrices, is a hand-written Cholesky.
+
+Nonlinear blocks are passed as one flat record (see :func:`block_data` in
+:mod:`safety.constraints`): ``kind`` selects the formula, the arrays hold the coefficients:
+
+=====  ===========================  ==================================================
+kind   block                        arrays used
+=====  ===========================  ==================================================
+-1     none                         --
+0      ``QuadraticBlock`` (PrCBC)   ``A3 (m,6,6)``, ``Bq = b (m,6)``, ``c1 = c (m,)``
+1      ``HuberBlock`` (tight)       ``Bq = q``, ``c1 = c0``, ``P4 = P (m,1,2,6)``,
+                                    ``p3 = p (m,1,2)``, ``s1 = gamma``, ``s2 = r``
+2      ``NormSumBlock`` (robust)    ``Bq = q``, ``c1 = c0``, ``P4 = M (m,K,4,6)``,
+                                    ``p3 = n (m,K,4)``, ``al = alpha (m,K)``,
+                                    ``s1 = eps^2``
+=====  ===========================  ==================================================
+
+Every constraint is written ``f_i(V) >= 0`` with ``f_i`` concave.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_BIG = np.inf
+
+# status codes of _sqp
+CONVERGED = 0
+QP_INFEASIBLE = 1
+MAX_ITER = 2
+NUMERICAL = 3
+
+
+@njit(cache=True)
+def _cholesky(a, k):
+    """In-place lower Cholesky factor of ``a[:k, :k]``; False if not positive definite."""
+    for j in range(k):
+        s = a[j, j]
+        for p in range(j):
+            s -= a[j, p] * a[j, p]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        a[j, j] = d
+        for i in range(j + 1, k):
+            s = a[i, j]
+            for p in range(j):
+                s -= a[i, p] * a[j, p]
+            a[i, j] = s / d
+    return True
+
+
+@njit(cache=True)
+def _chol_solve(L, k, x):
+    """Solve ``L L^T x = rhs`` in place (``x`` holds ``rhs``)."""
+    for i in range(k):
+        s = x[i]
+        for p in range(i):
+            s -= L[i, p] * x[p]
+        x[i] = s / L[i, i]
+    for i in range(k - 1, -1, -1):
+        s = x[i]
+        for p in range(i + 1, k):
+            s -= L[p, i] * x[p]
+        x[i] = s / L[i, i]
+
+
+@njit(cache=True)
+def _spd_inverse(a, k, out):
+    """``out[:k, :k] = a[:k, :k]^-1`` for symmetric positive-definite ``a`` (``a`` is kept)."""
+    L = np.empty((k, k))
+    for i in range(k):
+        for j in range(k):
+            L[i, j] = a[i, j]
+    if not _cholesky(L, k):
+        return False
+    e = np.empty(k)
+    for j in range(k):
+        for i in range(k):
+            e[i] = 0.0
+        e[j] = 1.0
+        _chol_solve(L, k, e)
+        for i in range(k):
+            out[i, j] = e[i]
+    return True
+
+
+@njit(cache=True)
+def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
+    """Goldfarb-Idnani dual active set for ``min 1/2 x^T H x + q^T x  s.t.  C x >= b``.
+
+    Returns ``(x, lam, active, nactive, feasible, iterations)``; ``active[:nactive]`` are
+    the active row indices in the order they were added. See :func:`safety.solver.solve_qp`.
+    """
+    nc, n = C.shape
+    x = np.zeros(n)
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s -= Hinv[i, j] * q[j]
+        x[i] = s
+    thr = np.empty(nc)
+    for i in range(nc):
+        thr[i] = -1e-13 * (1.0 + abs(b[i]))
+    active = np.zeros(n, dtype=np.int64)
+    u = np.zeros(n)
+    B = np.zeros((n, n))  # H^-1 N, first k columns
+    M = np.zeros((n, n))  # (N^T H^-1 N)^-1, leading k x k block
+    lam = np.zeros(nc)
+    k = 0
+    s = np.empty(nc)
+    Hn = np.empty(n)
+    z = np.empty(n)
+    r = np.empty(n)
+    nb = np.empty(n)
+    if nguess > 0:
+        A = np.empty(n, dtype=np.int64)
+        ka = min(nguess, n)
+        for j in range(ka):
+            A[j] = guess[j]
+        Bg = np.empty((n, n))
+        NB = np.empty((n, n))
+        Lf = np.empty((n, n))
+        lg = np.empty(n)
+        while ka > 0:
+            for j in range(ka):
+                row = A[j]
+                for i in range(n):
+                    acc = 0.0
+                    for l in range(n):
+                        acc += Hinv[i, l] * C[row, l]
+                    Bg[i, j] = acc
+            for a in range(ka):
+                ra = A[a]
+                for c in range(ka):
+                    acc = 0.0
+                    for i in range(n):
+                        acc += C[ra, i] * Bg[i, c]
+                    NB[a, c] = acc
+                    Lf[a, c] = acc
+                acc = b[ra]
+                for i in range(n):
+                    acc -= C[ra, i] * x[i]
+                lg[a] = acc
+            if not _cholesky(Lf, ka):
+                break
+            _chol_solve(Lf, ka, lg)
+            jmin = 0
+            for j in range(1, ka):
+                if lg[j] < lg[jmin]:
+                    jmin = j
+            if lg[jmin] < 0.0:
+                for j in range(jmin, ka - 1):
+                    A[j] = A[j + 1]
+                ka -= 1
+                continue
+            xg = x.copy()
+            for i in range(n):
+                acc = 0.0
+                for j in range(ka):
+                    acc += Bg[i, j] * lg[j]
+                xg[i] += acc
+            ok = True
+            for row in range(nc):
+                isact = False
+                for j in range(ka):
+                    if A[j] == row:
+                        isact = True
+                        break
+                if isact:
+                    continue
+                acc = -b[row]
+                for i in range(n):
+                    acc += C[row, i] * xg[i]
+                if acc < thr[row]:
+                    ok = False
+                    break
+            if ok:
+                for j in range(ka):
+                    lam[A[j]] = lg[j]
+                    active[j] = A[j]
+                return xg, lam, active, ka, True, 1
+            # optimal on A with lam >= 0: a dual-feasible start for the dual method
+            if not _spd_inverse(NB, ka, M):
+                break
+            k = ka
+            for j in range(ka):
+                active[j] = A[j]
+                u[j] = lg[j]
+                for i in range(n):
+                    B[i, j] = Bg[i, j]
+            for i in range(n):
+                x[i] = xg[i]
+            break
+    iters = 0
+    while True:
+        if iters >= max_iter:
+            for j in range(k):
+                lam[active[j]] = u[j]
+            return x, lam, active, k, False, iters
+        for row in range(nc):
+            acc = -b[row]
+            for i in range(n):
+                acc += C[row, i] * x[i]
+            s[row] = acc
+        for j in range(k):
+            s[active[j]] = _BIG
+        p = 0
+        for row in range(1, nc):
+            if s[row] < s[p]:
+                p = row
+        if s[p] >= thr[p]:
+            break
+        bp = b[p]
+        up = 0.0
+        while True:
+            iters += 1
+            for i in range(n):
+                acc = 0.0
+                for l in range(n):
+                    acc += Hinv[i, l] * C[p, l]
+                Hn[i] = acc
+            if k > 0:
+                for j in range(k):
+                    acc = 0.0
+                    for i in range(n):
+                        acc += C[p, i] * B[i, j]
+                    nb[j] = acc
+                for j in range(k):
+                    acc = 0.0
+                    for l in range(k):
+                        acc += M[j, l] * nb[l]
+                    r[j] = acc
+                for i in range(n):
+                    acc = Hn[i]
+                    for j in range(k):
+                        acc -= B[i, j] * r[j]
+                    z[i] = acc
+            else:
+                for i in range(n):
+                    z[i] = Hn[i]
+            zn = 0.0
+            nHn = 0.0
+            nx = 0.0
+            for i in range(n):
+                zn += z[i] * C[p, i]
+                nHn += C[p, i] * Hn[i]
+                nx += C[p, i] * x[i]
+            t1 = _BIG
+            drop = -1
+            for j in range(k):
+                if r[j] > 1e-14:
+                    tj = u[j] / r[j]
+                    if tj < t1:
+                        t1 = tj
+                        drop = j
+            if k < n and zn > 1e-10 * nHn:
+                t2 = (bp - nx) / zn
+            else:
+                t2 = _BIG
+            t = t1 if t1 < t2 else t2
+            if t == _BIG:
+                for j in range(k):
+                    lam[active[j]] = u[j]
+                return x, lam, active, k, False, iters
+            for j in range(k):
+                u[j] -= t * r[j]
+            up += t
+            if t2 != _BIG:
+                for i in range(n):
+                    x[i] += t * z[i]
+                if t2 <= t1:
+                    # add p: bordered inverse of N^T H^-1 N
+                    for a in range(k):
+                        ra = r[a] / zn
+                        for c in range(k):
+                            M[c, a] += r[c] * ra
+                        M[a, k] = -ra
+                        M[k, a] = -ra
+                    M[k, k] = 1.0 / zn
+                    for i in range(n):
+                        B[i, k] = Hn[i]
+                    u[k] = up
+                    active[k] = p
+                    k += 1
+                    break
+            # drop the blocking constraint and retry p
+            j = drop
+            for l in range(j, k - 1):
+                u[l] = u[l + 1]
+                active[l] = active[l + 1]
+                for i in range(n):
+                    B[i, l] = B[i, l + 1]
+            k -= 1
+            if k > 0:
+                # recompute (N^T H^-1 N)^-1 rather than downdate: drops are rare, and this
+                # keeps M exact when the active normals are nearly dependent
+                NB = np.empty((k, k))
+                for a in range(k):
+                    ra = active[a]
+                    for c in range(k):
+                        acc = 0.0
+                        for i in range(n):
+                            acc += C[ra, i] * B[i, c]
+                        NB[a, c] = acc
+                if not _spd_inverse(NB, k, M):
+                    for l in range(k):
+                        lam[active[l]] = u[l]
+                    return x, lam, active, k, False, iters
+    if k > 0:
+        # Polish: the bordered updates of M lose accuracy when the active normals are
+        # nearly dependent (multipliers ~1e6 in slack problems), so re-solve the
+        # equality-constrained QP on the final active set from scratch, keep it if its
+        # multipliers are non-negative, and then verify every row.
+        x0 = np.empty(n)
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc -= Hinv[i, j] * q[j]
+            x0[i] = acc
+        xp = np.empty(n)
+        lp = np.empty(n)
+        if _eq_qp(Hinv, x0, C, b, active, k, xp, lp):
+            ok = True
+            for j in range(k):
+                if lp[j] < 0.0:
+                    ok = False
+            if ok:
+                for i in range(n):
+                    x[i] = xp[i]
+                for j in range(k):
+                    u[j] = lp[j]
+    for j in range(k):
+        lam[active[j]] = u[j]
+    for i in range(n):
+        if not np.isfinite(x[i]):
+            return x, lam, active, k, False, iters
+    for row in range(nc):
+        acc = -b[row]
+        for i in range(n):
+            acc += C[row, i] * x[i]
+        if acc < -1e-9 * (1.0 + abs(b[row])):
+            return x, lam, active, k, False, iters  # numerically failed: never claim success
+    return x, lam, active, k, True, iters
+
+
+@njit(cache=True)
+def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out):
+    """Equality-constrained QP on rows ``A[:ka]``: ``x = x0 + H^-1 N lam``,
+    ``(N H^-1 N^T) lam = b_A - N x0``. False if ``N H^-1 N^T`` is not positive definite."""
+    n = x0.shape[0]
+    Bg = np.empty((n, ka))
+    for j in range(ka):
+        row = A[j]
+        for i in range(n):
+            acc = 0.0
+            for l in range(n):
+                acc += Hinv[i, l] * C[row, l]
+            Bg[i, j] = acc
+    Lf = np.empty((ka, ka))
+    for a in range(ka):
+        ra = A[a]
+        for c in range(ka):
+            acc = 0.0
+            for i in range(n):
+                acc += C[ra, i] * Bg[i, c]
+            Lf[a, c] = acc
+        acc = b[ra]
+        for i in range(n):
+            acc -= C[ra, i] * x0[i]
+        lam_out[a] = acc
+    if not _cholesky(Lf, ka):
+        return False
+    _chol_solve(Lf, ka, lam_out)
+    for i in range(n):
+        acc = x0[i]
+        for j in range(ka):
+            acc += Bg[i, j] * lam_out[j]
+        x_out[i] = acc
+    return True
+
+
+# ----------------------------------------------------------------------------- blocks
+
+
+@njit(cache=True)
+def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
+    """``f[i] = f_i(V)`` and ``J[i] = grad f_i(V)`` for the block (see the module table)."""
+    m = c1.shape[0]
+    if kind == 0:
+        for i in range(m):
+            val = c1[i]
+            for a in range(6):
+                av = 0.0
+                for c in range(6):
+                    av += A3[i, a, c] * V[c]
+                val += (av + Bq[i, a]) * V[a]
+                J[i, a] = -(2.0 * av + Bq[i, a])
+            f[i] = -val
+    elif kind == 1:
+        gam = s1
+        rr = s2
+        thr = gam * rr
+        for i in range(m):
+            u0 = p3[i, 0, 0]
+            u1 = p3[i, 0, 1]
+            val = c1[i]
+            for a in range(6):
+                u0 += P4[i, 0, 0, a] * V[a]
+                u1 += P4[i, 0, 1, a] * V[a]
+                val += Bq[i, a] * V[a]
+            nu = np.sqrt(u0 * u0 + u1 * u1)
+            if nu >= thr:
+                psi = gam * rr * rr - 2.0 * rr * nu
+                sc = -2.0 * rr / nu
+            else:
+                psi = -(nu * nu) / gam
+                sc = -2.0 / gam
+            f[i] = val + psi
+            for a in range(6):
+                J[i, a] = Bq[i, a] + sc * (P4[i, 0, 0, a] * u0 + P4[i, 0, 1, a] * u1)
+    elif kind == 2:
+        K = P4.shape[1]
+        d = P4.shape[2]
+        eps2 = s1
+        zv = np.empty(d)
+        for i in range(m):
+            val = c1[i]
+            for a in range(6):
+                val += Bq[i, a] * V[a]
+                J[i, a] = Bq[i, a]
+            for kk in range(K):
+                nz2 = eps2
+                for l in range(d):
+                    acc = p3[i, kk, l]
+                    for a in range(6):
+                        acc += P4[i, kk, l, a] * V[a]
+                    zv[l] = acc
+                    nz2 += acc * acc
+                nz = np.sqrt(nz2)
+                val -= al[i, kk] * nz
+                w = al[i, kk] / nz
+                for l in range(d):
+                    wz = w * zv[l]
+                    for a in range(6):
+                        J[i, a] -= wz * P4[i, kk, l, a]
+            f[i] = val
+
+
+@njit(cache=True)
+def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
+    """``H[:6, :6] += sum_i lam_i (-Hess f_i(V))`` (positive semi-definite)."""
+    m = lam.shape[0]
+    if kind == 0:
+        for i in range(m):
+            li = lam[i]
+            if li > 0.0:
+                for a in range(6):
+                    for c in range(6):
+                        H[a, c] += 2.0 * li * A3[i, a, c]
+    elif kind == 1:
+        gam = s1
+        rr = s2
+        thr = gam * rr
+        for i in range(m):
+            li = lam[i]
+            if not li > 0.0:
+                continue
+            u0 = p3[i, 0, 0]
+            u1 = p3[i, 0, 1]
+            for a in range(6):
+                u0 += P4[i, 0, 0, a] * V[a]
+                u1 += P4[i, 0, 1, a] * V[a]
+            nu = np.sqrt(u0 * u0 + u1 * u1)
+            if nu >= thr:
+                sc = 2.0 * rr / nu
+                h0 = u0 / nu
+                h1 = u1 / nu
+                W00 = sc * (1.0 - h0 * h0)
+                W01 = -sc * h0 * h1
+                W11 = sc * (1.0 - h1 * h1)
+            else:
+                W00 = 2.0 / gam
+                W01 = 0.0
+                W11 = 2.0 / gam
+            for a in range(6):
+                pa0 = P4[i, 0, 0, a]
+                pa1 = P4[i, 0, 1, a]
+                wa0 = li * (W00 * pa0 + W01 * pa1)
+                wa1 = li * (W01 * pa0 + W11 * pa1)
+                for c in range(6):
+                    H[a, c] += wa0 * P4[i, 0, 0, c] + wa1 * P4[i, 0, 1, c]
+    elif kind == 2:
+        K = P4.shape[1]
+        d = P4.shape[2]
+        eps2 = s1
+        zv = np.empty(d)
+        mz = np.empty(6)
+        for i in range(m):
+            li = lam[i]
+            if not li > 0.0:
+                continue
+            for kk in range(K):
+                nz2 = eps2
+                for l in range(d):
+                    acc = p3[i, kk, l]
+                    for a in range(6):
+                        acc += P4[i, kk, l, a] * V[a]
+                    zv[l] = acc
+                    nz2 += acc * acc
+                nz = np.sqrt(nz2)
+                w = li * al[i, kk] / nz
+                w3 = w / nz2
+                for a in range(6):
+                    acc = 0.0
+                    for l in range(d):
+                        acc += P4[i, kk, l, a] * zv[l]
+                    mz[a] = acc
+                for a in range(6):
+                    for c in range(6):
+                        acc = 0.0
+                        for l in range(d):
+                            acc += P4[i, kk, l, a] * P4[i, kk, l, c]
+                        H[a, c] += w * acc - w3 * mz[a] * mz[c]
+
+
+# ----------------------------------------------------------------------------- projection
+
+
+@njit(cache=True)
+def _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2):
+    """``max(0, worst certificate violation)`` at ``V``."""
+    worst = 0.0
+    for i in range(G.shape[0]):
+        acc = g[i]
+        for a in range(6):
+            acc -= G[i, a] * V[a]
+        if acc > worst:
+            worst = acc
+    m = c1.shape[0]
+    if kind >= 0 and m > 0:
+        f = np.empty(m)
+        J = np.empty((m, 6))
+        block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+        for i in range(m):
+            if -f[i] > worst:
+                worst = -f[i]
+    return worst
+
+
+@njit(cache=True)
+def _rows(kl, m, slack, G):
+    """Constraint matrix of the (slack) subproblem with the linear and box rows filled in."""
+    n = 7 if slack else 6
+    nrow = kl + m + (13 if slack else 12)
+    C = np.zeros((nrow, n))
+    for i in range(kl):
+        for a in range(6):
+            C[i, a] = G[i, a]
+        if slack:
+            C[i, 6] = 1.0
+    if slack:
+        for i in range(m):
+            C[kl + i, 6] = 1.0
+    o = kl + m
+    for a in range(6):
+        C[o + a, a] = 1.0
+        C[o + 6 + a, a] = -1.0
+    if slack:
+        C[o + 12, 6] = 1.0
+    return C
+
+
+@njit(cache=True)
+def _box_guess(v_ref, lb, ub, off, guess, ng):
+    for a in range(6):
+        if v_ref[a] < lb[a]:
+            guess[ng] = off + a
+            ng += 1
+    for a in range(6):
+        if v_ref[a] > ub[a]:
+            guess[ng] = off + 6 + a
+            ng += 1
+    return ng
+
+
+@njit(cache=True)
+def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp):
+    """The linear-rows-only projection (one QP; with the slack variable when ``slack``).
+
+    Returns ``(feasible, z, lam, kkt, iterations)``.
+    """
+    kl = G.shape[0]
+    n = 7 if slack else 6
+    C = _rows(kl, 0, slack, G)
+    nrow = C.shape[0]
+    b = np.zeros(nrow)
+    for i in range(kl):
+        b[i] = g[i]
+    for a in range(6):
+        b[kl + a] = lb[a]
+        b[kl + 6 + a] = -ub[a]
+    hdiag = np.full(n, 2.0)
+    if slack:
+        hdiag[6] = 2.0 * weight
+    Hinv = np.zeros((n, n))
+    q = np.zeros(n)
+    for a in range(n):
+        Hinv[a, a] = 1.0 / hdiag[a]
+    for a in range(6):
+        q[a] = -2.0 * v_ref[a]
+    guess = np.zeros(n + 12, dtype=np.int64)
+    ng = 0
+    if not slack and kl > 0:
+        # predicted active set: the most violated row and the coordinates clipped by the box
+        p = 0
+        worst = _BIG
+        for i in range(kl):
+            acc = -g[i]
+            for a in range(6):
+                acc += G[i, a] * V0[a]
+            if acc < worst:
+                worst = acc
+                p = i
+        guess[0] = p
+        ng = _box_guess(v_ref, lb, ub, kl, guess, 1)
+    x, lam, act, nact, feas, iters = gi_qp(Hinv, q, C, b, guess, ng, max_qp)
+    kkt = 0.0
+    for a in range(n):
+        ref = v_ref[a] if a < 6 else 0.0
+        acc = hdiag[a] * (x[a] - ref)
+        for i in range(nrow):
+            acc -= C[i, a] * lam[i]
+        if abs(acc) > kkt:
+            kkt = abs(acc)
+    return feas, x, lam, kkt, iters
+
+
+@njit(cache=True)
+def _aug_violation_sum(z, f, G, g, slack):
+    t = z[6] if slack else 0.0
+    total = 0.0
+    for i in range(f.shape[0]):
+        v = -(f[i] + t)
+        if v > 0.0:
+            total += v
+    for i in range(G.shape[0]):
+        acc = g[i] - t
+        for a in range(6):
+            acc -= G[i, a] * z[a]
+        if acc > 0.0:
+            total += acc
+    return total
+
+
+@njit(cache=True)
+def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
+        z_start, lam_start, guess_start, n_guess_start, max_qp):
+    """SQP with the exact Lagrangian Hessian and an l1 merit line search (see solver.py).
+
+    ``weight > 0`` solves the slack problem (7 variables). ``z_start[:6]`` is the starting
+    twist; ``lam_start`` the starting nonlinear multipliers; ``guess_start[:n_guess_start]``
+    a predicted active set (ignored, and the violated rows plus the clipped box coordinates
+    used instead, when ``n_guess_start < 0``).
+
+    Returns ``(status, z, lam, iterations, kkt, guess, n_guess, lam_nl)``; ``z``, ``lam_nl``
+    and ``guess`` are the last iterate's when ``status != CONVERGED`` (the slack problem's
+    warm start after a failed solve).
+    """
+    slack = weight > 0.0
+    n = 7 if slack else 6
+    kl = G.shape[0]
+    m = c1.shape[0]
+    C = _rows(kl, m, slack, G)
+    nrow = C.shape[0]
+    b = np.empty(nrow)
+    hdiag = np.full(n, 2.0)
+    ref = np.zeros(n)
+    for a in range(6):
+        ref[a] = v_ref[a]
+    if slack:
+        hdiag[6] = 2.0 * weight
+    z = np.zeros(n)
+    for a in range(6):
+        z[a] = z_start[a]
+    f = np.empty(m)
+    J = np.empty((m, 6))
+    block_eval(kind, z, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+    lam_nl = lam_start.copy()
+    guess = np.zeros(nrow, dtype=np.int64)
+    ng = 0
+    if n_guess_start >= 0:
+        ng = min(n_guess_start, nrow)
+        for j in range(ng):
+            guess[j] = guess_start[j]
+    else:
+        for i in range(m):
+            if f[i] < 0.0:
+                guess[ng] = kl + i
+                ng += 1
+        ng = _box_guess(v_ref, lb, ub, kl + m, guess, ng)
+    if slack:
+        t0 = 0.0
+        for i in range(m):
+            if -f[i] > t0:
+                t0 = -f[i]
+        for i in range(kl):
+            acc = g[i]
+            for a in range(6):
+                acc -= G[i, a] * z[a]
+            if acc > t0:
+                t0 = acc
+        z[6] = t0
+    H = np.zeros((n, n))
+    Hinv = np.zeros((n, n))
+    grad = np.empty(n)
+    z_new = np.empty(n)
+    f_new = np.empty(m)
+    J_new = np.empty((m, 6))
+    rho = 1.0
+    lam = np.zeros(nrow)
+    kkt = _BIG
+    for it in range(1, max_iter + 1):
+        t = z[6] if slack else 0.0
+        for i in range(m):
+            for a in range(6):
+                C[kl + i, a] = J[i, a]
+        for i in range(kl):
+            acc = g[i] - t
+            for a in range(6):
+                acc -= G[i, a] * z[a]
+            b[i] = acc
+        for i in range(m):
+            b[kl + i] = -f[i] - t
+        o = kl + m
+        for a in range(6):
+            b[o + a] = lb[a] - z[a]
+            b[o + 6 + a] = z[a] - ub[a]
+        if slack:
+            b[o + 12] = -t
+        anyl = False
+        for i in range(m):
+            if lam_nl[i] != 0.0:
+                anyl = True
+                break
+        for a in range(n):
+            for c in range(n):
+                H[a, c] = 0.0
+                Hinv[a, c] = 0.0
+            H[a, a] = hdiag[a]
+        if anyl:
+            block_curvature(kind, z, lam_nl, A3, P4, p3, al, s1, s2, H)
+            if not _spd_inverse(H, n, Hinv):  # cannot happen for concave blocks
+                return NUMERICAL, z, lam, it, _BIG, guess, ng, lam_nl
+        else:
+            for a in range(n):
+                Hinv[a, a] = 1.0 / hdiag[a]
+        gmax = 0.0
+        for a in range(n):
+            grad[a] = hdiag[a] * (z[a] - ref[a])
+            if abs(grad[a]) > gmax:
+                gmax = abs(grad[a])
+        d, lam, act, nact, feas, qit = gi_qp(Hinv, grad, C, b, guess, ng, max_qp)
+        if not feas:
+            return QP_INFEASIBLE, z, lam, it, _BIG, guess, ng, lam_nl
+        ng = nact
+        for j in range(nact):
+            guess[j] = act[j]
+        step = 1.0
+        dmax = 0.0
+        zmax = 0.0
+        for a in range(n):
+            z_new[a] = z[a] + d[a]
+            if abs(d[a]) > dmax:
+                dmax = abs(d[a])
+            if abs(z[a]) > zmax:
+                zmax = abs(z[a])
+        block_eval(kind, z_new, A3, Bq, c1, P4, p3, al, s1, s2, f_new, J_new)
+        if dmax > 1e-4 * (1.0 + zmax):
+            # l1 merit line search, only far from the solution (full steps near it)
+            viol = 0.0
+            lmax = 0.0
+            for i in range(kl + m):
+                if b[i] > 0.0:
+                    viol += b[i]
+                if lam[i] > lmax:
+                    lmax = lam[i]
+            if 1.5 * lmax > rho:
+                rho = 1.5 * lmax
+            obj = 0.0
+            slope = 0.0
+            for a in range(n):
+                obj += 0.5 * hdiag[a] * (z[a] - ref[a]) ** 2
+                slope += grad[a] * d[a]
+            merit = obj + rho * viol
+            slope = min(slope - rho * viol, 0.0)
+            while step > 1e-3:
+                cv = _aug_violation_sum(z_new, f_new, G, g, slack)
+                obj_new = 0.0
+                for a in range(n):
+                    obj_new += 0.5 * hdiag[a] * (z_new[a] - ref[a]) ** 2
+                if obj_new + rho * cv <= merit + 1e-4 * step * slope + 1e-14 * (1.0 + abs(merit)):
+                    break
+                step *= 0.5
+                for a in range(n):
+                    z_new[a] = z[a] + step * d[a]
+                block_eval(kind, z_new, A3, Bq, c1, P4, p3, al, s1, s2, f_new, J_new)
+        for a in range(n):
+            z[a] = z_new[a]
+        for i in range(m):
+            f[i] = f_new[i]
+            for a in range(6):
+                J[i, a] = J_new[i, a]
+            if step == 1.0:
+                lam_nl[i] = lam[kl + i]
+            else:
+                lam_nl[i] += step * (lam[kl + i] - lam_nl[i])
+        # convergence: primal feasibility and stationarity at the new point
+        t = z[6] if slack else 0.0
+        viol = 0.0
+        for i in range(m):
+            if -(f[i] + t) > viol:
+                viol = -(f[i] + t)
+        for i in range(kl):
+            acc = g[i] - t
+            for a in range(6):
+                acc -= G[i, a] * z[a]
+            if acc > viol:
+                viol = acc
+        if viol <= tol and step == 1.0:
+            for i in range(m):
+                for a in range(6):
+                    C[kl + i, a] = J[i, a]
+            kkt = 0.0
+            gmax = 0.0
+            for a in range(n):
+                ga = hdiag[a] * (z[a] - ref[a])
+                if abs(grad[a]) > gmax:
+                    gmax = abs(grad[a])
+                acc = ga
+                for i in range(nrow):
+                    acc -= C[i, a] * lam[i]
+                if abs(acc) > kkt:
+                    kkt = abs(acc)
+            if kkt <= tol * (1.0 + gmax):
+                return CONVERGED, z, lam, it, kkt, guess, ng, lam_nl
+    return MAX_ITER, z, lam, max_iter, _BIG, guess, ng, lam_nl
+
+
+@njit(cache=True)
+def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight):
+    """``min ||V - v_ref||^2`` under the linear rows, the block and the box.
+
+    Returns ``(V, feasible, slack, iterations, kkt, max_violation, multipliers (kl+m),
+    box_multipliers (12))``; see :func:`safety.solver.project` for the semantics.
+    """
+    kl = G.shape[0]
+    m = c1.shape[0] if kind >= 0 else 0
+    max_qp = 100
+    V0 = np.empty(6)
+    for a in range(6):
+        V0[a] = min(max(v_ref[a], lb[a]), ub[a])
+    ok = True
+    for i in range(kl):
+        acc = -g[i]
+        for a in range(6):
+            acc += G[i, a] * V0[a]
+        if acc < 0.0:
+            ok = False
+            break
+    if ok and m > 0:
+        f0 = np.empty(m)
+        J0 = np.empty((m, 6))
+        block_eval(kind, V0, A3, Bq, c1, P4, p3, al, s1, s2, f0, J0)
+        for i in range(m):
+            if f0[i] < 0.0:
+                ok = False
+                break
+    if ok:
+        box = np.zeros(12)
+        for a in range(6):
+            d = 2.0 * (V0[a] - v_ref[a])
+            if d > 0.0:
+                box[a] = d
+            else:
+                box[6 + a] = -d
+        return V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box
+    if m == 0:
+        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp)
+        slack = False
+        if not feas:
+            slack = True
+            feas, z, lam, kkt, iters2 = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp)
+            iters += iters2
+        if feas:
+            V = np.empty(6)
+            for a in range(6):
+                V[a] = min(max(z[a], lb[a]), ub[a])
+            t = max(z[6], 0.0) if slack else 0.0
+            viol = _violation(V, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+            return V, not slack, t, iters, kkt, viol, lam[:kl].copy(), lam[kl:kl + 12].copy()
+        viol = _violation(V0, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+        return V0, False, viol, max_qp, _BIG, viol, np.zeros(kl), np.zeros(12)
+    no_guess = np.zeros(1, dtype=np.int64)
+    status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+        v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, 0.0,
+        V0, np.zeros(m), no_guess, -1, max_qp)
+    total = iters
+    if status != CONVERGED:
+        if status == QP_INFEASIBLE:
+            # the slack SQP would retrace the failed solve's iterates (t stays at its lower
+            # bound while the linearisations are feasible): start it where that one stopped
+            status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
+                z, lam_nl, guess, ng, max_qp)
+            total += iters
+        if status != CONVERGED:
+            status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
+                V0, np.zeros(m), no_guess, -1, max_qp)
+            total += iters
+        feasible = False
+        t = max(z[6], 0.0)
+    else:
+        feasible = True
+        t = 0.0
+    V = np.empty(6)
+    for a in range(6):
+        V[a] = min(max(z[a], lb[a]), ub[a])
+    viol = _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+    if status != CONVERGED:
+        # the slack SQP stalled (not expected: it is always feasible); the iterate is
+        # still a box twist, returned flagged with its true violation
+        t = viol
+    return V, feasible, t, total, kkt, viol, lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy()
