@@ -35,7 +35,15 @@ def point_interaction_matrix(x, y, Z) -> np.ndarray:
     Returns:
         ``(2, 6)`` for scalar inputs, else ``S + (2, 6)``.
     """
-    x, y, Z = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(Z, float))
+    if isinstance(x, float) and isinstance(y, float) and isinstance(Z, float):  # scalar fast path
+        x, y, Z = float(x), float(y), float(Z)
+        iz = 1.0 / Z
+        return np.array([[-iz, 0.0, x * iz, x * y, -(1.0 + x * x), y], [0.0, -iz, y * iz, 1.0 + y * y, -x * y, -x]])
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    Z = np.asarray(Z, float)
+    if not (x.shape == y.shape == Z.shape):  # (broadcasting is slow; the shield calls this per step)
+        x, y, Z = np.broadcast_arrays(x, y, Z)
     inv_z = 1.0 / Z
     out = np.zeros(x.shape + (2, 6))
     out[..., 0, 0] = -inv_z

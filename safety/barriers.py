@@ -391,16 +391,28 @@ def fov_rows(state: ImageState, gamma: float, shift: float = 0.0) -> tuple[np.nd
     gamma = _check_gamma(gamma)
     if state.image_bounds is None:
         raise ValueError("field-of-view barriers need state.image_bounds, got None")
+    f = state.features
+    return _fov_from_L(state, point_interaction_matrix(f[:, 0], f[:, 1], state.depths), gamma, shift)
+
+
+def _fov_from_L(state: ImageState, L: np.ndarray, gamma: float, shift: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fov_rows` with the features' interaction matrices ``L (m, 2, 6)`` given."""
+    if state.image_bounds is None:
+        raise ValueError("field-of-view barriers need state.image_bounds, got None")
     x_min, x_max, y_min, y_max = state.image_bounds
     f = state.features
-    L = point_interaction_matrix(f[:, 0], f[:, 1], state.depths)
     m = f.shape[0]
     G = np.empty((m, 4, 6))
     G[:, 0] = -L[:, 0]
     G[:, 1] = L[:, 0]
     G[:, 2] = -L[:, 1]
     G[:, 3] = L[:, 1]
-    h = np.stack([x_max - f[:, 0], f[:, 0] - x_min, y_max - f[:, 1], f[:, 1] - y_min], axis=1) - shift
+    h = np.empty((m, 4))
+    h[:, 0] = x_max - f[:, 0]
+    h[:, 1] = f[:, 0] - x_min
+    h[:, 2] = y_max - f[:, 1]
+    h[:, 3] = f[:, 1] - y_min
+    h -= shift
     return G.reshape(4 * m, 6), (-gamma * h).reshape(4 * m)
 
 

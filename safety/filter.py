@@ -45,6 +45,7 @@ from safety.barriers import (
     barrier_terms,
     confidence_halfwidth,
     disc_confidence_radius,
+    _fov_from_L,
     fov_quantile_shift,
     fov_rows,
     robust_coefficients,
@@ -202,7 +203,10 @@ class SafetyFilter:
                 robust_coefficients(state, self.gamma, self.robust_radius, self.radius_model, self.obstacle_drift)
             )
         if self.fov:
-            Gf, gf = fov_rows(state, self.gamma, self.fov_shift)
+            if mode == "prcbc_robust":
+                Gf, gf = fov_rows(state, self.gamma, self.fov_shift)
+            else:  # reuse the features' interaction matrices
+                Gf, gf = _fov_from_L(state, terms.L, self.gamma, self.fov_shift)
             if G is None:
                 G, g = Gf, gf
             else:
