@@ -287,3 +287,35 @@ def test_results_are_frozen_and_finite():
         assert res.solve_time_s > 0
     with pytest.raises(Exception):
         res.feasible = True
+
+
+@pytest.mark.parametrize("mode", ["prcbc", "prcbc_tight", "prcbc_robust"])
+@pytest.mark.parametrize("radius_model", ["disc", "cone"])
+def test_compiled_block_evaluation_matches_numpy_blocks(mode, radius_model):
+    """The solver's compiled f, grad f and Lagrangian curvature equal the numpy blocks'."""
+    from safety import _kernels
+
+    rng = np.random.default_rng(700 + SOLVED_MODES.index(mode))
+    filt = _filter(mode, radius_model=radius_model, drift=True)
+    for _ in range(25):
+        st = _with_drift(random_state(rng), rng)
+        _, _, block = filt.constraints(st)
+        kind, A3, Bq, c1, P4, p3, al, s1, s2 = block.kernel_data
+        V = rng.uniform(-1.0, 1.0, 6) * VMAX
+        lam = rng.uniform(0.0, 2.0, block.count) * (rng.random(block.count) < 0.7)
+        f, J = np.empty(block.count), np.empty((block.count, 6))
+        _kernels.block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+        f_ref, J_ref = block.evaluate(V)
+        np.testing.assert_allclose(f, f_ref, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(J, J_ref, rtol=1e-12, atol=1e-14)
+        H = np.zeros((6, 6))
+        _kernels.block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H)
+        np.testing.assert_allclose(H, block.curvature(lam), rtol=1e-10, atol=1e-12)
+
+
+def test_warmup_compiles_and_solves():
+    from safety.solver import project, warmup
+
+    warmup()
+    res = project(np.ones(6), -np.ones(6), np.ones(6), np.array([[1.0, 0, 0, 0, 0, 0]]), np.array([-2.0]))
+    assert res.feasible and res.iterations == 0 and np.array_equal(res.twist, np.ones(6))
