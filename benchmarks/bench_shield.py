@@ -124,6 +124,52 @@ def _us(x):
     return 1e6 * float(x)
 
 
+class _ProxsuiteLinear:
+    """The linear-rows-only projection (mode ``cbc``) through proxsuite, for comparison.
+
+    Two ways: ``dense`` keeps one ``proxqp.dense.QP`` per row count (box constraints
+    native) and only ``update``-s its data per call, the fastest use of proxsuite's API;
+    ``qpsolvers`` is ``qpsolvers.solve_qp(..., solver="proxqp")``, the one-liner. Both build
+    the rows with the filter's own ``constraints`` (as ``project`` does, so the times
+    compare like with like) and ask for ``eps_abs = 1e-9``.
+    """
+
+    def __init__(self, filt):
+        from proxsuite import proxqp
+
+        self.proxqp = proxqp
+        self.filt = filt
+        self.qps = {}
+        self.H = 2.0 * np.eye(6)
+
+    def dense(self, st, v):
+        G, g, _ = self.filt.constraints(st)
+        k = G.shape[0]
+        up = np.full(k, 1e20)
+        vm = self.filt.v_max
+        qp = self.qps.get(k)
+        if qp is None:
+            qp = self.proxqp.dense.QP(6, 0, k, True)
+            qp.settings.eps_abs = 1e-9
+            qp.settings.eps_rel = 0.0
+            qp.settings.verbose = False
+            qp.init(self.H, -2.0 * v, None, None, G, g, up, -vm, vm, True)
+            self.qps[k] = qp
+        else:
+            qp.update(self.H, -2.0 * v, None, None, G, g, up, -vm, vm, False)
+        qp.solve()
+        ok = qp.results.info.status == self.proxqp.QPSolverOutput.PROXQP_SOLVED
+        return (qp.results.x.copy() if ok else None), ok
+
+    def qpsolvers(self, st, v):
+        import qpsolvers
+
+        G, g, _ = self.filt.constraints(st)
+        vm = self.filt.v_max
+        x = qpsolvers.solve_qp(self.H, -2.0 * v, -G, -g, lb=-vm, ub=vm, solver="proxqp", eps_abs=1e-9, eps_rel=0.0)
+        return x, x is not None
+
+
 def _bench(filt, problems, args, tqdm, label) -> dict:
     times, t_int, n_inf = [], [], 0
     for st, v in tqdm(problems, desc=f"{label:13s} shield", leave=False):
@@ -157,7 +203,7 @@ def _bench(filt, problems, args, tqdm, label) -> dict:
             dpps[m].solve(st, v)
             setup.append(time.perf_counter() - t0)
     t_sh, t_rb, t_dpp = [], [], []
-    err_rb, err_dpp = [], []
+    err_rb, err_dpp, obj_gap, viol_sh = [], [], [], []
     statuses_rb, statuses_dpp = Counter(), Counter()
     for st, v in tqdm(sub, desc=f"{label:13s} cvxpy", leave=False):
         dpp = dpps[st.num_features]
@@ -176,6 +222,9 @@ def _bench(filt, problems, args, tqdm, label) -> dict:
         statuses_dpp[status_d] += 1
         if res.feasible and status == "optimal":
             err_rb.append(float(np.abs(V - res.twist).max()))
+            # the shield's answer must be feasible and no worse than clarabel's
+            obj_gap.append(float(np.sum((res.twist - v) ** 2) - np.sum((V - v) ** 2)))
+            viol_sh.append(float(res.max_violation))
         if res.feasible and status_d == "optimal":
             err_dpp.append(float(np.abs(Vd - res.twist).max()))
     # Second schedule, back to back: for each state, --repeats calls of one function in a
@@ -183,9 +232,24 @@ def _bench(filt, problems, args, tqdm, label) -> dict:
     # in the interleaved rounds above every shield call follows a cvxpy call.
     b2b = {"shield": [], "rebuild": [], "dpp": []}
     fns = {"shield": filt.project, "rebuild": lambda st, v: solve_rebuild(filt, st, v)}
+    prox = None
+    if filt.mode == "cbc" and not filt.fov:
+        # linear rows only: proxsuite is a natural alternative solver, timed the same way
+        prox = _ProxsuiteLinear(filt)
+        fns.update(proxsuite_dense=prox.dense, proxsuite_qpsolvers=prox.qpsolvers)
+        b2b.update(proxsuite_dense=[], proxsuite_qpsolvers=[])
+        err_px = []
     for st, v in tqdm(sub, desc=f"{label:13s} cvxpy b2b", leave=False):
         for name, fn in (*fns.items(), ("dpp", dpps[st.num_features].solve)):
-            b2b[name].append(min(_timed(fn, st, v)[1] for _ in range(args.repeats)))
+            best = np.inf
+            for _ in range(args.repeats):
+                out, dt = _timed(fn, st, v)
+                best = min(best, dt)
+            b2b[name].append(best)
+            if name == "proxsuite_dense":
+                res = filt.project(st, v)
+                if res.feasible and out[1]:
+                    err_px.append(float(np.abs(out[0] - res.twist).max()))
     t_sh, t_rb, t_dpp = np.array(t_sh), np.array(t_rb), np.array(t_dpp)
     shield_sub = float(np.median(t_sh))
     rec["cvxpy_states"] = len(sub)
@@ -210,7 +274,17 @@ def _bench(filt, problems, args, tqdm, label) -> dict:
         "ratio_rebuild_per_state_median": float(np.median(br / bs)),
         "ratio_dpp_per_state_median": float(np.median(bd / bs)),
     }
+    if prox is not None:
+        for name in ("proxsuite_dense", "proxsuite_qpsolvers"):
+            t = np.array(b2b[name])
+            rec["back_to_back"][f"{name}_median_us"] = _us(np.median(t))
+            rec["back_to_back"][f"ratio_{name}"] = float(np.median(t) / np.median(bs))
+        rec["back_to_back"]["max_abs_twist_difference_proxsuite_dense"] = max(err_px) if err_px else None
     rec["cvxpy_dpp_setup_ms"] = 1e3 * float(max(setup))
+    # ||V_shield - v||^2 - ||V_clarabel - v||^2 where both are feasible/optimal: <= ~0 means
+    # the shield's answer is at least as good (clarabel stops slightly inside the set)
+    rec["max_objective_excess_vs_rebuild"] = max(obj_gap) if obj_gap else None
+    rec["max_violation_compared"] = max(viol_sh) if viol_sh else None
     errs = err_rb + err_dpp
     rec["max_abs_twist_difference"] = max(errs) if errs else None
     rec["max_abs_twist_difference_rebuild"] = max(err_rb) if err_rb else None
@@ -256,6 +330,13 @@ def _print_table(title, modes):
                 f"  {mode:14s} shield {b['shield_median_us']:8.1f}u  rebuild {b['cvxpy_rebuild_median_us']:7.0f}u "
                 f"x{b['ratio_rebuild']:6.1f}  dpp {b['cvxpy_dpp_median_us']:6.0f}u x{b['ratio_dpp']:6.1f}"
             )
+            if "proxsuite_dense_median_us" in b:
+                print(
+                    f"  {'':14s} proxsuite dense (reused QP) {b['proxsuite_dense_median_us']:6.1f}u "
+                    f"x{b['ratio_proxsuite_dense']:5.1f}, via qpsolvers {b['proxsuite_qpsolvers_median_us']:6.1f}u "
+                    f"x{b['ratio_proxsuite_qpsolvers']:5.1f}; max|dV| vs shield "
+                    f"{b['max_abs_twist_difference_proxsuite_dense']:.1e}"
+                )
 
 
 def main(argv=None) -> dict:

@@ -220,7 +220,7 @@ def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tupl
     if radius_model == "disc":
         x_o, y_o = state._points[-1].tolist()
         return R / Z_o, radius_interaction_row(x_o, y_o, Z_o, R)
-    x_o, y_o = state.obstacle_center
+    x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
     R_c = sphere_image_radius(x_o, y_o, Z_o, R, "cone")
     if not np.isfinite(R_c) or R_c > CONE_RADIUS_CAP:
         return CONE_RADIUS_CAP, np.zeros(6)
@@ -240,7 +240,7 @@ def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, floa
     sdot = state.obstacle_image_velocity
     rdot = state.obstacle_radius_rate
     if radius_model == "cone":
-        x_o, y_o = state.obstacle_center
+        x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
         Z_o, R = state.obstacle_depth, state.obstacle_radius
         z_dot = -(Z_o**2) * rdot / R
         hstep = _CONE_FD_STEP
@@ -274,7 +274,7 @@ def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = F
         a0, l0 = _drift_terms(state, radius_model)
     else:
         a0, l0 = _ZERO2, 0.0
-    h = np.einsum("ij,ij->i", Ds, Ds) - R_n * R_n
+    h = (Ds * Ds).sum(1) - R_n * R_n
     return BarrierTerms(Ds=Ds, DL=DL, a0=a0, R_n=R_n, L_r=L_r, l0=l0, L=L, L_o=L_o, h=h)
 
 
@@ -286,7 +286,8 @@ def barrier_values(state: ImageState, radius_model: str = "disc") -> np.ndarray:
 
 
 def _cbc_from_terms(t: BarrierTerms, gamma: float) -> tuple[np.ndarray, np.ndarray]:
-    G = 2.0 * np.einsum("ij,ijk->ik", t.Ds, t.DL) - (2.0 * t.R_n) * t.L_r
+    # (matmul rather than einsum: this runs at every control step and einsum's dispatch dominates)
+    G = 2.0 * (t.Ds[:, None, :] @ t.DL)[:, 0] - (2.0 * t.R_n) * t.L_r
     if t.a0 is _ZERO2 and t.l0 == 0.0:
         return G, -gamma * t.h
     g = -gamma * t.h - 2.0 * (t.Ds @ t.a0) + 2.0 * t.R_n * t.l0
@@ -461,10 +462,11 @@ def prcbc_coefficients(
 
 def _prcbc_from_terms(t: BarrierTerms, gamma: float, e: float):
     DL, Ds, a0 = t.DL, t.Ds, t.a0
-    A = np.einsum("mki,mkj->mij", DL, DL) / gamma**2
-    b = -(2.0 / gamma) * (np.einsum("mk,mkj->mj", Ds, DL) - 2.0 * t.R_n * t.L_r)
-    b += (2.0 / gamma**2) * np.einsum("k,mkj->mj", a0, DL)
-    c = 2.0 * t.R_n**2 + 4.0 * e * e - np.einsum("mk,mk->m", Ds, Ds)
+    A = (DL.transpose(0, 2, 1) @ DL) * (1.0 / gamma**2)
+    b = -(2.0 / gamma) * ((Ds[:, None, :] @ DL)[:, 0] - 2.0 * t.R_n * t.L_r)
+    if a0 is not _ZERO2:
+        b += (2.0 / gamma**2) * (a0 @ DL)
+    c = 2.0 * t.R_n**2 + 4.0 * e * e - (Ds * Ds).sum(1)
     c += (a0 @ a0) / gamma**2 + (4.0 / gamma) * t.R_n * t.l0 - (2.0 / gamma) * (Ds @ a0)
     return A, b, c
 
@@ -566,7 +568,7 @@ def _radius_gradients(state: ImageState, radius_model: str) -> tuple[np.ndarray,
     (``L_r`` is linear in ``s_o``). Cone: central differences of the
     :mod:`ibvs_geometry` functions.
     """
-    x_o, y_o = state.obstacle_center
+    x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
     Z_o, R = state.obstacle_depth, state.obstacle_radius
     if radius_model == "disc":
         JLr = np.zeros((2, 6))
