@@ -39,11 +39,9 @@ class QuadraticBlock:
     """``f(V) = -(V^T A V + b V + c)``: the paper's PrCBC (``A`` positive semi-definite).
 
     ``grad f = -(2 A V + b)``, ``-Hess f = 2 A``: the quadratic model is exact.
-    ``quadratic = True`` lets the solver use its secular-equation path for this block.
     """
 
     nonlinear = True
-    quadratic = True
 
     def __init__(self, A: np.ndarray, b: np.ndarray, c: np.ndarray):
         self.A = np.ascontiguousarray(A, dtype=float)

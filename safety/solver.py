@@ -11,10 +11,13 @@ module solves it exactly with two pieces:
     dropping active ones whose multiplier would turn negative, so every iterate is optimal
     for the constraints active so far and the last one is the exact solution (to machine
     precision). With ``N`` the active normals it keeps ``B = H^-1 N`` and
-    ``M = (N^T H^-1 N)^-1`` (bordered updates when adding, Schur downdates when dropping);
+    ``M = (N^T H^-1 N)^-1`` (bordered updates when adding, recomputed when dropping);
     the primal step for candidate ``n_p`` is ``z = H^-1 n_p - B M N^T H^-1 n_p`` and the dual
     step ``r = M N^T H^-1 n_p``. Primal infeasibility is detected when no step can reduce a
-    violation (``z = 0`` and no multiplier can drop).
+    violation (``z = 0`` and no multiplier can drop). At the end the equality QP on the final
+    active set is re-solved from scratch (the bordered updates lose accuracy on nearly
+    dependent normals) and every row is verified; a solution that fails the check is
+    reported as not feasible, never as a solution.
 
 :func:`project`
     ``min ||V - V_ref||^2`` subject to linear blocks, concave nonlinear blocks and the box.
