@@ -129,31 +129,11 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
             A[j] = guess[j]
         Bg = np.empty((n, n))
         NB = np.empty((n, n))
-        Lf = np.empty((n, n))
+        xg = np.empty(n)
         lg = np.empty(n)
         while ka > 0:
-            for j in range(ka):
-                row = A[j]
-                for i in range(n):
-                    acc = 0.0
-                    for l in range(n):
-                        acc += Hinv[i, l] * C[row, l]
-                    Bg[i, j] = acc
-            for a in range(ka):
-                ra = A[a]
-                for c in range(ka):
-                    acc = 0.0
-                    for i in range(n):
-                        acc += C[ra, i] * Bg[i, c]
-                    NB[a, c] = acc
-                    Lf[a, c] = acc
-                acc = b[ra]
-                for i in range(n):
-                    acc -= C[ra, i] * x[i]
-                lg[a] = acc
-            if not _cholesky(Lf, ka):
+            if not _eq_qp(Hinv, x, C, b, A, ka, xg, lg, Bg, NB):
                 break
-            _chol_solve(Lf, ka, lg)
             jmin = 0
             for j in range(1, ka):
                 if lg[j] < lg[jmin]:
@@ -163,27 +143,24 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                     A[j] = A[j + 1]
                 ka -= 1
                 continue
-            xg = x.copy()
-            for i in range(n):
-                acc = 0.0
-                for j in range(ka):
-                    acc += Bg[i, j] * lg[j]
-                xg[i] += acc
             ok = True
+            exact = True  # the active rows hold as equalities (not so if NB is ill-conditioned)
             for row in range(nc):
                 isact = False
                 for j in range(ka):
                     if A[j] == row:
                         isact = True
                         break
-                if isact:
-                    continue
                 acc = -b[row]
                 for i in range(n):
                     acc += C[row, i] * xg[i]
-                if acc < thr[row]:
+                if isact:
+                    if abs(acc) > 1e-9 * (1.0 + abs(b[row])):
+                        exact = False
+                elif acc < thr[row]:
                     ok = False
-                    break
+            if not exact:
+                break  # solve from scratch instead
             if ok:
                 for j in range(ka):
                     lam[A[j]] = lg[j]
@@ -329,7 +306,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
             x0[i] = acc
         xp = np.empty(n)
         lp = np.empty(n)
-        if _eq_qp(Hinv, x0, C, b, active, k, xp, lp):
+        if _eq_qp(Hinv, x0, C, b, active, k, xp, lp, np.empty((n, n)), np.empty((n, n))):
             ok = True
             for j in range(k):
                 if lp[j] < 0.0:
@@ -354,11 +331,11 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
 
 
 @njit(cache=True)
-def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out):
+def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out, Bg, NB):
     """Equality-constrained QP on rows ``A[:ka]``: ``x = x0 + H^-1 N lam``,
-    ``(N H^-1 N^T) lam = b_A - N x0``. False if ``N H^-1 N^T`` is not positive definite."""
+    ``(N H^-1 N^T) lam = b_A - N x0``. Also leaves ``Bg[:, :ka] = H^-1 N^T`` and
+    ``NB[:ka, :ka] = N H^-1 N^T``. False if ``N H^-1 N^T`` is not positive definite."""
     n = x0.shape[0]
-    Bg = np.empty((n, ka))
     for j in range(ka):
         row = A[j]
         for i in range(n):
@@ -373,6 +350,7 @@ def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out):
             acc = 0.0
             for i in range(n):
                 acc += C[ra, i] * Bg[i, c]
+            NB[a, c] = acc
             Lf[a, c] = acc
         acc = b[ra]
         for i in range(n):
