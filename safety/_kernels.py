@@ -40,14 +40,16 @@ MAX_ITER = 2
 NUMERICAL = 3
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cholesky(a, k):
-    """In-place lower Cholesky factor of ``a[:k, :k]``; False if not positive definite."""
+    """In-place lower Cholesky factor of ``a[:k, :k]``; False if not (numerically) positive
+    definite, i.e. a pivot falls below ``1e-12`` of its diagonal entry (dependent rows)."""
     for j in range(k):
-        s = a[j, j]
+        d0 = a[j, j]
+        s = d0
         for p in range(j):
             s -= a[j, p] * a[j, p]
-        if not s > 0.0:
+        if not s > 1e-12 * abs(d0):  # relative: a pivot that is only roundoff means singular
             return False
         d = np.sqrt(s)
         a[j, j] = d
@@ -59,7 +61,7 @@ def _cholesky(a, k):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _chol_solve(L, k, x):
     """Solve ``L L^T x = rhs`` in place (``x`` holds ``rhs``)."""
     for i in range(k):
@@ -74,7 +76,7 @@ def _chol_solve(L, k, x):
         x[i] = s / L[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _spd_inverse(a, k, out):
     """``out[:k, :k] = a[:k, :k]^-1`` for symmetric positive-definite ``a`` (``a`` is kept)."""
     L = np.empty((k, k))
@@ -94,7 +96,7 @@ def _spd_inverse(a, k, out):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
     """Goldfarb-Idnani dual active set for ``min 1/2 x^T H x + q^T x  s.t.  C x >= b``.
 
@@ -323,14 +325,16 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
             return x, lam, active, k, False, iters
     for row in range(nc):
         acc = -b[row]
+        mag = 1.0 + abs(b[row])
         for i in range(n):
             acc += C[row, i] * x[i]
-        if acc < -1e-9 * (1.0 + abs(b[row])):
+            mag += abs(C[row, i] * x[i])
+        if acc < -1e-9 * mag:
             return x, lam, active, k, False, iters  # numerically failed: never claim success
     return x, lam, active, k, True, iters
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out, Bg, NB):
     """Equality-constrained QP on rows ``A[:ka]``: ``x = x0 + H^-1 N lam``,
     ``(N H^-1 N^T) lam = b_A - N x0``. Also leaves ``Bg[:, :ka] = H^-1 N^T`` and
@@ -370,7 +374,7 @@ def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out, Bg, NB):
 # ----------------------------------------------------------------------------- blocks
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
     """``f[i] = f_i(V)`` and ``J[i] = grad f_i(V)`` for the block (see the module table)."""
     m = c1.shape[0]
@@ -397,7 +401,10 @@ def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
                 u1 += P4[i, 0, 1, a] * V[a]
                 val += Bq[i, a] * V[a]
             nu = np.sqrt(u0 * u0 + u1 * u1)
-            if nu >= thr:
+            if rr == 0.0:  # no noise: psi = 0, the plain CBC
+                psi = 0.0
+                sc = 0.0
+            elif nu >= thr:
                 psi = gam * rr * rr - 2.0 * rr * nu
                 sc = -2.0 * rr / nu
             else:
@@ -434,7 +441,7 @@ def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
             f[i] = val
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
     """``H[:6, :6] += sum_i lam_i (-Hess f_i(V))`` (positive semi-definite)."""
     m = lam.shape[0]
@@ -459,6 +466,8 @@ def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
                 u0 += P4[i, 0, 0, a] * V[a]
                 u1 += P4[i, 0, 1, a] * V[a]
             nu = np.sqrt(u0 * u0 + u1 * u1)
+            if rr == 0.0:  # psi = 0: no curvature
+                continue
             if nu >= thr:
                 sc = 2.0 * rr / nu
                 h0 = u0 / nu
@@ -514,7 +523,7 @@ def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
 # ----------------------------------------------------------------------------- projection
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2):
     """``max(0, worst certificate violation)`` at ``V``."""
     worst = 0.0
@@ -535,7 +544,7 @@ def _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2):
     return worst
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rows(kl, m, slack, G):
     """Constraint matrix of the (slack) subproblem with the linear and box rows filled in."""
     n = 7 if slack else 6
@@ -558,7 +567,7 @@ def _rows(kl, m, slack, G):
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _box_guess(v_ref, lb, ub, off, guess, ng):
     for a in range(6):
         if v_ref[a] < lb[a]:
@@ -571,7 +580,7 @@ def _box_guess(v_ref, lb, ub, off, guess, ng):
     return ng
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp):
     """The linear-rows-only projection (one QP; with the slack variable when ``slack``).
 
@@ -623,7 +632,7 @@ def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp):
     return feas, x, lam, kkt, iters
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _aug_violation_sum(z, f, G, g, slack):
     t = z[6] if slack else 0.0
     total = 0.0
@@ -640,15 +649,16 @@ def _aug_violation_sum(z, f, G, g, slack):
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-        z_start, lam_start, guess_start, n_guess_start, max_qp):
+        z_start, lam_start, guess_start, n_guess_start, max_qp, shift):
     """SQP with the exact Lagrangian Hessian and an l1 merit line search (see solver.py).
 
-    ``weight > 0`` solves the slack problem (7 variables). ``z_start[:6]`` is the starting
-    twist; ``lam_start`` the starting nonlinear multipliers; ``guess_start[:n_guess_start]``
-    a predicted active set (ignored, and the violated rows plus the clipped box coordinates
-    used instead, when ``n_guess_start < 0``).
+    ``weight > 0`` solves the slack problem (7 variables). ``shift >= 0`` relaxes every
+    certificate to ``f_j(V) + shift >= 0`` (the second phase of the infeasible path).
+    ``z_start[:6]`` is the starting twist; ``lam_start`` the starting nonlinear multipliers;
+    ``guess_start[:n_guess_start]`` a predicted active set (when ``n_guess_start < 0``: the
+    violated rows plus the clipped box coordinates, or none for the slack problem).
 
     Returns ``(status, z, lam, iterations, kkt, guess, n_guess, lam_nl)``; ``z``, ``lam_nl``
     and ``guess`` are the last iterate's when ``status != CONVERGED`` (the slack problem's
@@ -658,6 +668,7 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
     n = 7 if slack else 6
     kl = G.shape[0]
     m = c1.shape[0]
+    g = g - shift
     C = _rows(kl, m, slack, G)
     nrow = C.shape[0]
     b = np.empty(nrow)
@@ -673,6 +684,8 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
     f = np.empty(m)
     J = np.empty((m, 6))
     block_eval(kind, z, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+    for i in range(m):
+        f[i] += shift
     lam_nl = lam_start.copy()
     guess = np.zeros(nrow, dtype=np.int64)
     ng = 0
@@ -680,7 +693,7 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
         ng = min(n_guess_start, nrow)
         for j in range(ng):
             guess[j] = guess_start[j]
-    else:
+    elif not slack:
         for i in range(m):
             if f[i] < 0.0:
                 guess[ng] = kl + i
@@ -763,6 +776,8 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
             if abs(z[a]) > zmax:
                 zmax = abs(z[a])
         block_eval(kind, z_new, A3, Bq, c1, P4, p3, al, s1, s2, f_new, J_new)
+        for i in range(m):
+            f_new[i] += shift
         if dmax > 1e-4 * (1.0 + zmax):
             # l1 merit line search, only far from the solution (full steps near it)
             viol = 0.0
@@ -792,6 +807,8 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
                 for a in range(n):
                     z_new[a] = z[a] + step * d[a]
                 block_eval(kind, z_new, A3, Bq, c1, P4, p3, al, s1, s2, f_new, J_new)
+                for i in range(m):
+                    f_new[i] += shift
         for a in range(n):
             z[a] = z_new[a]
         for i in range(m):
@@ -834,7 +851,7 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
     return MAX_ITER, z, lam, max_iter, _BIG, guess, ng, lam_nl
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight):
     """``min ||V - v_ref||^2`` under the linear rows, the block and the box.
 
@@ -872,51 +889,139 @@ def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
             else:
                 box[6 + a] = -d
         return V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box
-    if m == 0:
-        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp)
-        slack = False
-        if not feas:
-            slack = True
-            feas, z, lam, kkt, iters2 = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp)
-            iters += iters2
-        if feas:
-            V = np.empty(6)
-            for a in range(6):
-                V[a] = min(max(z[a], lb[a]), ub[a])
-            t = max(z[6], 0.0) if slack else 0.0
-            viol = _violation(V, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
-            return V, not slack, t, iters, kkt, viol, lam[:kl].copy(), lam[kl:kl + 12].copy()
-        viol = _violation(V0, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
-        return V0, False, viol, max_qp, _BIG, viol, np.zeros(kl), np.zeros(12)
     no_guess = np.zeros(1, dtype=np.int64)
+    if m == 0:
+        feas, z, lam, kkt, total = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp)
+        if feas:
+            V = _clip(z, lb, ub)
+            viol = _violation(V, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+            return V, True, 0.0, total, kkt, viol, lam[:kl].copy(), lam[kl:kl + 12].copy()
+        # phase 1: the slack QP (its x is used even if the final check rejects it: that
+        # problem is always feasible, a rejection is rounding in its ill-conditioned rows)
+        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp)
+        total += iters
+        V1 = _clip(z, lb, ub) if _finite(z) else V0.copy()
+        t1 = max(z[6], 0.0) if _finite(z) else _violation(V0, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+        lam_out = lam[:kl].copy()
+        box_out = lam[kl:kl + 12].copy()
+        viol1 = _violation(V1, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+        ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                                   tol, max_iter, weight, max_qp, V1, t1, viol1)
+        total += iters
+        if ok:
+            viol = _violation(V, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+            return V, viol <= tol and shift <= tol, viol, total, kkt, viol, lam, box
+        return V1, False, viol1, total, _BIG, viol1, lam_out, box_out
     status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
         v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, 0.0,
-        V0, np.zeros(m), no_guess, -1, max_qp)
+        V0, np.zeros(m), no_guess, -1, max_qp, 0.0)
     total = iters
+    if status == CONVERGED:
+        V = _clip(z, lb, ub)
+        viol = _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+        return V, True, 0.0, total, kkt, viol, lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy()
+    # phase 1: the slack problem
+    if status == QP_INFEASIBLE:
+        # the slack SQP would retrace the failed solve's iterates (t stays at its lower
+        # bound while the linearisations are feasible): start it where that one stopped
+        status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+            v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
+            z, lam_nl, guess, ng, max_qp, 0.0)
+        total += iters
     if status != CONVERGED:
-        if status == QP_INFEASIBLE:
-            # the slack SQP would retrace the failed solve's iterates (t stays at its lower
-            # bound while the linearisations are feasible): start it where that one stopped
-            status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-                z, lam_nl, guess, ng, max_qp)
-            total += iters
-        if status != CONVERGED:
-            status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-                V0, np.zeros(m), no_guess, -1, max_qp)
-            total += iters
-        feasible = False
-        t = max(z[6], 0.0)
-    else:
-        feasible = True
-        t = 0.0
+        status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+            v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
+            V0, np.zeros(m), no_guess, -1, max_qp, 0.0)
+        total += iters
+    fin = _finite(z)
+    V1 = _clip(z, lb, ub) if fin else V0.copy()
+    viol1 = _violation(V1, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+    t1 = max(z[6], 0.0) if fin else viol1
+    lam_out = lam[:kl + m].copy()
+    box_out = lam[kl + m:kl + m + 12].copy()
+    ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                               tol, max_iter, weight, max_qp, V1, t1, viol1)
+    total += iters
+    if ok:
+        viol = _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+        # a relaxation within the tolerance is a solution of the original problem
+        return V, viol <= tol and shift <= tol, viol, total, kkt, viol, lam, box
+    return V1, False, viol1, total, _BIG, viol1, lam_out, box_out
+
+
+@njit(cache=True, error_model="numpy")
+def _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight, max_qp, V1, shift):
+    """The problem with every certificate relaxed to ``f_j + shift >= 0``, from ``V1``.
+
+    Returns ``(converged, V, multipliers, box_multipliers, kkt, iterations)``."""
+    kl = G.shape[0]
+    m = c1.shape[0] if kind >= 0 else 0
+    if m == 0:
+        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g - shift, V1, False, weight, max_qp)
+        return feas, _clip(z, lb, ub), lam[:kl].copy(), lam[kl:kl + 12].copy(), kkt, iters
+    status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+        v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, 0.0,
+        V1, np.zeros(m), np.zeros(1, dtype=np.int64), -1, max_qp, shift)
+    return status == CONVERGED, _clip(z, lb, ub), lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy(), kkt, iters
+
+
+@njit(cache=True, error_model="numpy")
+def _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight, max_qp,
+            V1, t1, viol1):
+    """Second phase of the infeasible path: the closest twist whose violation is at most the
+    least achievable one.
+
+    The relaxed problem (:func:`_relaxed`) is well conditioned and feasible exactly when
+    ``shift >= t*`` (the least achievable violation). The slack problem's ``t1`` is
+    ``t* + O(1/W)`` when it solved accurately, so ``t1`` is tried first. If that fails
+    (``t1`` underestimated after rounding in the slack problem's ill-conditioned rows),
+    ``viol1`` (the violation of the slack problem's twist ``V1``, always achievable) is
+    solved, then bisection between the two to a relative ``1e-7``.
+
+    Returns ``(ok, V, multipliers, box_multipliers, kkt, iterations, shift)``.
+    """
+    pad = 1e-9
+    shift = t1 * (1.0 + pad) + 1e-13
+    ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                           tol, max_iter, weight, max_qp, V1, shift)
+    total = iters
+    if ok:
+        return True, V, lam, box, kkt, total, shift
+    lo = shift
+    hi = viol1 * (1.0 + pad) + 1e-13
+    if not hi > lo:
+        return False, V1, lam, box, _BIG, total, hi
+    ok, bV, blam, bbox, bkkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                              tol, max_iter, weight, max_qp, V1, hi)
+    total += iters
+    if not ok:
+        return False, V1, blam, bbox, _BIG, total, hi
+    for _ in range(20):
+        if hi - lo <= 1e-7 * hi + 1e-13:
+            break
+        mid = 0.5 * (lo + hi)
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                               tol, max_iter, weight, max_qp, V1, mid)
+        total += iters
+        if ok:
+            hi = mid
+            bV, blam, bbox, bkkt = V, lam, box, kkt
+        else:
+            lo = mid
+    return True, bV, blam, bbox, bkkt, total, hi
+
+
+@njit(cache=True, error_model="numpy")
+def _clip(z, lb, ub):
     V = np.empty(6)
     for a in range(6):
         V[a] = min(max(z[a], lb[a]), ub[a])
-    viol = _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
-    if status != CONVERGED:
-        # the slack SQP stalled (not expected: it is always feasible); the iterate is
-        # still a box twist, returned flagged with its true violation
-        t = viol
-    return V, feasible, t, total, kkt, viol, lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy()
+    return V
+
+
+@njit(cache=True, error_model="numpy")
+def _finite(z):
+    for a in range(z.shape[0]):
+        if not np.isfinite(z[a]):
+            return False
+    return True

@@ -608,8 +608,12 @@ class NormSumCoefficients:
     eps: float
 
 
-#: Smoothing of the norms in the robust variant (normalized image units per second).
-ROBUST_NORM_EPS = 1e-9
+#: Smoothing of the norms in the robust variant (normalized image units per second). It adds
+#: at most ``eps * sum_k alpha_k`` (about 1e-8 at the default noise) of conservatism; 1e-6
+#: rather than 1e-9 keeps the curvature ``alpha / eps`` of a norm at its kink (a feature at
+#: the obstacle centre) moderate, which measured fewer unconverged SQP solves there (2 of
+#: 60 such states reported infeasible where clarabel finds a solution, against 5 with 1e-9).
+ROBUST_NORM_EPS = 1e-6
 
 
 def robust_coefficients(

@@ -101,11 +101,15 @@ class HuberBlock:
         thr = self.gamma * self.r
         lin = nu >= thr
         psi = np.where(lin, self.gamma * self.r * self.r - 2.0 * self.r * nu, -(nu * nu) / self.gamma)
+        if self.r == 0.0:
+            psi = np.zeros_like(nu)
         return u, nu, lin, psi
 
     def evaluate(self, V: np.ndarray):
         u, nu, lin, psi = self._psi(V)
         self._u, self._nu, self._lin = u, nu, lin
+        if self.r == 0.0:  # no noise: psi = 0, the plain CBC
+            return self.q @ V + self.c0, self.q.copy()
         scale = np.where(lin, -2.0 * self.r / np.where(lin, nu, 1.0), -2.0 / self.gamma)
         dpsi = scale[:, None] * u
         grad = self.q + np.einsum("mk,mkj->mj", dpsi, self.P)
@@ -117,6 +121,8 @@ class HuberBlock:
     def curvature(self, lam: np.ndarray) -> np.ndarray:
         u, nu, lin = self._u, self._nu, self._lin
         H = np.zeros((6, 6))
+        if self.r == 0.0:
+            return H
         for j in np.flatnonzero(lam > 0.0):
             Pj = self.P[j]
             if lin[j]:

@@ -85,6 +85,7 @@ def solve_qp(
         active subset) iterate and the problem has no solution.
     """
     C = np.ascontiguousarray(C, dtype=np.float64)
+    guess = tuple(dict.fromkeys(int(i) for i in guess))  # without repeats, order kept
     guess_arr = np.array(guess, dtype=np.int64) if len(guess) else _NO_GUESS
     x, lam, act, nact, feasible, iters = _kernels.gi_qp(
         np.ascontiguousarray(Hinv, dtype=np.float64), np.ascontiguousarray(q, dtype=np.float64),
@@ -137,22 +138,39 @@ def project(
         slack_weight: ``W`` of the slack problem.
 
     Returns the exact minimiser with ``feasible=True``, or, when the constraints cannot all
-    hold inside the box, the slack problem's least-violating twist with ``feasible=False``
-    and ``slack`` its worst violation. Never raises on a well-formed problem, never returns
-    NaN.
+    hold inside the box, the least-violating twist with ``feasible=False`` and ``slack`` its
+    worst violation. That one comes in two phases: the slack problem gives the least
+    achievable violation ``t`` (to ``O(1/W)``), then the problem with every certificate
+    relaxed by ``t`` gives the closest twist to ``v_ref`` that achieves it (a
+    well-conditioned solve, unlike the slack problem's: its rows differ from each other
+    only by ``1/W`` in the metric ``H^-1``). Never raises on a well-formed problem, never
+    returns NaN.
+
+    Raises:
+        ValueError: if ``v_ref``, ``lb`` or ``ub`` is not 6 finite numbers, ``lb >= ub``
+            somewhere, ``G``/``g`` have the wrong shapes, or a setting is out of range.
 
     Fast path (exact, not an approximation): if the box-clipped reference satisfies every
     certificate it is the minimiser (the projection onto the box is separable and the
     certificates only shrink the set), returned with ``iterations=0``.
     """
+    v_ref = _vec6("v_ref", v_ref)
+    lb = _vec6("lb", lb)
+    ub = _vec6("ub", ub)
+    if not (lb < ub).all():
+        raise ValueError(f"need lb < ub, got lb={lb!r}, ub={ub!r}")
+    if not (tol > 0.0 and max_iter >= 1 and slack_weight > 0.0):
+        raise ValueError(f"need tol > 0, max_iter >= 1, slack_weight > 0; got {tol!r}, {max_iter!r}, {slack_weight!r}")
     if G is None or G.shape[0] == 0:
         G, g = _NO_G, _NO_g
     else:
         G = np.ascontiguousarray(G, dtype=np.float64)
         g = np.ascontiguousarray(g, dtype=np.float64)
+        if G.ndim != 2 or G.shape[1] != 6 or g.shape != (G.shape[0],):
+            raise ValueError(f"need G (k, 6) and g (k,), got {G.shape} and {g.shape}")
     data = _NO_BLOCK if block is None else block.kernel_data
     V, feasible, slack, iters, kkt, viol, mult, box = _kernels.project(
-        np.ascontiguousarray(v_ref, dtype=np.float64), lb, ub, G, g, *data, float(tol), int(max_iter), float(slack_weight)
+        v_ref, lb, ub, G, g, *data, float(tol), int(max_iter), float(slack_weight)
     )
     return ProjectionResult(V, bool(feasible), float(slack), int(iters), float(kkt), float(viol), mult, box)
 
@@ -167,6 +185,13 @@ def warmup() -> None:
     """
     project(np.ones(6), -np.ones(6), np.ones(6), np.array([[1.0, 0, 0, 0, 0, 0]]), np.array([-2.0]))
     solve_qp(np.eye(2), np.zeros(2), np.eye(2), -np.ones(2))
+
+
+def _vec6(name: str, x) -> np.ndarray:
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    if x.shape != (6,) or not np.isfinite(x).all():
+        raise ValueError(f"{name} must be 6 finite numbers, got {x!r}")
+    return x
 
 
 _NO_GUESS = np.zeros(1, dtype=np.int64)

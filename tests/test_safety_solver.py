@@ -319,3 +319,96 @@ def test_warmup_compiles_and_solves():
     warmup()
     res = project(np.ones(6), -np.ones(6), np.ones(6), np.array([[1.0, 0, 0, 0, 0, 0]]), np.array([-2.0]))
     assert res.feasible and res.iterations == 0 and np.array_equal(res.twist, np.ones(6))
+
+
+def test_infeasible_box_case_returns_least_violation_not_the_reference():
+    """V1 >= 2 with |V| <= 1: the least-violating twist has V1 = 1 (violation 1), not the
+    clipped reference (violation 2). The slack problem alone is ill-conditioned here."""
+    from safety.solver import project
+
+    res = project(np.zeros(6), -np.ones(6), np.ones(6), np.array([[1.0, 0, 0, 0, 0, 0]]), np.array([2.0]))
+    assert not res.feasible
+    assert res.twist[0] == pytest.approx(1.0, abs=1e-8)
+    assert res.max_violation == pytest.approx(1.0, rel=1e-8)
+    np.testing.assert_allclose(res.twist[1:], 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("num_features", [4, 8])
+def test_infeasible_fov_slack_matches_minimax_lp(num_features):
+    """CBC + FoV rows, tiny box (many nearly dependent rows): least violation = LP minimum."""
+    from scipy.optimize import linprog
+
+    vm = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])
+    filt = SafetyFilter(mode="cbc", fov=True, noise_std=DEFAULT_NOISE_STD, v_max=vm)
+    rng = np.random.default_rng(239)  # (239, 8 features): the first state once came back as the clipped reference
+    n = 0
+    for _ in range(60):
+        st = random_state(rng, num_features=num_features)
+        res = filt.project(st, np.zeros(6))
+        if res.feasible:
+            continue
+        G, g, _ = filt.constraints(st)
+        A = np.hstack([-G, -np.ones((G.shape[0], 1))])
+        lp = linprog(np.r_[np.zeros(6), 1.0], A_ub=A, b_ub=-g, bounds=[(-v, v) for v in vm] + [(0, None)])
+        assert res.max_violation <= lp.x[-1] * (1 + 1e-6) + 1e-12, (res.max_violation, lp.x[-1])
+        assert np.all(np.abs(res.twist) <= vm + 1e-15)
+        n += 1
+    assert n >= 3
+
+
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+def test_duplicated_feature_gives_the_same_answer(mode):
+    """A feature listed twice duplicates its certificate rows (singular active-set systems)."""
+    rng = np.random.default_rng(800 + SOLVED_MODES.index(mode))
+    filt = _filter(mode, fov=True)
+    compared = 0
+    for _ in range(40):
+        st = random_state(rng)
+        v_ref = rng.uniform(-1.2, 1.2, 6) * VMAX
+        once = filt.project(st, v_ref)
+        dup = filt.project(
+            replace(st, features=np.vstack([st.features, st.features[:1]]), depths=np.r_[st.depths, st.depths[:1]]),
+            v_ref,
+        )
+        assert dup.feasible == once.feasible
+        if once.feasible:
+            np.testing.assert_allclose(dup.twist, once.twist, atol=1e-8)
+            compared += 1
+    assert compared >= 10
+
+
+def test_noise_free_tight_mode_with_feature_at_obstacle_centre_does_not_raise():
+    st = ImageState(
+        features=np.array([[0.0, 0.0], [0.2, 0.2], [-0.2, 0.2], [0.2, -0.2]]),
+        depths=np.ones(4), obstacle_center=np.zeros(2), obstacle_depth=0.5, obstacle_radius=0.05,
+    )
+    res = SafetyFilter(mode="prcbc_tight", noise_std=0.0).project(st, np.zeros(6))
+    assert np.all(np.isfinite(res.twist)) and res.intervened
+
+
+def test_solver_project_validates_its_inputs():
+    from safety.solver import project
+
+    G, g = np.array([[1.0, 0, 0, 0, 0, 0]]), np.array([-2.0])
+    res = project([0.5] * 6, [-1] * 6, [1] * 6, G, g)  # lists and ints are converted
+    assert res.feasible and np.array_equal(res.twist, np.full(6, 0.5))
+    for bad in (dict(v_ref=[np.nan] + [0.0] * 5), dict(lb=np.ones(6)), dict(slack_weight=0.0), dict(v_ref=np.zeros(5))):
+        kw = dict(v_ref=np.zeros(6), lb=-np.ones(6), ub=np.ones(6), G=G, g=g)
+        kw.update(bad)
+        with pytest.raises(ValueError):
+            project(**kw)
+
+
+def test_solve_qp_ignores_repeated_guess_indices():
+    rng = np.random.default_rng(900)
+    for _ in range(20):
+        C = rng.normal(size=(6, 3))
+        b = rng.normal(size=6) - 0.5
+        q = rng.normal(size=3)
+        ref = solve_qp(np.eye(3), q, C, b)
+        guess = ref.active + ref.active
+        res = solve_qp(np.eye(3), q, C, b, guess=guess)
+        assert res.feasible == ref.feasible
+        if ref.feasible:
+            np.testing.assert_allclose(res.x, ref.x, atol=1e-10)
+            assert len(set(res.active)) == len(res.active)
