@@ -5,7 +5,8 @@ Layers (DESIGN.md §6), each in its own module:
 * :mod:`safety.barriers` -- the maths: :class:`ImageState`, CBC rows, PrCBC coefficients
   and the variants beyond the paper (pure numpy);
 * :mod:`safety.constraints` -- the certificates as concave functions for the solver;
-* :mod:`safety.solver` -- exact dual active-set QP and SQP projection;
+* :mod:`safety.solver` -- exact dual active-set QP and SQP projection (loops compiled with
+  numba in :mod:`safety._kernels`);
 * :mod:`safety.filter` -- :class:`SafetyFilter`, :class:`FilterResult`, :data:`FILTER_MODES`;
 * :mod:`safety.wrapper` -- :class:`PrCBCSafetyWrapper`, the Gymnasium adapter (imported
   lazily, so the filter can guard a real robot without Gymnasium).
