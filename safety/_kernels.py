@@ -900,11 +900,17 @@ def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
         # problem is always feasible, a rejection is rounding in its ill-conditioned rows)
         feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp)
         total += iters
-        V1 = _clip(z, lb, ub) if _finite(z) else V0.copy()
-        t1 = max(z[6], 0.0) if _finite(z) else _violation(V0, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+        V1 = V0.copy()
+        viol1 = _violation(V0, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+        t1 = viol1
+        if _finite(z):
+            Vs = _clip(z, lb, ub)
+            vs = _violation(Vs, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+            if vs < viol1:
+                V1, viol1 = Vs, vs
+            t1 = max(z[6], 0.0)
         lam_out = lam[:kl].copy()
         box_out = lam[kl:kl + 12].copy()
-        viol1 = _violation(V1, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
         ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
                                                    tol, max_iter, weight, max_qp, V1, t1, viol1)
         total += iters
@@ -920,25 +926,38 @@ def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
         V = _clip(z, lb, ub)
         viol = _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
         return V, True, 0.0, total, kkt, viol, lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy()
-    # phase 1: the slack problem
-    if status == QP_INFEASIBLE:
-        # the slack SQP would retrace the failed solve's iterates (t stays at its lower
-        # bound while the linearisations are feasible): start it where that one stopped
-        status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-            v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-            z, lam_nl, guess, ng, max_qp, 0.0)
+    # phase 1: the slack problem; V1 is the least violating of the twists it visits and the
+    # clipped reference, t1 its estimate of the least achievable violation
+    V1 = V0.copy()
+    viol1 = _violation(V0, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+    t1 = viol1
+    lam_out = np.zeros(kl + m)
+    box_out = np.zeros(12)
+    for attempt in range(2):
+        if attempt == 0:
+            if status != QP_INFEASIBLE:
+                continue
+            # the slack SQP would retrace the failed solve's iterates (t stays at its lower
+            # bound while the linearisations are feasible): start it where that one stopped
+            status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
+                z, lam_nl, guess, ng, max_qp, 0.0)
+        else:
+            status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
+                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
+                V0, np.zeros(m), no_guess, -1, max_qp, 0.0)
         total += iters
-    if status != CONVERGED:
-        status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-            v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-            V0, np.zeros(m), no_guess, -1, max_qp, 0.0)
-        total += iters
-    fin = _finite(z)
-    V1 = _clip(z, lb, ub) if fin else V0.copy()
-    viol1 = _violation(V1, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
-    t1 = max(z[6], 0.0) if fin else viol1
-    lam_out = lam[:kl + m].copy()
-    box_out = lam[kl + m:kl + m + 12].copy()
+        if _finite(z):
+            Vs = _clip(z, lb, ub)
+            vs = _violation(Vs, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+            if vs < viol1:
+                V1, viol1 = Vs, vs
+                lam_out = lam[:kl + m].copy()
+                box_out = lam[kl + m:kl + m + 12].copy()
+            if status == CONVERGED:
+                t1 = max(z[6], 0.0)
+                break
+            t1 = min(t1, max(z[6], 0.0))
     ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
                                                tol, max_iter, weight, max_qp, V1, t1, viol1)
     total += iters
@@ -968,36 +987,69 @@ def _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max
 @njit(cache=True, error_model="numpy")
 def _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight, max_qp,
             V1, t1, viol1):
-    """Second phase of the infeasible path: the closest twist whose violation is at most the
-    least achievable one.
+    """Second phase of the infeasible path: the closest twist to ``v_ref`` whose violation is
+    the least achievable one, ``t*``, to ``1e-6`` relative plus ``2 tol``.
 
-    The relaxed problem (:func:`_relaxed`) is well conditioned and feasible exactly when
-    ``shift >= t*`` (the least achievable violation). The slack problem's ``t1`` is
-    ``t* + O(1/W)`` when it solved accurately, so ``t1`` is tried first. If that fails
-    (``t1`` underestimated after rounding in the slack problem's ill-conditioned rows),
-    ``viol1`` (the violation of the slack problem's twist ``V1``, always achievable) is
-    solved, then bisection between the two to a relative ``1e-7``.
+    The relaxed problem (:func:`_relaxed`, every certificate ``f_j + s >= 0``) is well
+    conditioned and feasible exactly when ``s >= t*``. ``viol1`` (the violation of the
+    phase-1 twist ``V1``) is always achievable; the slack problem's ``t1`` estimates ``t*``
+    (it can miss it either way: rounding in its ill-conditioned rows, or an unconverged
+    solve; it overshoots by ``O(1/W)``). So: solve at ``t1``; if that works, probe below it
+    at the convexity bound (see the code); then bisect ``s`` between the largest level that
+    failed and the smallest that worked (``viol1`` if nothing else did).
 
-    Returns ``(ok, V, multipliers, box_multipliers, kkt, iterations, shift)``.
+    Returns ``(ok, V, multipliers, box_multipliers, kkt, iterations, shift)``; ``ok`` is
+    False (and ``V = V1``) only if no relaxed problem could be solved.
     """
-    pad = 1e-9
-    shift = t1 * (1.0 + pad) + 1e-13
-    ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                           tol, max_iter, weight, max_qp, V1, shift)
-    total = iters
-    if ok:
-        return True, V, lam, box, kkt, total, shift
-    lo = shift
-    hi = viol1 * (1.0 + pad) + 1e-13
-    if not hi > lo:
-        return False, V1, lam, box, _BIG, total, hi
-    ok, bV, blam, bbox, bkkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                              tol, max_iter, weight, max_qp, V1, hi)
-    total += iters
-    if not ok:
-        return False, V1, blam, bbox, _BIG, total, hi
-    for _ in range(20):
-        if hi - lo <= 1e-7 * hi + 1e-13:
+    total = 0
+    lo = 0.0
+    found = False
+    hi = 0.0
+    bV = V1
+    blam = np.zeros(G.shape[0] + (c1.shape[0] if kind >= 0 else 0))
+    bbox = np.zeros(12)
+    bkkt = _BIG
+    if t1 < viol1:
+        s = t1 * (1.0 + 1e-9) + tol
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                               tol, max_iter, weight, max_qp, V1, s)
+        total += iters
+        if ok:
+            found = True
+            hi = s
+            bV, blam, bbox, bkkt = V, lam, box, kkt
+            # Lower probe. D(s), the least squared distance at violation level s, is convex
+            # and the slack optimum has subgradient -2 W t1 there, so
+            # t1 - t* <= (D(t*) - D(t1)) / (2 W t1) <= Dmax / (2 W t1), Dmax the largest
+            # squared distance from v_ref to the box (exact if phase 1 converged; the probe
+            # is verified by a solve either way).
+            dmax = 0.0
+            for a in range(6):
+                dmax += max((v_ref[a] - lb[a]) ** 2, (ub[a] - v_ref[a]) ** 2)
+            s = t1 - max(dmax / (2.0 * weight * t1), 1e-6 * t1) - tol if t1 > 0.0 else 0.0
+            if not s > 0.0:
+                s = 0.0
+            ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                                   tol, max_iter, weight, max_qp, V1, s)
+            total += iters
+            if not ok:
+                lo = s
+            else:  # the bound did not hold (phase 1 unconverged): search below it
+                hi = s
+                bV, blam, bbox, bkkt = V, lam, box, kkt
+        else:
+            lo = s
+    if not found:
+        s = viol1 * (1.0 + 1e-9) + tol
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
+                                               tol, max_iter, weight, max_qp, V1, s)
+        total += iters
+        if not ok:
+            return False, V1, blam, bbox, _BIG, total, s
+        hi = s
+        bV, blam, bbox, bkkt = V, lam, box, kkt
+    for _ in range(40):
+        if hi - lo <= 1e-6 * hi + tol:
             break
         mid = 0.5 * (lo + hi)
         ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,

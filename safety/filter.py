@@ -52,7 +52,7 @@ from safety.barriers import (
 )
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
-from safety.solver import project as _project
+from safety.solver import project_unchecked as _project
 
 #: Every mode :class:`SafetyFilter` accepts.
 FILTER_MODES = ("none", "cbc", "prcbc", "prcbc_tight", "prcbc_robust")

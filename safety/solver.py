@@ -161,13 +161,23 @@ def project(
         raise ValueError(f"need lb < ub, got lb={lb!r}, ub={ub!r}")
     if not (tol > 0.0 and max_iter >= 1 and slack_weight > 0.0):
         raise ValueError(f"need tol > 0, max_iter >= 1, slack_weight > 0; got {tol!r}, {max_iter!r}, {slack_weight!r}")
-    if G is None or G.shape[0] == 0:
-        G, g = _NO_G, _NO_g
-    else:
+    if G is not None and G.shape[0]:
         G = np.ascontiguousarray(G, dtype=np.float64)
         g = np.ascontiguousarray(g, dtype=np.float64)
         if G.ndim != 2 or G.shape[1] != 6 or g.shape != (G.shape[0],):
             raise ValueError(f"need G (k, 6) and g (k,), got {G.shape} and {g.shape}")
+    return project_unchecked(v_ref, lb, ub, G, g, block, float(tol), int(max_iter), float(slack_weight))
+
+
+def project_unchecked(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_weight=1e8) -> ProjectionResult:
+    """:func:`project` without the input checks, for callers that guarantee them
+    (:class:`~safety.filter.SafetyFilter` validates ``v_ref`` and owns the box): float64
+    C-contiguous ``(6,)`` vectors, ``lb < ub``, ``G (k, 6)`` / ``g (k,)`` or None."""
+    if G is None or G.shape[0] == 0:
+        G, g = _NO_G, _NO_g
+    else:  # (a no-op for the filter's arrays; another layout would compile a second version)
+        G = np.ascontiguousarray(G, dtype=np.float64)
+        g = np.ascontiguousarray(g, dtype=np.float64)
     data = _NO_BLOCK if block is None else block.kernel_data
     V, feasible, slack, iters, kkt, viol, mult, box = _kernels.project(
         v_ref, lb, ub, G, g, *data, float(tol), int(max_iter), float(slack_weight)

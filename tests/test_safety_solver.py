@@ -350,7 +350,8 @@ def test_infeasible_fov_slack_matches_minimax_lp(num_features):
         G, g, _ = filt.constraints(st)
         A = np.hstack([-G, -np.ones((G.shape[0], 1))])
         lp = linprog(np.r_[np.zeros(6), 1.0], A_ub=A, b_ub=-g, bounds=[(-v, v) for v in vm] + [(0, None)])
-        assert res.max_violation <= lp.x[-1] * (1 + 1e-6) + 1e-12, (res.max_violation, lp.x[-1])
+        # the solver's stated accuracy: 1e-6 relative plus twice its tolerance (1e-10)
+        assert res.max_violation <= lp.x[-1] * (1 + 1e-6) + 2.5e-10, (res.max_violation, lp.x[-1])
         assert np.all(np.abs(res.twist) <= vm + 1e-15)
         n += 1
     assert n >= 3
