@@ -375,6 +375,19 @@ def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out, Bg, NB):
 
 
 @njit(cache=True, error_model="numpy")
+def _affine(P4, p3, i, kk, V, zv):
+    """``zv = P4[i, kk] V + p3[i, kk]``; returns ``||zv||^2``."""
+    n2 = 0.0
+    for l in range(P4.shape[2]):
+        acc = p3[i, kk, l]
+        for a in range(6):
+            acc += P4[i, kk, l, a] * V[a]
+        zv[l] = acc
+        n2 += acc * acc
+    return n2
+
+
+@njit(cache=True, error_model="numpy")
 def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
     """``f[i] = f_i(V)`` and ``J[i] = grad f_i(V)`` for the block (see the module table)."""
     m = c1.shape[0]
@@ -392,15 +405,14 @@ def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
         gam = s1
         rr = s2
         thr = gam * rr
+        uv = np.empty(2)
         for i in range(m):
-            u0 = p3[i, 0, 0]
-            u1 = p3[i, 0, 1]
             val = c1[i]
             for a in range(6):
-                u0 += P4[i, 0, 0, a] * V[a]
-                u1 += P4[i, 0, 1, a] * V[a]
                 val += Bq[i, a] * V[a]
-            nu = np.sqrt(u0 * u0 + u1 * u1)
+            nu = np.sqrt(_affine(P4, p3, i, 0, V, uv))
+            u0 = uv[0]
+            u1 = uv[1]
             if rr == 0.0:  # no noise: psi = 0, the plain CBC
                 psi = 0.0
                 sc = 0.0
@@ -424,14 +436,7 @@ def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
                 val += Bq[i, a] * V[a]
                 J[i, a] = Bq[i, a]
             for kk in range(K):
-                nz2 = eps2
-                for l in range(d):
-                    acc = p3[i, kk, l]
-                    for a in range(6):
-                        acc += P4[i, kk, l, a] * V[a]
-                    zv[l] = acc
-                    nz2 += acc * acc
-                nz = np.sqrt(nz2)
+                nz = np.sqrt(eps2 + _affine(P4, p3, i, kk, V, zv))
                 val -= al[i, kk] * nz
                 w = al[i, kk] / nz
                 for l in range(d):
@@ -456,18 +461,14 @@ def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
         gam = s1
         rr = s2
         thr = gam * rr
+        uv = np.empty(2)
         for i in range(m):
             li = lam[i]
-            if not li > 0.0:
+            if not li > 0.0 or rr == 0.0:  # (rr = 0: psi = 0, no curvature)
                 continue
-            u0 = p3[i, 0, 0]
-            u1 = p3[i, 0, 1]
-            for a in range(6):
-                u0 += P4[i, 0, 0, a] * V[a]
-                u1 += P4[i, 0, 1, a] * V[a]
-            nu = np.sqrt(u0 * u0 + u1 * u1)
-            if rr == 0.0:  # psi = 0: no curvature
-                continue
+            nu = np.sqrt(_affine(P4, p3, i, 0, V, uv))
+            u0 = uv[0]
+            u1 = uv[1]
             if nu >= thr:
                 sc = 2.0 * rr / nu
                 h0 = u0 / nu
@@ -497,13 +498,7 @@ def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
             if not li > 0.0:
                 continue
             for kk in range(K):
-                nz2 = eps2
-                for l in range(d):
-                    acc = p3[i, kk, l]
-                    for a in range(6):
-                        acc += P4[i, kk, l, a] * V[a]
-                    zv[l] = acc
-                    nz2 += acc * acc
+                nz2 = eps2 + _affine(P4, p3, i, kk, V, zv)
                 nz = np.sqrt(nz2)
                 w = li * al[i, kk] / nz
                 w3 = w / nz2
