@@ -338,12 +338,7 @@ def confidence_halfwidth(sigma: float, std: float) -> float:
     with ``s`` the per-axis standard deviation (``sqrt(2)`` times the per-measurement std
     for the difference ``w_i - w_o``, DESIGN.md §3).
     """
-    sigma = float(sigma)
-    std = float(std)
-    if not 0.0 < sigma < 1.0:
-        raise ValueError(f"sigma must lie in (0, 1), got {sigma!r}")
-    if not np.isfinite(std) or std < 0.0:
-        raise ValueError(f"std must be finite and >= 0, got {std!r}")
+    sigma, std = _prob_and_std("sigma", sigma, std)
     return std * float(norm.ppf((1.0 + np.sqrt(sigma)) / 2.0))
 
 
@@ -354,13 +349,19 @@ def disc_confidence_radius(prob: float, std: float) -> float:
 
     .. math::  r = s \\sqrt{-2 \\ln(1 - p)} .
     """
-    prob = float(prob)
+    prob, std = _prob_and_std("prob", prob, std)
+    return std * float(np.sqrt(-2.0 * np.log1p(-prob)))
+
+
+def _prob_and_std(name: str, p, std) -> tuple[float, float]:
+    """``(p, std)`` as floats, checked: ``p`` in (0, 1) (called ``name``), ``std >= 0``."""
+    p = float(p)
     std = float(std)
-    if not 0.0 < prob < 1.0:
-        raise ValueError(f"prob must lie in (0, 1), got {prob!r}")
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"{name} must lie in (0, 1), got {p!r}")
     if not np.isfinite(std) or std < 0.0:
         raise ValueError(f"std must be finite and >= 0, got {std!r}")
-    return std * float(np.sqrt(-2.0 * np.log1p(-prob)))
+    return p, std
 
 
 def fov_quantile_shift(sigma: float, std: float) -> float:
