@@ -97,6 +97,27 @@ def _spd_inverse(a, k, out):
 
 
 @njit(cache=True, error_model="numpy")
+def _residual(C, b, row, x):
+    """``C[row] x - b[row]`` (``>= 0`` where the row holds)."""
+    acc = -b[row]
+    for i in range(x.shape[0]):
+        acc += C[row, i] * x[i]
+    return acc
+
+
+@njit(cache=True, error_model="numpy")
+def _gram(C, A, k, B, NB):
+    """``NB[:k, :k] = N B[:, :k]`` with ``N`` the rows ``A[:k]`` of ``C``."""
+    for a in range(k):
+        ra = A[a]
+        for c in range(k):
+            acc = 0.0
+            for i in range(B.shape[0]):
+                acc += C[ra, i] * B[i, c]
+            NB[a, c] = acc
+
+
+@njit(cache=True, error_model="numpy")
 def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
     """Goldfarb-Idnani dual active set for ``min 1/2 x^T H x + q^T x  s.t.  C x >= b``.
 
@@ -104,12 +125,13 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
     the active row indices in the order they were added. See :func:`safety.solver.solve_qp`.
     """
     nc, n = C.shape
-    x = np.zeros(n)
+    x0 = np.zeros(n)  # the unconstrained minimiser -H^-1 q
     for i in range(n):
         s = 0.0
         for j in range(n):
             s -= Hinv[i, j] * q[j]
-        x[i] = s
+        x0[i] = s
+    x = x0.copy()
     thr = np.empty(nc)
     for i in range(nc):
         thr[i] = -1e-13 * (1.0 + abs(b[i]))
@@ -153,9 +175,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                     if A[j] == row:
                         isact = True
                         break
-                acc = -b[row]
-                for i in range(n):
-                    acc += C[row, i] * xg[i]
+                acc = _residual(C, b, row, xg)
                 if isact:
                     if abs(acc) > 1e-9 * (1.0 + abs(b[row])):
                         exact = False
@@ -187,10 +207,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                 lam[active[j]] = u[j]
             return x, lam, active, k, False, iters
         for row in range(nc):
-            acc = -b[row]
-            for i in range(n):
-                acc += C[row, i] * x[i]
-            s[row] = acc
+            s[row] = _residual(C, b, row, x)
         for j in range(k):
             s[active[j]] = _BIG
         p = 0
@@ -284,13 +301,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                 # recompute (N^T H^-1 N)^-1 rather than downdate: drops are rare, and this
                 # keeps M exact when the active normals are nearly dependent
                 NB = np.empty((k, k))
-                for a in range(k):
-                    ra = active[a]
-                    for c in range(k):
-                        acc = 0.0
-                        for i in range(n):
-                            acc += C[ra, i] * B[i, c]
-                        NB[a, c] = acc
+                _gram(C, active, k, B, NB)
                 if not _spd_inverse(NB, k, M):
                     for l in range(k):
                         lam[active[l]] = u[l]
@@ -300,12 +311,6 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
         # nearly dependent (multipliers ~1e6 in slack problems), so re-solve the
         # equality-constrained QP on the final active set from scratch, keep it if its
         # multipliers are non-negative, and then verify every row.
-        x0 = np.empty(n)
-        for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc -= Hinv[i, j] * q[j]
-            x0[i] = acc
         xp = np.empty(n)
         lp = np.empty(n)
         if _eq_qp(Hinv, x0, C, b, active, k, xp, lp, np.empty((n, n)), np.empty((n, n))):
@@ -347,19 +352,12 @@ def _eq_qp(Hinv, x0, C, b, A, ka, x_out, lam_out, Bg, NB):
             for l in range(n):
                 acc += Hinv[i, l] * C[row, l]
             Bg[i, j] = acc
+    _gram(C, A, ka, Bg, NB)
     Lf = np.empty((ka, ka))
     for a in range(ka):
-        ra = A[a]
         for c in range(ka):
-            acc = 0.0
-            for i in range(n):
-                acc += C[ra, i] * Bg[i, c]
-            NB[a, c] = acc
-            Lf[a, c] = acc
-        acc = b[ra]
-        for i in range(n):
-            acc -= C[ra, i] * x0[i]
-        lam_out[a] = acc
+            Lf[a, c] = NB[a, c]
+        lam_out[a] = -_residual(C, b, A[a], x0)
     if not _cholesky(Lf, ka):
         return False
     _chol_solve(Lf, ka, lam_out)
