@@ -45,6 +45,14 @@ from typing import Any
 import numpy as np
 import yaml
 
+from occlusion_ibvs_env.config_tools import (
+    ConfigError,
+    check_field_types,
+    load_yaml_mapping,
+    located_in,
+    mapping_with_str_keys,
+)
+
 CONTROLLERS = ("ibvs", "mpc", "ppo")
 #: Slack (normalized^2 / s) below which a certificate counts as held; float32 observations
 #: alone move an active certificate by ~1e-8, while gamma h is of order 1e-2 here.
@@ -92,11 +100,12 @@ class EvalConfig:
 
     def __post_init__(self):
         def bad(name, why):
-            raise ValueError(f"EvalConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
+            raise ConfigError(f"EvalConfig.{name} = {getattr(self, name)!r} is invalid: {why}", field=name)
 
+        check_field_types(self)
         check_integer_fields(self, positive=("episodes",), nonnegative=("seed", "workers", "plot_episode",
                                                                       "early_step"))
-        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps <= 0):
+        if self.max_steps is not None and self.max_steps <= 0:
             bad("max_steps", "must be a positive integer or null")
         kind = self.controller.split(":", 1)[0]
         if kind not in CONTROLLERS:
@@ -110,13 +119,18 @@ class EvalConfig:
         for name in ("controller_params", "shield_params", "env_overrides"):
             if not isinstance(getattr(self, name), dict):
                 bad(name, "must be a mapping")
-        if not isinstance(self.reset_options, list) or not all(isinstance(o, dict) for o in self.reset_options):
+        if not all(isinstance(o, dict) for o in self.reset_options):
             bad("reset_options", "must be a list of mappings")
+        from occlusion_ibvs_env.config import RESET_OPTIONS
+
+        unknown = sorted({str(k) for o in self.reset_options for k in o} - set(RESET_OPTIONS))
+        if unknown:
+            bad("reset_options", f"unknown option(s) {unknown}; valid: {list(RESET_OPTIONS)}")
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "EvalConfig":
         """Load ``path``; keyword ``overrides`` that are not ``None`` replace its keys."""
-        return cls.from_dict(load_yaml_overrides(path, "eval", overrides))
+        return config_from_yaml(cls, path, "eval", overrides)
 
     @classmethod
     def from_dict(cls, data: dict) -> "EvalConfig":
@@ -132,38 +146,58 @@ class EvalConfig:
 
 
 def check_integer_fields(cfg, positive=(), nonnegative=()) -> None:
-    """Raise ``ValueError`` naming the first field of ``cfg`` that is not a positive
+    """Raise :class:`ConfigError` naming the first field of ``cfg`` that is not a positive
     (resp. non-negative) integer; booleans do not count as integers."""
     for names, ok, why in ((positive, lambda v: v > 0, "a positive integer"),
                            (nonnegative, lambda v: v >= 0, "an integer >= 0")):
         for name in names:
             v = getattr(cfg, name)
             if not isinstance(v, int) or isinstance(v, bool) or not ok(v):
-                raise ValueError(f"{type(cfg).__name__}.{name} = {v!r} is invalid: must be {why}")
+                raise ConfigError(f"{type(cfg).__name__}.{name} = {v!r} is invalid: must be {why}", field=name)
 
 
 def load_yaml_overrides(path: str | Path, kind: str, overrides: dict) -> dict:
     """The mapping in the YAML file ``path``, updated with the non-``None`` ``overrides``.
 
+    The file is read by the project's strict loader
+    (:func:`occlusion_ibvs_env.config_tools.load_yaml_mapping`).
+
     Raises:
-        ValueError: if the file is missing or does not hold a mapping.
+        ConfigError: one line naming the file (and the line) if the file is missing,
+            unreadable, binary, not valid YAML, holds a duplicate key or is not a mapping.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{kind} config file {str(path)!r} does not exist")
-    data = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{kind} config file {str(path)!r} must hold a mapping")
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    return data
+    data, _ = load_yaml_mapping(path, kind)
+    return {**data, **_given(overrides)}
+
+
+def config_from_yaml(cls, path: str | Path, kind: str, overrides: dict):
+    """``cls`` built from the YAML file ``path`` and the non-``None`` ``overrides``.
+
+    Like ``dataclass_from_dict(cls, load_yaml_overrides(path, kind, overrides))``, but an
+    invalid field names the file and the line of its key (unless an override set it).
+
+    Raises:
+        ConfigError: for a bad file (see :func:`load_yaml_overrides`), an unknown key or an
+            invalid value.
+    """
+    data, lines = load_yaml_mapping(path, kind)
+    given = _given(overrides)
+    with located_in(path, kind, lines, overridden=given):
+        return dataclass_from_dict(cls, {**data, **given})
+
+
+def _given(overrides: dict) -> dict:
+    return {k: v for k, v in overrides.items() if v is not None}
 
 
 def dataclass_from_dict(cls, data: dict):
     """``cls(**data)``, refusing keys that are not fields of ``cls`` with a message naming them."""
+    data = mapping_with_str_keys(data, f"{cls.__name__} values")
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} key(s) {unknown}; valid keys are {sorted(names)}")
+        raise ConfigError(f"unknown {cls.__name__} key(s) {unknown}; valid keys are {sorted(names)}",
+                          field=unknown[0])
     return cls(**data)
 
 

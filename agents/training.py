@@ -73,11 +73,13 @@ class TrainConfig:
     mpc_params: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        def bad(name, why):
-            raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
-
         from agents.evaluation import check_integer_fields
+        from occlusion_ibvs_env.config_tools import ConfigError, check_field_types
 
+        def bad(name, why):
+            raise ConfigError(f"TrainConfig.{name} = {getattr(self, name)!r} is invalid: {why}", field=name)
+
+        check_field_types(self)
         check_integer_fields(self, positive=("total_timesteps", "n_envs", "eval_freq", "eval_episodes",
                                              "checkpoint_freq"),
                              nonnegative=("seed", "compare_episodes", "compare_seed", "compare_workers"))
@@ -104,9 +106,9 @@ class TrainConfig:
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "TrainConfig":
         """Load ``path``; keyword ``overrides`` that are not ``None`` replace its keys."""
-        from agents.evaluation import dataclass_from_dict, load_yaml_overrides
+        from agents.evaluation import config_from_yaml
 
-        return dataclass_from_dict(cls, load_yaml_overrides(path, "train", overrides))
+        return config_from_yaml(cls, path, "train", overrides)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -1,7 +1,9 @@
 """Gymnasium environment for occlusion-free IBVS: ``import occlusion_ibvs_env`` registers
 ``OcclusionIBVS-v0``.
 
-Modules, one job each: :mod:`config` (typed defaults and validation), :mod:`puma` (DH
+Modules, one job each: :mod:`config` (typed defaults and validation), :mod:`config_tools`
+(the strict YAML loader, the annotation checks and :class:`ConfigError`, shared with the
+agents' configs), :mod:`puma` (DH
 kinematics and URDF), :mod:`camera` (intrinsics and mount), :mod:`scene` (target and moving
 obstacle), :mod:`sim` (the only PyBullet importer), :mod:`render` (image overlays) and
 :mod:`env` (the Gymnasium env).
@@ -10,8 +12,9 @@ obstacle), :mod:`sim` (the only PyBullet importer), :mod:`render` (image overlay
 from gymnasium.envs.registration import register
 
 from occlusion_ibvs_env.config import EnvConfig
+from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import OcclusionIBVSEnv
 
 register(id="OcclusionIBVS-v0", entry_point="occlusion_ibvs_env.env:OcclusionIBVSEnv")
 
-__all__ = ["EnvConfig", "OcclusionIBVSEnv"]
+__all__ = ["ConfigError", "EnvConfig", "OcclusionIBVSEnv"]

@@ -1,23 +1,36 @@
 """Typed configuration of the environment: the one place where defaults live.
 
 YAML files hold only overrides (``configs/env/default.yaml`` restates the defaults for
-readability). :meth:`EnvConfig.from_yaml` and keyword overrides both go through
-:meth:`EnvConfig.replace`, which validates: an unknown field or an impossible value raises
-``ValueError`` naming the field and the value.
+readability). :meth:`EnvConfig.from_yaml` (the strict loader of
+:mod:`occlusion_ibvs_env.config_tools`), keyword overrides and ``reset`` options
+(:meth:`EnvConfig.with_reset_options`) all end in the same checks: every field is held to
+its annotation, then to its range. An unknown field, a value of the wrong type or an
+impossible value raises :class:`ConfigError` (a ``ValueError``) naming the field and the
+value, and, for a file, the file and the line.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-OBSTACLE_MOTIONS = ("static", "pingpong", "constant")
+from occlusion_ibvs_env.config_tools import (
+    ConfigError,
+    check_field_types,
+    load_yaml_mapping,
+    located_in,
+    mapping_with_str_keys,
+)
+from occlusion_ibvs_env.scene import OBSTACLE_MOTIONS
+
+#: The fields ``reset(options=...)`` may override for one episode.
+RESET_OPTIONS = ("initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacle_speed")
 
 
 @dataclass(frozen=True)
@@ -101,6 +114,7 @@ class EnvConfig:
     render_height: int = 360
 
     def __post_init__(self):
+        check_field_types(self)
         self._validate()
 
     # ------------------------------------------------------------------ loading
@@ -109,29 +123,53 @@ class EnvConfig:
         return tuple(f.name for f in dataclasses.fields(cls))
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any] | None = None) -> "EnvConfig":
-        return cls().replace(**(values or {}))
+    def from_dict(cls, values: Mapping[str, Any] | None = None) -> "EnvConfig":
+        return cls().replace(**mapping_with_str_keys(values, "EnvConfig values"))
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "EnvConfig":
-        """Load overrides from a YAML mapping, then apply keyword ``overrides``."""
-        path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"config file {str(path)!r} does not exist")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"config file {str(path)!r} must hold a mapping, got {type(data).__name__}")
-        data.update(overrides)
-        return cls.from_dict(data)
+        """Load overrides from a YAML mapping, then apply keyword ``overrides``.
+
+        Raises:
+            ConfigError: for a missing, unreadable, binary or malformed file, a duplicate
+                key (see :func:`~occlusion_ibvs_env.config_tools.load_yaml_mapping`), or a
+                bad field; the message names the file and the line.
+        """
+        data, lines = load_yaml_mapping(path, "env")
+        with located_in(path, "env", lines, overridden=overrides):
+            return cls.from_dict({**data, **overrides})
 
     def replace(self, **changes) -> "EnvConfig":
-        """A validated copy with ``changes`` applied; unknown names raise ``ValueError``."""
+        """A validated copy with ``changes`` applied; unknown names raise :class:`ConfigError`."""
         names = self.field_names()
         unknown = sorted(set(changes) - set(names))
         if unknown:
-            raise ValueError(f"unknown EnvConfig field(s) {unknown}; valid fields are {list(names)}")
-        coerced = {k: _coerce(k, v, getattr(self, k)) for k, v in changes.items()}
-        return dataclasses.replace(self, **coerced)
+            raise ConfigError(f"unknown EnvConfig field(s) {unknown}; valid fields are {list(names)}",
+                              field=unknown[0])
+        return dataclasses.replace(self, **changes)
+
+    def with_reset_options(self, options: Mapping[str, Any] | None) -> "EnvConfig":
+        """The config of one episode: ``reset(options=...)`` applied as field overrides.
+
+        The options go through the very checks of the config (types, lengths, finiteness,
+        joint limits, ``obstacle_end != obstacle_start`` for a moving obstacle), so an
+        episode can never start from a state the config would have refused.
+
+        Raises:
+            ConfigError: for an option that is not one of :data:`RESET_OPTIONS` or an invalid
+                value, naming the option and the value.
+        """
+        if options is None:
+            return self
+        if not isinstance(options, Mapping):
+            raise ConfigError(f"reset options must be a mapping, got {options!r}", field="options")
+        unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
+        if unknown:
+            raise ConfigError(f"unknown reset option(s) {unknown}; valid: {list(RESET_OPTIONS)}", field=unknown[0])
+        try:
+            return self.replace(**options)
+        except ConfigError as e:
+            raise ConfigError(f"invalid reset option: {e}", field=e.field) from None
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
@@ -160,29 +198,30 @@ class EnvConfig:
 
     # ------------------------------------------------------------------ checks
     def _validate(self):
+        """Ranges and relations; the types are already those of the annotations."""
+
         def bad(name, why):
-            raise ValueError(f"EnvConfig.{name} = {getattr(self, name)!r} is invalid: {why}")
+            raise ConfigError(f"EnvConfig.{name} = {getattr(self, name)!r} is invalid: {why}", field=name)
 
         for name in ("image_width", "image_height", "max_steps", "render_width", "render_height"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+            if getattr(self, name) <= 0:
                 bad(name, "must be a positive integer")
         for name in ("focal_px", "dt", "max_linear_speed", "max_angular_speed", "joint_rate_limit",
                      "target_distance", "target_size", "obstacle_radius", "success_threshold_px"):
             v = getattr(self, name)
-            if not _finite(v) or v <= 0:
+            if not math.isfinite(v) or v <= 0:
                 bad(name, "must be a finite number > 0")
         for name in ("dls_damping", "initial_joint_noise_deg", "obstacle_speed", "obstacle_start_jitter",
                      "obstacle_speed_jitter", "noise_std_px", "reward_error_weight", "reward_progress_weight",
                      "reward_occlusion_weight", "reward_success_bonus", "reward_failure_penalty",
                      "reward_action_weight"):
             v = getattr(self, name)
-            if not _finite(v) or v < 0:
+            if not math.isfinite(v) or v < 0:
                 bad(name, "must be a finite number >= 0")
         for name, n in (("camera_offset", 3), ("camera_rpy_deg", 3), ("desired_joint_angles_deg", 6),
                         ("initial_joint_angles_deg", 6), ("obstacle_start", 3), ("obstacle_end", 3)):
             v = getattr(self, name)
-            if len(v) != n or not all(_finite(x) for x in v):
+            if len(v) != n or not all(math.isfinite(x) for x in v):
                 bad(name, f"must be {n} finite numbers")
         if self.principal_point is not None:
             px, py = self.principal_point
@@ -205,18 +244,3 @@ class EnvConfig:
             q = np.radians(getattr(self, name))
             if np.any(q < JOINT_LIMITS[:, 0]) or np.any(q > JOINT_LIMITS[:, 1]):
                 bad(name, f"outside the PUMA 560 joint limits {np.degrees(JOINT_LIMITS).round(1).tolist()} deg")
-
-
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _coerce(name: str, value, default):
-    """Turn YAML lists into tuples and ints into floats where the default is a float."""
-    if isinstance(default, tuple) or (default is None and isinstance(value, (list, tuple))):
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"EnvConfig.{name} = {value!r} is invalid: must be a list")
-        return tuple(float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else x for x in value)
-    if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    return value

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -13,6 +14,7 @@ from scipy.linalg.lapack import dposv as _dposv
 from ibvs_geometry import segment_sphere_occluded, sphere_image_radius
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
+from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.puma import JOINT_LIMITS, Puma560, dh_frames, puma_urdf
 from occlusion_ibvs_env.scene import MovingSphere, target_points
 
@@ -71,7 +73,10 @@ class OcclusionIBVSEnv(gym.Env):
     ``obstacle_start`` plus a uniform jitter of ``+-obstacle_start_jitter`` m per axis, speed
     scaled by ``1 +- obstacle_speed_jitter``. ``reset(options=...)`` accepts
     ``initial_joint_angles_deg``, ``obstacle_start``, ``obstacle_end`` and
-    ``obstacle_speed`` to override them. All randomness comes from ``self.np_random``.
+    ``obstacle_speed`` to override them for the episode; they pass the config's own checks
+    (:meth:`EnvConfig.with_reset_options`), so a bad option raises ``ConfigError`` (a
+    ``ValueError``) naming it, and an explicit start pose must see every feature. All
+    randomness comes from ``self.np_random``.
 
     ## Episode End
     *Terminated* on failure, and on success (mean true pixel error
@@ -112,8 +117,11 @@ class OcclusionIBVSEnv(gym.Env):
                  render_view: str = "camera", **overrides):
         if config is None:
             config = EnvConfig()
-        elif not isinstance(config, EnvConfig):
+        elif isinstance(config, (str, os.PathLike)):
             config = EnvConfig.from_yaml(config)
+        elif not isinstance(config, EnvConfig):
+            raise ConfigError(f"config = {config!r} is invalid: must be an EnvConfig, the path of a YAML file, "
+                              "or None", field="config")
         self.config = config.replace(**overrides) if overrides else config
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r} is not one of {self.metadata['render_modes']}")
@@ -219,21 +227,15 @@ class OcclusionIBVSEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = dict(options or {})
-        cfg = self.config
-        known = {"initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacle_speed"}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; valid: {sorted(known)}")
+        options = {} if options is None else options
+        cfg = self.config.with_reset_options(options)  # the config's own checks, or ConfigError
         rng = self.np_random
         if "initial_joint_angles_deg" in options:
-            q0 = np.radians(np.asarray(options["initial_joint_angles_deg"], dtype=float))
-            if q0.shape != (6,) or not np.all(np.isfinite(q0)):
-                raise ValueError(f"options['initial_joint_angles_deg'] = {options['initial_joint_angles_deg']!r} "
-                                 "must be 6 finite angles")
+            q0 = np.radians(cfg.initial_joint_angles_deg)
             if not np.all(self._visible(q0)):
-                raise ValueError(f"options['initial_joint_angles_deg'] = {options['initial_joint_angles_deg']!r} "
-                                 "puts target features out of view")
+                raise ConfigError(f"invalid reset option: initial_joint_angles_deg = "
+                                  f"{options['initial_joint_angles_deg']!r} puts target features out of view",
+                                  field="initial_joint_angles_deg")
         else:
             q0 = self._q_initial.copy()
             if cfg.initial_joint_noise_deg > 0:
@@ -243,13 +245,9 @@ class OcclusionIBVSEnv(gym.Env):
                     if np.all(self._visible(q_try)):
                         q0 = q_try
                         break
-        start = np.asarray(options.get("obstacle_start", cfg.obstacle_start), dtype=float)
-        end = np.asarray(options.get("obstacle_end", cfg.obstacle_end), dtype=float)
-        speed = float(options.get("obstacle_speed", cfg.obstacle_speed))
-        if start.shape != (3,) or end.shape != (3,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(end))):
-            raise ValueError(f"obstacle_start/obstacle_end must be 3 finite numbers, got {start!r}, {end!r}")
-        if not math.isfinite(speed) or speed < 0:
-            raise ValueError(f"options['obstacle_speed'] = {speed!r} must be finite and >= 0")
+        start = np.array(cfg.obstacle_start)
+        end = np.array(cfg.obstacle_end)
+        speed = cfg.obstacle_speed
         if cfg.obstacle_start_jitter > 0:
             jitter = rng.uniform(-cfg.obstacle_start_jitter, cfg.obstacle_start_jitter, 3)
             start, end = start + jitter, end + jitter

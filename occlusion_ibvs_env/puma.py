@@ -1,18 +1,27 @@
 """PUMA 560 kinematics from the standard Denavit-Hartenberg table, and its URDF.
 
-The DH table is the one Corke's Robotics Toolbox uses (``models.DH.Puma560``), with the base
-at the world origin:
+The DH table is the one of Corke's Robotics Toolbox for Python (``models.DH.Puma560``,
+kinematic values of Corke & Armstrong-Helouvry 1994), with the base at the world origin and
+the toolbox's pedestal ``d1 = 26.45 in = 0.67183 m`` (mounting surface to shoulder axis; an
+earlier release rounded it to 0.672 m, and the MATLAB toolbox's ``mdl_puma560`` has
+``d1 = 0``, the arm without its pedestal):
 
 =====  =========  ========  ==========  =============================
-joint  d (m)      a (m)     alpha       limits (deg, Corke / Wang-Chen)
+joint  d (m)      a (m)     alpha       limits (deg, Wang-Chen 1991)
 =====  =========  ========  ==========  =============================
-1      0.6718     0         +90 deg     [-160, 160]
+1      0.67183    0         +90 deg     [-160, 160]
 2      0          0.4318    0           [-45, 225]
 3      0.15005    0.0203    -90 deg     [-225, 45]
 4      0.4318     0         +90 deg     [-110, 170]
 5      0          0         -90 deg     [-100, 100]
 6      0          0         0           [-266, 266]
 =====  =========  ========  ==========  =============================
+
+The joint limits are Wang & Chen's (IEEE Trans. RA 7(4), 1991), as in the MATLAB toolbox
+and the Python toolbox's earlier release. Its release with ``d1 = 26.45 in`` narrows joints
+2-4 to ``[-110, 110]``, ``[-135, 135]`` and ``[-266, 266]`` deg (Wang-Chen's kept in
+comments); those would exclude this project's desired pose (``q3 = -180`` deg) and the
+toolbox's own nominal pose ``qn`` (``q3 = 180`` deg), so the Wang-Chen limits stay.
 
 Link ``i`` moves frame ``i-1`` to frame ``i`` by
 ``A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``; the flange is frame 6,
@@ -33,9 +42,10 @@ import math
 
 import numpy as np
 
-DH_D = np.array([0.6718, 0.0, 0.15005, 0.4318, 0.0, 0.0])
+#: ``d1`` is the toolbox's pedestal height, 26.45 in = 0.67183 m exactly.
+DH_D = np.array([0.67183, 0.0, 0.15005, 0.4318, 0.0, 0.0])
 DH_A = np.array([0.0, 0.4318, 0.0203, 0.0, 0.0, 0.0])
-DH_ALPHA = np.radians([90.0, 0.0, -90.0, 90.0, -90.0, 0.0])
+DH_ALPHA = np.array([math.pi / 2, 0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, 0.0])
 JOINT_LIMITS = np.radians([[-160.0, 160.0], [-45.0, 225.0], [-225.0, 45.0],
                            [-110.0, 170.0], [-100.0, 100.0], [-266.0, 266.0]])
 N_JOINTS = 6

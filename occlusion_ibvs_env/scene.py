@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from occlusion_ibvs_env.config_tools import ConfigError
+
+#: Motions of :class:`MovingSphere` (``EnvConfig.obstacle_motion``).
+OBSTACLE_MOTIONS = ("static", "pingpong", "constant")
 
 
 def target_points(T_world_desired_camera: np.ndarray, distance: float, size: float) -> tuple[np.ndarray, np.ndarray]:
@@ -30,22 +37,40 @@ def target_points(T_world_desired_camera: np.ndarray, distance: float, size: flo
 class MovingSphere:
     """A sphere moving along the segment ``start -> end`` at constant speed.
 
-    ``motion``: ``"pingpong"`` bounces between the two waypoints, ``"constant"`` keeps the
-    initial velocity forever, ``"static"`` never moves.
+    ``motion``: ``"pingpong"`` bounces between the two waypoints (its arc length is folded
+    with period ``2 |end - start|``), ``"constant"`` keeps the initial velocity forever,
+    ``"static"`` never moves. A moving sphere needs ``end != start``: the direction of
+    travel is ``(end - start) / |end - start|``.
+
+    Raises:
+        ConfigError: for a non-positive radius, an unknown motion, a start or end that is
+            not 3 finite numbers, a negative or non-finite speed, or ``end == start`` with a
+            moving motion (the value is named).
     """
 
     def __init__(self, radius: float, start: np.ndarray, end: np.ndarray, speed: float, motion: str):
+        if not (math.isfinite(radius) and radius > 0):
+            raise ConfigError(f"MovingSphere radius = {radius!r} must be a finite number > 0", field="obstacle_radius")
+        if motion not in OBSTACLE_MOTIONS:
+            raise ConfigError(f"MovingSphere motion = {motion!r} must be one of {OBSTACLE_MOTIONS}",
+                              field="obstacle_motion")
         self.radius = float(radius)
         self.motion = motion
         self.reset(start, end, speed)
 
     def reset(self, start: np.ndarray, end: np.ndarray, speed: float):
-        self.start = np.asarray(start, dtype=float).copy()
-        self.end = np.asarray(end, dtype=float).copy()
-        self.position = self.start.copy()
-        path = self.end - self.start
-        self.length = float(np.linalg.norm(path))
-        self.direction = path / self.length if self.length > 0 else np.zeros(3)
+        start, end = _point(start, "obstacle_start"), _point(end, "obstacle_end")
+        if not (math.isfinite(speed) and speed >= 0):
+            raise ConfigError(f"MovingSphere speed = {speed!r} must be a finite number >= 0", field="obstacle_speed")
+        path = end - start
+        length = float(np.linalg.norm(path))
+        if self.motion != "static" and length == 0.0:
+            raise ConfigError(f"MovingSphere end = {end.tolist()} equals its start: a {self.motion!r} sphere needs "
+                              "two distinct waypoints", field="obstacle_end")
+        self.start, self.end = start, end
+        self.position = start.copy()
+        self.length = length
+        self.direction = path / length if length > 0 else np.zeros(3)
         self.speed = 0.0 if self.motion == "static" else float(speed)
         self.velocity = self.direction * self.speed
         self._travelled = 0.0
@@ -67,3 +92,14 @@ class MovingSphere:
         else:
             self.position = self.end - self.direction * (phase - self.length)
             self.velocity = -self.direction * self.speed
+
+
+def _point(p, name: str) -> np.ndarray:
+    """``p`` as a fresh float array of shape ``(3,)``, or :class:`ConfigError` naming ``name``."""
+    try:
+        a = np.array(p, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ConfigError(f"MovingSphere {name} = {p!r} must be 3 finite numbers", field=name)
+    return a
