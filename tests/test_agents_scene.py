@@ -137,17 +137,18 @@ class FakeIBVSEnv(gym.Env):
         self.max_steps = max_steps
         self.tol = tol
 
-        def box(n, lo=-np.inf, hi=np.inf):
+        def box(n, lo, hi):
             return spaces.Box(lo, hi, (n,), np.float32)
 
+        # the bounds of OcclusionIBVS-v0 (finite: the checker warns on infinite Box bounds)
         self.observation_space = spaces.Dict(
             {
-                "features": box(8),
-                "desired_features": box(8),
-                "feature_depths": box(4, 0.0),
-                "obstacle_center": box(2),
-                "obstacle_depth": box(1, 0.0),
-                "obstacle_radius": box(1, 0.0),
+                "features": box(8, -2.0, 2.0),
+                "desired_features": box(8, -2.0, 2.0),
+                "feature_depths": box(4, 0.0, 10.0),
+                "obstacle_center": box(2, -10.0, 10.0),
+                "obstacle_depth": box(1, -10.0, 10.0),
+                "obstacle_radius": box(1, 0.0, 10.0),
             }
         )
         self.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
@@ -200,9 +201,14 @@ def test_scene_start_is_far_from_goal_and_in_view():
 
 
 def test_fake_env_passes_gymnasium_checker():
+    """Without a single warning (they would be errors here): its Box bounds are finite."""
+    import warnings
+
     from gymnasium.utils.env_checker import check_env
 
-    check_env(FakeIBVSEnv(), skip_render_check=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(FakeIBVSEnv(), skip_render_check=True)
 
 
 if __name__ == "__main__":  # pragma: no cover

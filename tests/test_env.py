@@ -1,5 +1,6 @@
 """OcclusionIBVS-v0: API conformance, determinism, measurement model, validation, rendering."""
 
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -26,16 +27,21 @@ def ibvs_action(env, obs, gain=1.0):
 
 
 def test_gymnasium_check_env():
+    """The checker passes without a single warning (they would be errors here)."""
     from gymnasium.utils.env_checker import check_env
 
     env = make()
-    check_env(env.unwrapped, skip_render_check=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped, skip_render_check=True)
 
 
 def test_sb3_check_env():
     from stable_baselines3.common.env_checker import check_env
 
-    check_env(OcclusionIBVSEnv(), warn=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(OcclusionIBVSEnv(), warn=True)
 
 
 def test_spaces_and_observation_dtypes():
@@ -274,6 +280,98 @@ def test_reset_options_and_unknown_option():
     np.testing.assert_allclose(env.unwrapped.obstacle.position, [0.8, 0.0, 0.6], atol=0.031)
     with pytest.raises(ValueError, match="unknown reset option"):
         env.reset(options={"speed": 1})
+
+
+def test_reset_options_equal_start_and_end_are_refused_like_the_config():
+    """Was ``ZeroDivisionError: float modulo`` in the pingpong fold at the first step."""
+    p = [0.9, 0.0, 0.6]
+    with pytest.raises(ValueError, match="obstacle_end"):
+        make(obstacle_start=p, obstacle_end=p)  # the config refuses it ...
+    env = make()
+    with pytest.raises(ValueError, match=r"invalid reset option: EnvConfig.obstacle_end = \(0.9, 0.0, 0.6\) is "
+                                         r"invalid: must differ from obstacle_start for a moving obstacle"):
+        env.reset(seed=0, options={"obstacle_start": p, "obstacle_end": p})  # ... and so do the options
+        env.step(np.zeros(6, np.float32))
+    # the same options are fine for a static obstacle, and it stays put
+    static = make(obstacle_motion="static", obstacle_start_jitter=0.0)
+    static.reset(seed=0, options={"obstacle_start": p, "obstacle_end": p})
+    static.step(np.zeros(6, np.float32))
+    np.testing.assert_array_equal(static.unwrapped.obstacle.position, p)
+
+
+BAD_RESET_OPTIONS = [
+    ({"obstacle_start": [float("nan"), 0.0, 0.6]}, r"EnvConfig.obstacle_start = \(nan, 0.0, 0.6\) is invalid: must "
+                                                    r"be 3 finite numbers"),
+    ({"obstacle_end": [0.9, 0.0, float("inf")]}, "obstacle_end .* must be 3 finite numbers"),
+    ({"obstacle_start": [0.9, 0.0]}, r"obstacle_start = \[0.9, 0.0\] is invalid: must be a list of 3 numbers "
+                                     r"\(got 2 items\)"),
+    ({"obstacle_end": "0.9, 0, 0.6"}, "obstacle_end .* must be a list of 3 numbers, got str"),
+    ({"obstacle_speed": float("nan")}, "obstacle_speed = nan is invalid: must be a finite number >= 0"),
+    ({"obstacle_speed": -0.1}, "obstacle_speed = -0.1 is invalid"),
+    ({"obstacle_speed": "fast"}, "obstacle_speed = 'fast' is invalid: must be a number, got str"),
+    ({"initial_joint_angles_deg": [0.0] * 5}, "initial_joint_angles_deg .* must be 6 finite numbers"),
+    ({"initial_joint_angles_deg": [0.0, 300.0, 0.0, 0.0, 0.0, 0.0]}, "outside the PUMA 560 joint limits"),
+    ({"initial_joint_angles_deg": [60.0, 45.0, -180.0, 0.0, 45.0, 0.0]}, "puts target features out of view"),
+    ({"obstacle_radius": 0.1}, r"unknown reset option\(s\) \['obstacle_radius'\]"),
+    ([("obstacle_speed", 0.1)], "reset options must be a mapping"),
+]
+
+
+@pytest.mark.parametrize("options,message", BAD_RESET_OPTIONS, ids=[str(o) for o, _ in BAD_RESET_OPTIONS])
+def test_bad_reset_options_raise_config_error_naming_them(options, message):
+    from occlusion_ibvs_env import ConfigError
+
+    env = make()
+    with pytest.raises(ConfigError, match=message):
+        env.reset(seed=0, options=options)
+    obs, _ = env.reset(seed=0)  # the env is still usable afterwards
+    assert env.observation_space.contains(obs)
+
+
+def test_reset_options_accept_arrays_and_leave_the_config_alone():
+    env = make(noise_std_px=0.0, obstacle_start_jitter=0.0, obstacle_speed_jitter=0.0, initial_joint_noise_deg=0.0)
+    q0 = np.array([-6.0, 58.0, -216.0, -8.0, 72.0, 33.0])
+    env.reset(seed=0, options={"initial_joint_angles_deg": q0, "obstacle_start": np.array([0.9, 0.1, 0.6]),
+                               "obstacle_speed": np.float32(0.1)})
+    u = env.unwrapped
+    np.testing.assert_allclose(u.joint_angles, np.radians(q0))
+    np.testing.assert_array_equal(u.obstacle.position, [0.9, 0.1, 0.6])
+    assert u.obstacle.speed == pytest.approx(0.1)
+    assert u.config == EnvConfig(noise_std_px=0.0, obstacle_start_jitter=0.0, obstacle_speed_jitter=0.0,
+                                 initial_joint_noise_deg=0.0)
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"start": [0.9, 0.0, 0.6], "end": [0.9, 0.0, 0.6], "motion": "pingpong"}, "equals its start"),
+    ({"start": [0.9, 0.0, 0.6], "end": [0.9, 0.0, 0.6], "motion": "constant"}, "equals its start"),
+    ({"start": [0.9, 0.0], "end": [0.9, 0.0, 0.6], "motion": "pingpong"}, "obstacle_start = .* 3 finite numbers"),
+    ({"start": [0.9, 0.0, 0.6], "end": [0.9, np.nan, 0.6], "motion": "pingpong"}, "obstacle_end = .* 3 finite"),
+    ({"start": [0.9, 0.0, 0.6], "end": [0.9, 0.1, 0.6], "motion": "orbit"}, "motion = 'orbit'"),
+    ({"start": [0.9, 0.0, 0.6], "end": [0.9, 0.1, 0.6], "motion": "pingpong", "speed": -1.0}, "speed = -1.0"),
+    ({"start": [0.9, 0.0, 0.6], "end": [0.9, 0.1, 0.6], "motion": "pingpong", "radius": 0.0}, "radius = 0.0"),
+])
+def test_moving_sphere_refuses_what_it_cannot_move(kwargs, message):
+    from occlusion_ibvs_env.scene import MovingSphere
+
+    args = {"radius": 0.025, "speed": 0.05, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        sphere = MovingSphere(**args)
+        sphere.step(0.02)
+
+
+def test_moving_sphere_pingpong_fold():
+    """Arc length ``s`` folds onto ``[0, L]`` with period ``2 L``: out and back, velocity flipped."""
+    from occlusion_ibvs_env.scene import MovingSphere
+
+    sphere = MovingSphere(0.02, [0.0, 0.0, 0.0], [0.3, 0.4, 0.0], 0.1, "pingpong")  # L = 0.5 m, 5 s each way
+    sphere.step(2.0)
+    np.testing.assert_allclose(sphere.position, [0.12, 0.16, 0.0])
+    np.testing.assert_allclose(sphere.velocity, [0.06, 0.08, 0.0])
+    sphere.step(5.0)  # s = 0.7: 0.2 m back from the end
+    np.testing.assert_allclose(sphere.position, [0.18, 0.24, 0.0])
+    np.testing.assert_allclose(sphere.velocity, [-0.06, -0.08, 0.0])
+    sphere.step(4.0)  # s = 1.1: one period (1.0) plus 0.1 out
+    np.testing.assert_allclose(sphere.position, [0.06, 0.08, 0.0], atol=1e-12)
 
 
 # ---------------------------------------------------------------------- rendering

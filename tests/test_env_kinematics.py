@@ -1,11 +1,13 @@
 """PUMA 560: DH forward kinematics against PyBullet, Jacobians against finite differences."""
 
+import math
+
 import numpy as np
 import pytest
 
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
-from occlusion_ibvs_env.puma import DH_A, DH_D, JOINT_LIMITS, Puma560, dh_frames, puma_urdf
+from occlusion_ibvs_env.puma import DH_A, DH_ALPHA, DH_D, JOINT_LIMITS, Puma560, dh_frames, puma_urdf
 from occlusion_ibvs_env.sim import BulletSim
 
 
@@ -23,13 +25,71 @@ def _rz(q):
     return T
 
 
-def test_dh_table_is_corkes_puma560():
-    np.testing.assert_array_equal(DH_D, [0.6718, 0, 0.15005, 0.4318, 0, 0])
-    np.testing.assert_array_equal(DH_A, [0, 0.4318, 0.0203, 0, 0, 0])
-    # qz: arm horizontal 'L' shape; flange at x = a2 + d4 ... computed by hand from the table
-    T = Puma560().forward_kinematics(np.zeros(6))
-    np.testing.assert_allclose(T[:3, 3], [0.4318 + 0.0203, -0.15005, 0.6718 + 0.4318], atol=1e-12)
-    np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=1e-12)
+# Robotics Toolbox for Python, ``models.DH.Puma560``: d1 = 26.45 inch (the pedestal), the
+# other lengths in metres, alpha exactly +-pi/2; joint limits of Wang & Chen (1991), in degrees.
+TOOLBOX_D = (26.45 * 0.0254, 0.0, 0.15005, 0.4318, 0.0, 0.0)
+TOOLBOX_A = (0.0, 0.4318, 0.0203, 0.0, 0.0, 0.0)
+TOOLBOX_ALPHA = (math.pi / 2, 0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, 0.0)
+TOOLBOX_QLIM_DEG = ((-160, 160), (-45, 225), (-225, 45), (-110, 170), (-100, 100), (-266, 266))
+
+
+def _elementary(kind: str, v: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = math.cos(v), math.sin(v)
+    if kind == "Rz":
+        T[:2, :2] = [[c, -s], [s, c]]
+    elif kind == "Rx":
+        T[1:3, 1:3] = [[c, -s], [s, c]]
+    else:
+        T["xyz".index(kind[1]), 3] = v
+    return T
+
+
+def _toolbox_fkine(q) -> np.ndarray:
+    """Flange pose from the toolbox's table, as a product of elementary transforms.
+
+    Written apart from :mod:`occlusion_ibvs_env.puma` (which uses the closed form of each
+    link): ``T = prod_i Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
+    """
+    T = np.eye(4)
+    for qi, d, a, alpha in zip(q, TOOLBOX_D, TOOLBOX_A, TOOLBOX_ALPHA):
+        T = T @ _elementary("Rz", qi) @ _elementary("Tz", d) @ _elementary("Tx", a) @ _elementary("Rx", alpha)
+    return T
+
+
+def test_dh_table_is_the_robotics_toolbox_puma560_to_all_digits():
+    assert DH_D[0] == 0.67183 and abs(DH_D[0] - 26.45 * 0.0254) < 1e-15  # 26.45 in, not 0.6718
+    np.testing.assert_allclose(DH_D, TOOLBOX_D, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(DH_A, TOOLBOX_A)
+    np.testing.assert_array_equal(DH_ALPHA, TOOLBOX_ALPHA)
+    np.testing.assert_array_equal(JOINT_LIMITS, np.array(TOOLBOX_QLIM_DEG) * (math.pi / 180))
+
+
+@pytest.mark.parametrize("name,q,position,rotation", [
+    # qz, the 'L' pose: x = a2 + a3, y = -d3, z = d1 + d4
+    ("qz", (0, 0, 0, 0, 0, 0), (0.4318 + 0.0203, -0.15005, 0.67183 + 0.4318), np.eye(3)),
+    # qr, arm up: x = a3, y = -d3, z = d1 + a2 + d4
+    ("qr", (0, math.pi / 2, -math.pi / 2, 0, 0, 0), (0.0203, -0.15005, 0.67183 + 0.4318 + 0.4318), np.eye(3)),
+    # qs, stretched along x: x = a2 + d4, y = -d3, z = d1 - a3; flange z along world x
+    ("qs", (0, 0, -math.pi / 2, 0, 0, 0), (0.4318 + 0.4318, -0.15005, 0.67183 - 0.0203),
+     [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]),
+])
+def test_forward_kinematics_at_the_toolbox_poses_by_hand(name, q, position, rotation):
+    T = Puma560().forward_kinematics(np.array(q, float))
+    np.testing.assert_allclose(T[:3, 3], position, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3], rotation, rtol=0, atol=1e-12)
+
+
+def test_forward_kinematics_equals_the_toolbox_table_product():
+    # qn, the toolbox's nominal pose: its documented fkine(qn) translation is (0.5963, -0.1501, -0.0144)
+    # without the pedestal (MATLAB's mdl_puma560), so z = -0.0144 + d1 here
+    qn = np.array([0, math.pi / 4, math.pi, 0, math.pi / 4, 0])
+    T = Puma560().forward_kinematics(qn)
+    np.testing.assert_allclose(T[:3, 3], (0.5963, -0.1501, -0.0144 + 0.67183), rtol=0, atol=6e-5)
+    np.testing.assert_allclose(T[:3, :3], [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], atol=1e-12)
+    rng = np.random.default_rng(3)
+    for q in [qn, *rng.uniform(JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1], (20, 6))]:
+        np.testing.assert_allclose(Puma560().forward_kinematics(q), _toolbox_fkine(q), rtol=0, atol=1e-14)
 
 
 def test_pybullet_link_frames_equal_dh_frames(sim):
