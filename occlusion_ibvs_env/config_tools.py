@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import numbers
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -255,7 +256,26 @@ def _conform(value, tp):
             return value
     else:  # pragma: no cover - an annotation this checker does not know is a programming error
         raise TypeError(f"check_field_types does not handle the annotation {tp!r}")
-    raise _Mismatch(_describe(tp))
+    raise _Mismatch(_describe(tp), _string_hint(value, tp))
+
+
+def _string_hint(value, tp) -> str | None:
+    """What to write instead, when a YAML string was meant as a bool or a number."""
+    if not isinstance(value, str):
+        return None
+    text = value.strip()
+    if tp is bool and text.lower() in ("true", "false", "yes", "no", "on", "off"):
+        return f"got the string {value!r}; write true or false without quotes"
+    if tp in (int, float):
+        try:
+            float(text)
+        except ValueError:
+            return None
+        if re.fullmatch(r"[-+]?[0-9]+[eE][-+]?[0-9]+", text):
+            return (f"got the string {value!r}: YAML reads an exponent without a decimal point as a string, "
+                    f"write {text.lower().replace('e', '.0e', 1)}")
+        return f"got the string {value!r}; write the number without quotes"
+    return None
 
 
 def _conform_tuple(value, args) -> tuple:

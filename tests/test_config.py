@@ -141,7 +141,17 @@ def test_quoted_bool_in_a_file_names_the_file_line_and_field(tmp_path):
     with pytest.raises(ValueError) as excinfo:
         gym.make("OcclusionIBVS-v0", config=str(path))
     msg = _one_line_error(excinfo, path, 3)
-    assert "EnvConfig.terminate_on_success = 'false' is invalid: must be true or false, got str" in msg
+    assert ("EnvConfig.terminate_on_success = 'false' is invalid: must be true or false (got the string 'false'; "
+            "write true or false without quotes)") in msg
+
+
+def test_exponent_without_a_dot_is_a_yaml_string_and_the_message_says_so(tmp_path):
+    path = _write(tmp_path, "noise_std_px: 1e-3\n")
+    with pytest.raises(ValueError) as excinfo:
+        EnvConfig.from_yaml(path)
+    assert ("EnvConfig.noise_std_px = '1e-3' is invalid: must be a number (got the string '1e-3': YAML reads an "
+            "exponent without a decimal point as a string, write 1.0e-3)") in _one_line_error(excinfo, path, 1)
+    assert EnvConfig.from_yaml(_write(tmp_path, "noise_std_px: 1.0e-3\n", "ok.yaml")).noise_std_px == 1e-3
 
 
 def test_an_override_is_not_blamed_on_the_file(tmp_path):
@@ -211,7 +221,8 @@ def test_bad_field_in_an_eval_file_names_file_and_line(tmp_path):
     path = _write(tmp_path, "name: x\nepisodes: '5'\nshield: cbc\n")
     with pytest.raises(ValueError) as excinfo:
         EvalConfig.from_yaml(path)
-    assert "EvalConfig.episodes = '5' is invalid: must be an integer, got str" in _one_line_error(excinfo, path, 2)
+    assert "EvalConfig.episodes = '5' is invalid: must be an integer (got the string '5'" in _one_line_error(
+        excinfo, path, 2)
     with pytest.raises(ValueError) as excinfo:
         EvalConfig.from_yaml(_write(tmp_path, "name: x\nshield: cbc\nepisodez: 5\n", "d.yaml"))
     assert "unknown EvalConfig key(s) ['episodez']" in _one_line_error(excinfo, tmp_path / "d.yaml", 3)

@@ -300,11 +300,11 @@ def test_reset_options_equal_start_and_end_are_refused_like_the_config():
 
 
 BAD_RESET_OPTIONS = [
-    ({"obstacle_start": [float("nan"), 0.0, 0.6]}, r"EnvConfig.obstacle_start = \(nan, 0.0, 0.6\) is invalid: must "
-                                                    r"be 3 finite numbers"),
+    ({"obstacle_start": [float("nan"), 0.0, 0.6]},
+     r"EnvConfig.obstacle_start = \(nan, 0.0, 0.6\) is invalid: must be 3 finite numbers"),
     ({"obstacle_end": [0.9, 0.0, float("inf")]}, "obstacle_end .* must be 3 finite numbers"),
-    ({"obstacle_start": [0.9, 0.0]}, r"obstacle_start = \[0.9, 0.0\] is invalid: must be a list of 3 numbers "
-                                     r"\(got 2 items\)"),
+    ({"obstacle_start": [0.9, 0.0]},
+     r"obstacle_start = \[0.9, 0.0\] is invalid: must be a list of 3 numbers \(got 2 items\)"),
     ({"obstacle_end": "0.9, 0, 0.6"}, "obstacle_end .* must be a list of 3 numbers, got str"),
     ({"obstacle_speed": float("nan")}, "obstacle_speed = nan is invalid: must be a finite number >= 0"),
     ({"obstacle_speed": -0.1}, "obstacle_speed = -0.1 is invalid"),
