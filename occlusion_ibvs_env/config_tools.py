@@ -150,15 +150,15 @@ def load_yaml_mapping(path: str | Path, kind: str) -> tuple[dict[str, Any], dict
 def located_in(path: str | Path, kind: str, lines: Mapping[str, int], overridden=()):
     """Re-raise a :class:`ConfigError` not yet located with the file (and the field's line).
 
-    A field in ``overridden`` came from a keyword override, not from the file: its error
-    names the file only.
+    A field in ``overridden`` came from a keyword override, not from the file: its error is
+    left as it is, so that it does not send the user looking in the file.
     """
     try:
         yield
     except ConfigError as e:
-        if e.source is not None:
+        if e.source is not None or (e.field is not None and e.field in overridden):
             raise
-        line = lines.get(e.field) if e.field not in overridden else None
+        line = lines.get(e.field)
         where = f", line {line}" if line is not None else ""
         raise ConfigError(f"{kind} config {str(path)!r}{where}: {e}", field=e.field, source=str(path)) from None
 

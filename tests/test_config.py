@@ -158,7 +158,7 @@ def test_an_override_is_not_blamed_on_the_file(tmp_path):
     path = _write(tmp_path, "noise_std_px: 0.0\nmax_steps: 100\n")
     with pytest.raises(ConfigError) as excinfo:
         EnvConfig.from_yaml(path, max_steps=1.5)
-    assert str(path) in str(excinfo.value) and "line" not in str(excinfo.value)
+    assert str(excinfo.value) == "EnvConfig.max_steps = 1.5 is invalid: must be an integer, got float"
     assert EnvConfig.from_yaml(path, max_steps=7).max_steps == 7
 
 
