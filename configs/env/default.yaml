@@ -1,7 +1,8 @@
 # Default environment of OcclusionIBVS-v0. The defaults live in occlusion_ibvs_env.config.EnvConfig;
 # this file restates them for reading (a test keeps the two equal). Copy it and change what you need:
 #   gym.make('OcclusionIBVS-v0', config='my.yaml', noise_std_px=0.0)
-# Units: metres, seconds, degrees, pixels.
+# Units: metres, seconds, degrees, pixels. Files are read strictly: each key at most once, booleans
+# as bare true/false, numbers unquoted (write 1.0e-3, not 1e-3, which YAML reads as a string).
 
 # --- camera
 image_width: 640
