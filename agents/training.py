@@ -318,20 +318,17 @@ def _terminate_workers(vec_env) -> None:
 
 
 def save_policy(model, vecnormalize, cfg: TrainConfig, stem: Path) -> Path:
-    """``stem.zip`` plus ``stem_vecnormalize.pkl`` and ``stem_policy.yaml`` (read by
-    :func:`agents.policy.load_policy`)."""
+    """``stem.zip`` plus ``stem_vecnormalize.npz`` (plain arrays) and ``stem_policy.yaml``
+    (settings and the data-only spaces), read without pickle by :func:`agents.policy.load_policy`."""
+    from agents.policy import NORMALIZER_SUFFIX, POLICY_SUFFIX, ObsNormalizer, policy_settings, save_normalizer
+
     stem = Path(stem)
     model.save(str(stem))
     if vecnormalize is not None:
-        vecnormalize.save(str(stem.with_name(stem.name + "_vecnormalize.pkl")))
-    meta = {"residual": cfg.residual, "residual_scale": cfg.residual_scale, "ibvs_params": cfg.ibvs_params,
-            "shield": cfg.shield, "shield_params": cfg.shield_params}
-    if cfg.residual:
-        from occlusion_ibvs_env import EnvConfig
-
-        env_cfg = EnvConfig.from_yaml(cfg.env_config) if cfg.env_config else EnvConfig()
-        meta["twist_scale"] = env_cfg.replace(**cfg.env_overrides).twist_scale.tolist()
-    stem.with_name(stem.name + "_policy.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+        save_normalizer(ObsNormalizer.from_vecnormalize(vecnormalize), stem.with_name(stem.name + NORMALIZER_SUFFIX))
+    meta = policy_settings(cfg, model.observation_space, model.action_space)
+    text = yaml.safe_dump(meta, sort_keys=False, default_flow_style=None)
+    stem.with_name(stem.name + POLICY_SUFFIX).write_text(text)
     return stem.with_suffix(".zip")
 
 

@@ -1,0 +1,41 @@
+"""User-facing errors of the command-line tools: what a user asked for cannot be done.
+
+The scripts (``train.py``, ``evaluate.py``, ``demo.py``, through :func:`agents.cli.run_main`)
+print exactly these as one line and exit with code 2; every other exception keeps its
+traceback, because it is a bug to report, not a mistake to correct. The rule is the tuple
+:data:`USER_ERRORS`:
+
+* :class:`UserError` and its subclasses, raised by :mod:`agents` for a bad argument or
+  config value (:class:`ConfigError`), a missing, truncated or untrusted model file
+  (:class:`ModelFileError`) and an output folder that cannot be used (:class:`OutputDirError`);
+* :class:`safety.ConfigError`, the shield's own bad-setting error.
+
+All derive from ``ValueError``, so library callers that catch ``ValueError`` keep working.
+Plain ``ValueError`` raised by the environment's config (``occlusion_ibvs_env``, which may
+not import :mod:`agents`) become :class:`ConfigError` where the scripts build their
+configs (:func:`agents.cli.config_errors`), never during a run.
+"""
+
+from __future__ import annotations
+
+from safety import ConfigError as ShieldConfigError
+
+
+class UserError(ValueError):
+    """A mistake in what the user asked for; the message names the value and what is valid."""
+
+
+class ConfigError(UserError):
+    """A command-line argument or config value is invalid."""
+
+
+class ModelFileError(UserError):
+    """A model or statistics file is missing, truncated, of an unknown layout, or would run code."""
+
+
+class OutputDirError(UserError):
+    """The output folder is a file, lies under a file, is not writable, is empty text or holds a run."""
+
+
+#: The exceptions the scripts turn into one line and exit code 2.
+USER_ERRORS: tuple[type[BaseException], ...] = (UserError, ShieldConfigError)
