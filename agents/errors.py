@@ -39,3 +39,16 @@ class OutputDirError(UserError):
 
 #: The exceptions the scripts turn into one line and exit code 2.
 USER_ERRORS: tuple[type[BaseException], ...] = (UserError, ShieldConfigError)
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a run, raised after the partial results were written.
+
+    The message says what was kept (e.g. the finished episodes and the partial summary);
+    ``summary`` holds that summary when there is one. Not a :class:`UserError`: the
+    scripts exit with code 130 on it.
+    """
+
+    def __init__(self, message: str, summary: dict | None = None):
+        super().__init__(message)
+        self.summary = summary

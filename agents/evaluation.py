@@ -367,7 +367,12 @@ def _episode_job(args):
 
 def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | None = None,
                    progress: bool = True, plots: bool = True) -> dict[str, Any]:
-    """Run all episodes of ``cfg``, write the run folder, return the summary."""
+    """Run all episodes of ``cfg``, write the run folder, return the summary.
+
+    On Ctrl-C (``KeyboardInterrupt``) the workers are ended, ``summary.json`` is written
+    over the finished episodes with ``"partial": true`` (``episodes_planned`` says how many
+    were asked for), and :class:`agents.errors.RunInterrupted` is raised.
+    """
     from tqdm.auto import tqdm
 
     out = Path(out_dir)
@@ -378,6 +383,7 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | 
     workers = max(1, min(workers, cfg.episodes))
     jobs = [(cfg.to_dict(), i, i == cfg.plot_episode) for i in range(cfg.episodes)]
     rows, extras, trace = [], [], None
+    interrupted = False
     with open(out / "episodes.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=EPISODE_FIELDS)
         writer.writeheader()
@@ -395,35 +401,65 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | 
             bar.update(1)
             bar.set_postfix(occl=sum(r["any_occlusion"] for r in rows), succ=sum(r["success"] for r in rows))
 
-        if workers == 1:
-            for job in jobs:
-                consume(_episode_job(job))
-        else:
-            import multiprocessing as mp
-
-            from safety.solver import warmup
-
-            warmup()  # compile the shield once here; the workers then load it from the cache
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-                for result in pool.map(_episode_job, jobs):
-                    consume(result)
+        try:
+            _run_jobs(jobs, workers, consume)
+        except KeyboardInterrupt:
+            interrupted = True
         bar.close()
     order = np.argsort([r["episode"] for r in rows])
     rows = [rows[i] for i in order]
     extras = [extras[i] for i in order]
     summary = summarize(rows, extras)
+    summary["partial"] = interrupted
+    summary["episodes_planned"] = cfg.episodes
     summary["config"] = cfg.to_dict()
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    if interrupted:
+        from agents.errors import RunInterrupted
+
+        raise RunInterrupted(f"{len(rows)} of {cfg.episodes} episodes finished; partial summary (\"partial\": true) "
+                             f"in {out / 'summary.json'}", summary)
     if trace is not None:
         np.savez_compressed(out / "trace_episode.npz", **trace)
         if plots:
             from agents.plots import plot_episode
 
             env = make_env(cfg)
-            ctx = env.unwrapped.safety_context()
+            ctx, dt = env.unwrapped.safety_context(), env.unwrapped.config.dt
             env.close()
-            plot_episode(trace, out, ctx, early_step=cfg.early_step, title=cfg.label)
+            plot_episode(trace, out, ctx, early_step=cfg.early_step, title=cfg.label, dt=dt)
     return summary
+
+
+def _run_jobs(jobs: list, workers: int, consume) -> None:
+    """``consume(_episode_job(job))`` for every job, in order, over ``workers`` processes.
+
+    Pool workers die with this process, even when it is killed (SIGKILL), and ignore
+    Ctrl-C (:func:`agents.processes.pool_worker_init`); on any exception here, Ctrl-C
+    included, the workers are killed at once instead of finishing their episodes.
+    """
+    if workers == 1:
+        for job in jobs:
+            consume(_episode_job(job))
+        return
+    import multiprocessing as mp
+
+    from agents.processes import pool_worker_init
+    from safety.solver import warmup
+
+    warmup()  # compile the shield once here; the workers then load it from the cache
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                               initializer=pool_worker_init, initargs=(os.getpid(),))
+    try:
+        for result in pool.map(_episode_job, jobs):
+            consume(result)
+    except BaseException:
+        # ProcessPoolExecutor has no public terminate before Python 3.14
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
 
 
 def fmt(v) -> str:

@@ -1,9 +1,12 @@
 """Paper-style figures (matplotlib, ``Agg`` backend): Fig. 2-4 equivalents.
 
 * :func:`plot_episode` -- image-plane trajectories at an early step, at the closest
-  approach of the obstacle and at the end, with the obstacle circle; the minimum feature-obstacle distance ``Dis`` against time with the
-  zero safety line; the feature error against time.
-* :func:`plot_trials` -- the multi-trial summary of ``Dis`` (mean and spread per trial).
+  approach of the obstacle and at the end, with the obstacle circle and a legend for the
+  start (red squares) and desired (blue squares) features; the minimum feature-obstacle
+  distance ``Dis`` against time in seconds (``t = step * dt``) with the zero safety line;
+  the feature error against time.
+* :func:`plot_trials` -- the multi-trial summary of ``Dis`` (mean and spread per trial),
+  coloured by obstacle start position when the trials cycle through ``period`` of them.
 """
 
 from __future__ import annotations
@@ -24,7 +27,10 @@ def _pixels(s: np.ndarray, ctx: dict) -> np.ndarray:
 
 
 def plot_image_plane(ax, trace: dict, ctx: dict, step: int, title: str = "") -> None:
-    """Feature trajectories up to ``step`` in pixels, with the obstacle disc at ``step``."""
+    """Feature trajectories up to ``step`` in pixels, with the obstacle disc at ``step``.
+
+    Red squares: the features at the start; blue squares: the desired features (legend).
+    """
     step = int(min(step, len(trace["feature_error_px"]) - 1))
     f = ctx["focal_px"]
     q = _pixels(trace["true_features"].reshape(len(trace["true_features"]), 4, 2), ctx)
@@ -32,8 +38,8 @@ def plot_image_plane(ax, trace: dict, ctx: dict, step: int, title: str = "") -> 
     w, h = ctx["image_size"]
     for i in range(4):
         ax.plot(q[: step + 1, i, 0], q[: step + 1, i, 1], color=COLORS[i], lw=1.2)
-        ax.plot(*q[0, i], "s", mfc="none", mec="red", ms=9)
-        ax.plot(*qd[i], "s", mfc="none", mec="blue", ms=9)
+        ax.plot(*q[0, i], "s", mfc="none", mec="red", ms=9, label="start" if i == 0 else None)
+        ax.plot(*qd[i], "s", mfc="none", mec="blue", ms=9, label="desired" if i == 0 else None)
         ax.annotate(str(i + 1), q[step, i], color=COLORS[i], fontsize=11, weight="bold",
                     xytext=(4, 4), textcoords="offset points")
         if trace["occluded"][step, i]:
@@ -46,25 +52,36 @@ def plot_image_plane(ax, trace: dict, ctx: dict, step: int, title: str = "") -> 
     ax.set_xlabel("u (px)")
     ax.set_ylabel("v (px)")
     ax.set_title(title or f"step {step}")
+    ax.legend(loc="lower right", fontsize=7)
 
 
-def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 11, title: str = "") -> list[Path]:
-    """Write ``trajectories.png``, ``min_distance.png`` and ``feature_error.png`` into ``out_dir``."""
+def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 11, title: str = "",
+                 dt: float = 0.02) -> list[Path]:
+    """Write ``trajectories.png``, ``min_distance.png`` and ``feature_error.png`` into ``out_dir``.
+
+    ``dt`` is the control period in seconds: trace row ``k`` (``k`` steps after the reset)
+    is plotted at ``t = k dt``.
+    """
+    if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt = {dt!r} must be a finite number of seconds > 0")
     out = Path(out_dir)
     paths = []
     T = len(trace["feature_error_px"])
     dis_all = np.where(np.isfinite(trace["min_distance_px"]), trace["min_distance_px"], np.inf)
     closest = int(np.argmin(dis_all))
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    plot_image_plane(axes[0], trace, ctx, early_step, f"{title}: step {min(early_step, T - 1)}")
-    plot_image_plane(axes[1], trace, ctx, closest, f"closest approach: step {closest}, Dis {dis_all[closest]:.0f} px")
-    plot_image_plane(axes[2], trace, ctx, T - 1, f"step {T - 1} (end)")
+    early = min(early_step, T - 1)
+    plot_image_plane(axes[0], trace, ctx, early, f"{title}: t = {early * dt:.2f} s (step {early})")
+    plot_image_plane(axes[1], trace, ctx, closest,
+                     f"closest approach: t = {closest * dt:.2f} s, Dis {dis_all[closest]:.0f} px")
+    plot_image_plane(axes[2], trace, ctx, T - 1, f"t = {(T - 1) * dt:.2f} s (end, step {T - 1})")
     fig.tight_layout()
     paths.append(out / "trajectories.png")
     fig.savefig(paths[-1], dpi=90)
     plt.close(fig)
 
-    t = np.arange(T)
+    t = np.arange(T) * dt
+    time_label = f"time (s); 1 step = {dt * 1000:g} ms"
     dis = np.where(np.isfinite(trace["min_distance_px"]), trace["min_distance_px"], np.nan)
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.plot(t, dis, color="tab:blue", label="Dis (true state)")
@@ -72,7 +89,7 @@ def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 
     occ = trace["occluded"].any(axis=1)
     if occ.any():
         ax.plot(t[occ], dis[occ], ".", color="k", ms=4, label="3-D occluded")
-    ax.set_xlabel("step")
+    ax.set_xlabel(time_label)
     ax.set_ylabel("min feature-obstacle distance (px)")
     ax.set_title(title)
     ax.legend(fontsize=8)
@@ -87,7 +104,7 @@ def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 
         ax.plot(t, e[:, i, 0], color=COLORS[i], lw=1, label=f"u{i + 1}")
         ax.plot(t, e[:, i, 1], color=COLORS[i], lw=1, ls="--", label=f"v{i + 1}")
     ax.axhline(0.0, color="k", lw=0.5)
-    ax.set_xlabel("step")
+    ax.set_xlabel(time_label)
     ax.set_ylabel("feature error (px)")
     ax.set_title(title)
     ax.legend(fontsize=7, ncol=4)
@@ -99,18 +116,38 @@ def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 
 
 
 def plot_trials(labels: list[str], dis_means: list[float], dis_stds: list[float], dis_mins: list[float],
-                path: str | Path, title: str = "") -> Path:
-    """Bar chart of the per-trial mean ``Dis`` with its spread, and the per-trial minimum."""
+                path: str | Path, title: str = "", period: int | None = None) -> Path:
+    """Bar chart of the per-trial mean ``Dis`` with its spread, and the per-trial minimum.
+
+    ``period``: trial ``i`` used obstacle start position ``i mod period`` (the paper's
+    50 trials: 5 positions x 10 seeds); the bars are then coloured by start position and
+    the x label says so, so the repeating pattern reads as what it is. The safety line
+    ``Dis = 0`` is drawn solid and kept inside the axes (the y range always includes 0).
+    """
+    if period is not None and (not isinstance(period, int) or period <= 0):
+        raise ValueError(f"period = {period!r} must be a positive integer or None")
     fig, ax = plt.subplots(figsize=(max(6, 0.18 * len(labels)), 3.5))
     x = np.arange(len(labels))
-    ax.bar(x, dis_means, yerr=dis_stds, color="tab:blue", alpha=0.7, capsize=2, label="mean Dis +- std")
+    if period is None or period == 1:
+        ax.bar(x, dis_means, yerr=dis_stds, color="tab:blue", alpha=0.7, capsize=2, label="mean Dis +- std")
+        ax.set_xlabel("trial")
+    else:
+        colors = plt.get_cmap("tab10")
+        for k in range(period):
+            sel = x[x % period == k]
+            ax.bar(sel, np.asarray(dis_means)[sel], yerr=np.asarray(dis_stds)[sel], color=colors(k % 10), alpha=0.7,
+                   capsize=2, label=f"start position {k}: mean Dis +- std")
+        ax.set_xlabel(f"trial i (obstacle start position i mod {period}, noise seed i)")
     ax.plot(x, dis_mins, "v", color="k", ms=4, label="min Dis")
-    ax.axhline(0.0, color="red", ls="--", label="safety line")
+    ax.axhline(0.0, color="red", ls="-", lw=2.0, zorder=3, label="safety line Dis = 0")
+    top = max([0.0, *(np.asarray(dis_means) + np.asarray(dis_stds)), *dis_mins])
+    bottom = min([0.0, *(np.asarray(dis_means) - np.asarray(dis_stds)), *dis_mins])
+    margin = 0.08 * (top - bottom) if top > bottom else 1.0
+    ax.set_ylim(bottom - margin, top + margin)
     ax.set_xticks(x[:: max(1, len(x) // 10)])
-    ax.set_xlabel("trial")
     ax.set_ylabel("Dis (px)")
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -175,8 +175,8 @@ def read_zip_data(path: Path) -> dict:
             names = archive.namelist()
             missing = [n for n in ("data", "policy.pth") if n not in names]
             if missing:
-                raise ModelFileError(f"PPO model {str(path)!r} lacks {missing} (has {names}): not a "
-                                     "stable-baselines3 model file")
+                raise ModelFileError(f"PPO model {str(path)!r} has no {missing} entry: the file is truncated or "
+                                     "not a stable-baselines3 model")
             return json.loads(archive.read("data").decode())
     except ModelFileError:
         raise

@@ -25,6 +25,8 @@ from agents.evaluation import EvalConfig, _jsonable, markdown_table, run_evaluat
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "prcbc_50_trials", "cbc_no_noise_drift",
               "prcbc_noise_drift")
+#: Names accepted by :func:`run_suite` (``evaluate.py --suite NAME``).
+SUITES = ("paper", "study")
 TABLE_KEYS = ("episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "min_distance_px_min",
               "min_distance_px_mean", "min_distance_px_var", "steps_to_success_mean", "intervention_rate",
               "infeasible_steps", "filter_time_us_median")
@@ -94,7 +96,9 @@ def run_suite(name: str, out_dir: str | Path, *, episodes: int | None = None, wo
         return run_study(out_dir, episodes=episodes or 50, workers=workers, max_steps=max_steps, progress=progress,
                          command_line=command_line)
     if name != "paper":
-        raise ValueError(f"unknown suite {name!r}; available: ['paper', 'study']")
+        from agents.errors import ConfigError
+
+        raise ConfigError(f"unknown suite {name!r}; available: {list(SUITES)}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -123,15 +127,23 @@ def results_markdown(results: dict, claims: list, wall: float, command: str) -> 
 
 
 def plot_trials_csv(csv_path: Path, png_path: Path) -> Path:
+    """``plot_trials`` of an ``episodes.csv``; the start-position period is the number of
+    ``reset_options`` in the ``config.yaml`` beside it (episode ``i`` uses option ``i mod n``)."""
+    import yaml
+
     from agents.plots import plot_trials
 
     with open(csv_path) as fh:
         rows = list(csv.DictReader(fh))
+    cfg_path = Path(csv_path).with_name("config.yaml")
+    options = (yaml.safe_load(cfg_path.read_text()) or {}).get("reset_options") if cfg_path.is_file() else None
+    period = len(options) if options else None
     labels = [r["episode"] for r in rows]
     means = [float(r["dis_mean_px"]) for r in rows]
     stds = [float(r["dis_var_px"]) ** 0.5 for r in rows]
     mins = [float(r["dis_min_px"]) for r in rows]
-    return plot_trials(labels, means, stds, mins, png_path, title=f"PrCBC, {len(rows)} trials: Dis per trial")
+    return plot_trials(labels, means, stds, mins, png_path, title=f"PrCBC, {len(rows)} trials: Dis per trial",
+                       period=period)
 
 
 # ---------------------------------------------------------------------- beyond the paper

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -191,12 +192,18 @@ def make_train_env(cfg: TrainConfig, rank: int = 0, monitor_dir: str | None = No
 
 
 class _EnvFactory:
-    """A picklable ``() -> env`` for ``SubprocVecEnv``."""
+    """A picklable ``() -> env`` for ``SubprocVecEnv``; remembers the process that made it."""
 
     def __init__(self, cfg: TrainConfig, rank: int, monitor_dir: str | None):
         self.cfg, self.rank, self.monitor_dir = cfg, rank, monitor_dir
+        self.parent_pid = os.getpid()
 
     def __call__(self):
+        from agents.processes import die_with_parent
+
+        # a SubprocVecEnv worker dies with train.py, even when that is killed (SIGKILL);
+        # in the main process (DummyVecEnv) this does nothing
+        die_with_parent(self.parent_pid)
         # workers leave Ctrl-C to the main process, which saves the model and closes them
         # (with DummyVecEnv this runs in the main process, where train() sets the handler later)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -249,9 +256,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda was requested but no CUDA GPU is available (torch.cuda.is_available() "
-                         "is False); use --device cpu")
+    check_device(cfg.device)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
@@ -276,18 +281,22 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
         CheckpointCallback(save_freq=max(cfg.checkpoint_freq // cfg.n_envs, 1), save_path=str(out / "checkpoints"),
                            name_prefix="ppo", save_vecnormalize=cfg.vecnormalize),
     ])
+    bar = train_progress_callback() if progress_bar else None
+    if bar is not None:
+        callbacks.callbacks.append(bar)
     t0 = time.perf_counter()
     interrupted = False
     # raise KeyboardInterrupt on Ctrl-C even when SIGINT was inherited as ignored (a job
     # started in the background by a non-interactive shell)
     previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        model.learn(total_timesteps=cfg.total_timesteps, callback=callbacks, progress_bar=progress_bar,
-                    tb_log_name="ppo")
+        model.learn(total_timesteps=cfg.total_timesteps, callback=callbacks, tb_log_name="ppo")
     except KeyboardInterrupt:
         interrupted = True
     finally:
         signal.signal(signal.SIGINT, previous_handler)
+        if bar is not None:
+            bar.close()
     wall = time.perf_counter() - t0
     model_path = save_policy(model, venv if cfg.vecnormalize else None, cfg, out / "model")
     if interrupted:
@@ -301,9 +310,20 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
     result = {"model": str(model_path), "wall_time_s": wall, "timesteps": int(model.num_timesteps),
               "interrupted": interrupted, "steps_per_s": model.num_timesteps / wall if wall > 0 else None}
     if compare and not interrupted and cfg.compare_episodes > 0:
-        result["comparison"] = compare_with_mpc(cfg, model_path, out)
+        result["comparison"] = compare_with_mpc(cfg, model_path, out, progress=progress_bar)
     (out / "train_result.json").write_text(json.dumps(result, indent=2, default=str))
     return result
+
+
+def check_device(device: str) -> None:
+    """Raise :class:`agents.errors.ConfigError` if ``device`` is ``"cuda"`` without a CUDA GPU."""
+    import torch
+
+    from agents.errors import ConfigError
+
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was requested but no CUDA GPU is available (torch.cuda.is_available() "
+                          "is False); use --device cpu")
 
 
 def _terminate_workers(vec_env) -> None:
@@ -315,6 +335,66 @@ def _terminate_workers(vec_env) -> None:
         proc.join(timeout=5)
     if vec_env is not None:
         vec_env.closed = True
+
+
+def progress_text(steps: int, total: int, elapsed_s: float) -> str:
+    """The progress bar's rate: ``steps / elapsed_s`` over the whole run so far.
+
+    "Overall" counts rollouts, PPO updates, evaluations and checkpoints together: the rate
+    ``train.py`` reports at the end, so the ETA ``(total - steps) / rate`` can be trusted.
+    (tqdm's default rate is a moving average of the step updates, i.e. of the rollouts
+    alone: it showed 635 it/s on a run that measured 392 steps/s.)
+    """
+    if elapsed_s <= 0 or steps <= 0:
+        return "PPO - steps/s overall, ETA -"
+    rate = steps / elapsed_s
+    eta = max(total - steps, 0) / rate
+    h, rem = divmod(int(round(eta)), 3600)
+    return f"PPO {rate:.0f} steps/s overall, ETA {h}:{rem // 60:02d}:{rem % 60:02d}"
+
+
+def train_progress_callback(refresh_s: float = 1.0):
+    """A rich progress bar (``tqdm.rich``: needs ``rich``) that shows :func:`progress_text`."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class TrainProgressBar(BaseCallback):
+        def _on_training_start(self) -> None:
+            import warnings
+
+            from rich.progress import BarColumn, TimeElapsedColumn
+            from tqdm import TqdmExperimentalWarning
+            from tqdm.rich import FractionColumn, tqdm
+
+            self._total = self.locals["total_timesteps"] - self.model.num_timesteps
+            self._done, self._t0, self._shown = 0, time.perf_counter(), 0.0
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", TqdmExperimentalWarning)
+                self.pbar = tqdm(total=self._total, desc=progress_text(0, self._total, 0.0),
+                                 progress=("[progress.description]{task.description}", BarColumn(), FractionColumn(),
+                                           TimeElapsedColumn()))
+
+        def _on_step(self) -> bool:
+            self._done += self.training_env.num_envs
+            now = time.perf_counter()
+            if now - self._shown >= refresh_s:
+                self._shown = now
+                self.pbar.set_description(progress_text(self._done, self._total, now - self._t0), refresh=False)
+            self.pbar.update(self.training_env.num_envs)
+            return True
+
+        def _on_training_end(self) -> None:
+            self.pbar.set_description(progress_text(self._done, self._total, time.perf_counter() - self._t0))
+            self.close()
+
+        def close(self) -> None:
+            """Stop the bar (also after Ctrl-C, when ``_on_training_end`` never runs)."""
+            pbar = getattr(self, "pbar", None)
+            if pbar is not None:
+                pbar.refresh()
+                pbar.close()
+                self.pbar = None
+
+    return TrainProgressBar()
 
 
 def save_policy(model, vecnormalize, cfg: TrainConfig, stem: Path) -> Path:
