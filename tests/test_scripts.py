@@ -21,8 +21,6 @@ import pytest
 import demo
 import evaluate
 import train
-from agents import cli
-from agents.errors import ModelFileError
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "ppo_prcbc.zip"
@@ -177,6 +175,7 @@ def test_loading_a_crafted_model_folder_runs_no_code(tmp_path):
     import cloudpickle
     from stable_baselines3 import PPO
 
+    from agents.errors import ModelFileError
     from agents.policy import load_policy
 
     marker = tmp_path / "pwned"
@@ -255,6 +254,7 @@ def test_spaces_round_trip_through_plain_data():
     import yaml
 
     import occlusion_ibvs_env  # noqa: F401
+    from agents.errors import ModelFileError
     from agents.policy import space_from_data, space_to_data
 
     env = gym.make("OcclusionIBVS-v0")
@@ -289,7 +289,8 @@ def test_a_bug_raising_valueerror_keeps_its_traceback(tmp_path, monkeypatch, cap
 def test_user_errors_are_the_documented_tuple():
     from safety import ConfigError as ShieldConfigError
 
-    from agents.errors import USER_ERRORS, ConfigError, OutputDirError, UserError
+    from agents import cli
+    from agents.errors import USER_ERRORS, ConfigError, ModelFileError, OutputDirError, UserError
 
     assert set(USER_ERRORS) == {UserError, ShieldConfigError}
     for cls in (ConfigError, ModelFileError, OutputDirError):
@@ -365,33 +366,57 @@ def _alive(pid):
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-@pytest.mark.parametrize("script", ["evaluate.py", "train.py"])
-def test_sigkill_leaves_no_orphan_workers_and_an_intact_csv(script, tmp_path):
+def test_sigkill_leaves_no_orphan_workers_and_an_intact_csv(tmp_path):
     out = tmp_path / "run"
-    if script == "evaluate.py":
-        proc = _popen_eval(out, "--workers", "2")
-        _wait_rows(proc, out / "episodes.csv", 1)
-    else:
-        proc = subprocess.Popen([sys.executable, "train.py", "--total-timesteps", "1000000", "--n-envs", "2",
-                                 "--out", str(out), "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-        deadline = time.time() + 180
-        while time.time() < deadline and not list((out / "tb").rglob("events.out.tfevents*")):
-            assert proc.poll() is None, proc.stderr.read()[-2000:]
-            time.sleep(0.5)
+    proc = _popen_eval(out, "--workers", "2")
+    _wait_rows(proc, out / "episodes.csv", 1)
     kids = _descendants(proc.pid)
-    assert len(kids) >= 2, kids  # the workers (and multiprocessing's resource tracker)
+    assert len(kids) >= 2, kids  # the pool workers (and multiprocessing's resource tracker)
     proc.kill()
     proc.wait(timeout=10)
-    deadline = time.time() + 15
-    while time.time() < deadline and any(_alive(k) for k in kids):
+    _assert_all_exit(kids, "evaluate.py")
+    assert len(_rows(out / "episodes.csv")) >= 1
+
+
+def _assert_all_exit(pids, what, timeout=15.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline and any(_alive(k) for k in pids):
         time.sleep(0.2)
-    survivors = [k for k in kids if _alive(k)]
+    survivors = [k for k in pids if _alive(k)]
     for k in survivors:  # do not leave them behind for the next test
         os.kill(k, signal.SIGKILL)
-    assert not survivors, f"orphans still alive after SIGKILL of {script}: {survivors}"
-    if script == "evaluate.py":
-        assert len(_rows(out / "episodes.csv")) >= 1
+    assert not survivors, f"orphans still alive after SIGKILL of {what}: {survivors}"
+
+
+_PARENT = """
+import subprocess, sys, time
+child = subprocess.Popen([sys.executable, "-c", sys.argv[1]])
+print(child.pid, flush=True)
+time.sleep(600)
+"""
+_CHILD = """
+import os, time
+import agents.processes as p
+if {poll}:
+    p._prctl_pdeathsig = lambda: False  # take the portable fallback
+print(p.die_with_parent(os.getppid()), flush=True)
+time.sleep(600)  # a worker busy in an episode
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+@pytest.mark.parametrize("poll", [False, True])
+def test_a_worker_dies_with_its_killed_parent(poll):
+    """The mechanism under the pool and the SubprocVecEnv workers (``train.py``'s workers
+    already exit on the closed pipe when idle; this covers one busy in a step)."""
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, _CHILD.format(poll=poll)], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    child = int(parent.stdout.readline())
+    mechanism = parent.stdout.readline().strip()  # the child shares the parent's stdout
+    assert mechanism == ("poll" if poll else "prctl") and _alive(child)
+    parent.kill()
+    parent.wait(timeout=10)
+    _assert_all_exit([child], "the parent")
 
 
 # ---------------------------------------------------------------------- real runs, tiny budget

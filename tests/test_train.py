@@ -29,18 +29,23 @@ def test_train_config_validation(tmp_path):
         TrainConfig(env_overrides={"obstacle_radius": -1.0})
 
 
-def _train(tmp_path, *extra):
+def _train(tmp_path, *extra, progress=False):
     return subprocess.run([sys.executable, "train.py", "--total-timesteps", "2048", "--n-envs", "2",
-                           "--compare-episodes", "2", "--out", str(tmp_path), "--no-progress", *extra],
+                           "--compare-episodes", "2", "--max-steps", "60", "--out", str(tmp_path),
+                           *([] if progress else ["--no-progress"]), *extra],
                           cwd=ROOT, capture_output=True, text=True, timeout=900)
 
 
 def test_train_subprocess_tiny_budget(tmp_path):
-    r = _train(tmp_path)
+    """The README's main command on a tiny budget, progress bar on (it imports rich: a
+    missing dependency fails here), SubprocVecEnv workers, comparison with the MPC expert."""
+    r = _train(tmp_path, progress=True)
     assert r.returncode == 0, r.stderr[-3000:]
-    for name in ("model.zip", "model_vecnormalize.pkl", "model_policy.yaml", "config.yaml", "command.txt",
+    for name in ("model.zip", "model_vecnormalize.npz", "model_policy.yaml", "config.yaml", "command.txt",
                  "comparison.md", "comparison.json", "train_result.json"):
         assert (tmp_path / name).is_file(), name
+    assert not list(tmp_path.glob("*.pkl")), "statistics must not be pickled"
+    assert "steps/s overall" in r.stdout + r.stderr, "the progress bar did not show"
     assert list((tmp_path / "tb").rglob("events.out.tfevents*")), "no TensorBoard log"
     table = json.loads((tmp_path / "comparison.json").read_text())
     assert set(table) == {"ppo", "mpc"}
@@ -56,7 +61,7 @@ def test_train_subprocess_tiny_budget(tmp_path):
     copy = tmp_path / "copy"
     copy.mkdir()
     policy.model.save(str(copy / "model"))
-    for side in ("model_vecnormalize.pkl", "model_policy.yaml"):
+    for side in ("model_vecnormalize.npz", "model_policy.yaml"):
         shutil.copy(tmp_path / side, copy / side)
     reloaded = load_policy(copy / "model.zip")
     env = gym.make("OcclusionIBVS-v0")
@@ -82,7 +87,7 @@ def test_ctrl_c_still_saves_the_model_and_logs(tmp_path):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=240)
     assert proc.returncode == 0, err[-3000:]
-    assert (tmp_path / "model.zip").is_file() and (tmp_path / "model_vecnormalize.pkl").is_file()
+    assert (tmp_path / "model.zip").is_file() and (tmp_path / "model_vecnormalize.npz").is_file()
     result = json.loads((tmp_path / "train_result.json").read_text())
     assert result["interrupted"] is True and 0 < result["timesteps"] < 1_000_000
     assert "interrupted" in out
