@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: none, run --config)")
     ap.add_argument("--episodes", type=int, help="seeded episodes; with --suite, a cap per run "
                     "(default: " + cfg("episodes") + ")")
-    ap.add_argument("--seed", type=int, help="seed of episode 0; episode i uses seed + i (default: " + cfg("seed") + ")")
+    ap.add_argument("--seed", type=int,
+                    help="seed of episode 0; episode i uses seed + i (default: " + cfg("seed") + ")")
     ap.add_argument("--controller", help="ibvs | mpc | ppo:PATH (a PPO .zip) (default: " + cfg("controller") + ")")
     ap.add_argument("--trust-pickle", action="store_true", dest="trust_pickle",
                     help="allow a ppo:PATH model whose files can only be read by unpickling (legacy "

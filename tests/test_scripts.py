@@ -287,10 +287,9 @@ def test_a_bug_raising_valueerror_keeps_its_traceback(tmp_path, monkeypatch, cap
 
 
 def test_user_errors_are_the_documented_tuple():
-    from safety import ConfigError as ShieldConfigError
-
     from agents import cli
     from agents.errors import USER_ERRORS, ConfigError, ModelFileError, OutputDirError, UserError
+    from safety import ConfigError as ShieldConfigError
 
     assert set(USER_ERRORS) == {UserError, ShieldConfigError}
     for cls in (ConfigError, ModelFileError, OutputDirError):
@@ -454,7 +453,8 @@ def test_episode_plots_have_a_square_legend_and_a_time_axis_in_seconds(tmp_path,
     plt = _figures(monkeypatch)
     T = 31
     rng = np.random.default_rng(0)
-    trace = {"true_features": rng.uniform(-0.2, 0.2, (T, 8)), "desired_features": np.tile(rng.uniform(-.2, .2, 8), (T, 1)),
+    trace = {"true_features": rng.uniform(-0.2, 0.2, (T, 8)),
+             "desired_features": np.tile(rng.uniform(-0.2, 0.2, 8), (T, 1)),
              "features": rng.uniform(-0.2, 0.2, (T, 8)), "obstacle_center": rng.uniform(-0.1, 0.1, (T, 2)),
              "obstacle_radius": np.full(T, 0.05), "min_distance_px": np.linspace(50, 10, T),
              "feature_error_px": np.linspace(40, 1, T), "occluded": np.zeros((T, 4), bool)}
