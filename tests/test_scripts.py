@@ -514,3 +514,38 @@ def test_die_with_parent_is_a_no_op_in_the_parent_itself():
 
     assert die_with_parent(os.getpid()) == "none"
 
+
+
+def test_trust_pickle_reads_a_legacy_folder_with_the_same_actions(tmp_path, capsys):
+    """A pickled ``VecNormalize`` beside the model: refused by default (one line naming the
+    flag), read with ``--trust-pickle``, same statistics as the shipped ``.npz``."""
+    import gymnasium as gym
+    from gymnasium import spaces
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from agents.policy import load_normalizer, load_policy
+
+    model = _model_copy(tmp_path)
+    npz = model.with_name("ppo_prcbc_vecnormalize.npz")
+    stats = load_normalizer(npz)
+    npz.unlink()
+
+    class Env(gym.Env):
+        observation_space = spaces.Dict({k: spaces.Box(-10, 10, np.shape(m), np.float32)
+                                         for k, m in stats.mean.items()})
+        action_space = spaces.Box(-1, 1, (6,), np.float32)
+
+    vn = VecNormalize(DummyVecEnv([Env]), clip_obs=stats.clip_obs, epsilon=stats.epsilon)
+    for k in stats.mean:
+        vn.obs_rms[k].mean, vn.obs_rms[k].var, vn.obs_rms[k].count = stats.mean[k], stats.var[k], stats.count[k]
+    vn.save(str(model.with_name("ppo_prcbc_vecnormalize.pkl")))
+    out = tmp_path / "run"
+    argv = ["--controller", f"ppo:{model}", "--shield", "none", "--episodes", "1", "--max-steps", "3", "--workers",
+            "1", "--no-progress", "--out", str(out)]
+    rc, err = _main("evaluate.py", argv, capsys)
+    assert rc == 2 and "--trust-pickle" in _one_line(err) and not out.exists()
+    rc, err = _main("evaluate.py", [*argv, "--trust-pickle"], capsys)
+    assert rc == 0, err
+    obs = _obs()
+    np.testing.assert_array_equal(load_policy(model, trust_pickle=True).act(obs), load_policy(MODEL).act(obs))
+
