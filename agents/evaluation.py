@@ -454,10 +454,12 @@ def _run_jobs(jobs: list, workers: int, consume) -> None:
         for result in pool.map(_episode_job, jobs):
             consume(result)
     except BaseException:
-        # ProcessPoolExecutor has no public terminate before Python 3.14
+        # ProcessPoolExecutor has no public terminate before Python 3.14. The futures are
+        # not cancelled: the pool, broken by the kill, fails them all (Python 3.11 raises
+        # InvalidStateError in its manager thread on an already cancelled one)
         for proc in list(getattr(pool, "_processes", {}).values()):
             proc.kill()
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.shutdown(wait=False)
         raise
     pool.shutdown()
 

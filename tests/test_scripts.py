@@ -327,9 +327,10 @@ def _rows(csv_path):
     return rows
 
 
-def test_ctrl_c_writes_a_partial_summary_and_exits_130(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ctrl_c_writes_a_partial_summary_and_exits_130(workers, tmp_path):
     out = tmp_path / "run"
-    proc = _popen_eval(out, "--workers", "1")
+    proc = _popen_eval(out, "--workers", str(workers))
     _wait_rows(proc, out / "episodes.csv", 2)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
