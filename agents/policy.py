@@ -282,18 +282,24 @@ def resolve_model_path(path: str | Path) -> Path:
     return path
 
 
-def load_policy(path: str | Path, device: str = "cpu", trust_pickle: bool = False, **_: Any) -> PPOPolicy:
+def load_policy(path: str | Path, device: str = "cpu", trust_pickle: bool = False, **unknown: Any) -> PPOPolicy:
     """Load ``path`` (a PPO ``.zip``) with its normalization statistics and policy settings.
 
     Without ``trust_pickle`` nothing is unpickled (module docstring); with it, the zip is
     read by plain ``PPO.load`` and a legacy ``<stem>_vecnormalize.pkl`` is accepted.
+    ``device`` and ``trust_pickle`` are the only ``controller_params`` of ``ppo:PATH``.
 
     Raises:
         ModelFileError: naming the file if a file is missing, truncated, of an unknown
             layout, or readable only by unpickling (without ``trust_pickle``).
+        ConfigError: for any other keyword (a misspelt ``controller_params`` key).
     """
     from stable_baselines3 import PPO
 
+    if unknown:
+        from agents.errors import ConfigError
+
+        raise ConfigError(f"unknown ppo controller_params {sorted(unknown)}; valid: ['device', 'trust_pickle']")
     path = resolve_model_path(path)
     settings = path.with_name(path.stem + POLICY_SUFFIX)
     meta = _read_settings(settings)

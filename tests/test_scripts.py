@@ -121,6 +121,14 @@ def test_overwrite_never_empties_a_folder_that_is_not_a_run_folder(tmp_path, cap
 
 
 # ---------------------------------------------------------------------- model files
+def test_a_misspelt_ppo_controller_param_is_refused(tmp_path):
+    from agents.errors import ConfigError
+    from agents.policy import load_policy
+
+    with pytest.raises(ConfigError, match="devcie"):
+        load_policy(MODEL, devcie="cuda")
+
+
 def test_missing_model_is_reported_before_anything_is_written(tmp_path, capsys):
     out = tmp_path / "run"
     rc, err = _main("evaluate.py", ["--controller", f"ppo:{tmp_path / 'missing.zip'}", "--out", str(out),
