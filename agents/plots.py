@@ -136,7 +136,7 @@ def plot_trials(labels: list[str], dis_means: list[float], dis_stds: list[float]
         for k in range(period):
             sel = x[x % period == k]
             ax.bar(sel, np.asarray(dis_means)[sel], yerr=np.asarray(dis_stds)[sel], color=colors(k % 10), alpha=0.7,
-                   capsize=2, label=f"start position {k}: mean Dis +- std")
+                   capsize=2, label=f"start position {k}")
         ax.set_xlabel(f"trial i (obstacle start position i mod {period}, noise seed i)")
     ax.plot(x, dis_mins, "v", color="k", ms=4, label="min Dis")
     ax.axhline(0.0, color="red", ls="-", lw=2.0, zorder=3, label="safety line Dis = 0")
@@ -145,9 +145,9 @@ def plot_trials(labels: list[str], dis_means: list[float], dis_stds: list[float]
     margin = 0.08 * (top - bottom) if top > bottom else 1.0
     ax.set_ylim(bottom - margin, top + margin)
     ax.set_xticks(x[:: max(1, len(x) // 10)])
-    ax.set_ylabel("Dis (px)")
+    ax.set_ylabel("Dis (px): bar mean +- std")
     ax.set_title(title)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.2))  # below: bars stay visible
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
