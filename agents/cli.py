@@ -7,7 +7,8 @@ same ending:
 * a :data:`agents.errors.USER_ERRORS` exception: one line ``<script>: error: <message>`` on
   stderr, exit code 2 (argparse's code for a bad command line);
 * :class:`agents.errors.RunInterrupted` (Ctrl-C, after the partial results were written):
-  one line saying what was kept, exit code 130 (128 + SIGINT, the shell's convention);
+  one line saying what was kept, exit code 130 (128 + SIGINT, the shell's convention); a
+  bare ``KeyboardInterrupt`` (Ctrl-C while validating or starting): one line, code 130;
 * anything else: the normal traceback, since it is a bug, not a mistake of the user.
 
 Run folders (:func:`check_out_dir`, :func:`prepare_out_dir`): ``--out`` must be a folder
@@ -44,6 +45,9 @@ def run_main(prog: str, body: Callable[[], int | None]) -> int:
         return EXIT_USER_ERROR
     except RunInterrupted as e:
         print(f"{prog}: interrupted: {e}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted before any result was written", file=sys.stderr)
         return EXIT_INTERRUPTED
 
 

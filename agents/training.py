@@ -8,7 +8,8 @@ The environment stack of one worker, from the inside out::
 
 so the shield always sees the action that will be executed, residual or not. Training
 uses stable-baselines3's PPO with ``MultiInputPolicy`` on the Dict observation,
-``SubprocVecEnv`` over ``n_envs`` workers and ``VecNormalize`` (saved beside the model).
+``SubprocVecEnv`` over ``n_envs`` workers (which die with the training process) and
+``VecNormalize`` (its statistics saved beside the model as plain arrays, ``.npz``).
 :class:`SafetyMetricsCallback` writes the safety metrics to TensorBoard; an
 ``EvalCallback`` on a separate environment and a ``CheckpointCallback`` run alongside.
 At the end :func:`compare_with_mpc` evaluates the final policy and the MPC expert on the

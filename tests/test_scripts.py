@@ -305,6 +305,7 @@ def test_user_errors_are_the_documented_tuple():
     assert cli.run_main("x", lambda: (_ for _ in ()).throw(ShieldConfigError("bad"))) == 2
     with pytest.raises(TypeError):
         cli.run_main("x", lambda: (_ for _ in ()).throw(TypeError("bug")))
+    assert cli.run_main("x", lambda: (_ for _ in ()).throw(KeyboardInterrupt())) == 130
 
 
 # ---------------------------------------------------------------------- killed processes
