@@ -8,16 +8,19 @@ traceback, because it is a bug to report, not a mistake to correct. The rule is 
 * :class:`UserError` and its subclasses, raised by :mod:`agents` for a bad argument or
   config value (:class:`ConfigError`), a missing, truncated or untrusted model file
   (:class:`ModelFileError`) and an output folder that cannot be used (:class:`OutputDirError`);
+* :class:`occlusion_ibvs_env.ConfigError`, a bad config file, field or reset option (the
+  env cannot import :mod:`agents`; :class:`ConfigError` here derives from it, so one
+  ``except`` catches both);
 * :class:`safety.ConfigError`, the shield's own bad-setting error.
 
 All derive from ``ValueError``, so library callers that catch ``ValueError`` keep working.
-Plain ``ValueError`` raised by the environment's config (``occlusion_ibvs_env``, which may
-not import :mod:`agents`) become :class:`ConfigError` where the scripts build their
-configs (:func:`agents.cli.config_errors`), never during a run.
+Any other plain ``ValueError`` raised while the scripts build their configs becomes
+:class:`ConfigError` there (:func:`agents.cli.config_errors`), never during a run.
 """
 
 from __future__ import annotations
 
+from occlusion_ibvs_env.config_tools import ConfigError as EnvConfigError
 from safety import ConfigError as ShieldConfigError
 
 
@@ -25,7 +28,7 @@ class UserError(ValueError):
     """A mistake in what the user asked for; the message names the value and what is valid."""
 
 
-class ConfigError(UserError):
+class ConfigError(UserError, EnvConfigError):
     """A command-line argument or config value is invalid."""
 
 
@@ -38,7 +41,7 @@ class OutputDirError(UserError):
 
 
 #: The exceptions the scripts turn into one line and exit code 2.
-USER_ERRORS: tuple[type[BaseException], ...] = (UserError, ShieldConfigError)
+USER_ERRORS: tuple[type[BaseException], ...] = (UserError, EnvConfigError, ShieldConfigError)
 
 
 class RunInterrupted(KeyboardInterrupt):

@@ -297,12 +297,15 @@ def test_a_bug_raising_valueerror_keeps_its_traceback(tmp_path, monkeypatch, cap
 def test_user_errors_are_the_documented_tuple():
     from agents import cli
     from agents.errors import USER_ERRORS, ConfigError, ModelFileError, OutputDirError, UserError
+    from occlusion_ibvs_env import ConfigError as EnvConfigError
     from safety import ConfigError as ShieldConfigError
 
-    assert set(USER_ERRORS) == {UserError, ShieldConfigError}
+    assert set(USER_ERRORS) == {UserError, EnvConfigError, ShieldConfigError}
     for cls in (ConfigError, ModelFileError, OutputDirError):
         assert issubclass(cls, UserError) and issubclass(cls, ValueError)
-    assert cli.run_main("x", lambda: (_ for _ in ()).throw(ShieldConfigError("bad"))) == 2
+    assert issubclass(ConfigError, EnvConfigError)
+    for err in (ShieldConfigError("bad"), EnvConfigError("bad reset option")):
+        assert cli.run_main("x", lambda err=err: (_ for _ in ()).throw(err)) == 2
     with pytest.raises(TypeError):
         cli.run_main("x", lambda: (_ for _ in ()).throw(TypeError("bug")))
     assert cli.run_main("x", lambda: (_ for _ in ()).throw(KeyboardInterrupt())) == 130
