@@ -1,10 +1,11 @@
 """The one interface every controller in :mod:`agents` shares.
 
 A controller maps the environment's observation (DESIGN.md §4: a dict of ``float32``
-arrays ``features`` (8,), ``desired_features`` (8,), ``feature_depths`` (4,),
-``obstacle_center`` (2,), ``obstacle_depth`` (1,), ``obstacle_radius`` (1,)) to a
-*normalized* action in ``[-1, 1]^6``; the env scales it to the camera twist with
-``V = action * twist_scale``.
+arrays ``features`` (2n,), ``desired_features`` (2n,), ``feature_depths`` (n,),
+``obstacle_center`` (2,), ``obstacle_depth`` (1,), ``obstacle_radius`` (1,); the env's
+square target has ``n = 4``) to a *normalized* action in ``[-1, 1]^6``; the env scales it
+to the camera twist with ``V = action * twist_scale``. The number of features ``n`` is read
+from each observation (``features.size // 2``), never assumed.
 
 Two entry points:
 
@@ -17,11 +18,22 @@ Two entry points:
     (vectorized-env) observation whose arrays carry a leading batch dimension; the
     action then has shape ``(n_envs, 6)``.
 
-Controllers never raise inside an episode. A step that cannot be computed (non-finite
-observation, singular interaction matrix, failed QP) returns the controller's documented
-fallback action, and the reason is counted in :attr:`Controller.fallback_counts`.
-Constructor arguments, on the other hand, are validated eagerly and bad values raise
-:class:`ValueError` naming the argument and the value.
+A step that cannot be computed for one of the documented numerical reasons returns the
+controller's documented fallback action, and the reason is counted in
+:attr:`Controller.fallback_counts` (:data:`FALLBACK_REASONS`):
+
+``"bad_observation"``     :class:`ObservationError` (missing key, wrong size, non-finite
+                          value, ``Z <= 0``);
+``"linalg_error"``        a ``numpy.linalg.LinAlgError`` inside the law (e.g. an SVD that
+                          does not converge);
+``"non_finite_action"``   the law returned NaN or inf;
+``"singular_interaction"`` (IBVS) an ill-conditioned ``L_s_hat``, damped or zero twist;
+``"qp_failed"``           (MPC) the QP was not solved.
+
+Everything else (a ``TypeError``, an ``IndexError``, a ``ValueError`` from wrong code, an
+action of the wrong shape) is a bug and raises: a zero twist would hide it. Constructor
+arguments are validated eagerly and bad values raise :class:`ValueError` naming the
+argument and the value.
 
 Stateful controllers (the MPC keeps its previous plan to warm-start the next solve)
 expose that state through :meth:`Controller._get_memory` / :meth:`_set_memory`. In a
@@ -37,24 +49,27 @@ from typing import Any, Mapping
 
 import numpy as np
 
-#: Keys and per-sample shapes of the observation dict (DESIGN.md §4).
-OBS_SHAPES: dict[str, tuple[int, ...]] = {
-    "features": (8,),
-    "desired_features": (8,),
-    "feature_depths": (4,),
-    "obstacle_center": (2,),
-    "obstacle_depth": (1,),
-    "obstacle_radius": (1,),
-}
+#: Keys and sizes of the obstacle part of the observation dict (DESIGN.md §4).
+OBSTACLE_OBS_SIZES: dict[str, int] = {"obstacle_center": 2, "obstacle_depth": 1, "obstacle_radius": 1}
 
 ACTION_DIM = 6
+
+#: Every fallback reason a controller may count (module docstring); evaluation writes one
+#: ``episodes.csv`` column per reason.
+FALLBACK_REASONS = ("bad_observation", "linalg_error", "non_finite_action", "singular_interaction", "qp_failed")
+
+
+def observation_sizes(n_features: int) -> dict[str, int]:
+    """Key -> number of values of an observation with ``n_features`` point features."""
+    return {"features": 2 * n_features, "desired_features": 2 * n_features, "feature_depths": n_features,
+            **OBSTACLE_OBS_SIZES}
 
 
 class ObservationError(ValueError):
     """An observation that a controller cannot use (wrong shape, non-finite, Z <= 0).
 
-    Raised only by the internal ``_compute`` step; :meth:`Controller.act` catches it and
-    returns the fallback action.
+    Raised by :func:`unpack_observation` (or a controller's ``_compute``);
+    :meth:`Controller.act` catches it and returns the fallback action.
     """
 
 
@@ -102,19 +117,29 @@ def twist_to_action(V: np.ndarray, twist_scale: np.ndarray) -> np.ndarray:
 
 
 def unpack_observation(obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """Single observation dict -> float64 arrays with the shapes of :data:`OBS_SHAPES`.
+    """Single observation dict -> flat float64 arrays with the sizes of :func:`observation_sizes`.
+
+    The number of features ``n`` is ``features.size // 2``; ``features`` must have a
+    positive even size, and the other arrays the sizes that ``n`` implies.
 
     Raises:
         ObservationError: on a missing key, a wrong size, a non-finite value or a
             non-positive feature depth, naming the key.
     """
+    if "features" not in obs:
+        raise ObservationError("observation has no 'features'")
+    n_coords = np.size(obs["features"])
+    if n_coords == 0 or n_coords % 2:
+        raise ObservationError(f"observation 'features' must hold 2 values per feature (a positive even number), "
+                               f"got shape {np.shape(obs['features'])}")
     out = {}
-    for key, shape in OBS_SHAPES.items():
+    for key, size in observation_sizes(n_coords // 2).items():
         if key not in obs:
             raise ObservationError(f"observation has no {key!r}")
         arr = np.asarray(obs[key], dtype=float).reshape(-1)
-        if arr.size != shape[0]:
-            raise ObservationError(f"observation {key!r} must have {shape[0]} values, got shape {np.shape(obs[key])}")
+        if arr.size != size:
+            raise ObservationError(f"observation {key!r} must have {size} values for {n_coords // 2} features, "
+                                   f"got shape {np.shape(obs[key])}")
         if not np.all(np.isfinite(arr)):
             raise ObservationError(f"observation {key!r} is not finite: {arr}")
         out[key] = arr
@@ -135,7 +160,8 @@ class Controller:
 
     Subclasses implement :meth:`_compute`, which takes the unpacked observation and
     returns ``(action, fallback_reason)`` with ``fallback_reason`` ``None`` on a normal
-    step, and optionally :meth:`_reset_memory` / :meth:`_get_memory` / :meth:`_set_memory`.
+    step or one of :data:`FALLBACK_REASONS`, and optionally :meth:`_reset_memory` /
+    :meth:`_get_memory` / :meth:`_set_memory`.
 
     Attributes:
         twist_scale: ``(6,)`` ``[v_max]*3 + [w_max]*3``, m/s and rad/s.
@@ -177,9 +203,16 @@ class Controller:
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
         """Normalized ``float32`` action ``(6,)`` in ``[-1, 1]`` for one observation.
 
-        Never raises on a bad observation: returns :meth:`fallback_action` instead and
-        counts the reason under ``"bad_observation"`` (a numerical error inside the law,
-        ``"compute_error"``); the message is kept in :attr:`last_error`.
+        On a documented numerical failure (module docstring) returns
+        :meth:`fallback_action` instead and counts the reason (``"bad_observation"`` for an
+        :class:`ObservationError`, ``"linalg_error"`` for a ``LinAlgError``,
+        ``"non_finite_action"`` for a NaN/inf action); the message is kept in
+        :attr:`last_error`.
+
+        Raises:
+            ValueError: if ``_compute`` returns an action that is not ``(6,)`` or a reason
+                outside :data:`FALLBACK_REASONS` (a bug in the controller). Any other
+                exception of the law propagates unchanged.
         """
         t0 = time.perf_counter()
         self.n_calls += 1
@@ -189,12 +222,17 @@ class Controller:
         except ObservationError as e:
             action, reason = self.fallback_action(), "bad_observation"
             self.last_error = str(e)
-        except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
-            # A numerical failure inside the law or the solver: counted, never raised.
-            action, reason = self.fallback_action(), "compute_error"
+        except np.linalg.LinAlgError as e:
+            action, reason = self.fallback_action(), "linalg_error"
             self.last_error = f"{type(e).__name__}: {e}"
         action = np.asarray(action, dtype=float)
-        if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"{type(self).__name__}._compute returned an action of shape {action.shape}, "
+                             f"expected ({ACTION_DIM},): {action!r}")
+        if reason is not None and reason not in FALLBACK_REASONS:
+            raise ValueError(f"{type(self).__name__}._compute returned the undocumented fallback reason "
+                             f"{reason!r}; expected None or one of {FALLBACK_REASONS}")
+        if not np.all(np.isfinite(action)):
             action, reason = self.fallback_action(), reason or "non_finite_action"
         if reason is not None:
             self.fallback_counts[reason] += 1

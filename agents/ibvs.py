@@ -4,7 +4,8 @@
 
     V = -\\lambda(\\|e\\|_\\infty)\\, \\hat L_s^{+} e, \\qquad e = s - s^*
 
-with ``s`` the stacked normalized feature coordinates ``[x1, y1, ..., x4, y4]`` and
+with ``s`` the stacked normalized feature coordinates ``[x1, y1, ..., xn, yn]`` (``n``
+read from the observation; the env's target has 4) and
 ``V = [vx, vy, vz, wx, wy, wz]`` the camera twist (camera frame, m/s and rad/s). The
 interaction-matrix estimate ``L_s_hat`` follows ViSP's three choices
 (``vpServo::CURRENT / DESIRED / MEAN``):
@@ -72,8 +73,9 @@ class IBVSController(Controller):
         twist_scale: ``(6,)`` ``[v_max]*3 + [w_max]*3`` (m/s, rad/s), or one number.
         gain: ``lambda`` (1/s), a positive number, or an :class:`AdaptiveGain`.
         interaction: ``"current"``, ``"desired"`` or ``"mean"`` (module docstring).
-        desired_depths: ``(4,)`` depths ``Z*`` at the goal, metres; ``None`` uses the
-            current depths in ``L(s*, Z*)``.
+        desired_depths: ``(n,)`` depths ``Z*`` at the goal, metres, one per feature;
+            ``None`` uses the current depths in ``L(s*, Z*)``. An observation with another
+            number of features raises ``ValueError`` (a set-up error, not a fallback).
         rcond: ``L_s_hat`` counts as singular when ``sigma_min / sigma_max < rcond``.
         singular_fallback: what a singular ``L_s_hat`` does (counted under
             ``"singular_interaction"``):
@@ -83,7 +85,8 @@ class IBVSController(Controller):
         damping: ``damping`` of the damped pseudo-inverse (dimensionless, like ``L``'s rows).
 
     A non-finite or malformed observation returns the zero action and is counted under
-    ``"bad_observation"``; nothing raises during an episode.
+    ``"bad_observation"``; a ``LinAlgError`` of the SVD or the damped solve, under
+    ``"linalg_error"`` (:mod:`agents.base`). Other exceptions are bugs and propagate.
     """
 
     def __init__(
@@ -113,8 +116,9 @@ class IBVSController(Controller):
             self.desired_depths = None
         else:
             zd = np.asarray(desired_depths, dtype=float).reshape(-1)
-            if zd.size != 4 or not np.all(np.isfinite(zd)) or np.any(zd <= 0.0):
-                raise ValueError(f"desired_depths must be 4 positive finite depths, got {desired_depths!r}")
+            if zd.size == 0 or not np.all(np.isfinite(zd)) or np.any(zd <= 0.0):
+                raise ValueError(f"desired_depths must be positive finite depths (one per feature), "
+                                 f"got {desired_depths!r}")
             self.desired_depths = zd
 
     @classmethod
@@ -130,13 +134,20 @@ class IBVSController(Controller):
         return self.gain
 
     def interaction_estimate(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """``L_s_hat`` ``(8, 6)`` under the configured choice, for an unpacked observation."""
-        s = obs["features"].reshape(4, 2)
+        """``L_s_hat`` ``(2n, 6)`` under the configured choice, for an unpacked observation.
+
+        Raises:
+            ValueError: if ``desired_depths`` has another length than the observation's
+                number of features.
+        """
+        s = obs["features"].reshape(-1, 2)
         z = obs["feature_depths"]
         if self.interaction == "current":
             return interaction_matrix_stack(s, z)
         zd = z if self.desired_depths is None else self.desired_depths
-        L_des = interaction_matrix_stack(obs["desired_features"].reshape(4, 2), zd)
+        if zd.size != s.shape[0]:
+            raise ValueError(f"desired_depths has {zd.size} depths but the observation has {s.shape[0]} features")
+        L_des = interaction_matrix_stack(obs["desired_features"].reshape(-1, 2), zd)
         if self.interaction == "desired":
             return L_des
         return 0.5 * (interaction_matrix_stack(s, z) + L_des)

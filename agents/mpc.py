@@ -30,7 +30,8 @@ with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
     ``L_k = L(s_nom(k), Z_nom(k))`` along a nominal trajectory, predicted from the nominal
     plan with the nonlinear point kinematics, depths included:
     ``s(k+1) = s(k) + dt L(s(k), Z(k)) V(k)``,
-    ``Z(k+1) = Z(k) + dt (-v_z - Z(k) (w_x y(k) - w_y x(k)))``. The nominal plan starts
+    ``Z(k+1) = Z(k) + dt (-v_z - Z(k) (w_x y(k) - w_y x(k)))``
+    (:func:`ibvs_geometry.depth_rate`). The nominal plan starts
     as the shifted previous solution; each QP solution becomes the next nominal plan, for
     up to ``sqp_iterations`` QPs or until the plan moves less than ``sqp_tol``
     (``sqp_iterations=1`` is the real-time-iteration scheme). This is the
@@ -53,13 +54,23 @@ with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
     QP is always feasible. At ``k = 0`` the row is exactly the shield's CBC row (rows with
     a norm above 1 are normalised, which keeps the half-space).
     ``radius_model`` chooses the paper's disc ``R_n = R / Z_o`` or the conservative cone
-    radius of :mod:`ibvs_geometry.sphere`.
+    radius of :mod:`ibvs_geometry.sphere`, both through
+    :func:`ibvs_geometry.sphere_radius_terms`, the function the shield uses: a cone radius
+    that is infinite (camera inside the sphere, view cone past the horizon) or above
+    :data:`ibvs_geometry.CONE_RADIUS_CAP` enters as that cap with a zero rate row, so every
+    row stays finite and the state reads as unsafe.
 
-Fallback (never raises mid-episode): when the QP is not solved (proxsuite status other
-than ``PROXQP_SOLVED``, or a non-finite result) the controller plays the next input of the
-shifted previous plan (``fallback="previous_plan"``) and counts ``"qp_failed"``; with no
-previous plan left, or ``fallback="zero"``, it holds still (zero twist). A malformed
-observation takes the same fallback, counted ``"bad_observation"``.
+The number of features ``n`` is read from each observation (``features`` has ``2 n``
+values); ``Q`` and ``F`` given as numbers are expanded to ``2 n x 2 n`` then, and a
+diagonal or matrix weight fixes ``n`` (a mismatching observation raises ``ValueError``).
+
+Fallback: when the QP is not solved (proxsuite status other than ``PROXQP_SOLVED``, or a
+non-finite result) the controller plays the next input of the shifted previous plan
+(``fallback="previous_plan"``) and counts ``"qp_failed"``; with no previous plan left, or
+``fallback="zero"``, it holds still (zero twist). A malformed observation
+(:class:`agents.base.ObservationError`) takes the same fallback, counted
+``"bad_observation"``, and so does a ``numpy.linalg.LinAlgError`` (``"linalg_error"``).
+Any other exception is a bug and propagates.
 """
 
 from __future__ import annotations
@@ -73,18 +84,17 @@ from proxsuite import proxqp
 
 from agents.base import Controller, validate_positive
 from ibvs_geometry import (
-    cone_radius_interaction_row,
+    SPHERE_RADIUS_MODELS,
+    depth_rate,
     interaction_matrix_stack,
     point_interaction_matrix,
-    radius_interaction_row,
-    sphere_image_radius,
+    sphere_radius_terms,
 )
 
 LINEARIZATIONS = ("frozen", "relinearize")
 FALLBACKS = ("previous_plan", "zero")
-RADIUS_MODELS = ("disc", "cone")
+RADIUS_MODELS = SPHERE_RADIUS_MODELS
 WARM_STARTS = ("previous", "shifted", "none")
-N_FEATURES = 4
 #: Depth floor used only inside the *prediction* (a predicted depth can cross zero for a
 #: wild nominal plan; the measured depths are validated instead).
 _MIN_PREDICTED_DEPTH = 1e-3
@@ -93,18 +103,43 @@ _SLACK_UPPER = 1e20
 _MIN_OBSTACLE_DEPTH = 1e-3
 
 
-def _weight_matrix(name: str, value, dim: int) -> np.ndarray:
-    """Scalar, diagonal ``(dim,)`` or full symmetric PSD ``(dim, dim)`` weight -> ``(dim, dim)``."""
+def _weight_matrix(name: str, value, dim: int | None) -> np.ndarray:
+    """Scalar, diagonal ``(d,)`` or full symmetric PSD ``(d, d)`` weight, checked.
+
+    With ``dim`` given, the weight is returned as a ``(dim, dim)`` matrix and ``d`` must
+    equal ``dim``. With ``dim=None`` (a feature weight before the number of features is
+    known) ``d`` must be even (two coordinates per feature) and the checked weight is
+    returned in its given form (0-d, 1-d or 2-d), for :func:`_expand_weight` later.
+    """
     W = np.asarray(value, dtype=float)
-    if W.ndim == 0:
-        W = W * np.eye(dim)
-    elif W.shape == (dim,):
-        W = np.diag(W)
-    if W.shape != (dim, dim) or not np.all(np.isfinite(W)):
-        raise ValueError(f"{name} must be a number, a ({dim},) diagonal or a ({dim}, {dim}) matrix, got {value!r}")
-    if not np.allclose(W, W.T) or np.min(np.linalg.eigvalsh(W)) < -1e-12:
+    what = f"({dim},) diagonal or a ({dim}, {dim}) matrix" if dim is not None else "diagonal or a square matrix"
+    if W.ndim > 2 or (W.ndim == 2 and W.shape[0] != W.shape[1]) or not np.all(np.isfinite(W)):
+        raise ValueError(f"{name} must be a number, a {what}, got {value!r}")
+    if W.ndim > 0:
+        d = W.shape[0]
+        if (dim is not None and d != dim) or (dim is None and (d == 0 or d % 2)):
+            raise ValueError(f"{name} must be a number, a {what}" + (" of even size" if dim is None else "")
+                             + f", got {value!r}")
+        M = np.diag(W) if W.ndim == 1 else W
+        if not np.allclose(M, M.T) or np.min(np.linalg.eigvalsh(M)) < -1e-12:
+            raise ValueError(f"{name} must be symmetric positive semidefinite, got {value!r}")
+    elif W < 0.0:
         raise ValueError(f"{name} must be symmetric positive semidefinite, got {value!r}")
-    return W
+    return W if dim is None else _expand_weight(name, W, dim)
+
+
+def _expand_weight(name: str, W: np.ndarray, dim: int) -> np.ndarray:
+    """A weight checked by :func:`_weight_matrix` as a ``(dim, dim)`` matrix.
+
+    Raises:
+        ValueError: if a diagonal or matrix weight has another size than ``dim``.
+    """
+    if W.ndim == 0:
+        return float(W) * np.eye(dim)
+    if W.shape[0] != dim:
+        raise ValueError(f"{name} has size {W.shape[0]} but the observation has {dim // 2} features "
+                         f"(needs size {dim})")
+    return np.diag(W) if W.ndim == 1 else W.copy()
 
 
 @dataclass(frozen=True)
@@ -123,7 +158,7 @@ class MPCQP:
     lb: np.ndarray
     ub: np.ndarray
     n_inputs: int
-    L: np.ndarray  # (N, 8, 6) feature interaction matrices of the prediction model
+    L: np.ndarray  # (N, 2n, 6) feature interaction matrices of the prediction model
 
 
 @dataclass(frozen=True)
@@ -133,7 +168,7 @@ class MPCSolution:
     Attributes:
         found: the QP (all SQP iterations) was solved.
         plan: ``(N, 6)`` normalized input plan (the fallback plan when not found).
-        predicted_features: ``(N + 1, 8)`` features predicted from ``plan`` with the
+        predicted_features: ``(N + 1, 2 n)`` features predicted from ``plan`` with the
             last QP's model ``s(k+1) = s(k) + dt L_k V(k)`` (frozen or along the nominal).
         max_slack: largest occlusion slack (0 without occlusion constraints).
         qp_iterations: proxsuite iterations, summed over the SQP iterations.
@@ -156,10 +191,10 @@ class MPCSolution:
 class _Nominal:
     """Nominal trajectory and the matrices evaluated along it (k = 0..N)."""
 
-    s: np.ndarray  # (N+1, 4, 2) features
+    s: np.ndarray  # (N+1, n, 2) features
     so: np.ndarray  # (N+1, 2) obstacle centre
     rn: np.ndarray  # (N+1,) obstacle image radius
-    L: np.ndarray  # (N, 8, 6) feature interaction used for step k -> k+1
+    L: np.ndarray  # (N, 2n, 6) feature interaction used for step k -> k+1
     Lo: np.ndarray  # (N, 2, 6)
     Lr: np.ndarray  # (N, 6)
 
@@ -256,8 +291,9 @@ class MPCController(Controller):
         twist_scale: ``(6,)`` ``[v_max]*3 + [w_max]*3`` (m/s, rad/s), or one number.
         dt: control period, seconds.
         horizon: ``N`` (steps).
-        Q, R, F: weights on ``e`` (8x8), on ``V`` (6x6, physical units) and on ``e(N)``;
-            each a number, a diagonal or a full PSD matrix. ``F=None`` uses ``Q``.
+        Q, R, F: weights on ``e`` (``2n x 2n``, ``n`` features), on ``V`` (6x6, physical
+            units) and on ``e(N)``; each a number, a diagonal or a full PSD matrix.
+            ``F=None`` uses ``Q``. A number fits any ``n`` (module docstring).
         linearization: ``"frozen"`` or ``"relinearize"``.
         sqp_iterations: most QPs per control step when the QP depends on the nominal
             plan (``"relinearize"`` or occlusion constraints); 1 otherwise. The default 1
@@ -310,9 +346,9 @@ class MPCController(Controller):
         if radius_model not in RADIUS_MODELS:
             raise ValueError(f"radius_model must be one of {RADIUS_MODELS}, got {radius_model!r}")
         self.horizon = int(horizon)
-        self.Q = _weight_matrix("Q", Q, 2 * N_FEATURES)
+        self.Q = _weight_matrix("Q", Q, None)
         self.R = _weight_matrix("R", R, 6)
-        self.F = self.Q.copy() if F is None else _weight_matrix("F", F, 2 * N_FEATURES)
+        self.F = self.Q.copy() if F is None else _weight_matrix("F", F, None)
         self.linearization = linearization
         self.sqp_iterations = int(sqp_iterations)
         self.sqp_tol = validate_positive("sqp_tol", sqp_tol)
@@ -328,12 +364,9 @@ class MPCController(Controller):
         self.eps_abs = validate_positive("eps_abs", eps_abs)
         self.max_iter = int(max_iter)
 
-        N, m2 = self.horizon, 2 * N_FEATURES
+        N = self.horizon
         self._D = np.diag(self.twist_scale)
-        blocks = [self.Q] * (N - 1) + [self.F]
-        self._Qbar = np.zeros((N * m2, N * m2))
-        for k, W in enumerate(blocks):
-            self._Qbar[k * m2 : (k + 1) * m2, k * m2 : (k + 1) * m2] = W
+        self._Qbars: dict[int, np.ndarray] = {}  # Q_bar per number of feature coordinates
         self._Rbar = np.kron(np.eye(N), self._D @ self.R @ self._D)
         self._tril = np.tril(np.ones((N, N), bool))  # [k, j]: e(k+1) depends on u(j)
         self._strict = np.tril(np.ones((N, N), bool), -1)  # [k, j]: j < k
@@ -387,29 +420,37 @@ class MPCController(Controller):
     def _needs_nominal(self) -> bool:
         return self.linearization == "relinearize" or self.occlusion_constraints
 
+    def _qbar(self, m2: int) -> np.ndarray:
+        """``Q_bar = blkdiag(Q, ..., Q, F)`` for ``m2 = 2 n`` feature coordinates (cached)."""
+        Qbar = self._Qbars.get(m2)
+        if Qbar is None:
+            N = self.horizon
+            blocks = [_expand_weight("Q", self.Q, m2)] * (N - 1) + [_expand_weight("F", self.F, m2)]
+            Qbar = np.zeros((N * m2, N * m2))
+            for k, W in enumerate(blocks):
+                Qbar[k * m2 : (k + 1) * m2, k * m2 : (k + 1) * m2] = W
+            self._Qbars[m2] = Qbar
+        return Qbar
+
     def _radius_and_row(self, so: np.ndarray, Zo: float, R_metric: float) -> tuple[float, np.ndarray]:
-        if self.radius_model == "disc":
-            return R_metric / Zo, radius_interaction_row(so[0], so[1], Zo, R_metric)
-        return (
-            sphere_image_radius(so[0], so[1], Zo, R_metric, "cone"),
-            cone_radius_interaction_row(so[0], so[1], Zo, R_metric),
-        )
+        return sphere_radius_terms(so[0], so[1], Zo, R_metric, self.radius_model)
 
     def nominal(self, obs: dict[str, np.ndarray], plan: np.ndarray) -> _Nominal:
         """Predict features, obstacle image and radius under ``plan`` ``(N, 6)`` (normalized)."""
         N = self.horizon
         V = plan * self.twist_scale
-        s0 = obs["features"].reshape(N_FEATURES, 2)
+        s0 = obs["features"].reshape(-1, 2)
+        n = s0.shape[0]
         Z = obs["feature_depths"].copy()
         so = obs["obstacle_center"].copy()
         # An obstacle at Z_o <= 0 occludes nothing and gets no rows (build_qp); clamp its
         # depth here only so that its (unused) prediction stays finite.
         Zo = max(float(obs["obstacle_depth"][0]), _MIN_OBSTACLE_DEPTH)
         R_metric = abs(float(obs["obstacle_radius"][0])) * Zo
-        s_traj = np.empty((N + 1, N_FEATURES, 2))
+        s_traj = np.empty((N + 1, n, 2))
         so_traj = np.empty((N + 1, 2))
         rn_traj = np.empty(N + 1)
-        Ls = np.empty((N, 2 * N_FEATURES, 6))
+        Ls = np.empty((N, 2 * n, 6))
         Los = np.empty((N, 2, 6))
         Lrs = np.empty((N, 6))
         s = s0.copy()
@@ -420,7 +461,7 @@ class MPCController(Controller):
             # Linear prediction with frozen matrices: cumulative sums, no loop.
             zero = np.zeros((1, 6))
             cum = self.dt * np.cumsum(np.vstack([zero, V]), axis=0)  # (N+1, 6)
-            s_traj = s0[None] + (cum @ L.T).reshape(N + 1, N_FEATURES, 2)
+            s_traj = s0[None] + (cum @ L.T).reshape(N + 1, n, 2)
             so_traj = so[None] + cum @ Lo.T
             rn_traj = rn + cum @ Lr
             return _Nominal(
@@ -429,21 +470,21 @@ class MPCController(Controller):
             )
         for k in range(N):
             if k > 0:
-                # Features and obstacle centre in one call: rows 0-7 features, 8-9 obstacle.
+                # Features and obstacle centre in one call: rows 0..2n-1 features, then obstacle.
                 Lall = point_interaction_matrix(
                     np.append(s[:, 0], so[0]), np.append(s[:, 1], so[1]), np.append(Z, Zo)
                 ).reshape(-1, 6)
-                L, Lo = Lall[: 2 * N_FEATURES], Lall[2 * N_FEATURES :]
+                L, Lo = Lall[: 2 * n], Lall[2 * n :]
                 rn, Lr = self._radius_and_row(so, Zo, R_metric)
             s_traj[k], so_traj[k], rn_traj[k] = s, so, rn
             Ls[k], Los[k], Lrs[k] = L, Lo, Lr
             v = V[k]
-            rot = v[3] * s[:, 1] - v[4] * s[:, 0]
-            rot_o = v[3] * so[1] - v[4] * so[0]
-            s = s + self.dt * (L @ v).reshape(N_FEATURES, 2)
+            Z_dot = depth_rate(s[:, 0], s[:, 1], Z, v)
+            Zo_dot = depth_rate(so[0], so[1], Zo, v)
+            s = s + self.dt * (L @ v).reshape(n, 2)
             so = so + self.dt * (Lo @ v)
-            Z = np.maximum(Z + self.dt * (-v[2] - Z * rot), _MIN_PREDICTED_DEPTH)
-            Zo = max(Zo + self.dt * (-v[2] - Zo * rot_o), _MIN_PREDICTED_DEPTH)
+            Z = np.maximum(Z + self.dt * Z_dot, _MIN_PREDICTED_DEPTH)
+            Zo = max(Zo + self.dt * Zo_dot, _MIN_PREDICTED_DEPTH)
         rn, _ = self._radius_and_row(so, Zo, R_metric)
         s_traj[N], so_traj[N], rn_traj[N] = s, so, rn
         return _Nominal(s_traj, so_traj, rn_traj, Ls, Los, Lrs)
@@ -456,13 +497,15 @@ class MPCController(Controller):
             nominal_plan: ``(N, 6)`` normalized plan to linearise around (``"relinearize"``
                 and occlusion rows); ``None`` uses zeros.
         """
-        N, m2 = self.horizon, 2 * N_FEATURES
+        N, m2 = self.horizon, obs["features"].size
+        n = m2 // 2
+        Qbar = self._qbar(m2)
         plan = np.zeros((N, 6)) if nominal_plan is None else np.asarray(nominal_plan, float)
         nom = self.nominal(obs, plan)
         e0 = obs["features"] - obs["desired_features"]
-        cols = self.dt * nom.L @ self._D  # (N, 8, 6): effect of u(j) on e(k+1), k >= j
+        cols = self.dt * nom.L @ self._D  # (N, 2n, 6): effect of u(j) on e(k+1), k >= j
         B = np.where(self._tril[:, :, None, None], cols[None], 0.0).transpose(0, 2, 1, 3).reshape(N * m2, N * 6)
-        QB = self._Qbar @ B
+        QB = Qbar @ B
         H = 2.0 * (B.T @ QB + self._Rbar)
         g = 2.0 * QB.T @ np.tile(e0, N)
         n_u = 6 * N
@@ -470,15 +513,15 @@ class MPCController(Controller):
             return MPCQP(H, g, np.zeros((0, n_u)), np.zeros(0), np.zeros(0), -np.ones(n_u), np.ones(n_u), n_u, nom.L)
 
         gamma, dt = self.cbf_gamma, self.dt
-        n_xi = N * N_FEATURES
+        n_xi = N * n
         if float(obs["obstacle_depth"][0]) <= _MIN_OBSTACLE_DEPTH:
             # Obstacle beside or behind the camera: it occludes nothing. Keep the QP's
             # dimensions (and the warm start) with rows that cannot bind.
             C_u, lower = np.zeros((n_xi, n_u)), np.full(n_xi, -_SLACK_UPPER)
             return self._with_slack(H, g, C_u, lower, nom.L)
-        ds = nom.s[:N] - nom.so[:N, None, :]  # (N, 4, 2) nominal Ds_i(k)
-        h = np.einsum("kia,kia->ki", ds, ds) - nom.rn[:N, None] ** 2  # (N, 4)
-        DL = nom.L.reshape(N, N_FEATURES, 2, 6) - nom.Lo[:, None]  # (N_j, 4, 2, 6)
+        ds = nom.s[:N] - nom.so[:N, None, :]  # (N, n, 2) nominal Ds_i(k)
+        h = np.einsum("kia,kia->ki", ds, ds) - nom.rn[:N, None] ** 2  # (N, n)
+        DL = nom.L.reshape(N, n, 2, 6) - nom.Lo[:, None]  # (N_j, n, 2, 6)
         # G_i(k, j) = 2 Ds_i(k)^T (L_i(j) - L_o(j)) - 2 R_n(k) L_r(j), shape (k, j, i, 6)
         G = 2.0 * np.einsum("kia,jiac->kjic", ds, DL) - 2.0 * nom.rn[:N, None, None, None] * nom.Lr[None, :, None, :]
         GD = G @ self._D
@@ -486,7 +529,7 @@ class MPCController(Controller):
         coef = np.where(self._strict[:, :, None, None], gamma * dt * GD, 0.0)
         idx = np.arange(N)
         coef[idx, idx] = GD[idx, idx]
-        C_u = coef.transpose(0, 2, 1, 3).reshape(N * N_FEATURES, n_u)  # rows (k, i), cols (j, c)
+        C_u = coef.transpose(0, 2, 1, 3).reshape(N * n, n_u)  # rows (k, i), cols (j, c)
         shift = dt * np.einsum("kjic,jc->ki", np.where(self._strict[:, :, None, None], GD, 0.0), plan)
         lower = (-gamma * (h - shift)).reshape(-1)
         return self._with_slack(H, g, C_u, lower, nom.L)
@@ -556,7 +599,7 @@ class MPCController(Controller):
         max_slack = float(np.max(z[qp.n_inputs :], initial=0.0)) if found else float("nan")
         # Prediction of the returned plan with the last QP's (linear time-varying) model.
         steps = self.dt * np.einsum("kac,kc->ka", qp_L, nominal * self.twist_scale)
-        predicted = obs["features"][None] + np.vstack([np.zeros((1, 2 * N_FEATURES)), np.cumsum(steps, axis=0)])
+        predicted = obs["features"][None] + np.vstack([np.zeros((1, steps.shape[1])), np.cumsum(steps, axis=0)])
         return MPCSolution(found, nominal, predicted, max_slack, total_iter, done, time.perf_counter() - t0, status)
 
     def _compute(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, str | None]:

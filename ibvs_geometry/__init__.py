@@ -19,22 +19,27 @@ from ibvs_geometry.camera import (
     project_points,
 )
 from ibvs_geometry.interaction import (
+    depth_rate,
     interaction_matrix_stack,
     point_interaction_matrix,
     point_velocity_camera,
     radius_interaction_row,
 )
 from ibvs_geometry.sphere import (
+    CONE_RADIUS_CAP,
     SPHERE_RADIUS_MODELS,
     cone_radius_interaction_row,
     min_feature_obstacle_distance,
     segment_sphere_occluded,
     sphere_image_radius,
+    sphere_radius_terms,
 )
 
 __all__ = [
+    "CONE_RADIUS_CAP",
     "SPHERE_RADIUS_MODELS",
     "cone_radius_interaction_row",
+    "depth_rate",
     "interaction_matrix_stack",
     "min_feature_obstacle_distance",
     "normalized_to_pixels",
@@ -45,4 +50,5 @@ __all__ = [
     "radius_interaction_row",
     "segment_sphere_occluded",
     "sphere_image_radius",
+    "sphere_radius_terms",
 ]

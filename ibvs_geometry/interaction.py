@@ -17,6 +17,27 @@ def point_velocity_camera(points_cam: np.ndarray, twist: np.ndarray) -> np.ndarr
     return -twist[:3] - np.cross(twist[3:], points_cam)
 
 
+def depth_rate(x, y, Z, twist: np.ndarray):
+    """Rate of the depth of static points under the camera twist ``V = (v, w)``.
+
+    The ``z`` row of ``dP/dt = -v - w x P`` with ``X = x Z``, ``Y = y Z``:
+
+    .. math::  \\dot Z = -v_z - (w_x Y - w_y X) = -v_z - Z (w_x y - w_y x)
+
+    This is the depth model of the MPC's nonlinear prediction, and the ``Z`` rate behind
+    :func:`radius_interaction_row` (``d(R/Z)/dt = -R \\dot Z / Z^2``).
+
+    Args:
+        x, y: normalized coordinates (scalars or arrays of one shape).
+        Z: depths in metres, broadcastable with ``x``.
+        twist: ``(6,)`` camera twist ``[vx, vy, vz, wx, wy, wz]``.
+
+    Returns:
+        ``dZ/dt`` (m/s), with the broadcast shape of ``x, y, Z``.
+    """
+    return -twist[2] - Z * (twist[3] * y - twist[4] * x)
+
+
 def point_interaction_matrix(x, y, Z) -> np.ndarray:
     """Interaction matrix of an image point (Chaumette and Hutchinson 2006, eq. 11).
 

@@ -40,9 +40,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ibvs_geometry.interaction import point_interaction_matrix
+from ibvs_geometry.interaction import point_interaction_matrix, radius_interaction_row
 
 SPHERE_RADIUS_MODELS = ("disc", "cone")
+
+#: Cone radius used when the true one is infinite (camera inside the sphere, or the view
+#: cone reaching the horizon) or larger than this. 10 normalized units is far outside any
+#: image, so every certificate built on it is violated: the state reads as unsafe, and no
+#: ``inf``/``nan`` reaches a QP.
+CONE_RADIUS_CAP = 10.0
 
 #: Smoothing of ``rho`` in the cone model (normalized units; 1e-4 is 0.08 px at f = 800).
 CONE_RHO_EPS = 1e-4
@@ -101,6 +107,30 @@ def cone_radius_interaction_row(x_o: float, y_o: float, Z_o: float, R: float) ->
     t_row = (x_o * L_o[0] + y_o * L_o[1]) / t
     d2_row = -2.0 * Z_o * np.array([x_o, y_o, 1.0, 0.0, 0.0, 0.0])
     return dR_dt * t_row + dR_dtau * dtau_dd2 * d2_row
+
+
+def sphere_radius_terms(x_o: float, y_o: float, Z_o: float, R: float, model: str = "disc") -> tuple[float, np.ndarray]:
+    """``(R_n, L_r)``: the obstacle's image radius under ``model`` and its rate row, always finite.
+
+    ``"disc"``: ``R_n = R / Z_o`` and :func:`ibvs_geometry.radius_interaction_row`.
+    ``"cone"``: ``R_c`` (:func:`sphere_image_radius`) and
+    :func:`cone_radius_interaction_row`; where ``R_c`` is infinite or exceeds
+    :data:`CONE_RADIUS_CAP`, ``(CONE_RADIUS_CAP, 0)``: the capped radius is constant, so its
+    rate row is zero. This is the one place the two models become numbers for a barrier
+    (the shield's :func:`safety.barriers.obstacle_radius_terms` and the MPC-CBF both call
+    it). ``Z_o > 0`` is the caller's precondition (an obstacle behind the camera has no image).
+
+    Raises:
+        ValueError: on an unknown ``model``.
+    """
+    if model == "disc":
+        return R / Z_o, radius_interaction_row(x_o, y_o, Z_o, R)
+    if model != "cone":
+        raise ValueError(f"unknown sphere radius model {model!r}; expected one of {SPHERE_RADIUS_MODELS}")
+    R_c = sphere_image_radius(x_o, y_o, Z_o, R, "cone")
+    if not np.isfinite(R_c) or R_c > CONE_RADIUS_CAP:
+        return CONE_RADIUS_CAP, np.zeros(6)
+    return float(R_c), cone_radius_interaction_row(x_o, y_o, Z_o, R)
 
 
 def segment_sphere_occluded(points_cam: np.ndarray, center_cam: np.ndarray, radius: float) -> np.ndarray:

@@ -10,7 +10,13 @@ import numpy as np
 from gymnasium import spaces
 from scipy.linalg.lapack import dposv as _dposv
 
-from ibvs_geometry import segment_sphere_occluded, sphere_image_radius
+from ibvs_geometry import (
+    min_feature_obstacle_distance,
+    normalized_to_pixels,
+    project_points,
+    segment_sphere_occluded,
+    sphere_image_radius,
+)
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.puma import JOINT_LIMITS, Puma560, dh_frames, puma_urdf
@@ -18,7 +24,6 @@ from occlusion_ibvs_env.scene import MovingSphere, target_points
 
 #: Depth below which a point counts as behind the camera (m).
 MIN_DEPTH = 1e-3
-N_FEATURES = 4
 _COORD_BOUND = 2.0     # normalized-coordinate bound of the observation space
 _OBSTACLE_BOUND = 10.0  # bound on the obstacle's normalized centre (it may be far off-image)
 _DEPTH_BOUND = 10.0
@@ -29,8 +34,10 @@ _TRACKING_TOL = 1e-3
 class OcclusionIBVSEnv(gym.Env):
     """Image-based visual servoing with a moving occluder, kinematic PUMA 560, eye-in-hand camera.
 
-    The camera, on the PUMA's flange, must bring 4 point features of a square target to
-    their desired image positions while a sphere moves across the lines of sight.
+    The camera, on the PUMA's flange, must bring the ``n`` point features of the target
+    (``n = 4``, the corners of a square) to their desired image positions while a sphere
+    moves across the lines of sight. Every count and shape below follows ``n``, the number
+    of target points (:attr:`n_features`).
 
     ## Action Space
     ``Box(-1, 1, (6,), float32)``: the camera twist ``V = [vx, vy, vz, wx, wy, wz]`` in the
@@ -47,9 +54,9 @@ class OcclusionIBVSEnv(gym.Env):
 
     | key | shape | meaning | units |
     |---|---|---|---|
-    | ``features`` | (8,) | measured ``[x1, y1, ..., x4, y4]``, true + Gaussian pixel noise | normalized |
-    | ``desired_features`` | (8,) | desired ``[x1*, y1*, ...]`` | normalized |
-    | ``feature_depths`` | (4,) | true depths ``Z_i`` (exact, as in the paper) | m |
+    | ``features`` | (2n,) | measured ``[x1, y1, ..., xn, yn]``, true + Gaussian pixel noise | normalized |
+    | ``desired_features`` | (2n,) | desired ``[x1*, y1*, ...]`` | normalized |
+    | ``feature_depths`` | (n,) | true depths ``Z_i`` (exact, as in the paper) | m |
     | ``obstacle_center`` | (2,) | measured obstacle centre ``s_o``, with pixel noise | normalized |
     | ``obstacle_depth`` | (1,) | depth ``Z_o`` of the sphere centre (exact) | m |
     | ``obstacle_radius`` | (1,) | ``R_n = R / Z_o`` (the paper's image radius) | normalized |
@@ -61,7 +68,7 @@ class OcclusionIBVSEnv(gym.Env):
     ## Rewards
     Returned per term in ``info`` (``reward_error``, ``reward_progress``, ``reward_occlusion``,
     ``reward_success``, ``reward_failure``, ``reward_action``) and summed:
-    ``-w_e E/100 + w_p (E_prev - E)/100 - w_o n_occ/4 + bonus*success - penalty*failure - w_a ||a||^2``
+    ``-w_e E/100 + w_p (E_prev - E)/100 - w_o n_occ/n + bonus*success - penalty*failure - w_a ||a||^2``
     with ``E`` the mean true pixel error, ``n_occ`` the number of occluded features, and
     ``success`` true on every step with ``E <= success_threshold_px``.
 
@@ -82,8 +89,8 @@ class OcclusionIBVSEnv(gym.Env):
     steps.
 
     ## Info (every step and at reset)
-    ``true_features`` (8,), ``true_obstacle_center`` (2-tuple; ``(10, 10)`` when behind
-    the camera), ``occluded`` (4 bools, 3-D line-of-sight test),
+    ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple; ``(10, 10)`` when behind
+    the camera), ``occluded`` (n bools, 3-D line-of-sight test),
     ``min_distance_px`` (the paper's ``Dis``: ``min_i ||q_i - q_o|| - f R / Z_o`` on true
     values; ``inf`` when the obstacle is behind the camera), ``feature_error_px``,
     ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
@@ -132,8 +139,10 @@ class OcclusionIBVSEnv(gym.Env):
         self._q_initial = np.radians(cfg.initial_joint_angles_deg)
         T_desired = self.robot.camera_pose(self._q_desired)
         self.target_world, self._board_pose = target_points(T_desired, cfg.target_distance, cfg.target_size)
+        #: Number of point features ``n``: every observation and info shape follows it.
+        self.n_features = len(self.target_world)
         P_des = self.camera.to_camera(T_desired, self.target_world)
-        self._desired = (P_des[:, :2] / P_des[:, 2:]).astype(np.float32).reshape(-1)
+        self._desired = project_points(P_des).astype(np.float32).reshape(-1)
         self._desired_px = self.camera.to_pixels(self._desired.reshape(-1, 2).astype(float))
         self.desired_depths = P_des[:, 2].copy()
         self._desired_flat = self._desired.astype(float)
@@ -146,11 +155,11 @@ class OcclusionIBVSEnv(gym.Env):
                              "some target features are out of view at the initial pose")
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
-        b, ob, db = _COORD_BOUND, _OBSTACLE_BOUND, _DEPTH_BOUND
+        b, ob, db, n = _COORD_BOUND, _OBSTACLE_BOUND, _DEPTH_BOUND, self.n_features
         self.observation_space = spaces.Dict({
-            "features": spaces.Box(-b, b, shape=(2 * N_FEATURES,), dtype=np.float32),
-            "desired_features": spaces.Box(-b, b, shape=(2 * N_FEATURES,), dtype=np.float32),
-            "feature_depths": spaces.Box(0.0, db, shape=(N_FEATURES,), dtype=np.float32),
+            "features": spaces.Box(-b, b, shape=(2 * n,), dtype=np.float32),
+            "desired_features": spaces.Box(-b, b, shape=(2 * n,), dtype=np.float32),
+            "feature_depths": spaces.Box(0.0, db, shape=(n,), dtype=np.float32),
             "obstacle_center": spaces.Box(-ob, ob, shape=(2,), dtype=np.float32),
             "obstacle_depth": spaces.Box(-db, db, shape=(1,), dtype=np.float32),
             "obstacle_radius": spaces.Box(0.0, ob, shape=(1,), dtype=np.float32),
@@ -204,7 +213,7 @@ class OcclusionIBVSEnv(gym.Env):
         if Z <= MIN_DEPTH:
             return np.zeros(2), 0.0
         u = self._T_wc[:3, :3].T @ self.obstacle.velocity
-        x, y = C[0] / Z, C[1] / Z
+        x, y = project_points(C[None])[0]
         return np.array([(u[0] - x * u[2]) / Z, (u[1] - y * u[2]) / Z]), float(-self.obstacle.radius * u[2] / Z**2)
 
     @property
@@ -336,9 +345,9 @@ class OcclusionIBVSEnv(gym.Env):
         C = self._obstacle_cam
         obstacle_px = radius_px = cone_px = None
         if C[2] > MIN_DEPTH:
-            s_o = C[:2] / C[2]
+            s_o = project_points(C[None])[0]
             obstacle_px = cam.to_pixels(s_o)
-            radius_px = cam.focal_px * self.obstacle.radius / C[2]
+            radius_px = cam.focal_px * sphere_image_radius(s_o[0], s_o[1], C[2], self.obstacle.radius, "disc")
             cone = sphere_image_radius(s_o[0], s_o[1], C[2], self.obstacle.radius, "cone")
             cone_px = cam.focal_px * cone if np.isfinite(cone) else None
         return draw_overlay(
@@ -378,8 +387,8 @@ class OcclusionIBVSEnv(gym.Env):
         T = self.robot.camera_pose(q)
         P = self.camera.to_camera(T, self.target_world)
         if np.any(P[:, 2] <= MIN_DEPTH):
-            return np.zeros(N_FEATURES, dtype=bool)
-        return self.camera.in_image(P[:, :2] / P[:, 2:])
+            return np.zeros(self.n_features, dtype=bool)
+        return self.camera.in_image(project_points(P))
 
     def _sync_sim(self, gui: bool = False):
         if self._sim is None:
@@ -399,42 +408,45 @@ class OcclusionIBVSEnv(gym.Env):
             self._sim_dirty = False
 
     def _observe(self, action, commanded, executed, clipped, clamped):
+        """Observation and info of the current state; every formula is :mod:`ibvs_geometry`'s."""
         cam = self.camera
         f = cam.focal_px
+        n = self.n_features
         R, p = self._T_wc[:3, :3], self._T_wc[:3, 3]
         P = (self.target_world - p) @ R
         C = (self.obstacle.position - p) @ R
         self._obstacle_cam = C
         Z = P[:, 2]
         behind = bool((Z <= MIN_DEPTH).any())
-        s_true = P[:, :2] / np.maximum(Z, MIN_DEPTH)[:, None]
+        # a point behind the camera is projected from depth MIN_DEPTH: finite values, and the
+        # step is flagged (failure "feature_behind_camera", terminated)
+        s_true = project_points(np.column_stack((P[:, :2], np.maximum(Z, MIN_DEPTH))) if behind else P)
         if self._noise_std > 0:
-            noise = self.np_random.normal(0.0, self._noise_std, 10)
+            noise = self.np_random.normal(0.0, self._noise_std, 2 * n + 2)
         else:
-            noise = np.zeros(10)
+            noise = np.zeros(2 * n + 2)
         flat = s_true.reshape(-1)
-        features = np.minimum(np.maximum(flat + noise[:8], -_COORD_BOUND), _COORD_BOUND)
+        features = np.minimum(np.maximum(flat + noise[: 2 * n], -_COORD_BOUND), _COORD_BOUND)
         R_obs = self.obstacle.radius
         cx, cy, cz = float(C[0]), float(C[1]), float(C[2])
         if cz > MIN_DEPTH:
-            xo, yo = cx / cz, cy / cz
+            xo, yo = (float(v) for v in project_points(C[None])[0])
             true_center = (xo, yo)
             b = _OBSTACLE_BOUND
-            obstacle_center = np.array([min(max(xo + noise[8], -b), b), min(max(yo + noise[9], -b), b)],
+            obstacle_center = np.array([min(max(xo + noise[2 * n], -b), b), min(max(yo + noise[2 * n + 1], -b), b)],
                                        dtype=np.float32)
-            radius_n = R_obs / cz
-            dx, dy = s_true[:, 0] - xo, s_true[:, 1] - yo
-            min_dist_px = f * (math.sqrt(float((dx * dx + dy * dy).min())) - radius_n)
+            radius_n = sphere_image_radius(xo, yo, cz, R_obs, "disc")
+            min_dist_px = f * min_feature_obstacle_distance(s_true, (xo, yo), radius_n)
         else:
             obstacle_center = np.full(2, _OBSTACLE_BOUND, dtype=np.float32)
             true_center = (_OBSTACLE_BOUND, _OBSTACLE_BOUND)
             radius_n = 0.0
             min_dist_px = math.inf
-        occluded = segment_sphere_occluded(P, C, R_obs) if not behind else np.ones(N_FEATURES, dtype=bool)
+        occluded = segment_sphere_occluded(P, C, R_obs) if not behind else np.ones(n, dtype=bool)
         e = (flat - self._desired_flat) * f
         ex, ey = e[0::2], e[1::2]
         err_px = float(np.sqrt(ex * ex + ey * ey).mean())
-        pix = s_true * f + self._principal
+        pix = normalized_to_pixels(s_true, f, self._principal)
         in_view = (not behind) and bool(((pix >= 0.0) & (pix <= self._image_size)).all())
         failure = ""
         if behind:
@@ -477,7 +489,7 @@ class OcclusionIBVSEnv(gym.Env):
         terms = {
             "reward_error": -cfg.reward_error_weight * err / 100.0,
             "reward_progress": cfg.reward_progress_weight * (self._prev_error_px - err) / 100.0,
-            "reward_occlusion": -cfg.reward_occlusion_weight * info["n_occluded"] / N_FEATURES,
+            "reward_occlusion": -cfg.reward_occlusion_weight * info["n_occluded"] / self.n_features,
             "reward_success": cfg.reward_success_bonus if info["is_success"] else 0.0,
             "reward_failure": -cfg.reward_failure_penalty if info["failure"] else 0.0,
             "reward_action": -cfg.reward_action_weight * float(action @ action),

@@ -45,19 +45,18 @@ import numpy as np
 from scipy.stats import norm
 
 from ibvs_geometry import (
+    CONE_RADIUS_CAP,
     SPHERE_RADIUS_MODELS,
     cone_radius_interaction_row,
     point_interaction_matrix,
-    radius_interaction_row,
     sphere_image_radius,
+    sphere_radius_terms,
 )
 
 RADIUS_MODELS = SPHERE_RADIUS_MODELS
 
-#: Cone radius used when the true one is infinite (camera inside the sphere, or the view
-#: cone reaching the horizon). 10 normalized units is far outside any image, so every
-#: certificate is then violated and the filter reports the state as infeasible.
-CONE_RADIUS_CAP = 10.0
+# CONE_RADIUS_CAP (imported above, re-exported): the cone radius used when the true one is
+# infinite; every certificate is then violated and the filter reports the state infeasible.
 
 #: Central-difference step (normalized units) for the derivatives of the cone radius with
 #: respect to the obstacle centre, used only by the robust variant with ``"cone"``.
@@ -213,18 +212,12 @@ def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tupl
 
     ``"disc"``: ``R_n = R / Z_o``, ``L_r = [0, 0, R/Z_o^2, R y_o/Z_o, -R x_o/Z_o, 0]``.
     ``"cone"``: ``R_c`` and ``L_c`` from :mod:`ibvs_geometry.sphere`; an infinite ``R_c``
-    is replaced by :data:`CONE_RADIUS_CAP` with a zero row.
+    is replaced by :data:`CONE_RADIUS_CAP` with a zero row
+    (:func:`ibvs_geometry.sphere_radius_terms`, shared with the MPC-CBF).
     """
     _check_radius_model(radius_model)
-    Z_o, R = state.obstacle_depth, state.obstacle_radius
-    if radius_model == "disc":
-        x_o, y_o = state._points[-1].tolist()
-        return R / Z_o, radius_interaction_row(x_o, y_o, Z_o, R)
     x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
-    R_c = sphere_image_radius(x_o, y_o, Z_o, R, "cone")
-    if not np.isfinite(R_c) or R_c > CONE_RADIUS_CAP:
-        return CONE_RADIUS_CAP, np.zeros(6)
-    return float(R_c), cone_radius_interaction_row(x_o, y_o, Z_o, R)
+    return sphere_radius_terms(x_o, y_o, state.obstacle_depth, state.obstacle_radius, radius_model)
 
 
 def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, float]:
