@@ -26,6 +26,10 @@ on the true state):
   the steps where the shield intervened. This is the measured side of the chance
   constraint ``Pr(certificate holds) >= sigma``; ``filter_time_us_median`` and ``controller_time_us_median``: medians
   over all steps.
+* ``controller_fallbacks``: steps where the controller played its fallback action instead of
+  its law (:data:`agents.base.FALLBACK_REASONS`; a residual policy's IBVS base counts too),
+  summed over episodes; ``controller_fallback_counts``: the same per reason. In
+  ``episodes.csv``: ``fallbacks`` and one ``fallback_<reason>`` column per reason.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from agents.base import FALLBACK_REASONS
+
 CONTROLLERS = ("ibvs", "mpc", "ppo")
 #: Slack (normalized^2 / s) below which a certificate counts as held; float32 observations
 #: alone move an active certificate by ~1e-8, while gamma h is of order 1e-2 here.
@@ -53,13 +59,15 @@ SUMMARY_KEYS = (
     "episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
     "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median",
-    "controller_time_us_median",
+    "controller_time_us_median", "controller_fallbacks", "controller_fallback_counts",
 )
+#: ``episodes.csv`` columns of the controller's fallback steps: the total, then one per reason.
+FALLBACK_FIELDS = ("fallbacks",) + tuple(f"fallback_{r}" for r in FALLBACK_REASONS)
 EPISODE_FIELDS = (
     "episode", "seed", "steps", "success", "steps_to_success", "final_error_px", "occluded_steps",
     "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
     "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return", "filter_time_us_median", "controller_time_us_median", "wall_time_s",
-)
+) + FALLBACK_FIELDS
 
 
 @dataclass(frozen=True)
@@ -211,6 +219,7 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     obs, info = env.reset(seed=seed, options=options)
     if hasattr(controller, "reset"):
         controller.reset()
+    fallbacks_before = controller_fallback_counts(controller)
     dis, ctrl_t, filt_t, trace = [], [], [], []
     occluded_steps = interventions = infeasible = 0
     steps_to_success = None
@@ -253,6 +262,7 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         if terminated or truncated:
             break
     env.close()
+    fallbacks = {r: k - fallbacks_before[r] for r, k in controller_fallback_counts(controller).items()}
     dis_arr = np.asarray(dis)
     row = {
         "episode": index,
@@ -278,10 +288,30 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         "filter_time_us_median": float(np.median(filt_t) * 1e6) if filt_t else "",
         "controller_time_us_median": float(np.median(ctrl_t) * 1e6),
         "wall_time_s": time.perf_counter() - t_start,
+        "fallbacks": sum(fallbacks.values()),
+        **{f"fallback_{r}": k for r, k in fallbacks.items()},
     }
     # pooled statistics travel beside the row, not in the CSV
     extras = {"dis": dis_arr, "controller_times": np.asarray(ctrl_t), "filter_times": np.asarray(filt_t)}
     return {"row": row, "extras": extras, "trace": _stack_trace(trace) if record else None}
+
+
+def controller_fallback_counts(controller) -> dict[str, int]:
+    """``{reason: count}`` over :data:`FALLBACK_REASONS` of ``controller``'s fallback steps so far.
+
+    Adds the counts of a residual policy's base law (``controller.residual_base``); a
+    controller without ``fallback_counts`` (a plain PPO policy) counts zero.
+
+    Raises:
+        ValueError: if a counter holds a reason outside :data:`FALLBACK_REASONS`.
+    """
+    total = dict.fromkeys(FALLBACK_REASONS, 0)
+    for c in (controller, getattr(controller, "residual_base", None)):
+        for reason, k in (getattr(c, "fallback_counts", None) or {}).items():
+            if reason not in total:
+                raise ValueError(f"controller {c!r} counted the undocumented fallback reason {reason!r}")
+            total[reason] += int(k)
+    return total
 
 
 def true_certificate_rows(env, obs, info, shield_filter):
@@ -351,6 +381,9 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "certificate_violation_rate_active": _ratio(rows, "cert_violations_active", "cert_pairs_active"),
         "filter_time_us_median": float(np.median(filt) * 1e6) if filt.size else None,
         "controller_time_us_median": float(np.median(ctrl) * 1e6) if ctrl.size else None,
+        "controller_fallbacks": int(sum(r.get("fallbacks", 0) for r in rows)),
+        "controller_fallback_counts": {reason: int(sum(r.get(f"fallback_{reason}", 0) for r in rows))
+                                       for reason in FALLBACK_REASONS},
         "total_steps": int(steps),
     }
 

@@ -29,9 +29,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import yaml
+from stable_baselines3.common.callbacks import BaseCallback
 
-MONITOR_KEYWORDS = ("episode_occluded_steps", "episode_success", "safety_intervention_rate",
-                    "safety_infeasible_steps", "safety_mean_correction_norm")
+from safety.wrapper import EPISODE_INFO_KEYS
+
+#: The per-episode statistics, listed once: :class:`EpisodeStatsWrapper`'s own keys, then
+#: the shield's (:data:`safety.wrapper.EPISODE_INFO_KEYS`). ``Monitor`` records them, the
+#: wrapper fills in the shield's with zeros when there is no shield, and
+#: :class:`SafetyMetricsCallback` logs each one.
+EPISODE_STATS_KEYS = ("episode_occluded_steps", "episode_success") + tuple(EPISODE_INFO_KEYS)
+MONITOR_KEYWORDS = EPISODE_STATS_KEYS
 
 PPO_DEFAULTS = {
     "learning_rate": 3e-4, "n_steps": 1024, "batch_size": 256, "n_epochs": 10, "gamma": 0.98,
@@ -153,7 +160,7 @@ class EpisodeStatsWrapper(gym.Wrapper):
 
     ``episode_occluded_steps`` (ground-truth occluded steps), ``episode_success`` (reached
     the success threshold at some step), and the shield's ``safety_*`` statistics (zeros
-    without a shield).
+    without a shield): every key of :data:`EPISODE_STATS_KEYS`.
     """
 
     def reset(self, **kwargs):
@@ -168,7 +175,7 @@ class EpisodeStatsWrapper(gym.Wrapper):
         if terminated or truncated:
             info["episode_occluded_steps"] = self._occluded
             info["episode_success"] = float(self._success)
-            for key in ("safety_intervention_rate", "safety_infeasible_steps", "safety_mean_correction_norm"):
+            for key in EPISODE_STATS_KEYS:
                 info.setdefault(key, 0.0)
         return obs, reward, terminated, truncated, info
 
@@ -216,29 +223,32 @@ def make_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | No
     return venv
 
 
-def safety_metrics_callback():
-    """A callback that logs the safety metrics of finished episodes to TensorBoard."""
-    from stable_baselines3.common.callbacks import BaseCallback
+def episode_stat_tag(key: str) -> str:
+    """TensorBoard tag of an :data:`EPISODE_STATS_KEYS` entry: ``safety/`` + the key without
+    its ``episode_``/``safety_`` prefix (``safety_intervention_rate -> safety/intervention_rate``)."""
+    for prefix in ("episode_", "safety_"):
+        if key.startswith(prefix):
+            return "safety/" + key[len(prefix):]
+    return "safety/" + key
 
-    class SafetyMetricsCallback(BaseCallback):
-        """Per finished episode: occlusions, success, and the shield's statistics.
 
-        Logged as ``safety/*`` means over the episodes finished since the last dump.
-        """
+class SafetyMetricsCallback(BaseCallback):
+    """Per finished episode: occlusions, success, and the shield's statistics.
 
-        def _on_step(self) -> bool:
-            for info, done in zip(self.locals["infos"], self.locals["dones"]):
-                if not done or "episode_occluded_steps" not in info:
-                    continue
-                self.logger.record_mean("safety/occlusion_episode", float(info["episode_occluded_steps"] > 0))
-                self.logger.record_mean("safety/occluded_steps", float(info["episode_occluded_steps"]))
-                self.logger.record_mean("safety/success_rate", float(info["episode_success"]))
-                self.logger.record_mean("safety/intervention_rate", float(info["safety_intervention_rate"]))
-                self.logger.record_mean("safety/infeasible_steps", float(info["safety_infeasible_steps"]))
-                self.logger.record_mean("safety/correction_norm", float(info["safety_mean_correction_norm"]))
-            return True
+    Logs every key of :data:`EPISODE_STATS_KEYS` under :func:`episode_stat_tag`, plus
+    ``safety/occlusion_episode`` (1 if the episode had an occluded step), as means over
+    the episodes finished since the last dump. Episodes whose final ``info`` lacks the keys
+    (an env without :class:`EpisodeStatsWrapper`) are skipped.
+    """
 
-    return SafetyMetricsCallback()
+    def _on_step(self) -> bool:
+        for info, done in zip(self.locals["infos"], self.locals["dones"]):
+            if not done or "episode_occluded_steps" not in info:
+                continue
+            self.logger.record_mean("safety/occlusion_episode", float(info["episode_occluded_steps"] > 0))
+            for key in EPISODE_STATS_KEYS:
+                self.logger.record_mean(episode_stat_tag(key), float(info[key]))
+        return True
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", progress_bar: bool = True,
@@ -269,7 +279,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
     model = PPO("MultiInputPolicy", venv, seed=cfg.seed, device=cfg.device, verbose=0,
                 tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **params)
     callbacks = CallbackList([
-        safety_metrics_callback(),
+        SafetyMetricsCallback(),
         EvalCallback(eval_env, n_eval_episodes=cfg.eval_episodes, eval_freq=max(cfg.eval_freq // cfg.n_envs, 1),
                      best_model_save_path=str(out / "best"), log_path=str(out / "eval"), deterministic=True,
                      verbose=0),

@@ -236,6 +236,94 @@ def test_drift_and_safety_context():
     assert rdot == pytest.approx((u.obstacle.radius / C1[2] - u.obstacle.radius / C0[2]) / 1e-4, rel=1e-3, abs=1e-9)
 
 
+# ---------------------------------------------------------------------- the paper's Dis
+def _dis_from_3d(u) -> float:
+    """``Dis = min_i ||q_i - q_o|| - f R / Z_o`` in pixels, from the 3-D scene alone.
+
+    Written out independently of the env and of :mod:`ibvs_geometry`: world points to the
+    camera frame with the camera pose, pinhole pixels ``q = f (X/Z, Y/Z) + (px, py)``.
+    """
+    T = u.camera_pose
+    Rwc, t = T[:3, :3], T[:3, 3]
+    f, (px, py) = u.config.focal_px, u.config.principal
+    Pc = [Rwc.T @ (np.asarray(P) - t) for P in u.target_world]
+    Cc = Rwc.T @ (u.obstacle.position - t)
+    q = [np.array([f * X / Z + px, f * Y / Z + py]) for X, Y, Z in Pc]
+    q_o = np.array([f * Cc[0] / Cc[2] + px, f * Cc[1] / Cc[2] + py])
+    return min(float(np.linalg.norm(qi - q_o)) for qi in q) - f * u.obstacle.radius / Cc[2]
+
+
+@pytest.mark.parametrize("seed", [0, 4])
+def test_min_distance_px_is_the_papers_dis_on_the_true_scene(seed):
+    """``info["min_distance_px"]`` against Dis recomputed from the camera pose and the 3-D points."""
+    env = make()
+    obs, info = env.reset(seed=seed)
+    u = env.unwrapped
+    rng = np.random.default_rng(seed)
+    checked = 0
+    for t in range(60):
+        if t % 5 == 0 and u._obstacle_cam[2] > 0.05:
+            assert info["min_distance_px"] == pytest.approx(_dis_from_3d(u), rel=1e-9, abs=1e-9)
+            checked += 1
+        obs, _, term, trunc, info = env.step(rng.uniform(-0.3, 0.3, 6).astype(np.float32))
+        if term or trunc:
+            break
+    assert checked >= 6
+    # the measured features are noisy, Dis is not: it is the ground-truth metric
+    assert info["min_distance_px"] == pytest.approx(_dis_from_3d(u), rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize("offset,expected", [(0.0, 128.0 * np.sqrt(2.0) - 80.0),
+                                             (0.02, np.hypot(64.0, 128.0) - 80.0)])
+def test_min_distance_px_hand_case(offset, expected):
+    """Camera at the desired pose: the square target's corners are at ``(+-128, +-128)`` px from
+    the principal point (side 0.16 m at 0.5 m, f = 800). A sphere of radius 0.025 m at depth
+    0.25 m on (or 0.02 m beside) the optical axis has image radius ``800 * 0.025 / 0.25 = 80``
+    px and centre ``(800 * offset / 0.25, 0)`` px; Dis is the distance to the nearest corner
+    minus 80."""
+    kw = dict(noise_std_px=0.0, obstacle_motion="static", obstacle_start_jitter=0.0, obstacle_speed_jitter=0.0)
+    env = make(**kw)
+    desired = list(env.unwrapped.config.desired_joint_angles_deg)
+    env.reset(seed=0, options={"initial_joint_angles_deg": desired})
+    T = env.unwrapped.camera_pose
+    centre_world = T[:3, :3] @ np.array([offset, 0.0, 0.25]) + T[:3, 3]
+    _, info = env.reset(seed=0, options={"initial_joint_angles_deg": desired, "obstacle_start": centre_world,
+                                         "obstacle_end": centre_world})
+    assert info["feature_error_px"] < 1e-4  # at the goal (float32 desired features), as assumed
+    assert info["min_distance_px"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_counts_follow_the_target_points(monkeypatch):
+    """A 5-point target (the square plus its centre): spaces, noise, occlusion and reward follow n = 5."""
+    import occlusion_ibvs_env.env as env_module
+
+    square = env_module.target_points
+
+    def five_points(T, distance, size):
+        pts, board = square(T, distance, size)
+        return np.vstack([pts, pts.mean(axis=0)]), board
+
+    monkeypatch.setattr(env_module, "target_points", five_points)
+    env = OcclusionIBVSEnv(noise_std_px=1.0)
+    assert env.n_features == 5
+    assert env.observation_space["features"].shape == (10,)
+    assert env.observation_space["desired_features"].shape == (10,)
+    assert env.observation_space["feature_depths"].shape == (5,)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    np.testing.assert_allclose(obs["desired_features"][8:], [0.0, 0.0], atol=1e-6)  # the centre is on the axis
+    obs, r, term, trunc, info = env.step(np.zeros(6, np.float32))
+    assert env.observation_space.contains(obs)
+    assert info["occluded"].shape == (5,) and info["true_features"].shape == (10,)
+    # the 5th (centre) feature is measured with noise, like the corners
+    assert 0 < abs(obs["features"][8] - info["true_features"][8]) * env.config.focal_px < 6.0
+    # one occluded feature out of 5 costs w_o / 5
+    info = dict(info, n_occluded=1)
+    _, terms = env._reward(np.zeros(6), info)
+    assert terms["reward_occlusion"] == pytest.approx(-env.config.reward_occlusion_weight / 5)
+    assert info["min_distance_px"] == pytest.approx(_dis_from_3d(env), rel=1e-9)
+
+
 # ---------------------------------------------------------------------- configuration
 def test_default_yaml_equals_dataclass_defaults():
     assert EnvConfig.from_yaml(ROOT / "configs/env/default.yaml") == EnvConfig()
@@ -291,8 +379,15 @@ def test_render_rgb_array_shows_the_obstacle():
     # the obstacle sphere is red in PyBullet's image: red channel dominates inside its disc
     assert patch.size > 0
     assert np.mean(patch[..., 0] - patch[..., 1]) > 60, patch.mean(axis=(0, 1))
-    # and away from the obstacle, the board is light grey
-    assert img[5, 5].min() >= 0
+    # and away from the obstacle and the feature marks, the board is light grey, darker than
+    # the white background in the image corner
+    q = u.camera.to_pixels(env.unwrapped._last["true_features"].reshape(-1, 2))
+    bx, by = 0.5 * (q[0] + q[1])  # midway between two target corners: on the board
+    assert np.hypot(bx - cx, by - cy) > r + 20 and np.min(np.hypot(*(q - [bx, by]).T)) > 20
+    board = img[int(by) - 2: int(by) + 3, int(bx) - 2: int(bx) + 3].reshape(-1, 3).astype(int)
+    assert np.all(board.max(axis=1) - board.min(axis=1) <= 10), board  # grey: R = G = B
+    assert np.all((board >= 120) & (board <= 230)), board  # light, but not white
+    assert np.all(img[5, 5].astype(int) - board.mean(axis=0) > 20), (img[5, 5], board.mean(axis=0))
     ext = gym.make("OcclusionIBVS-v0", render_mode="rgb_array", render_view="external")
     ext.reset(seed=0)
     view = ext.render()

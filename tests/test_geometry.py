@@ -149,3 +149,50 @@ def test_segment_sphere_occlusion_hand_cases():
 def test_min_feature_obstacle_distance():
     s = np.array([[0.1, 0.0], [0.0, 0.3]])
     assert min_feature_obstacle_distance(s, np.array([0.0, 0.0]), 0.05) == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_depth_rate_against_central_differences_and_velocity_field(seed):
+    """``dZ/dt = -vz - Z (wx y - wy x)``: the z row of ``dP/dt = -v - w x P``, and the FD of Z."""
+    from ibvs_geometry import depth_rate
+
+    rng = np.random.default_rng(200 + seed)
+    P = np.column_stack((rng.uniform(-0.4, 0.4, 5), rng.uniform(-0.3, 0.3, 5), rng.uniform(0.3, 1.5, 5)))
+    V = rng.normal(size=6)
+    s = project_points(P)
+    rate = depth_rate(s[:, 0], s[:, 1], P[:, 2], V)
+    h = 1e-6
+    fd = (_move_points(P, V, h)[:, 2] - _move_points(P, V, -h)[:, 2]) / (2 * h)
+    np.testing.assert_allclose(rate, fd, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(rate, point_velocity_camera(P, V)[:, 2], rtol=1e-12, atol=1e-14)
+    # scalar call, as the MPC makes for the obstacle centre
+    assert depth_rate(float(s[0, 0]), float(s[0, 1]), float(P[0, 2]), V) == pytest.approx(rate[0], rel=1e-12)
+    # hand case: pure vz moves every depth by -vz; a roll about x with y = 0.5, Z = 2 gives -Z y wx
+    assert depth_rate(0.1, 0.5, 2.0, np.array([0, 0, 0.3, 0, 0, 0.0])) == pytest.approx(-0.3)
+    assert depth_rate(0.1, 0.5, 2.0, np.array([0, 0, 0, 0.4, 0, 0.0])) == pytest.approx(-2.0 * 0.5 * 0.4)
+    assert depth_rate(0.1, 0.5, 2.0, np.array([0, 0, 0, 0, 0.4, 0.0])) == pytest.approx(2.0 * 0.1 * 0.4)
+
+
+def test_sphere_radius_terms_models_and_cap():
+    """Disc and cone terms are the underlying functions; an infinite or huge cone radius is capped."""
+    from ibvs_geometry import CONE_RADIUS_CAP, sphere_radius_terms
+
+    x, y, Z, R = 0.2, -0.1, 0.5, 0.04
+    rn, row = sphere_radius_terms(x, y, Z, R, "disc")
+    assert rn == R / Z
+    np.testing.assert_array_equal(row, radius_interaction_row(x, y, Z, R))
+    rc, row_c = sphere_radius_terms(x, y, Z, R, "cone")
+    assert rc == sphere_image_radius(x, y, Z, R, "cone") and R / Z < rc < CONE_RADIUS_CAP
+    np.testing.assert_array_equal(row_c, cone_radius_interaction_row(x, y, Z, R))
+    # camera inside the sphere (||C|| < R): infinite cone radius -> the cap, zero rate row
+    assert sphere_image_radius(0.0, 0.0, 0.03, R, "cone") == np.inf
+    rc, row_c = sphere_radius_terms(0.0, 0.0, 0.03, R, "cone")
+    assert rc == CONE_RADIUS_CAP and np.all(row_c == 0.0)
+    # finite but beyond the cap (view cone close to the horizon): the cap as well
+    x_h, Z_h = 3.0, 0.05
+    big = sphere_image_radius(x_h, 0.0, Z_h, R, "cone")
+    assert CONE_RADIUS_CAP < big < np.inf
+    rc, row_c = sphere_radius_terms(x_h, 0.0, Z_h, R, "cone")
+    assert rc == CONE_RADIUS_CAP and np.all(row_c == 0.0)
+    with pytest.raises(ValueError, match="ellipse"):
+        sphere_radius_terms(x, y, Z, R, "ellipse")
