@@ -5,14 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import agents.ibvs
 from agents import AdaptiveGain, IBVSController, saturate_twist
 from agents.base import unpack_observation
 from ibvs_geometry import interaction_matrix_stack
 
 try:
-    from test_agents_scene import DT, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop
+    from test_agents_scene import (
+        DT, POINTS_3, POINTS_5, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop, scene_with_points,
+    )
 except ImportError:  # tests/ imported as a package
-    from tests.test_agents_scene import DT, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop
+    from tests.test_agents_scene import (
+        DT, POINTS_3, POINTS_5, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop, scene_with_points,
+    )
 
 MAX_STEPS = 200  # 10 s at dt = 0.05; lambda = 1 reaches 1e-3 in about 120 steps
 
@@ -27,6 +32,48 @@ def test_ibvs_converges_noise_free(interaction, variant):
     assert ctrl.n_fallbacks == 0
     # Converged to the goal pose, not merely to a local image minimum.
     np.testing.assert_allclose(scene.depths(), scene.desired_depths, atol=5e-3)
+
+
+@pytest.mark.parametrize("points", [POINTS_3, POINTS_5], ids=["3pts", "5pts"])
+@pytest.mark.parametrize("interaction", ["current", "mean"])
+def test_ibvs_converges_with_any_number_of_features(points, interaction):
+    """n is read from the observation (3 points: 6 x 6 L, 5 points: 10 x 6 L)."""
+    scene = scene_with_points(points)
+    ctrl = IBVSController(TWIST_SCALE, gain=1.0, interaction=interaction, desired_depths=scene.desired_depths)
+    assert ctrl.interaction_estimate(unpack_observation(scene.obs())).shape == (2 * len(points), 6)
+    assert run_closed_loop(ctrl, scene, MAX_STEPS, tol=1e-3) is not None
+    assert ctrl.n_fallbacks == 0
+
+
+def test_desired_depths_of_another_length_raise():
+    """Four desired depths with a 5-point observation is a set-up error: raised, not a fallback."""
+    ctrl = IBVSController(TWIST_SCALE, interaction="desired", desired_depths=[0.5] * 4)
+    with pytest.raises(ValueError, match="desired_depths has 4 depths but the observation has 5 features"):
+        ctrl.act(scene_with_points(POINTS_5).obs())
+
+
+@pytest.mark.parametrize("error", [ValueError("bug"), RuntimeError("bug"), ZeroDivisionError("bug"),
+                                   TypeError("bug"), IndexError("bug")], ids=lambda e: type(e).__name__)
+def test_a_bug_inside_the_law_raises_instead_of_a_silent_zero_twist(monkeypatch, error):
+    def broken(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(agents.ibvs, "interaction_matrix_stack", broken)
+    ctrl = IBVSController(TWIST_SCALE)
+    with pytest.raises(type(error), match="bug"):
+        ctrl.act(default_scene().obs())
+    assert ctrl.n_fallbacks == 0
+
+
+def test_linalg_error_gives_zero_action_and_counts(monkeypatch):
+    def no_svd(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(agents.ibvs.np.linalg, "svd", no_svd)
+    ctrl = IBVSController(TWIST_SCALE)
+    a = ctrl.act(default_scene().obs())
+    assert np.all(a == 0) and ctrl.fallback_counts == {"linalg_error": 1}
+    assert "SVD did not converge" in ctrl.last_error
 
 
 def test_ibvs_first_step_is_minus_lambda_pinv_e():

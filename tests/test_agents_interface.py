@@ -84,13 +84,13 @@ def test_evaluate_policy_on_fake_vec_env(name):
     assert ctrl.n_fallbacks == 0
 
 
-def _real_env():
+def _real_env(**kw):
     gym = pytest.importorskip("gymnasium")
     try:
         import occlusion_ibvs_env  # noqa: F401
     except Exception as e:  # pragma: no cover - the env package is being written in parallel
         pytest.skip(f"occlusion_ibvs_env not importable: {e}")
-    return gym.make("OcclusionIBVS-v0")
+    return gym.make("OcclusionIBVS-v0", **kw)
 
 
 @pytest.mark.parametrize("name", ["ibvs", "mpc"])
@@ -115,10 +115,66 @@ def test_controllers_on_real_env(name):
 
 
 def test_evaluate_policy_on_real_env():
+    """sb3's evaluate_policy with the MPC returns exactly the return of the same episode stepped by hand."""
     from stable_baselines3.common.evaluation import evaluate_policy
 
-    env = _real_env()
-    ctrl = MPCController.from_env(env)
-    mean, std = evaluate_policy(ctrl, env, n_eval_episodes=1, deterministic=True, warn=False)
-    assert np.isfinite(mean)
+    steps = 40
+    env = _real_env(max_steps=steps)
+    env.reset(seed=11)  # evaluate_policy's own reset then continues this seeded stream
+    mean, std = evaluate_policy(MPCController.from_env(env), env, n_eval_episodes=1, deterministic=True,
+                                warn=False)
     env.close()
+
+    ref = _real_env(max_steps=steps)
+    ref.reset(seed=11)
+    obs, _ = ref.reset()
+    ctrl = MPCController.from_env(ref)
+    total, n = 0.0, 0
+    while True:
+        obs, r, term, trunc, _ = ref.step(ctrl.act(obs))
+        total += float(r)
+        n += 1
+        if term or trunc:
+            break
+    ref.close()
+    assert n == steps and ctrl.n_fallbacks == 0
+    assert std == 0.0 and mean == pytest.approx(total, rel=1e-6, abs=1e-9)
+
+
+class _Stub(Controller):
+    """A controller whose law returns whatever the test puts in ``out``."""
+
+    def __init__(self, out):
+        super().__init__(TWIST_SCALE)
+        self.out = out
+
+    def _compute(self, obs):
+        return self.out
+
+
+def test_non_finite_action_is_a_counted_fallback():
+    ctrl = _Stub((np.array([0.1, np.nan, 0, 0, 0, 0]), None))
+    a = ctrl.act(default_scene().obs())
+    assert np.all(a == 0) and ctrl.fallback_counts == {"non_finite_action": 1}
+
+
+@pytest.mark.parametrize("out,match", [((np.zeros(5), None), "shape"), ((np.zeros((1, 6)), None), "shape"),
+                                       ((np.zeros(6), "compute_error"), "undocumented fallback reason")])
+def test_a_malformed_law_output_raises(out, match):
+    """A wrong-shaped action or an unknown reason is a bug in the controller: raised, not hidden."""
+    with pytest.raises(ValueError, match=match):
+        _Stub(out).act(default_scene().obs())
+
+
+def test_unpack_observation_reads_the_number_of_features():
+    obs = default_scene().obs()
+    three = dict(obs, features=obs["features"][:6], desired_features=obs["desired_features"][:6],
+                 feature_depths=obs["feature_depths"][:3])
+    d = unpack_observation(three)
+    assert d["features"].shape == (6,) and d["feature_depths"].shape == (3,)
+    from agents import ObservationError
+
+    with pytest.raises(ObservationError, match="'feature_depths' must have 3 values for 3 features"):
+        unpack_observation(dict(three, feature_depths=obs["feature_depths"]))
+    with pytest.raises(ObservationError, match="positive even number"):
+        unpack_observation(dict(three, features=obs["features"][:5]))

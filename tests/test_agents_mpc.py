@@ -5,15 +5,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import agents.mpc
 from agents import IBVSController, MPCController
 from agents.base import unpack_observation
 from agents.mpc import ProxQPWorkspace
 from ibvs_geometry import interaction_matrix_stack
 
 try:
-    from test_agents_scene import DT, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop
+    from test_agents_scene import (
+        DT, POINTS_3, POINTS_5, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop, scene_with_points,
+    )
 except ImportError:  # tests/ imported as a package
-    from tests.test_agents_scene import DT, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop
+    from tests.test_agents_scene import (
+        DT, POINTS_3, POINTS_5, TWIST_SCALE, FakeIBVSEnv, default_scene, run_closed_loop, scene_with_points,
+    )
 
 VARIANTS = [
     dict(linearization="frozen"),
@@ -27,10 +32,10 @@ def _cvxpy_frozen_plan(obs, N, Q, R, F):
     """The paper's MPC written independently: explicit states, ``e(k+1) = e(k) + dt L V(k)``."""
     cp = pytest.importorskip("cvxpy")
     d = unpack_observation(obs)
-    L = interaction_matrix_stack(d["features"].reshape(4, 2), d["feature_depths"])
+    L = interaction_matrix_stack(d["features"].reshape(-1, 2), d["feature_depths"])
     e0 = d["features"] - d["desired_features"]
     u = cp.Variable((N, 6))
-    e = cp.Variable((N + 1, 8))
+    e = cp.Variable((N + 1, e0.size))
     V = cp.multiply(u, np.tile(TWIST_SCALE, (N, 1)))
     cons = [e[0] == e0, u <= 1, u >= -1]
     cost = 0
@@ -62,6 +67,36 @@ def test_frozen_qp_matches_cvxpy(variant):
     assert np.any(np.isclose(np.abs(ref), 1.0, atol=1e-6)), "the box should be active in this test"
     np.testing.assert_allclose(sol.plan, ref, atol=1e-6)
     np.testing.assert_allclose(ctrl.act(obs), ref[0].astype(np.float32), atol=1e-6)
+
+
+def test_frozen_qp_matches_cvxpy_with_three_features():
+    """n is read from the observation: 3 features give a 6-row error, and the same optimum as cvxpy."""
+    N = 8
+    obs = scene_with_points(POINTS_3).obs()
+    assert obs["features"].shape == (6,)
+    ctrl = MPCController(TWIST_SCALE, DT, horizon=N, Q=2.0, R=1e-3)
+    sol = ctrl.plan(unpack_observation(obs))
+    ref = _cvxpy_frozen_plan(obs, N, 2.0 * np.eye(6), 1e-3 * np.eye(6), 2.0 * np.eye(6))
+    assert sol.found and sol.predicted_features.shape == (N + 1, 6)
+    np.testing.assert_allclose(sol.plan, ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("points", [POINTS_3, POINTS_5], ids=["3pts", "5pts"])
+@pytest.mark.parametrize("kwargs", [VARIANTS[1], VARIANTS[3]], ids=["relinearize", "relinearize-cbf"])
+def test_mpc_converges_with_any_number_of_features(points, kwargs):
+    ctrl = MPCController(TWIST_SCALE, DT, **kwargs)
+    assert run_closed_loop(ctrl, scene_with_points(points), 300) is not None
+    assert ctrl.n_fallbacks == 0
+
+
+def test_weight_matrix_of_another_size_raises_naming_it():
+    """A (8, 8) Q fixes n = 4: a 3-feature observation is a set-up error, raised, not a fallback."""
+    ctrl = MPCController(TWIST_SCALE, DT, Q=np.eye(8))
+    ctrl.act(default_scene().obs())
+    with pytest.raises(ValueError, match="Q has size 8 but the observation has 3 features"):
+        ctrl.act(scene_with_points(POINTS_3).obs())
+    with pytest.raises(ValueError, match="F"):
+        MPCController(TWIST_SCALE, DT, F=np.ones(7))  # odd: not two coordinates per feature
 
 
 def test_occlusion_qp_is_optimal_against_cvxpy():
@@ -97,22 +132,41 @@ def test_occlusion_qp_is_optimal_against_cvxpy():
     assert np.max(np.abs(free - z[: qp.n_inputs].reshape(-1, 6))) > 1e-3
 
 
-def test_first_occlusion_row_is_the_shields_cbc_row():
+# obstacle (centre, depth, normalized radius R/Z_o): an ordinary one; one whose cone radius is
+# finite but above CONE_RADIUS_CAP (view cone near the horizon); one containing the camera
+_OBSTACLES = {
+    "ordinary": (np.array([0.05, -0.02]), 0.6, 0.04),
+    "cone-past-cap": (np.array([3.0, 0.0]), 0.05, 0.8),
+    "camera-inside": (np.array([0.0, 0.1]), 0.03, 1.3),
+}
+
+
+@pytest.mark.parametrize("radius_model", ["disc", "cone"])
+@pytest.mark.parametrize("obstacle", list(_OBSTACLES))
+def test_first_occlusion_row_is_the_shields_cbc_row(radius_model, obstacle):
+    """At k = 0 the MPC-CBF row is the shield's CBC row, capped cone radius included (no inf/nan)."""
     safety = pytest.importorskip("safety.barriers")
     scene = default_scene()
-    scene.obstacle_center = np.array([0.05, -0.02])
-    scene.obstacle_radius = 0.04
+    center, depth, rn = _OBSTACLES[obstacle]
+    scene.obstacle_center, scene.obstacle_depth, scene.obstacle_radius = center, depth, rn
     d = unpack_observation(scene.obs())
     gamma = 1.7
-    ctrl = MPCController(TWIST_SCALE, DT, occlusion_constraints=True, cbf_gamma=gamma)
+    ctrl = MPCController(TWIST_SCALE, DT, occlusion_constraints=True, cbf_gamma=gamma, radius_model=radius_model)
     qp = ctrl.build_qp(d)
+    for a in (qp.H, qp.g, qp.C, qp.l):
+        assert np.all(np.isfinite(a))
     state = safety.ImageState(
         features=d["features"].reshape(4, 2), depths=d["feature_depths"], obstacle_center=d["obstacle_center"],
         obstacle_depth=float(d["obstacle_depth"][0]), obstacle_radius=float(d["obstacle_radius"][0] * d["obstacle_depth"][0]),
     )
-    G, g = safety.cbc_rows(state, gamma)
-    np.testing.assert_allclose(qp.C[:4, :6], G * TWIST_SCALE, rtol=1e-9, atol=1e-12)  # u(0) = V / scale
-    np.testing.assert_allclose(qp.l[:4], g, rtol=1e-9, atol=1e-12)
+    G, g = safety.cbc_rows(state, gamma, radius_model)
+    # rows with a norm above 1 are normalised by the MPC (same half-space)
+    scale = 1.0 / np.maximum(np.linalg.norm(np.hstack([G * TWIST_SCALE, np.zeros((4, 6 * (ctrl.horizon - 1)))]),
+                                            axis=1), 1.0)
+    np.testing.assert_allclose(qp.C[:4, :6], (G * TWIST_SCALE) * scale[:, None], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(qp.l[:4], g * scale, rtol=1e-9, atol=1e-12)
+    if radius_model == "cone" and obstacle != "ordinary":
+        assert np.all(qp.l[:4] > 0.0)  # capped radius: every certificate violated, the state reads unsafe
 
 
 def test_occlusion_rows_are_the_gradient_of_the_predicted_barrier():
@@ -206,6 +260,35 @@ def test_solver_failure_plays_shifted_previous_plan_then_zero():
     np.testing.assert_allclose(a2, plan[2].astype(np.float32))
     a3 = ctrl.act(scene.obs())  # plan used up (N - 1 = 2 fallbacks): hold still
     assert np.all(a3 == 0) and ctrl.fallback_counts["qp_failed"] == 3
+
+
+@pytest.mark.parametrize("error", [ValueError("bug"), RuntimeError("bug"), ZeroDivisionError("bug"),
+                                   TypeError("bug"), IndexError("bug")], ids=lambda e: type(e).__name__)
+def test_a_bug_inside_the_law_raises_instead_of_a_silent_zero_twist(monkeypatch, error):
+    def broken(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(agents.mpc, "interaction_matrix_stack", broken)
+    ctrl = MPCController(TWIST_SCALE, DT)
+    with pytest.raises(type(error), match="bug"):
+        ctrl.act(default_scene().obs())
+    assert ctrl.n_fallbacks == 0
+
+
+def test_linalg_error_is_a_counted_fallback(monkeypatch):
+    obs = default_scene().obs()
+    ctrl = MPCController(TWIST_SCALE, DT)
+    ctrl.act(obs)
+    nxt = ctrl.last_solution.plan[1]
+
+    def singular(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(agents.mpc, "interaction_matrix_stack", singular)
+    a = ctrl.act(obs)
+    np.testing.assert_allclose(a, nxt.astype(np.float32))  # the documented fallback: the previous plan
+    assert ctrl.fallback_counts == {"linalg_error": 1} and ctrl.last_fallback == "linalg_error"
+    assert "SVD did not converge" in ctrl.last_error
 
 
 def test_zero_fallback_and_bad_observation():

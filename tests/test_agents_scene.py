@@ -70,7 +70,7 @@ class KinematicScene:
     def barriers(self) -> np.ndarray:
         """``h_i = ||s_i - s_o||^2 - R_n^2`` on the true state (disc model)."""
         self._update_obstacle()
-        d = self.features().reshape(4, 2) - self.obstacle_center
+        d = self.features().reshape(-1, 2) - self.obstacle_center
         return np.einsum("ij,ij->i", d, d) - self.obstacle_radius**2
 
     def _view(self, T_wc):
@@ -115,6 +115,17 @@ def default_scene(variant: int = 0) -> KinematicScene:
         camera_pose([-0.1, 0.06, -0.6], [-0.1, 0.2, -0.4]),
     ]
     return KinematicScene(starts[variant], desired)
+
+
+#: Three and five coplanar points (a triangle; the square plus its centre) for the n-feature tests.
+POINTS_3 = np.array([[-0.1, -0.1, 0.0], [0.12, -0.05, 0.0], [0.0, 0.1, 0.0]])
+POINTS_5 = np.array([[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0], [0.0, 0.0, 0.0]])
+
+
+def scene_with_points(points, variant: int = 0) -> KinematicScene:
+    """:func:`default_scene`'s start and goal poses, looking at ``points`` instead of the square."""
+    ref = default_scene(variant)
+    return KinematicScene(ref.T_wc, camera_pose([0.0, 0.0, -0.5], [0.0, 0.0, 0.0]), points)
 
 
 def run_closed_loop(controller, scene: KinematicScene, steps: int, tol: float = 1e-3) -> int | None:
