@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.evaluation import EvalConfig, run_evaluation
-from agents.suite import PAPER_RUNS, paper_claims, paper_configs
+from agents.evaluation import EvalConfig, fmt, run_evaluation
+from agents.suite import PAPER_RUNS, TABLE_KEYS, paper_claims, paper_configs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,7 +47,24 @@ def test_suite_subprocess_writes_results(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads((tmp_path / "paper_results.json").read_text())
     assert set(doc["results"]) == set(PAPER_RUNS)
-    assert (tmp_path / "paper_results.md").read_text().count("|") > 20
+    for run in PAPER_RUNS:  # each row is that run's own summary
+        summary = json.loads((tmp_path / run / "summary.json").read_text())
+        assert summary["episodes"] == 1 and summary["total_steps"] == 10
+        assert {k: summary[k] for k in TABLE_KEYS} == doc["results"][run]
+    # the Markdown file holds the same numbers: one row per run in PAPER_RUNS order, one column per
+    # TABLE_KEYS entry, then one row per claim with its verdict
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")]
+            for line in (tmp_path / "paper_results.md").read_text().splitlines() if line.startswith("| ")]
+    assert rows[0] == ["run", *TABLE_KEYS]
+    runs = rows[1 : 1 + len(PAPER_RUNS)]
+    assert [r[0] for r in runs] == list(PAPER_RUNS)
+    for r in runs:
+        assert r[1:] == [fmt(doc["results"][r[0]][k]) for k in TABLE_KEYS], r[0]
+    claims = rows[1 + len(PAPER_RUNS):]
+    assert claims[0] == ["paper claim", "run", "measured", "reproduced"]
+    assert [(c[0], c[1], c[3]) for c in claims[1:]] == [
+        (c["claim"], c["run"], "yes" if c["reproduced"] else "NO") for c in doc["claims"]]
+    assert doc["claims"]
     assert (tmp_path / "trials_50.png").is_file()
 
 
