@@ -22,13 +22,13 @@ A step that cannot be computed for one of the documented numerical reasons retur
 controller's documented fallback action, and the reason is counted in
 :attr:`Controller.fallback_counts` (:data:`FALLBACK_REASONS`):
 
-``"bad_observation"``     :class:`ObservationError` (missing key, wrong size, non-finite
-                          value, ``Z <= 0``);
-``"linalg_error"``        a ``numpy.linalg.LinAlgError`` inside the law (e.g. an SVD that
-                          does not converge);
-``"non_finite_action"``   the law returned NaN or inf;
-``"singular_interaction"`` (IBVS) an ill-conditioned ``L_s_hat``, damped or zero twist;
-``"qp_failed"``           (MPC) the QP was not solved.
+* ``"bad_observation"``: an :class:`ObservationError` (missing key, wrong size,
+  non-finite value, ``Z <= 0``);
+* ``"linalg_error"``: a ``numpy.linalg.LinAlgError`` inside the law (e.g. an SVD that does
+  not converge);
+* ``"non_finite_action"``: the law returned NaN or inf;
+* ``"singular_interaction"`` (IBVS): an ill-conditioned ``L_s_hat``, damped or zero twist;
+* ``"qp_failed"`` (MPC): the QP was not solved.
 
 Everything else (a ``TypeError``, an ``IndexError``, a ``ValueError`` from wrong code, an
 action of the wrong shape) is a bug and raises: a zero twist would hide it. Constructor
