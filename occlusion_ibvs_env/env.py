@@ -408,13 +408,16 @@ class OcclusionIBVSEnv(gym.Env):
             self._sim_dirty = False
 
     def _observe(self, action, commanded, executed, clipped, clamped):
-        """Observation and info of the current state; every formula is :mod:`ibvs_geometry`'s."""
+        """Observation and info of the current state.
+
+        Projection, pixels, ``R / Z_o``, ``Dis`` and the occlusion test are
+        :mod:`ibvs_geometry`'s functions, the frames :class:`PinholeCamera`'s.
+        """
         cam = self.camera
         f = cam.focal_px
         n = self.n_features
-        R, p = self._T_wc[:3, :3], self._T_wc[:3, 3]
-        P = (self.target_world - p) @ R
-        C = (self.obstacle.position - p) @ R
+        P = cam.to_camera(self._T_wc, self.target_world)
+        C = cam.to_camera(self._T_wc, self.obstacle.position)
         self._obstacle_cam = C
         Z = P[:, 2]
         behind = bool((Z <= MIN_DEPTH).any())
