@@ -26,6 +26,10 @@ on the true state):
   the steps where the shield intervened. This is the measured side of the chance
   constraint ``Pr(certificate holds) >= sigma``; ``filter_time_us_median`` and ``controller_time_us_median``: medians
   over all steps.
+* ``controller_fallbacks``: steps where the controller played its fallback action instead of
+  its law (:data:`agents.base.FALLBACK_REASONS`; a residual policy's IBVS base counts too),
+  summed over episodes; ``controller_fallback_counts``: the same per reason. In
+  ``episodes.csv``: ``fallbacks`` and one ``fallback_<reason>`` column per reason.
 """
 
 from __future__ import annotations
@@ -37,7 +41,6 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +48,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from agents.base import FALLBACK_REASONS
 from occlusion_ibvs_env.config_tools import (
     ConfigError,
     check_field_types,
@@ -61,13 +65,15 @@ SUMMARY_KEYS = (
     "episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
     "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median",
-    "controller_time_us_median",
+    "controller_time_us_median", "controller_fallbacks", "controller_fallback_counts",
 )
+#: ``episodes.csv`` columns of the controller's fallback steps: the total, then one per reason.
+FALLBACK_FIELDS = ("fallbacks",) + tuple(f"fallback_{r}" for r in FALLBACK_REASONS)
 EPISODE_FIELDS = (
     "episode", "seed", "steps", "success", "steps_to_success", "final_error_px", "occluded_steps",
     "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
     "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return", "filter_time_us_median", "controller_time_us_median", "wall_time_s",
-)
+) + FALLBACK_FIELDS
 
 
 @dataclass(frozen=True)
@@ -245,6 +251,7 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     obs, info = env.reset(seed=seed, options=options)
     if hasattr(controller, "reset"):
         controller.reset()
+    fallbacks_before = controller_fallback_counts(controller)
     dis, ctrl_t, filt_t, trace = [], [], [], []
     occluded_steps = interventions = infeasible = 0
     steps_to_success = None
@@ -287,6 +294,7 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         if terminated or truncated:
             break
     env.close()
+    fallbacks = {r: k - fallbacks_before[r] for r, k in controller_fallback_counts(controller).items()}
     dis_arr = np.asarray(dis)
     row = {
         "episode": index,
@@ -312,10 +320,30 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         "filter_time_us_median": float(np.median(filt_t) * 1e6) if filt_t else "",
         "controller_time_us_median": float(np.median(ctrl_t) * 1e6),
         "wall_time_s": time.perf_counter() - t_start,
+        "fallbacks": sum(fallbacks.values()),
+        **{f"fallback_{r}": k for r, k in fallbacks.items()},
     }
     # pooled statistics travel beside the row, not in the CSV
     extras = {"dis": dis_arr, "controller_times": np.asarray(ctrl_t), "filter_times": np.asarray(filt_t)}
     return {"row": row, "extras": extras, "trace": _stack_trace(trace) if record else None}
+
+
+def controller_fallback_counts(controller) -> dict[str, int]:
+    """``{reason: count}`` over :data:`FALLBACK_REASONS` of ``controller``'s fallback steps so far.
+
+    Adds the counts of a residual policy's base law (``controller.residual_base``); a
+    controller without ``fallback_counts`` (a plain PPO policy) counts zero.
+
+    Raises:
+        ValueError: if a counter holds a reason outside :data:`FALLBACK_REASONS`.
+    """
+    total = dict.fromkeys(FALLBACK_REASONS, 0)
+    for c in (controller, getattr(controller, "residual_base", None)):
+        for reason, k in (getattr(c, "fallback_counts", None) or {}).items():
+            if reason not in total:
+                raise ValueError(f"controller {c!r} counted the undocumented fallback reason {reason!r}")
+            total[reason] += int(k)
+    return total
 
 
 def true_certificate_rows(env, obs, info, shield_filter):
@@ -385,6 +413,9 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "certificate_violation_rate_active": _ratio(rows, "cert_violations_active", "cert_pairs_active"),
         "filter_time_us_median": float(np.median(filt) * 1e6) if filt.size else None,
         "controller_time_us_median": float(np.median(ctrl) * 1e6) if ctrl.size else None,
+        "controller_fallbacks": int(sum(r.get("fallbacks", 0) for r in rows)),
+        "controller_fallback_counts": {reason: int(sum(r.get(f"fallback_{reason}", 0) for r in rows))
+                                       for reason in FALLBACK_REASONS},
         "total_steps": int(steps),
     }
 
@@ -482,20 +513,20 @@ def _run_jobs(jobs: list, workers: int, consume) -> None:
     from safety.solver import warmup
 
     warmup()  # compile the shield once here; the workers then load it from the cache
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                               initializer=pool_worker_init, initargs=(os.getpid(),))
+    # multiprocessing.Pool, not ProcessPoolExecutor: it has a public terminate(), and the
+    # executor's manager thread (Python 3.11) raises InvalidStateError when a broken pool
+    # fails futures that map()'s iterator has just cancelled (seen on Ctrl-C)
+    pool = mp.get_context("spawn").Pool(processes=workers, initializer=pool_worker_init,
+                                        initargs=(os.getpid(),))
     try:
-        for result in pool.map(_episode_job, jobs):
+        for result in pool.imap(_episode_job, jobs):
             consume(result)
     except BaseException:
-        # ProcessPoolExecutor has no public terminate before Python 3.14. The futures are
-        # not cancelled: the pool, broken by the kill, fails them all (Python 3.11 raises
-        # InvalidStateError in its manager thread on an already cancelled one)
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            proc.kill()
-        pool.shutdown(wait=False)
+        pool.terminate()  # on any exception, Ctrl-C included: kill the workers at once
+        pool.join()
         raise
-    pool.shutdown()
+    pool.close()
+    pool.join()
 
 
 def fmt(v) -> str:

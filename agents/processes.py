@@ -58,7 +58,7 @@ def _poll_parent(parent_pid: int) -> None:
 
 
 def pool_worker_init(parent_pid: int) -> None:
-    """``ProcessPoolExecutor`` initializer: die with the parent, leave Ctrl-C to the parent.
+    """``multiprocessing.Pool`` initializer: die with the parent, leave Ctrl-C to the parent.
 
     A terminal's Ctrl-C reaches the whole process group; the parent alone handles it
     (writes the partial summary, then ends the workers), so workers ignore ``SIGINT``.
