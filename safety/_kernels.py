@@ -8,30 +8,66 @@ few microseconds. Every dense operation is written as explicit loops over these 
 dimensions, and the only factorisation needed, of small symmetric positive-definite
 matrices, is a hand-written Cholesky.
 
-Nonlinear blocks are passed as one flat record (see :func:`block_data` in
-:mod:`safety.constraints`): ``kind`` selects the formula, the arrays hold the coefficients:
+Nonlinear blocks reach the kernels as one typed record, :class:`KernelBlock` (built by
+:mod:`safety.constraints`), every field with one meaning for every kind. Each constraint is
 
-=====  ===========================  ==================================================
-kind   block                        arrays used
-=====  ===========================  ==================================================
--1     none                         --
-0      ``QuadraticBlock`` (PrCBC)   ``A3 (m,6,6)``, ``Bq = b (m,6)``, ``c1 = c (m,)``
-1      ``HuberBlock`` (tight)       ``Bq = q``, ``c1 = c0``, ``P4 = P (m,1,2,6)``,
-                                    ``p3 = p (m,1,2)``, ``s1 = gamma``, ``s2 = r``
-2      ``NormSumBlock`` (robust)    ``Bq = q``, ``c1 = c0``, ``P4 = M (m,K,4,6)``,
-                                    ``p3 = n (m,K,4)``, ``al = alpha (m,K)``,
-                                    ``s1 = eps^2``
-=====  ===========================  ==================================================
+.. math::  f_i(V) = q_i V + c_i + \\phi_i(V) \\ge 0, \\qquad \\phi_i \\text{ concave},
 
-Every constraint is written ``f_i(V) >= 0`` with ``f_i`` concave.
+=================  ===========================================  ===========================
+kind               ``phi_i(V)``                                 fields used
+=================  ===========================================  ===========================
+``NONE`` (-1)      no block                                     --
+``QUADRATIC`` (0)  ``-V^T A_i V`` (paper's PrCBC)               ``A``
+``HUBER`` (1)      ``psi(P_i V + p_i)``, negative Huber with    ``P (m,1,2,6)``,
+                   threshold ``gamma r`` (tight PrCBC)          ``p (m,1,2)``, ``gamma``,
+                                                                ``radius``
+``NORM_SUM`` (2)   ``-sum_k alpha_ik sqrt(||P_ik V + p_ik||^2   ``P (m,K,4,6)``,
+                   + eps2)`` (robust PrCBC)                     ``p (m,K,4)``, ``alpha``,
+                                                                ``eps2``
+=================  ===========================================  ===========================
+
+Unused arrays are empty with the same number of dimensions, so every kind shares one
+compiled version. Every loop has a hard cap (the kernels cannot be interrupted, so the caps
+are the only guarantee that a call returns), and every test that decides "feasible",
+"converged" or "solved" is written so that a NaN fails it.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 _BIG = np.inf
+
+# block kinds (KernelBlock.kind)
+NONE = -1
+QUADRATIC = 0
+HUBER = 1
+NORM_SUM = 2
+
+
+class KernelBlock(NamedTuple):
+    """The nonlinear certificate block as the kernels read it (see the module table).
+
+    ``f_i(V) = q_i V + c_i + phi_i(V)``; ``kind`` picks ``phi``. Shapes: ``A (m, 6, 6)``,
+    ``q (m, 6)``, ``c (m,)``, ``P (m, K, d, 6)``, ``p (m, K, d)``, ``alpha (m, K)``; the
+    scalars ``gamma`` (class-K gain, Huber threshold ``gamma * radius``), ``radius`` (noise
+    disc radius ``r``) and ``eps2`` (squared smoothing of the norms).
+    """
+
+    kind: int
+    A: np.ndarray
+    q: np.ndarray
+    c: np.ndarray
+    P: np.ndarray
+    p: np.ndarray
+    alpha: np.ndarray
+    gamma: float
+    radius: float
+    eps2: float
+
 
 # status codes of _sqp
 CONVERGED = 0
@@ -39,6 +75,28 @@ QP_INFEASIBLE = 1
 MAX_ITER = 2
 NUMERICAL = 3
 
+# status codes of gi_qp
+QP_OPTIMAL = 0
+QP_INFEASIBLE_SET = 1
+QP_ITERATION_LIMIT = 2
+QP_NUMERICAL = 3
+
+# status codes of project (names in safety.solver.STATUS_NAMES)
+OPTIMAL = 0  #: feasible: the exact projection (or the reference itself)
+INFEASIBLE = 1  #: no twist satisfies every certificate; least-violation twist
+ITERATION_LIMIT = 2  #: a solve reached its cap; best twist found, flagged
+NUMERICAL_FAILURE = 3  #: non-finite values or a failed factorisation; best twist found, flagged
+FALLBACK = 4  #: no candidate had a finite violation; the zero twist (clipped to the box)
+BAD_DATA = 5  #: the constraint data are not finite (the caller raises InputError)
+
+# work accounting shared by every solve of one projection (an int64 array ``wk``)
+WK_SQP = 0  #: SQP iterations used
+WK_QP = 1  #: active-set iterations used
+WK_SQP_CAP = 2  #: SQP iterations allowed per projection
+WK_QP_CAP = 3  #: active-set iterations allowed per projection
+WK_FLAGS = 4  #: bit 1: a cap was reached; bit 2: a numerical failure
+FLAG_CAP = 1
+FLAG_NUMERICAL = 2
 
 @njit(cache=True, error_model="numpy")
 def _cholesky(a, k):
@@ -121,8 +179,13 @@ def _gram(C, A, k, B, NB):
 def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
     """Goldfarb-Idnani dual active set for ``min 1/2 x^T H x + q^T x  s.t.  C x >= b``.
 
-    Returns ``(x, lam, active, nactive, feasible, iterations)``; ``active[:nactive]`` are
-    the active row indices in the order they were added. See :func:`safety.solver.solve_qp`.
+    Returns ``(x, lam, active, nactive, feasible, iterations, status)``; ``active[:nactive]``
+    are the active row indices in the order they were added, ``status`` one of
+    ``QP_OPTIMAL``, ``QP_INFEASIBLE_SET`` (no step can reduce a violation: a proof),
+    ``QP_ITERATION_LIMIT`` (``max_iter`` active-set steps, counted in the inner
+    add/drop loop too) and ``QP_NUMERICAL`` (a NaN step or residual, a failed
+    factorisation or a final row check that fails). Only ``QP_OPTIMAL`` is feasible.
+    See :func:`safety.solver.solve_qp`.
     """
     nc, n = C.shape
     x0 = np.zeros(n)  # the unconstrained minimiser -H^-1 q
@@ -146,6 +209,8 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
     z = np.empty(n)
     r = np.empty(n)
     nb = np.empty(n)
+    if not _finite(x0):
+        return x, lam, active, 0, False, 0, QP_NUMERICAL
     if nguess > 0:
         A = np.empty(n, dtype=np.int64)
         ka = min(nguess, n)
@@ -155,9 +220,11 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
         NB = np.empty((n, n))
         xg = np.empty(n)
         lg = np.empty(n)
-        while ka > 0:
+        while ka > 0:  # (ka decreases every pass: at most n passes)
             if not _eq_qp(Hinv, x, C, b, A, ka, xg, lg, Bg, NB):
                 break
+            if not (_finite(xg) and _finite(lg[:ka])):
+                break  # solve from scratch instead
             jmin = 0
             for j in range(1, ka):
                 if lg[j] < lg[jmin]:
@@ -177,9 +244,9 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                         break
                 acc = _residual(C, b, row, xg)
                 if isact:
-                    if abs(acc) > 1e-9 * (1.0 + abs(b[row])):
+                    if not abs(acc) <= 1e-9 * (1.0 + abs(b[row])):
                         exact = False
-                elif acc < thr[row]:
+                elif not acc >= thr[row]:
                     ok = False
             if not exact:
                 break  # solve from scratch instead
@@ -187,7 +254,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                 for j in range(ka):
                     lam[A[j]] = lg[j]
                     active[j] = A[j]
-                return xg, lam, active, ka, True, 1
+                return xg, lam, active, ka, True, 1, QP_OPTIMAL
             # optimal on A with lam >= 0: a dual-feasible start for the dual method
             if not _spd_inverse(NB, ka, M):
                 break
@@ -205,9 +272,11 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
         if iters >= max_iter:
             for j in range(k):
                 lam[active[j]] = u[j]
-            return x, lam, active, k, False, iters
+            return x, lam, active, k, False, iters, QP_ITERATION_LIMIT
         for row in range(nc):
             s[row] = _residual(C, b, row, x)
+            if s[row] != s[row]:  # NaN: x or the data are not finite
+                return x, lam, active, k, False, iters, QP_NUMERICAL
         for j in range(k):
             s[active[j]] = _BIG
         p = 0
@@ -219,6 +288,10 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
         bp = b[p]
         up = 0.0
         while True:
+            if iters >= max_iter:  # the add/drop loop counts against the cap too
+                for j in range(k):
+                    lam[active[j]] = u[j]
+                return x, lam, active, k, False, iters, QP_ITERATION_LIMIT
             iters += 1
             for i in range(n):
                 acc = 0.0
@@ -264,10 +337,14 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
             else:
                 t2 = _BIG
             t = t1 if t1 < t2 else t2
+            if t != t:  # NaN step: never take it (it would also corrupt the active set)
+                for j in range(k):
+                    lam[active[j]] = u[j]
+                return x, lam, active, k, False, iters, QP_NUMERICAL
             if t == _BIG:
                 for j in range(k):
                     lam[active[j]] = u[j]
-                return x, lam, active, k, False, iters
+                return x, lam, active, k, False, iters, QP_INFEASIBLE_SET
             for j in range(k):
                 u[j] -= t * r[j]
             up += t
@@ -289,7 +366,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                     active[k] = p
                     k += 1
                     break
-            # drop the blocking constraint and retry p
+            # drop the blocking constraint and retry p (t = t1 < t2 here, so drop >= 0)
             j = drop
             for l in range(j, k - 1):
                 u[l] = u[l + 1]
@@ -305,7 +382,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                 if not _spd_inverse(NB, k, M):
                     for l in range(k):
                         lam[active[l]] = u[l]
-                    return x, lam, active, k, False, iters
+                    return x, lam, active, k, False, iters, QP_NUMERICAL
     if k > 0:
         # Polish: the bordered updates of M lose accuracy when the active normals are
         # nearly dependent (multipliers ~1e6 in slack problems), so re-solve the
@@ -314,9 +391,9 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
         xp = np.empty(n)
         lp = np.empty(n)
         if _eq_qp(Hinv, x0, C, b, active, k, xp, lp, np.empty((n, n)), np.empty((n, n))):
-            ok = True
+            ok = _finite(xp)
             for j in range(k):
-                if lp[j] < 0.0:
+                if not lp[j] >= 0.0:
                     ok = False
             if ok:
                 for i in range(n):
@@ -325,18 +402,17 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                     u[j] = lp[j]
     for j in range(k):
         lam[active[j]] = u[j]
-    for i in range(n):
-        if not np.isfinite(x[i]):
-            return x, lam, active, k, False, iters
+    if not _finite(x):
+        return x, lam, active, k, False, iters, QP_NUMERICAL
     for row in range(nc):
         acc = -b[row]
         mag = 1.0 + abs(b[row])
         for i in range(n):
             acc += C[row, i] * x[i]
             mag += abs(C[row, i] * x[i])
-        if acc < -1e-9 * mag:
-            return x, lam, active, k, False, iters  # numerically failed: never claim success
-    return x, lam, active, k, True, iters
+        if not acc >= -1e-9 * mag:
+            return x, lam, active, k, False, iters, QP_NUMERICAL  # never claim success
+    return x, lam, active, k, True, iters, QP_OPTIMAL
 
 
 @njit(cache=True, error_model="numpy")
@@ -386,85 +462,97 @@ def _affine(P4, p3, i, kk, V, zv):
 
 
 @njit(cache=True, error_model="numpy")
-def block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J):
+def block_count(blk):
+    """Number of constraints ``m`` of the block (0 for ``NONE``)."""
+    return blk.c.shape[0] if blk.kind >= 0 else 0
+
+
+@njit(cache=True, error_model="numpy")
+def block_eval(blk, V, f, J):
     """``f[i] = f_i(V)`` and ``J[i] = grad f_i(V)`` for the block (see the module table)."""
-    m = c1.shape[0]
-    if kind == 0:
+    m = block_count(blk)
+    kind = blk.kind
+    q = blk.q
+    for i in range(m):  # the affine part q_i V + c_i, common to every kind
+        val = blk.c[i]
+        for a in range(6):
+            val += q[i, a] * V[a]
+            J[i, a] = q[i, a]
+        f[i] = val
+    if kind == QUADRATIC:  # phi = -V^T A V, grad phi = -2 A V
+        A3 = blk.A
         for i in range(m):
-            val = c1[i]
+            val = 0.0
             for a in range(6):
                 av = 0.0
                 for c in range(6):
                     av += A3[i, a, c] * V[c]
-                val += (av + Bq[i, a]) * V[a]
-                J[i, a] = -(2.0 * av + Bq[i, a])
-            f[i] = -val
-    elif kind == 1:
-        gam = s1
-        rr = s2
+                val += av * V[a]
+                J[i, a] -= 2.0 * av
+            f[i] -= val
+    elif kind == HUBER:
+        P4 = blk.P
+        gam = blk.gamma
+        rr = blk.radius
+        if rr == 0.0:  # no noise: psi = 0, the plain CBC
+            return
         thr = gam * rr
         uv = np.empty(2)
         for i in range(m):
-            val = c1[i]
-            for a in range(6):
-                val += Bq[i, a] * V[a]
-            nu = np.sqrt(_affine(P4, p3, i, 0, V, uv))
-            u0 = uv[0]
-            u1 = uv[1]
-            if rr == 0.0:  # no noise: psi = 0, the plain CBC
-                psi = 0.0
-                sc = 0.0
-            elif nu >= thr:
+            nu = np.sqrt(_affine(P4, blk.p, i, 0, V, uv))
+            if nu >= thr:
                 psi = gam * rr * rr - 2.0 * rr * nu
                 sc = -2.0 * rr / nu
             else:
                 psi = -(nu * nu) / gam
                 sc = -2.0 / gam
-            f[i] = val + psi
+            f[i] += psi
             for a in range(6):
-                J[i, a] = Bq[i, a] + sc * (P4[i, 0, 0, a] * u0 + P4[i, 0, 1, a] * u1)
-    elif kind == 2:
+                J[i, a] += sc * (P4[i, 0, 0, a] * uv[0] + P4[i, 0, 1, a] * uv[1])
+    elif kind == NORM_SUM:
+        P4 = blk.P
+        al = blk.alpha
         K = P4.shape[1]
         d = P4.shape[2]
-        eps2 = s1
+        eps2 = blk.eps2
         zv = np.empty(d)
         for i in range(m):
-            val = c1[i]
-            for a in range(6):
-                val += Bq[i, a] * V[a]
-                J[i, a] = Bq[i, a]
+            val = 0.0
             for kk in range(K):
-                nz = np.sqrt(eps2 + _affine(P4, p3, i, kk, V, zv))
-                val -= al[i, kk] * nz
+                nz = np.sqrt(eps2 + _affine(P4, blk.p, i, kk, V, zv))
+                val += al[i, kk] * nz
                 w = al[i, kk] / nz
                 for l in range(d):
                     wz = w * zv[l]
                     for a in range(6):
                         J[i, a] -= wz * P4[i, kk, l, a]
-            f[i] = val
+            f[i] -= val
 
 
 @njit(cache=True, error_model="numpy")
-def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
+def block_curvature(blk, V, lam, H):
     """``H[:6, :6] += sum_i lam_i (-Hess f_i(V))`` (positive semi-definite)."""
     m = lam.shape[0]
-    if kind == 0:
+    kind = blk.kind
+    if kind == QUADRATIC:
+        A3 = blk.A
         for i in range(m):
             li = lam[i]
             if li > 0.0:
                 for a in range(6):
                     for c in range(6):
                         H[a, c] += 2.0 * li * A3[i, a, c]
-    elif kind == 1:
-        gam = s1
-        rr = s2
+    elif kind == HUBER:
+        P4 = blk.P
+        gam = blk.gamma
+        rr = blk.radius
         thr = gam * rr
         uv = np.empty(2)
         for i in range(m):
             li = lam[i]
             if not li > 0.0 or rr == 0.0:  # (rr = 0: psi = 0, no curvature)
                 continue
-            nu = np.sqrt(_affine(P4, p3, i, 0, V, uv))
+            nu = np.sqrt(_affine(P4, blk.p, i, 0, V, uv))
             u0 = uv[0]
             u1 = uv[1]
             if nu >= thr:
@@ -485,10 +573,12 @@ def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
                 wa1 = li * (W01 * pa0 + W11 * pa1)
                 for c in range(6):
                     H[a, c] += wa0 * P4[i, 0, 0, c] + wa1 * P4[i, 0, 1, c]
-    elif kind == 2:
+    elif kind == NORM_SUM:
+        P4 = blk.P
+        al = blk.alpha
         K = P4.shape[1]
         d = P4.shape[2]
-        eps2 = s1
+        eps2 = blk.eps2
         zv = np.empty(d)
         mz = np.empty(6)
         for i in range(m):
@@ -496,7 +586,7 @@ def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
             if not li > 0.0:
                 continue
             for kk in range(K):
-                nz2 = eps2 + _affine(P4, p3, i, kk, V, zv)
+                nz2 = eps2 + _affine(P4, blk.p, i, kk, V, zv)
                 nz = np.sqrt(nz2)
                 w = li * al[i, kk] / nz
                 w3 = w / nz2
@@ -513,27 +603,57 @@ def block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H):
                         H[a, c] += w * acc - w3 * mz[a] * mz[c]
 
 
+@njit(cache=True, error_model="numpy")
+def data_finite(G, g, blk):
+    """Index of the first non-finite constraint array, or -1 if every entry is finite.
+
+    0: ``G``, 1: ``g``, 2: ``A``, 3: ``q``, 4: ``c``, 5: ``P``, 6: ``p``, 7: ``alpha``,
+    8: the scalars ``gamma``, ``radius``, ``eps2`` (names in ``safety.solver``)."""
+    if not _finite(G.ravel()):
+        return 0
+    if not _finite(g):
+        return 1
+    if blk.kind < 0:
+        return -1
+    if not _finite(blk.A.ravel()):
+        return 2
+    if not _finite(blk.q.ravel()):
+        return 3
+    if not _finite(blk.c):
+        return 4
+    if not _finite(blk.P.ravel()):
+        return 5
+    if not _finite(blk.p.ravel()):
+        return 6
+    if not _finite(blk.alpha.ravel()):
+        return 7
+    if not (np.isfinite(blk.gamma) and np.isfinite(blk.radius) and np.isfinite(blk.eps2)):
+        return 8
+    return -1
+
+
 # ----------------------------------------------------------------------------- projection
 
 
 @njit(cache=True, error_model="numpy")
-def _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2):
-    """``max(0, worst certificate violation)`` at ``V``."""
+def _violation(V, G, g, blk):
+    """``max(0, worst certificate violation)`` at ``V``; ``inf`` if any value is NaN, so a
+    point whose constraints cannot be evaluated is never taken for a feasible one."""
     worst = 0.0
     for i in range(G.shape[0]):
         acc = g[i]
         for a in range(6):
             acc -= G[i, a] * V[a]
-        if acc > worst:
-            worst = acc
-    m = c1.shape[0]
-    if kind >= 0 and m > 0:
+        if not acc <= worst:
+            worst = acc if acc == acc else _BIG
+    m = block_count(blk)
+    if m > 0:
         f = np.empty(m)
         J = np.empty((m, 6))
-        block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+        block_eval(blk, V, f, J)
         for i in range(m):
-            if -f[i] > worst:
-                worst = -f[i]
+            if not -f[i] <= worst:
+                worst = -f[i] if f[i] == f[i] else _BIG
     return worst
 
 
@@ -574,7 +694,26 @@ def _box_guess(v_ref, lb, ub, off, guess, ng):
 
 
 @njit(cache=True, error_model="numpy")
-def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp):
+def _qp_budget(wk, max_qp):
+    """Active-set steps the next QP may take: ``max_qp``, or what the projection has left."""
+    left = wk[WK_QP_CAP] - wk[WK_QP]
+    if left < 0:
+        left = 0
+    return min(max_qp, left)
+
+
+@njit(cache=True, error_model="numpy")
+def _account_qp(wk, iters, qstatus):
+    """Count a QP's steps and flag why it failed (cap or numerical)."""
+    wk[WK_QP] += iters
+    if qstatus == QP_ITERATION_LIMIT:
+        wk[WK_FLAGS] |= FLAG_CAP
+    elif qstatus == QP_NUMERICAL:
+        wk[WK_FLAGS] |= FLAG_NUMERICAL
+
+
+@njit(cache=True, error_model="numpy")
+def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp, wk):
     """The linear-rows-only projection (one QP; with the slack variable when ``slack``).
 
     Returns ``(feasible, z, lam, kkt, iterations)``.
@@ -613,15 +752,16 @@ def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp):
                 p = i
         guess[0] = p
         ng = _box_guess(v_ref, lb, ub, kl, guess, 1)
-    x, lam, act, nact, feas, iters = gi_qp(Hinv, q, C, b, guess, ng, max_qp)
+    x, lam, act, nact, feas, iters, qstatus = gi_qp(Hinv, q, C, b, guess, ng, _qp_budget(wk, max_qp))
+    _account_qp(wk, iters, qstatus)
     kkt = 0.0
     for a in range(n):
         ref = v_ref[a] if a < 6 else 0.0
         acc = hdiag[a] * (x[a] - ref)
         for i in range(nrow):
             acc -= C[i, a] * lam[i]
-        if abs(acc) > kkt:
-            kkt = abs(acc)
+        if not abs(acc) <= kkt:
+            kkt = abs(acc) if acc == acc else _BIG
     return feas, x, lam, kkt, iters
 
 
@@ -643,15 +783,18 @@ def _aug_violation_sum(z, f, G, g, slack):
 
 
 @njit(cache=True, error_model="numpy")
-def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-        z_start, lam_start, guess_start, n_guess_start, max_qp, shift):
+def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, guess_start, n_guess_start, max_qp,
+        shift, wk):
     """SQP with the exact Lagrangian Hessian and an l1 merit line search (see solver.py).
 
     ``weight > 0`` solves the slack problem (7 variables). ``shift >= 0`` relaxes every
     certificate to ``f_j(V) + shift >= 0`` (the second phase of the infeasible path).
     ``z_start[:6]`` is the starting twist; ``lam_start`` the starting nonlinear multipliers;
     ``guess_start[:n_guess_start]`` a predicted active set (when ``n_guess_start < 0``: the
-    violated rows plus the clipped box coordinates, or none for the slack problem).
+    violated rows plus the clipped box coordinates, or none for the slack problem). Stops
+    after ``max_iter`` iterations or when the projection's budget ``wk`` is spent
+    (``MAX_ITER``, flagged in ``wk``); a failed QP subproblem returns ``QP_INFEASIBLE``
+    (a proof of infeasibility only if the QP itself proved it; ``wk`` flags the others).
 
     Returns ``(status, z, lam, iterations, kkt, guess, n_guess, lam_nl)``; ``z``, ``lam_nl``
     and ``guess`` are the last iterate's when ``status != CONVERGED`` (the slack problem's
@@ -660,7 +803,7 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
     slack = weight > 0.0
     n = 7 if slack else 6
     kl = G.shape[0]
-    m = c1.shape[0]
+    m = block_count(blk)
     g = g - shift
     C = _rows(kl, m, slack, G)
     nrow = C.shape[0]
@@ -676,7 +819,7 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
         z[a] = z_start[a]
     f = np.empty(m)
     J = np.empty((m, 6))
-    block_eval(kind, z, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+    block_eval(blk, z, f, J)
     for i in range(m):
         f[i] += shift
     lam_nl = lam_start.copy()
@@ -714,6 +857,10 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
     lam = np.zeros(nrow)
     kkt = _BIG
     for it in range(1, max_iter + 1):
+        if wk[WK_SQP] >= wk[WK_SQP_CAP]:
+            wk[WK_FLAGS] |= FLAG_CAP
+            return MAX_ITER, z, lam, it - 1, _BIG, guess, ng, lam_nl
+        wk[WK_SQP] += 1
         t = z[6] if slack else 0.0
         for i in range(m):
             for a in range(6):
@@ -731,6 +878,9 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
             b[o + 6 + a] = z[a] - ub[a]
         if slack:
             b[o + 12] = -t
+        if not (_finite(b) and _finite(J.ravel())):  # the linearisation cannot be evaluated here
+            wk[WK_FLAGS] |= FLAG_NUMERICAL
+            return NUMERICAL, z, lam, it, _BIG, guess, ng, lam_nl
         anyl = False
         for i in range(m):
             if lam_nl[i] != 0.0:
@@ -742,8 +892,9 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
                 Hinv[a, c] = 0.0
             H[a, a] = hdiag[a]
         if anyl:
-            block_curvature(kind, z, lam_nl, A3, P4, p3, al, s1, s2, H)
-            if not _spd_inverse(H, n, Hinv):  # cannot happen for concave blocks
+            block_curvature(blk, z, lam_nl, H)
+            if not _spd_inverse(H, n, Hinv):  # cannot happen for concave blocks (but NaN/inf can)
+                wk[WK_FLAGS] |= FLAG_NUMERICAL
                 return NUMERICAL, z, lam, it, _BIG, guess, ng, lam_nl
         else:
             for a in range(n):
@@ -753,7 +904,8 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
             grad[a] = hdiag[a] * (z[a] - ref[a])
             if abs(grad[a]) > gmax:
                 gmax = abs(grad[a])
-        d, lam, act, nact, feas, qit = gi_qp(Hinv, grad, C, b, guess, ng, max_qp)
+        d, lam, act, nact, feas, qit, qstatus = gi_qp(Hinv, grad, C, b, guess, ng, _qp_budget(wk, max_qp))
+        _account_qp(wk, qit, qstatus)
         if not feas:
             return QP_INFEASIBLE, z, lam, it, _BIG, guess, ng, lam_nl
         ng = nact
@@ -768,11 +920,12 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
                 dmax = abs(d[a])
             if abs(z[a]) > zmax:
                 zmax = abs(z[a])
-        block_eval(kind, z_new, A3, Bq, c1, P4, p3, al, s1, s2, f_new, J_new)
+        block_eval(blk, z_new, f_new, J_new)
         for i in range(m):
             f_new[i] += shift
         if dmax > 1e-4 * (1.0 + zmax):
-            # l1 merit line search, only far from the solution (full steps near it)
+            # l1 merit line search, only far from the solution (full steps near it);
+            # at most 10 halvings (step > 1e-3)
             viol = 0.0
             lmax = 0.0
             for i in range(kl + m):
@@ -799,7 +952,7 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
                 step *= 0.5
                 for a in range(n):
                     z_new[a] = z[a] + step * d[a]
-                block_eval(kind, z_new, A3, Bq, c1, P4, p3, al, s1, s2, f_new, J_new)
+                block_eval(blk, z_new, f_new, J_new)
                 for i in range(m):
                     f_new[i] += shift
         for a in range(n):
@@ -812,18 +965,20 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
                 lam_nl[i] = lam[kl + i]
             else:
                 lam_nl[i] += step * (lam[kl + i] - lam_nl[i])
-        # convergence: primal feasibility and stationarity at the new point
+        # convergence: primal feasibility and stationarity at the new point (NaN-safe:
+        # a NaN value makes viol or kkt infinite, never small)
         t = z[6] if slack else 0.0
         viol = 0.0
         for i in range(m):
-            if -(f[i] + t) > viol:
-                viol = -(f[i] + t)
+            v = -(f[i] + t)
+            if not v <= viol:
+                viol = v if v == v else _BIG
         for i in range(kl):
             acc = g[i] - t
             for a in range(6):
                 acc -= G[i, a] * z[a]
-            if acc > viol:
-                viol = acc
+            if not acc <= viol:
+                viol = acc if acc == acc else _BIG
         if viol <= tol and step == 1.0:
             for i in range(m):
                 for a in range(6):
@@ -837,23 +992,49 @@ def sqp(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter
                 acc = ga
                 for i in range(nrow):
                     acc -= C[i, a] * lam[i]
-                if abs(acc) > kkt:
-                    kkt = abs(acc)
+                if not abs(acc) <= kkt:
+                    kkt = abs(acc) if acc == acc else _BIG
             if kkt <= tol * (1.0 + gmax):
                 return CONVERGED, z, lam, it, kkt, guess, ng, lam_nl
+    wk[WK_FLAGS] |= FLAG_CAP
     return MAX_ITER, z, lam, max_iter, _BIG, guess, ng, lam_nl
 
 
 @njit(cache=True, error_model="numpy")
-def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight):
+def _fallback(lb, ub):
+    """The zero twist (stop), clipped to the box: what is returned when no candidate's
+    violation can be evaluated (docs/SHIELD.md, "Limits")."""
+    V = np.zeros(6)
+    return _clip(V, lb, ub)
+
+
+@njit(cache=True, error_model="numpy")
+def _final_status(wk):
+    if wk[WK_FLAGS] & FLAG_NUMERICAL:
+        return NUMERICAL_FAILURE
+    if wk[WK_FLAGS] & FLAG_CAP:
+        return ITERATION_LIMIT
+    return INFEASIBLE
+
+
+@njit(cache=True, error_model="numpy")
+def project(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total, max_qp_total):
     """``min ||V - v_ref||^2`` under the linear rows, the block and the box.
 
     Returns ``(V, feasible, slack, iterations, kkt, max_violation, multipliers (kl+m),
-    box_multipliers (12))``; see :func:`safety.solver.project` for the semantics.
+    box_multipliers (12), status, qp_iterations)``; see :func:`safety.solver.project` for
+    the semantics. ``feasible`` is True only if the returned twist's violation, recomputed
+    (NaN-safe) at the clipped twist, is ``<= tol``. Every solve of the call draws on one
+    budget of ``max_sqp_total`` SQP and ``max_qp_total`` active-set iterations.
     """
     kl = G.shape[0]
-    m = c1.shape[0] if kind >= 0 else 0
+    m = block_count(blk)
     max_qp = 100
+    wk = np.zeros(5, dtype=np.int64)
+    wk[WK_SQP_CAP] = max_sqp_total
+    wk[WK_QP_CAP] = max_qp_total
+    if data_finite(G, g, blk) >= 0:
+        return (_fallback(lb, ub), False, _BIG, 0, _BIG, _BIG, np.zeros(kl + m), np.zeros(12), BAD_DATA, 0)
     V0 = np.empty(6)
     for a in range(6):
         V0[a] = min(max(v_ref[a], lb[a]), ub[a])
@@ -862,15 +1043,15 @@ def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
         acc = -g[i]
         for a in range(6):
             acc += G[i, a] * V0[a]
-        if acc < 0.0:
+        if not acc >= 0.0:
             ok = False
             break
     if ok and m > 0:
         f0 = np.empty(m)
         J0 = np.empty((m, 6))
-        block_eval(kind, V0, A3, Bq, c1, P4, p3, al, s1, s2, f0, J0)
+        block_eval(blk, V0, f0, J0)
         for i in range(m):
-            if f0[i] < 0.0:
+            if not f0[i] >= 0.0:
                 ok = False
                 break
     if ok:
@@ -881,48 +1062,51 @@ def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
                 box[a] = d
             else:
                 box[6 + a] = -d
-        return V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box
+        return V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box, OPTIMAL, 0
     no_guess = np.zeros(1, dtype=np.int64)
+    # the least violating of the clipped reference and the fallback: where every
+    # infeasible path starts (never worse than either)
+    V1 = V0.copy()
+    viol1 = _violation(V0, G, g, blk)
+    Vf = _fallback(lb, ub)
+    violf = _violation(Vf, G, g, blk)
+    if violf < viol1:
+        V1, viol1 = Vf, violf
     if m == 0:
-        feas, z, lam, kkt, total = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp)
+        feas, z, lam, kkt, total = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp, wk)
         if feas:
             V = _clip(z, lb, ub)
-            viol = _violation(V, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
-            return V, True, 0.0, total, kkt, viol, lam[:kl].copy(), lam[kl:kl + 12].copy()
+            viol = _violation(V, G, g, blk)
+            if viol <= tol:
+                return (V, True, 0.0, total, kkt, viol, lam[:kl].copy(), lam[kl:kl + 12].copy(), OPTIMAL,
+                        wk[WK_QP])
         # phase 1: the slack QP (its x is used even if the final check rejects it: that
         # problem is always feasible, a rejection is rounding in its ill-conditioned rows)
-        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp)
+        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp, wk)
         total += iters
-        V1 = V0.copy()
-        viol1 = _violation(V0, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
         t1 = viol1
         if _finite(z):
             Vs = _clip(z, lb, ub)
-            vs = _violation(Vs, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
+            vs = _violation(Vs, G, g, blk)
             if vs < viol1:
                 V1, viol1 = Vs, vs
             t1 = max(z[6], 0.0)
         lam_out = lam[:kl].copy()
         box_out = lam[kl:kl + 12].copy()
-        ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                                   tol, max_iter, weight, max_qp, V1, t1, viol1)
-        total += iters
-        if ok:
-            viol = _violation(V, G, g, -1, A3, Bq, c1, P4, p3, al, s1, s2)
-            return V, viol <= tol and shift <= tol, viol, total, kkt, viol, lam, box
-        return V1, False, viol1, total, _BIG, viol1, lam_out, box_out
+        return _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, total, lam_out,
+                       box_out, wk)
     status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-        v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, 0.0,
-        V0, np.zeros(m), no_guess, -1, max_qp, 0.0)
+        v_ref, lb, ub, G, g, blk, tol, max_iter, 0.0, V0, np.zeros(m), no_guess, -1, max_qp, 0.0, wk)
     total = iters
     if status == CONVERGED:
         V = _clip(z, lb, ub)
-        viol = _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
-        return V, True, 0.0, total, kkt, viol, lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy()
-    # phase 1: the slack problem; V1 is the least violating of the twists it visits and the
-    # clipped reference, t1 its estimate of the least achievable violation
-    V1 = V0.copy()
-    viol1 = _violation(V0, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+        viol = _violation(V, G, g, blk)
+        if viol <= tol:
+            return (V, True, 0.0, total, kkt, viol, lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy(), OPTIMAL,
+                    wk[WK_QP])
+        status = NUMERICAL  # converged to tol but not after clipping: treat as a failed solve
+    # phase 1: the slack problem; V1 is the least violating of the twists it visits, the
+    # clipped reference and the fallback, t1 its estimate of the least achievable violation
     t1 = viol1
     lam_out = np.zeros(kl + m)
     box_out = np.zeros(12)
@@ -933,16 +1117,14 @@ def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
             # the slack SQP would retrace the failed solve's iterates (t stays at its lower
             # bound while the linearisations are feasible): start it where that one stopped
             status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-                z, lam_nl, guess, ng, max_qp, 0.0)
+                v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z, lam_nl, guess, ng, max_qp, 0.0, wk)
         else:
             status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-                v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight,
-                V0, np.zeros(m), no_guess, -1, max_qp, 0.0)
+                v_ref, lb, ub, G, g, blk, tol, max_iter, weight, V0, np.zeros(m), no_guess, -1, max_qp, 0.0, wk)
         total += iters
         if _finite(z):
             Vs = _clip(z, lb, ub)
-            vs = _violation(Vs, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
+            vs = _violation(Vs, G, g, blk)
             if vs < viol1:
                 V1, viol1 = Vs, vs
                 lam_out = lam[:kl + m].copy()
@@ -951,35 +1133,55 @@ def project(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
                 t1 = max(z[6], 0.0)
                 break
             t1 = min(t1, max(z[6], 0.0))
-    ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                               tol, max_iter, weight, max_qp, V1, t1, viol1)
-    total += iters
-    if ok:
-        viol = _violation(V, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2)
-        # a relaxation within the tolerance is a solution of the original problem
-        return V, viol <= tol and shift <= tol, viol, total, kkt, viol, lam, box
-    return V1, False, viol1, total, _BIG, viol1, lam_out, box_out
+    return _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, total, lam_out, box_out,
+                   wk)
 
 
 @njit(cache=True, error_model="numpy")
-def _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight, max_qp, V1, shift):
+def _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, total, lam_out, box_out, wk):
+    """Phase 2 and the flagged result of the infeasible path (see :func:`project`)."""
+    if not viol1 < _BIG:  # no candidate could be evaluated: the documented fallback
+        wk[WK_FLAGS] |= FLAG_NUMERICAL
+        return (_fallback(lb, ub), False, _BIG, total, _BIG, _BIG, lam_out, box_out, FALLBACK, wk[WK_QP])
+    # The reason reported is phase 2's: phase 1 only estimates t* and its solves may stop
+    # short by design, but a relaxed solve that stopped short (cap, NaN) may have been
+    # taken for an infeasible level, so the answer is then not certified least-violating.
+    wk[WK_FLAGS] = 0
+    ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1,
+                                               viol1, wk)
+    total += iters
+    if ok:
+        viol = _violation(V, G, g, blk)
+        if not viol < _BIG:  # (cannot happen for a converged relaxed solve)
+            return V1, False, viol1, total, _BIG, viol1, lam_out, box_out, NUMERICAL_FAILURE, wk[WK_QP]
+        # a relaxation within the tolerance is a solution of the original problem
+        if viol <= tol and shift <= tol:
+            return V, True, viol, total, kkt, viol, lam, box, OPTIMAL, wk[WK_QP]
+        return V, False, viol, total, kkt, viol, lam, box, _final_status(wk), wk[WK_QP]
+    status = _final_status(wk)
+    if status == INFEASIBLE:  # even the achievable level viol1 failed without a reason: numerical
+        status = NUMERICAL_FAILURE
+    return V1, False, viol1, total, _BIG, viol1, lam_out, box_out, status, wk[WK_QP]
+
+
+@njit(cache=True, error_model="numpy")
+def _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, shift, wk):
     """The problem with every certificate relaxed to ``f_j + shift >= 0``, from ``V1``.
 
     Returns ``(converged, V, multipliers, box_multipliers, kkt, iterations)``."""
     kl = G.shape[0]
-    m = c1.shape[0] if kind >= 0 else 0
+    m = block_count(blk)
     if m == 0:
-        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g - shift, V1, False, weight, max_qp)
+        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g - shift, V1, False, weight, max_qp, wk)
         return feas, _clip(z, lb, ub), lam[:kl].copy(), lam[kl:kl + 12].copy(), kkt, iters
     status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-        v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, 0.0,
-        V1, np.zeros(m), np.zeros(1, dtype=np.int64), -1, max_qp, shift)
+        v_ref, lb, ub, G, g, blk, tol, max_iter, 0.0,
+        V1, np.zeros(m), np.zeros(1, dtype=np.int64), -1, max_qp, shift, wk)
     return status == CONVERGED, _clip(z, lb, ub), lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy(), kkt, iters
 
 
 @njit(cache=True, error_model="numpy")
-def _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_iter, weight, max_qp,
-            V1, t1, viol1):
+def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, wk):
     """Second phase of the infeasible path: the closest twist to ``v_ref`` whose violation is
     the least achievable one, ``t*``, to ``1e-6`` relative plus ``2 tol``.
 
@@ -989,7 +1191,8 @@ def _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
     (it can miss it either way: rounding in its ill-conditioned rows, or an unconverged
     solve; it overshoots by ``O(1/W)``). So: solve at ``t1``; if that works, probe below it
     at the convexity bound (see the code); then bisect ``s`` between the largest level that
-    failed and the smallest that worked (``viol1`` if nothing else did).
+    failed and the smallest that worked (``viol1`` if nothing else did), at most 40 halvings
+    and never past the projection's budget ``wk``.
 
     Returns ``(ok, V, multipliers, box_multipliers, kkt, iterations, shift)``; ``ok`` is
     False (and ``V = V1``) only if no relaxed problem could be solved.
@@ -999,13 +1202,12 @@ def _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
     found = False
     hi = 0.0
     bV = V1
-    blam = np.zeros(G.shape[0] + (c1.shape[0] if kind >= 0 else 0))
+    blam = np.zeros(G.shape[0] + block_count(blk))
     bbox = np.zeros(12)
     bkkt = _BIG
     if t1 < viol1:
         s = t1 * (1.0 + 1e-9) + tol
-        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                               tol, max_iter, weight, max_qp, V1, s)
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s, wk)
         total += iters
         if ok:
             found = True
@@ -1022,8 +1224,8 @@ def _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
             s = t1 - max(dmax / (2.0 * weight * t1), 1e-6 * t1) - tol if t1 > 0.0 else 0.0
             if not s > 0.0:
                 s = 0.0
-            ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                                   tol, max_iter, weight, max_qp, V1, s)
+            ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s,
+                                                   wk)
             total += iters
             if not ok:
                 lo = s
@@ -1034,19 +1236,20 @@ def _phase2(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2, tol, max_
             lo = s
     if not found:
         s = viol1 * (1.0 + 1e-9) + tol
-        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                               tol, max_iter, weight, max_qp, V1, s)
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s, wk)
         total += iters
         if not ok:
             return False, V1, blam, bbox, _BIG, total, s
         hi = s
         bV, blam, bbox, bkkt = V, lam, box, kkt
     for _ in range(40):
-        if hi - lo <= 1e-6 * hi + tol:
+        if not hi - lo > 1e-6 * hi + tol:
+            break
+        if wk[WK_SQP] >= wk[WK_SQP_CAP] or wk[WK_QP] >= wk[WK_QP_CAP]:
+            wk[WK_FLAGS] |= FLAG_CAP
             break
         mid = 0.5 * (lo + hi)
-        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, kind, A3, Bq, c1, P4, p3, al, s1, s2,
-                                               tol, max_iter, weight, max_qp, V1, mid)
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, mid, wk)
         total += iters
         if ok:
             hi = mid

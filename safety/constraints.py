@@ -12,15 +12,17 @@ evaluates, at a twist ``V``:
 All functions are concave, so every feasible set is convex and the projection has a
 unique solution. Pure numpy; the formulas come from :mod:`safety.barriers`.
 
-``kernel_data`` is the same block as the flat record the compiled solver
-(:mod:`safety._kernels`) evaluates; ``tests/test_safety_solver.py`` checks that both
-evaluations agree.
+``kernel`` is the same block as the typed record the compiled solver evaluates
+(:class:`safety._kernels.KernelBlock`: every constraint written ``q_i V + c_i + phi_i(V)``,
+one field per coefficient, none with two meanings); ``tests/test_safety_solver.py``
+checks that both evaluations agree.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from safety._kernels import HUBER, NONE, NORM_SUM, QUADRATIC, KernelBlock
 from safety.barriers import NormSumCoefficients, TightCoefficients
 
 
@@ -28,11 +30,14 @@ def _f64(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
-# placeholders for the kernel record's unused arrays (fixed dimensions: one compiled version)
-_NO_A3 = np.zeros((0, 6, 6))
-_NO4 = np.zeros((0, 1, 1, 6))
-_NO3 = np.zeros((0, 1, 1))
-_NO2 = np.zeros((0, 1))
+# empty arrays for a record's unused fields (fixed dimensions: one compiled version)
+_NO_A = np.zeros((0, 6, 6))
+_NO_P = np.zeros((0, 1, 1, 6))
+_NO_p = np.zeros((0, 1, 1))
+_NO_alpha = np.zeros((0, 1))
+
+#: The record of "no nonlinear block" (linear rows only).
+NO_BLOCK = KernelBlock(NONE, _NO_A, np.zeros((0, 6)), np.zeros(0), _NO_P, _NO_p, _NO_alpha, 0.0, 0.0, 0.0)
 
 
 class QuadraticBlock:
@@ -49,7 +54,10 @@ class QuadraticBlock:
         self.c = np.ascontiguousarray(c, dtype=float)
         self.count = self.c.shape[0]
         self._A2 = 2.0 * self.A.reshape(self.count, 36)
-        self.kernel_data = (0, self.A, self.b, self.c, _NO4, _NO3, _NO2, 0.0, 0.0)
+        # f = q V + c - V^T A V with q = -b, c = -c
+        self.kernel = KernelBlock(
+            QUADRATIC, _f64(self.A), _f64(-self.b), _f64(-self.c), _NO_P, _NO_p, _NO_alpha, 0.0, 0.0, 0.0
+        )
 
     def evaluate(self, V: np.ndarray):
         AV = self.A @ V
@@ -89,9 +97,9 @@ class HuberBlock:
         self.count = self.c0.shape[0]
         self._u = None
         m = self.count
-        self.kernel_data = (
-            1, _NO_A3, _f64(self.q), _f64(self.c0), _f64(self.P).reshape(m, 1, 2, 6),
-            _f64(self.p).reshape(m, 1, 2), _NO2, float(self.gamma), float(self.r),
+        self.kernel = KernelBlock(
+            HUBER, _NO_A, _f64(self.q), _f64(self.c0), _f64(self.P).reshape(m, 1, 2, 6),
+            _f64(self.p).reshape(m, 1, 2), _NO_alpha, float(self.gamma), float(self.r), 0.0,
         )
         self._nu = None
 
@@ -153,9 +161,9 @@ class NormSumBlock:
         self.eps2 = coeffs.eps**2
         self.count = self.c0.shape[0]
         self._z = None
-        self.kernel_data = (
-            2, _NO_A3, _f64(self.q), _f64(self.c0), _f64(self.M), _f64(self.n), _f64(self.alpha),
-            float(self.eps2), 0.0,
+        self.kernel = KernelBlock(
+            NORM_SUM, _NO_A, _f64(self.q), _f64(self.c0), _f64(self.M), _f64(self.n), _f64(self.alpha),
+            0.0, 0.0, float(self.eps2),
         )
         self._nz = None
 

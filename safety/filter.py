@@ -31,8 +31,9 @@ adds the obstacle's own image motion carried by the state.
 
 from __future__ import annotations
 
-from time import perf_counter
 from dataclasses import dataclass
+from time import perf_counter
+from typing import Callable
 
 import numpy as np
 
@@ -40,24 +41,96 @@ from safety.barriers import (
     RADIUS_MODELS,
     ImageState,
     _cbc_from_terms,
+    _fov_from_L,
     _prcbc_from_terms,
     _tight_from_terms,
     barrier_terms,
     confidence_halfwidth,
     disc_confidence_radius,
-    _fov_from_L,
     fov_quantile_shift,
     fov_rows,
     robust_coefficients,
 )
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
+from safety.solver import check_tol, nonfinite_message
 from safety.solver import project_unchecked as _project
 
-#: Every mode :class:`SafetyFilter` accepts.
-FILTER_MODES = ("none", "cbc", "prcbc", "prcbc_tight", "prcbc_robust")
+#: Largest ``gamma`` accepted (1/s): a barrier decay time of 0.1 ms, far faster than any
+#: camera loop; beyond it the certificate data of ordinary states grow without meaning.
+GAMMA_MAX = 1e4
+#: Largest ``noise_std`` accepted (normalized image units): a pixel std equal to the focal
+#: length, far beyond any camera. (1e300 made the tight block's ``gamma r^2`` overflow.)
+NOISE_STD_MAX = 1.0
+#: Largest entry of ``v_max`` accepted (m/s, rad/s).
+V_MAX_MAX = 1e3
 
-_PROBABILISTIC = ("prcbc", "prcbc_tight", "prcbc_robust")
+
+@dataclass(frozen=True)
+class ModeSpec:
+    """One filter mode: everything that differs between modes, in one place.
+
+    Attributes:
+        name: the mode's name (a key of :data:`MODES`).
+        certificate: ``(filt, state, terms) -> (G, g, block)``: the mode's own certificate
+            rows ``G V >= g`` (or None) and nonlinear block (or None), before the FoV rows;
+            ``terms`` is :func:`safety.barriers.barrier_terms` of the state (None when
+            ``needs_terms`` is False).
+        block: the :mod:`safety.constraints` class of ``block`` (None: linear rows only).
+        cvxpy_form: key of the mode's cvxpy formulation in :mod:`safety.reference` (None:
+            nothing to solve).
+        probabilistic: the FoV rows are shifted by the noise quantile.
+        needs_terms: the certificate is built from the shared barrier terms (the robust
+            variant computes its own).
+    """
+
+    name: str
+    certificate: Callable | None
+    block: type | None
+    cvxpy_form: str | None
+    probabilistic: bool
+    needs_terms: bool = True
+
+
+def _cbc_certificate(filt, state, terms):
+    G, g = _cbc_from_terms(terms, filt.gamma)
+    return G, g, None
+
+
+def _prcbc_certificate(filt, state, terms):
+    return None, None, QuadraticBlock(*_prcbc_from_terms(terms, filt.gamma, filt.halfwidth))
+
+
+def _tight_certificate(filt, state, terms):
+    return None, None, HuberBlock(_tight_from_terms(terms, filt.gamma, filt.tight_radius))
+
+
+def _robust_certificate(filt, state, terms):
+    rc = robust_coefficients(state, filt.gamma, filt.robust_radius, filt.radius_model, filt.obstacle_drift)
+    return None, None, NormSumBlock(rc)
+
+
+#: Every mode, by name. A new mode is one entry here (plus its cvxpy form in
+#: :mod:`safety.reference`, named by ``cvxpy_form``).
+MODES = {
+    spec.name: spec
+    for spec in (
+        ModeSpec("none", None, None, None, probabilistic=False, needs_terms=False),
+        ModeSpec("cbc", _cbc_certificate, None, "cbc", probabilistic=False),
+        ModeSpec("prcbc", _prcbc_certificate, QuadraticBlock, "prcbc", probabilistic=True),
+        ModeSpec("prcbc_tight", _tight_certificate, HuberBlock, "prcbc_tight", probabilistic=True),
+        ModeSpec("prcbc_robust", _robust_certificate, NormSumBlock, "prcbc_robust", probabilistic=True,
+                 needs_terms=False),
+    )
+}
+
+#: Every mode :class:`SafetyFilter` accepts.
+FILTER_MODES = tuple(MODES)
+
+_PROBABILISTIC = tuple(name for name, spec in MODES.items() if spec.probabilistic)
+
+#: ``FilterResult.status`` values (see :class:`safety.solver.ProjectionResult`).
+STATUSES = ("optimal", "infeasible", "iteration_limit", "numerical", "fallback")
 
 
 @dataclass(frozen=True)
@@ -65,9 +138,11 @@ class FilterResult:
     """What :meth:`SafetyFilter.project` returns.
 
     Attributes:
-        twist: ``(6,)`` the certified twist (camera frame, m/s and rad/s).
-        feasible: False when no twist in the box satisfies every certificate; ``twist`` is
-            then the least-violating one from the slack problem.
+        twist: ``(6,)`` the certified twist (camera frame, m/s and rad/s), always finite
+            and inside the box.
+        feasible: False when no twist in the box satisfies every certificate (or the solver
+            could not show one does); ``twist`` is then the least-violating one found. True
+            only if ``max_violation <= tol``.
         intervened: True when ``twist`` differs from ``v_ref``.
         slack: worst certificate violation accepted by the slack problem (0 if feasible).
         max_violation: ``max(0, -min_j f_j(twist))`` over the mode's certificates and the
@@ -76,6 +151,10 @@ class FilterResult:
         iterations: solver iterations (active-set steps, or SQP iterations).
         mode: the filter mode.
         kkt_residual: stationarity residual of the returned point (0 when not solved).
+        status: why the result is what it is: ``"optimal"`` (feasible), ``"infeasible"``
+            (least-violation twist), ``"iteration_limit"``, ``"numerical"`` or
+            ``"fallback"`` (see :class:`safety.solver.ProjectionResult`).
+        qp_iterations: active-set steps over every QP of the projection.
     """
 
     twist: np.ndarray
@@ -87,6 +166,8 @@ class FilterResult:
     iterations: int
     mode: str
     kkt_residual: float = 0.0
+    status: str = "optimal"
+    qp_iterations: int = 0
 
     def as_info(self) -> dict:
         """Plain-Python dict for ``info["safety"]``."""
@@ -100,7 +181,19 @@ class FilterResult:
             "iterations": int(self.iterations),
             "mode": self.mode,
             "kkt_residual": float(self.kkt_residual),
+            "status": self.status,
+            "qp_iterations": int(self.qp_iterations),
         }
+
+
+def _finite_float(name: str, value) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{name} must be a number, got {value!r}") from e
+    if not np.isfinite(out):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    return out
 
 
 class SafetyFilter:
@@ -109,15 +202,21 @@ class SafetyFilter:
     Args:
         mode: one of :data:`FILTER_MODES`.
         confidence: ``sigma`` in (0, 1), the per-feature, per-step probability of the
-            probabilistic modes (ignored by ``"cbc"`` and ``"none"``).
-        gamma: class-K gain (1/s), > 0.
+            probabilistic modes (ignored by ``"cbc"`` and ``"none"``); the noise quantiles
+            it implies must be finite (``sigma`` too close to 1 is refused).
+        gamma: class-K gain (1/s), in ``(0, GAMMA_MAX]``.
         noise_std: standard deviation of one normalized measurement (pixel std / f), the
-            same for the features and the obstacle centre, >= 0.
-        v_max: ``(6,)`` positive bounds ``|V_j| <= v_max_j`` (m/s, rad/s).
+            same for the features and the obstacle centre, in ``[0, NOISE_STD_MAX]``.
+        v_max: ``(6,)`` bounds ``|V_j| <= v_max_j`` (m/s, rad/s), in ``(0, V_MAX_MAX]``.
         fov: add the field-of-view barriers (needs ``state.image_bounds``).
         radius_model: ``"disc"`` (paper, ``R / Z_o``) or ``"cone"`` (conservative).
         obstacle_drift: include the obstacle's own image motion (needs the state's drift).
-        tol: solver tolerance on step, violation and KKT residual.
+        tol: solver tolerance on step, violation and KKT residual, in
+            ``[safety.solver.TOL_MIN, safety.solver.TOL_MAX]`` = ``[1e-14, 1e-6]``:
+            a ``feasible`` result violates no certificate by more than ``tol``.
+
+    Raises:
+        ConfigError: (a ``ValueError``) naming the first argument out of range.
 
     The paper-exact configuration is
     ``SafetyFilter(mode="prcbc", confidence=sigma, gamma=gamma, noise_std=s, v_max=v,
@@ -136,23 +235,27 @@ class SafetyFilter:
         obstacle_drift: bool = False,
         tol: float = 1e-10,
     ):
-        if mode not in FILTER_MODES:
+        if not isinstance(mode, str) or mode not in MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
-        confidence = float(confidence)
+        confidence = _finite_float("confidence", confidence)
         if not 0.0 < confidence < 1.0:
             raise ConfigError(f"confidence must lie in (0, 1), got {confidence!r}")
-        gamma = float(gamma)
-        if not np.isfinite(gamma) or gamma <= 0.0:
-            raise ConfigError(f"gamma must be finite and > 0, got {gamma!r}")
-        noise_std = float(noise_std)
-        if not np.isfinite(noise_std) or noise_std < 0.0:
-            raise ConfigError(f"noise_std must be finite and >= 0, got {noise_std!r}")
-        v_max = np.array(v_max, dtype=float)
-        if v_max.shape != (6,) or not np.all(np.isfinite(v_max)) or np.any(v_max <= 0.0):
-            raise ConfigError(f"v_max must be 6 finite positive values, got {v_max!r}")
+        gamma = _finite_float("gamma", gamma)
+        if not 0.0 < gamma <= GAMMA_MAX:
+            raise ConfigError(f"gamma must be finite and in (0, {GAMMA_MAX}], got {gamma!r}")
+        noise_std = _finite_float("noise_std", noise_std)
+        if not 0.0 <= noise_std <= NOISE_STD_MAX:
+            raise ConfigError(f"noise_std must be finite and in [0, {NOISE_STD_MAX}], got {noise_std!r}")
+        try:
+            v_max = np.array(v_max, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"v_max must be 6 finite positive values, got {v_max!r}") from e
+        if v_max.shape != (6,) or not np.all(np.isfinite(v_max)) or np.any(v_max <= 0.0) or np.any(v_max > V_MAX_MAX):
+            raise ConfigError(f"v_max must be 6 finite values in (0, {V_MAX_MAX}], got {v_max!r}")
         if radius_model not in RADIUS_MODELS:
             raise ConfigError(f"unknown radius_model {radius_model!r}; expected one of {RADIUS_MODELS}")
         self.mode = mode
+        self.spec = MODES[mode]
         self.confidence = confidence
         self.gamma = gamma
         self.noise_std = noise_std
@@ -160,7 +263,7 @@ class SafetyFilter:
         self.fov = bool(fov)
         self.radius_model = radius_model
         self.obstacle_drift = bool(obstacle_drift)
-        self.tol = float(tol)
+        self.tol = check_tol(tol)
         self._lb = -v_max
         self._ub = v_max.copy()
         s_w = np.sqrt(2.0) * noise_std
@@ -170,13 +273,19 @@ class SafetyFilter:
         self.tight_radius = disc_confidence_radius(confidence, s_w)
         #: Robust variant's per-measurement disc radius (both discs hold w.p. ``sigma``).
         self.robust_radius = disc_confidence_radius(np.sqrt(confidence), noise_std)
-        self.fov_shift = fov_quantile_shift(confidence, noise_std) if mode in _PROBABILISTIC else 0.0
+        self.fov_shift = fov_quantile_shift(confidence, noise_std) if self.spec.probabilistic else 0.0
+        for name in ("halfwidth", "tight_radius", "robust_radius", "fov_shift"):
+            if not np.isfinite(getattr(self, name)):
+                raise ConfigError(
+                    f"confidence={confidence!r} with noise_std={noise_std!r} gives a non-finite {name} "
+                    f"({getattr(self, name)!r}); use a confidence further from 1"
+                )
 
     def __repr__(self) -> str:
         return (
             f"SafetyFilter(mode={self.mode!r}, confidence={self.confidence}, gamma={self.gamma}, "
             f"noise_std={self.noise_std}, v_max={tuple(self.v_max)}, fov={self.fov}, "
-            f"radius_model={self.radius_model!r}, obstacle_drift={self.obstacle_drift})"
+            f"radius_model={self.radius_model!r}, obstacle_drift={self.obstacle_drift}, tol={self.tol})"
         )
 
     def constraints(self, state: ImageState):
@@ -185,32 +294,31 @@ class SafetyFilter:
         ``G V >= g`` are the linear rows (CBC and/or field of view; ``None`` if there are
         none) and ``block`` the nonlinear certificate of :mod:`safety.constraints`
         (``None`` for ``"cbc"``).
+
+        Raises:
+            InputError: if the state's magnitudes overflow the certificate arithmetic
+                (e.g. ``obstacle_depth=1e-200``), naming the state's extreme values.
         """
-        mode = self.mode
-        if mode == "none":
+        spec = self.spec
+        if spec.certificate is None:
             return None, None, None
-        G = g = block = None
-        if mode != "prcbc_robust":  # robust_coefficients computes its own terms
-            terms = barrier_terms(state, self.radius_model, self.obstacle_drift)
-        if mode == "cbc":
-            G, g = _cbc_from_terms(terms, self.gamma)
-        elif mode == "prcbc":
-            block = QuadraticBlock(*_prcbc_from_terms(terms, self.gamma, self.halfwidth))
-        elif mode == "prcbc_tight":
-            block = HuberBlock(_tight_from_terms(terms, self.gamma, self.tight_radius))
-        else:
-            block = NormSumBlock(
-                robust_coefficients(state, self.gamma, self.robust_radius, self.radius_model, self.obstacle_drift)
-            )
-        if self.fov:
-            if mode == "prcbc_robust":
-                Gf, gf = fov_rows(state, self.gamma, self.fov_shift)
-            else:  # reuse the features' interaction matrices
-                Gf, gf = _fov_from_L(state, terms.L, self.gamma, self.fov_shift)
-            if G is None:
-                G, g = Gf, gf
-            else:
-                G, g = np.vstack((G, Gf)), np.concatenate((g, gf))
+        try:
+            terms = barrier_terms(state, self.radius_model, self.obstacle_drift) if spec.needs_terms else None
+            G, g, block = spec.certificate(self, state, terms)
+            if self.fov:
+                if terms is None:
+                    Gf, gf = fov_rows(state, self.gamma, self.fov_shift)
+                else:  # reuse the features' interaction matrices
+                    Gf, gf = _fov_from_L(state, terms.L, self.gamma, self.fov_shift)
+                if G is None:
+                    G, g = Gf, gf
+                else:
+                    G, g = np.vstack((G, Gf)), np.concatenate((g, gf))
+        except (OverflowError, ZeroDivisionError, FloatingPointError) as e:
+            raise InputError(
+                f"the certificate data of mode {self.mode!r} cannot be computed at this state ({e}): "
+                f"{_state_magnitudes(state)}"
+            ) from e
         return G, g, block
 
     def project(self, state: ImageState, v_ref) -> FilterResult:
@@ -222,8 +330,9 @@ class SafetyFilter:
 
         Raises:
             InputError: (a ``ValueError``) if ``v_ref`` is not 6 finite numbers,
-                ``state`` is not an :class:`ImageState`, or drift is requested and the
-                state carries none.
+                ``state`` is not an :class:`ImageState`, drift is requested and the
+                state carries none, or the certificate data at ``state`` are not finite
+                (the message names the array and the state's extreme values).
         """
         t0 = perf_counter()
         v = np.array(v_ref, dtype=float)
@@ -237,20 +346,24 @@ class SafetyFilter:
             raise InputError(f"state must be an ImageState, got {type(state).__name__}")
         if self.obstacle_drift and not state.has_drift:
             raise InputError("obstacle_drift=True but the ImageState carries no obstacle drift")
-        if self.mode == "none":
+        if self.spec.certificate is None:
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, "none")
         G, g, block = self.constraints(state)
         ub = self._ub
         # The solver checks the box-clipped reference first (exact fast path, no
         # iterations): a safe ``v_ref`` comes back unchanged with ``iterations == 0``.
         res = _project(v, self._lb, ub, G, g, block, tol=self.tol)
+        if res.status == "bad_data":
+            raise InputError(f"{nonfinite_message(G, g, block)} (mode {self.mode!r}; {_state_magnitudes(state)})")
         if res.iterations == 0 and res.feasible and np.array_equal(res.twist, v):
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
         twist = res.twist
         feasible = res.feasible
+        status = res.status
         if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot, and say so
             twist = np.clip(np.nan_to_num(twist), self._lb, ub)
             feasible = False
+            status = "numerical"
         return FilterResult(
             twist=twist,
             feasible=feasible,
@@ -261,4 +374,16 @@ class SafetyFilter:
             iterations=res.iterations,
             mode=self.mode,
             kkt_residual=res.kkt_residual,
+            status=status,
+            qp_iterations=res.qp_iterations,
         )
+
+
+def _state_magnitudes(state: ImageState) -> str:
+    """The state's extreme values, for error messages."""
+    return (
+        f"max |features| = {np.abs(state.features).max():.3g}, depths in [{state.depths.min():.3g}, "
+        f"{state.depths.max():.3g}], obstacle_depth = {state.obstacle_depth:.3g}, "
+        f"obstacle_radius = {state.obstacle_radius:.3g}, "
+        f"max |obstacle_center| = {np.abs(state.obstacle_center).max():.3g}"
+    )

@@ -50,18 +50,67 @@ from dataclasses import dataclass
 import numpy as np
 
 from safety import _kernels
+from safety.constraints import NO_BLOCK as _NO_BLOCK
+from safety.exceptions import ConfigError, InputError
+
+#: ``status`` of a projection, by the kernels' code (:mod:`safety._kernels`).
+STATUS_NAMES = {
+    _kernels.OPTIMAL: "optimal",
+    _kernels.INFEASIBLE: "infeasible",
+    _kernels.ITERATION_LIMIT: "iteration_limit",
+    _kernels.NUMERICAL_FAILURE: "numerical",
+    _kernels.FALLBACK: "fallback",
+}
+
+#: ``status`` of :func:`solve_qp`, by the kernel's code.
+QP_STATUS_NAMES = {
+    _kernels.QP_OPTIMAL: "optimal",
+    _kernels.QP_INFEASIBLE_SET: "infeasible",
+    _kernels.QP_ITERATION_LIMIT: "iteration_limit",
+    _kernels.QP_NUMERICAL: "numerical",
+}
+
+#: Names of the constraint arrays, by the index :func:`safety._kernels.data_finite` returns.
+DATA_NAMES = (
+    "G (linear rows)", "g (linear bounds)", "A (quadratic term)", "q (linear term)", "c (constant term)",
+    "P (affine maps)", "p (affine offsets)", "alpha (norm weights)", "the block's scalars gamma/radius/eps2",
+)
+
+#: Largest solver tolerance accepted. ``tol`` bounds the violation a "feasible" answer may
+#: have, in each constraint's own units: CBC rows are ``dh/dt + gamma h`` with ``h`` in
+#: squared normalized image units, so at gamma = 1 a violation of 1e-6 is a barrier deficit
+#: of 1e-6, a distance deficit of ``1e-6 / (2 R_n)`` (about 1e-5 normalized, 0.01 px at
+#: f = 800 and R_n = 0.05), far below any measurement noise; FoV rows are in
+#: ``gamma x`` normalized units (1e-6 ~ 1e-3 px). Larger values stop SQP early with a
+#: visibly violating twist (0.02 at ``tol = 1``) and are refused.
+TOL_MAX = 1e-6
+#: Smallest solver tolerance accepted: below it the stopping tests compare numbers under the
+#: rounding of the constraint values (~1e-16 of terms up to ~1e2) and rarely pass.
+TOL_MIN = 1e-14
+#: Per-solve SQP iterations accepted by :func:`project` (``max_iter``).
+MAX_ITER_RANGE = (1, 1000)
+#: Slack weights accepted by :func:`project`.
+SLACK_WEIGHT_RANGE = (1e2, 1e12)
+#: Work budget of one projection, over every solve it needs (first solve, slack problem,
+#: relaxed solves of phase 2): SQP iterations and active-set steps. The compiled kernels
+#: cannot be interrupted, so this is what bounds the time of one call whatever the input;
+#: the largest totals measured on random states are in docs/SHIELD.md ("Limits").
+MAX_SQP_TOTAL = 1500
+MAX_QP_TOTAL = 6000
 
 
 @dataclass(frozen=True)
 class QPResult:
     """Result of :func:`solve_qp`: ``x``, multipliers ``lam`` (one per row of ``C``),
-    ``active`` row indices, ``feasible`` and the number of ``iterations``."""
+    ``active`` row indices, ``feasible``, the number of ``iterations`` and ``status``
+    (``"optimal"``, ``"infeasible"``: proved, ``"iteration_limit"`` or ``"numerical"``)."""
 
     x: np.ndarray
     lam: np.ndarray
     active: tuple
     feasible: bool
     iterations: int
+    status: str = "optimal"
 
 
 def solve_qp(
@@ -76,22 +125,38 @@ def solve_qp(
         b: ``(p,)`` lower bounds.
         guess: a predicted active set (e.g. the previous SQP iteration's). The
             equality-constrained QP on it is solved first, ``x = x0 + H^-1 N lam`` with
-            ``(N^T H^-1 N) lam = b_A - N^T x0``, dropping the most negative multiplier until
+            ``(N^T H^-1 N) lam = b_A - N x0``, dropping the most negative multiplier until
             all are ``>= 0``; if every other row holds, that is the solution (KKT
             conditions), otherwise the dual method continues from that dual-feasible point.
+        max_iter: cap on active-set steps (adds and drops), ``>= 1``.
 
     Returns:
         :class:`QPResult`. When ``feasible`` is False, ``x`` is the last (optimal for the
-        active subset) iterate and the problem has no solution.
+        active subset) iterate; only ``status == "infeasible"`` proves that the problem has
+        no solution.
+
+    Raises:
+        InputError: (a ``ValueError``) on wrong shapes or non-finite data.
+        ConfigError: if ``max_iter < 1`` or a guessed index is out of range.
     """
+    Hinv = np.ascontiguousarray(Hinv, dtype=np.float64)
+    q = np.ascontiguousarray(q, dtype=np.float64)
     C = np.ascontiguousarray(C, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    n = q.shape[0] if q.ndim == 1 else -1
+    if q.ndim != 1 or Hinv.shape != (n, n) or C.ndim != 2 or C.shape[1] != n or b.shape != (C.shape[0],):
+        raise InputError(f"need Hinv (n, n), q (n,), C (p, n), b (p,); got {Hinv.shape}, {q.shape}, {C.shape}, {b.shape}")
+    for name, arr in (("Hinv", Hinv), ("q", q), ("C", C), ("b", b)):
+        if not np.isfinite(arr).all():
+            raise InputError(f"{name} must be finite, got {arr!r}")
+    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
+        raise ConfigError(f"max_iter must be an integer >= 1, got {max_iter!r}")
     guess = tuple(dict.fromkeys(int(i) for i in guess))  # without repeats, order kept
+    if any(not 0 <= i < C.shape[0] for i in guess):
+        raise ConfigError(f"guess indices must lie in [0, {C.shape[0]}), got {guess!r}")
     guess_arr = np.array(guess, dtype=np.int64) if len(guess) else _NO_GUESS
-    x, lam, act, nact, feasible, iters = _kernels.gi_qp(
-        np.ascontiguousarray(Hinv, dtype=np.float64), np.ascontiguousarray(q, dtype=np.float64),
-        C, np.ascontiguousarray(b, dtype=np.float64), guess_arr, len(guess), int(max_iter),
-    )
-    return QPResult(x, lam, tuple(act[:nact].tolist()), bool(feasible), int(iters))
+    x, lam, act, nact, feasible, iters, status = _kernels.gi_qp(Hinv, q, C, b, guess_arr, len(guess), int(max_iter))
+    return QPResult(x, lam, tuple(act[:nact].tolist()), bool(feasible), int(iters), QP_STATUS_NAMES[int(status)])
 
 
 @dataclass(frozen=True)
@@ -101,7 +166,22 @@ class ProjectionResult:
     ``multipliers`` are those of the certificate rows (linear rows first, then the
     nonlinear block), ``box_multipliers`` those of ``V >= lb`` and ``-V >= -ub``.
     ``iterations`` counts SQP iterations (active-set steps for linear rows only) over
-    every solve the projection needed, the slack problem's included.
+    every solve the projection needed, the slack problem's included; ``qp_iterations`` the
+    active-set steps of every QP. ``status`` says why the result is what it is:
+
+    * ``"optimal"``: ``feasible``; the exact projection (``max_violation <= tol``);
+    * ``"infeasible"``: no twist in the box satisfies every certificate; the
+      least-violation twist (``slack`` its violation);
+    * ``"iteration_limit"``: a solve of the least-violation search reached its cap (per
+      solve, or the projection's budget :data:`MAX_SQP_TOTAL` / :data:`MAX_QP_TOTAL`);
+      the least violating twist found, not certified least-violating;
+    * ``"numerical"``: a solve met non-finite values (e.g. coefficients so large that their
+      products overflow) or a failed factorisation; the least violating twist found;
+    * ``"fallback"``: no candidate twist had a finite violation; the zero twist clipped to
+      the box (docs/SHIELD.md, "Limits").
+
+    Every status but ``"optimal"`` comes with ``feasible=False``; the twist is always
+    finite and inside the box.
     """
 
     twist: np.ndarray
@@ -112,6 +192,8 @@ class ProjectionResult:
     max_violation: float
     multipliers: np.ndarray
     box_multipliers: np.ndarray
+    status: str = "optimal"
+    qp_iterations: int = 0
 
 
 def project(
@@ -129,13 +211,13 @@ def project(
 
     Args:
         v_ref: ``(6,)`` reference twist.
-        lb, ub: ``(6,)`` box, ``lb < 0 < ub``.
+        lb, ub: ``(6,)`` box, ``lb < ub``.
         G, g: linear rows (or None).
         block: a nonlinear block of :mod:`safety.constraints` (or None).
         tol: stopping tolerance on the constraint violation (constraint units) and on the
-            KKT stationarity residual.
-        max_iter: SQP iterations per solve.
-        slack_weight: ``W`` of the slack problem.
+            KKT stationarity residual, in ``[TOL_MIN, TOL_MAX]``.
+        max_iter: SQP iterations per solve, in :data:`MAX_ITER_RANGE`.
+        slack_weight: ``W`` of the slack problem, in :data:`SLACK_WEIGHT_RANGE`.
 
     Returns the exact minimiser with ``feasible=True``, or, when the constraints cannot all
     hold inside the box, the least-violating twist with ``feasible=False`` and ``slack`` its
@@ -143,12 +225,16 @@ def project(
     achievable violation ``t`` (to ``O(1/W)``), then the problem with every certificate
     relaxed by ``t`` gives the closest twist to ``v_ref`` that achieves it (a
     well-conditioned solve, unlike the slack problem's: its rows differ from each other
-    only by ``1/W`` in the metric ``H^-1``). Never raises on a well-formed problem, never
-    returns NaN.
+    only by ``1/W`` in the metric ``H^-1``). ``feasible=True`` only when the returned
+    twist's violation, recomputed after the last solve, is ``<= tol``. Never returns NaN,
+    never runs past the work budget (``status`` says why a result is not optimal).
 
     Raises:
-        ValueError: if ``v_ref``, ``lb`` or ``ub`` is not 6 finite numbers, ``lb >= ub``
-            somewhere, ``G``/``g`` have the wrong shapes, or a setting is out of range.
+        InputError: (a ``ValueError``) if ``v_ref``, ``lb`` or ``ub`` is not 6 finite
+            numbers, ``lb >= ub`` somewhere, ``G``/``g`` have the wrong shapes or any
+            constraint coefficient is not finite (the message names the array).
+        ConfigError: (a ``ValueError``) if ``tol``, ``max_iter`` or ``slack_weight`` is out
+            of range.
 
     Fast path (exact, not an approximation): if the box-clipped reference satisfies every
     certificate it is the minimiser (the projection onto the box is separable and the
@@ -158,31 +244,77 @@ def project(
     lb = _vec6("lb", lb)
     ub = _vec6("ub", ub)
     if not (lb < ub).all():
-        raise ValueError(f"need lb < ub, got lb={lb!r}, ub={ub!r}")
-    if not (tol > 0.0 and max_iter >= 1 and slack_weight > 0.0):
-        raise ValueError(f"need tol > 0, max_iter >= 1, slack_weight > 0; got {tol!r}, {max_iter!r}, {slack_weight!r}")
-    if G is not None and G.shape[0]:
+        raise InputError(f"need lb < ub, got lb={lb!r}, ub={ub!r}")
+    tol = check_tol(tol)
+    if not (isinstance(max_iter, (int, np.integer)) and MAX_ITER_RANGE[0] <= max_iter <= MAX_ITER_RANGE[1]):
+        raise ConfigError(f"max_iter must be an integer in {list(MAX_ITER_RANGE)}, got {max_iter!r}")
+    slack_weight = float(slack_weight)
+    if not SLACK_WEIGHT_RANGE[0] <= slack_weight <= SLACK_WEIGHT_RANGE[1]:
+        raise ConfigError(f"slack_weight must lie in {list(SLACK_WEIGHT_RANGE)}, got {slack_weight!r}")
+    if G is not None and np.shape(G)[0]:
         G = np.ascontiguousarray(G, dtype=np.float64)
         g = np.ascontiguousarray(g, dtype=np.float64)
         if G.ndim != 2 or G.shape[1] != 6 or g.shape != (G.shape[0],):
-            raise ValueError(f"need G (k, 6) and g (k,), got {G.shape} and {g.shape}")
-    return project_unchecked(v_ref, lb, ub, G, g, block, float(tol), int(max_iter), float(slack_weight))
+            raise InputError(f"need G (k, 6) and g (k,), got {G.shape} and {g.shape}")
+    res = project_unchecked(v_ref, lb, ub, G, g, block, tol, int(max_iter), slack_weight)
+    if res.status == "bad_data":
+        raise InputError(nonfinite_message(G, g, block))
+    return res
+
+
+def check_tol(tol) -> float:
+    """``tol`` as a float in ``[TOL_MIN, TOL_MAX]``; :class:`ConfigError` naming it otherwise."""
+    try:
+        out = float(tol)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"tol must be a number in [{TOL_MIN}, {TOL_MAX}], got {tol!r}") from e
+    if not TOL_MIN <= out <= TOL_MAX:  # (False for NaN)
+        raise ConfigError(
+            f"tol must lie in [{TOL_MIN}, {TOL_MAX}] (a larger one lets 'feasible' twists violate the "
+            f"certificates visibly), got {tol!r}"
+        )
+    return out
+
+
+def nonfinite_message(G, g, block) -> str:
+    """Which constraint array is not finite, for the :class:`InputError` of a bad state."""
+    kb = _NO_BLOCK if block is None else block.kernel
+    Ga, ga = (_NO_G, _NO_g) if G is None or np.shape(G)[0] == 0 else (np.asarray(G, float), np.asarray(g, float))
+    idx = int(_kernels.data_finite(np.ascontiguousarray(Ga), np.ascontiguousarray(ga), kb))
+    name = DATA_NAMES[idx] if idx >= 0 else "?"
+    arrays = (Ga, ga, kb.A, kb.q, kb.c, kb.P, kb.p, kb.alpha, np.array([kb.gamma, kb.radius, kb.eps2]))
+    bad = arrays[idx] if idx >= 0 else np.zeros(0)
+    where = np.argwhere(~np.isfinite(bad))
+    first = tuple(where[0].tolist()) if where.size else ()
+    value = bad[first] if where.size else float("nan")
+    return (
+        f"the certificate data are not finite: {name} has {len(where)} non-finite entries "
+        f"(first at index {first}: {value!r}); the state's magnitudes overflow the constraint "
+        f"coefficients"
+    )
 
 
 def project_unchecked(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_weight=1e8) -> ProjectionResult:
     """:func:`project` without the input checks, for callers that guarantee them
-    (:class:`~safety.filter.SafetyFilter` validates ``v_ref`` and owns the box): float64
-    C-contiguous ``(6,)`` vectors, ``lb < ub``, ``G (k, 6)`` / ``g (k,)`` or None."""
+    (:class:`~safety.filter.SafetyFilter` validates ``v_ref``, ``tol`` and owns the box):
+    float64 C-contiguous ``(6,)`` vectors, ``lb < ub``, ``G (k, 6)`` / ``g (k,)`` or None.
+
+    Non-finite constraint data are still detected (in the kernel, before any solve): the
+    result then has ``status == "bad_data"``, ``feasible=False`` and the fallback twist,
+    and the caller raises (see :func:`nonfinite_message`)."""
     if G is None or G.shape[0] == 0:
         G, g = _NO_G, _NO_g
     else:  # (a no-op for the filter's arrays; another layout would compile a second version)
         G = np.ascontiguousarray(G, dtype=np.float64)
         g = np.ascontiguousarray(g, dtype=np.float64)
-    data = _NO_BLOCK if block is None else block.kernel_data
-    V, feasible, slack, iters, kkt, viol, mult, box = _kernels.project(
-        v_ref, lb, ub, G, g, *data, float(tol), int(max_iter), float(slack_weight)
+    kb = _NO_BLOCK if block is None else block.kernel
+    V, feasible, slack, iters, kkt, viol, mult, box, status, qp_iters = _kernels.project(
+        v_ref, lb, ub, G, g, kb, float(tol), int(max_iter), float(slack_weight), MAX_SQP_TOTAL, MAX_QP_TOTAL
     )
-    return ProjectionResult(V, bool(feasible), float(slack), int(iters), float(kkt), float(viol), mult, box)
+    name = "bad_data" if status == _kernels.BAD_DATA else STATUS_NAMES[status]
+    return ProjectionResult(
+        V, bool(feasible), float(slack), int(iters), float(kkt), float(viol), mult, box, name, int(qp_iters)
+    )
 
 
 def warmup() -> None:
@@ -200,14 +332,10 @@ def warmup() -> None:
 def _vec6(name: str, x) -> np.ndarray:
     x = np.ascontiguousarray(x, dtype=np.float64)
     if x.shape != (6,) or not np.isfinite(x).all():
-        raise ValueError(f"{name} must be 6 finite numbers, got {x!r}")
+        raise InputError(f"{name} must be 6 finite numbers, got {x!r}")
     return x
 
 
 _NO_GUESS = np.zeros(1, dtype=np.int64)
 _NO_G = np.zeros((0, 6))
 _NO_g = np.zeros(0)
-_NO_BLOCK = (
-    -1, np.zeros((0, 6, 6)), np.zeros((0, 6)), np.zeros(0), np.zeros((0, 1, 1, 6)), np.zeros((0, 1, 1)),
-    np.zeros((0, 1)), 0.0, 0.0,
-)
