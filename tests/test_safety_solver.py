@@ -232,7 +232,17 @@ def test_paper_configuration_keywords():
     from safety import confidence_halfwidth
 
     assert filt.halfwidth == pytest.approx(confidence_halfwidth(sigma, np.sqrt(2) * s))
-    assert "robust" in "prcbc_robust" and any("tight" in m for m in FILTER_MODES)
+    # every mode the docs name is offered, and each is served by its own block kind
+    assert FILTER_MODES == ("none", "cbc", "prcbc", "prcbc_tight", "prcbc_robust")
+    st = random_state(np.random.default_rng(1))
+    kinds = {}
+    for mode in FILTER_MODES:
+        G, g, block = SafetyFilter(mode=mode, noise_std=s, fov=False).constraints(st)
+        kinds[mode] = (G is not None, type(block).__name__)
+    assert kinds == {
+        "none": (False, "NoneType"), "cbc": (True, "NoneType"), "prcbc": (False, "QuadraticBlock"),
+        "prcbc_tight": (False, "HuberBlock"), "prcbc_robust": (False, "NormSumBlock"),
+    }
 
 
 def test_none_mode_passes_through():
@@ -300,16 +310,15 @@ def test_compiled_block_evaluation_matches_numpy_blocks(mode, radius_model):
     for _ in range(25):
         st = _with_drift(random_state(rng), rng)
         _, _, block = filt.constraints(st)
-        kind, A3, Bq, c1, P4, p3, al, s1, s2 = block.kernel_data
         V = rng.uniform(-1.0, 1.0, 6) * VMAX
         lam = rng.uniform(0.0, 2.0, block.count) * (rng.random(block.count) < 0.7)
         f, J = np.empty(block.count), np.empty((block.count, 6))
-        _kernels.block_eval(kind, V, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+        _kernels.block_eval(block.kernel, V, f, J)
         f_ref, J_ref = block.evaluate(V)
         np.testing.assert_allclose(f, f_ref, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(J, J_ref, rtol=1e-12, atol=1e-14)
         H = np.zeros((6, 6))
-        _kernels.block_curvature(kind, V, lam, A3, P4, p3, al, s1, s2, H)
+        _kernels.block_curvature(block.kernel, V, lam, H)
         np.testing.assert_allclose(H, block.curvature(lam), rtol=1e-10, atol=1e-12)
 
 
