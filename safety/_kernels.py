@@ -80,6 +80,7 @@ QP_OPTIMAL = 0
 QP_INFEASIBLE_SET = 1
 QP_ITERATION_LIMIT = 2
 QP_NUMERICAL = 3
+QP_INACCURATE = 4  # the final row check failed: rounding in nearly dependent rows, not NaN
 
 # status codes of project (names in safety.solver.STATUS_NAMES)
 OPTIMAL = 0  #: feasible: the exact projection (or the reference itself)
@@ -183,8 +184,9 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
     are the active row indices in the order they were added, ``status`` one of
     ``QP_OPTIMAL``, ``QP_INFEASIBLE_SET`` (no step can reduce a violation: a proof),
     ``QP_ITERATION_LIMIT`` (``max_iter`` active-set steps, counted in the inner
-    add/drop loop too) and ``QP_NUMERICAL`` (a NaN step or residual, a failed
-    factorisation or a final row check that fails). Only ``QP_OPTIMAL`` is feasible.
+    add/drop loop too), ``QP_NUMERICAL`` (a NaN step or residual, a failed
+    factorisation) and ``QP_INACCURATE`` (the final check of every row failed: rounding
+    in nearly dependent rows). Only ``QP_OPTIMAL`` is feasible.
     See :func:`safety.solver.solve_qp`.
     """
     nc, n = C.shape
@@ -411,7 +413,7 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
             acc += C[row, i] * x[i]
             mag += abs(C[row, i] * x[i])
         if not acc >= -1e-9 * mag:
-            return x, lam, active, k, False, iters, QP_NUMERICAL  # never claim success
+            return x, lam, active, k, False, iters, QP_INACCURATE  # never claim success
     return x, lam, active, k, True, iters, QP_OPTIMAL
 
 
@@ -996,7 +998,6 @@ def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, gue
                     kkt = abs(acc) if acc == acc else _BIG
             if kkt <= tol * (1.0 + gmax):
                 return CONVERGED, z, lam, it, kkt, guess, ng, lam_nl
-    wk[WK_FLAGS] |= FLAG_CAP
     return MAX_ITER, z, lam, max_iter, _BIG, guess, ng, lam_nl
 
 

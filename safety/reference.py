@@ -18,9 +18,11 @@ it covers every mode, with or without FoV rows, either radius model and obstacle
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import numpy as np
 
-from safety.filter import SafetyFilter
+from safety.filter import MODES, SafetyFilter
 from safety.barriers import (  # noqa: I001
     ROBUST_NORM_EPS,
     ImageState,
@@ -46,8 +48,9 @@ CLARABEL_TIGHT = {
 }
 
 
-#: Modes :class:`DPPProjector` builds (every mode the filter solves).
-_DPP_MODES = ("cbc", "prcbc", "prcbc_tight", "prcbc_robust")
+#: Modes :class:`DPPProjector` builds (every mode the filter solves: those of
+#: :data:`safety.filter.MODES` with a ``cvxpy_form``).
+_DPP_MODES = tuple(name for name, spec in MODES.items() if spec.cvxpy_form is not None)
 
 #: Norm terms per feature in :func:`safety.barriers.robust_coefficients`.
 _ROBUST_TERMS = 5
@@ -61,34 +64,45 @@ def _cp():
     return cp
 
 
-def _constraints(cp, V, filt: SafetyFilter, state: ImageState):
-    mode = filt.mode
-    cons = [V <= filt.v_max, V >= -filt.v_max]
+def _rebuild_cbc(cp, V, filt: SafetyFilter, state: ImageState):
+    G, g = _cbc_from_terms(barrier_terms(state, filt.radius_model, filt.obstacle_drift), filt.gamma)
+    return [G @ V >= g]
+
+
+def _rebuild_prcbc(cp, V, filt: SafetyFilter, state: ImageState):
     t = barrier_terms(state, filt.radius_model, filt.obstacle_drift)
-    if mode == "cbc":
-        G, g = _cbc_from_terms(t, filt.gamma)
-        cons.append(G @ V >= g)
-    elif mode == "prcbc":
-        _, b, c = _prcbc_from_terms(t, filt.gamma, filt.halfwidth)
-        for i in range(c.shape[0]):
-            cons.append(cp.sum_squares(t.DL[i] @ V) / filt.gamma**2 + b[i] @ V + c[i] <= 0)
-    elif mode == "prcbc_tight":
-        tc = tight_coefficients(state, filt.gamma, filt.tight_radius, filt.radius_model, filt.obstacle_drift)
-        for i in range(tc.c0.shape[0]):
-            p = cp.Variable(2)
-            qv = cp.Variable(2)
-            u = tc.P[i] @ V + tc.p[i]
-            cons += [p + qv == u, cp.sum_squares(p) / tc.gamma + 2.0 * tc.r * cp.norm(qv) <= tc.q[i] @ V + tc.c0[i]]
-    elif mode == "prcbc_robust":
-        rc = robust_coefficients(state, filt.gamma, filt.robust_radius, filt.radius_model, filt.obstacle_drift)
-        for i in range(rc.c0.shape[0]):
-            terms = [
-                rc.alpha[i, k] * cp.norm(cp.hstack([rc.M[i, k] @ V + rc.n[i, k], np.array([rc.eps])]))
-                for k in range(rc.alpha.shape[1])
-            ]
-            cons.append(rc.q[i] @ V + rc.c0[i] >= sum(terms))
-    else:
-        raise ValueError(f"no reference for mode {mode!r}")
+    _, b, c = _prcbc_from_terms(t, filt.gamma, filt.halfwidth)
+    return [cp.sum_squares(t.DL[i] @ V) / filt.gamma**2 + b[i] @ V + c[i] <= 0 for i in range(c.shape[0])]
+
+
+def _rebuild_tight(cp, V, filt: SafetyFilter, state: ImageState):
+    tc = tight_coefficients(state, filt.gamma, filt.tight_radius, filt.radius_model, filt.obstacle_drift)
+    cons = []
+    for i in range(tc.c0.shape[0]):
+        p = cp.Variable(2)
+        qv = cp.Variable(2)
+        u = tc.P[i] @ V + tc.p[i]
+        cons += [p + qv == u, cp.sum_squares(p) / tc.gamma + 2.0 * tc.r * cp.norm(qv) <= tc.q[i] @ V + tc.c0[i]]
+    return cons
+
+
+def _rebuild_robust(cp, V, filt: SafetyFilter, state: ImageState):
+    rc = robust_coefficients(state, filt.gamma, filt.robust_radius, filt.radius_model, filt.obstacle_drift)
+    cons = []
+    for i in range(rc.c0.shape[0]):
+        terms = [
+            rc.alpha[i, k] * cp.norm(cp.hstack([rc.M[i, k] @ V + rc.n[i, k], np.array([rc.eps])]))
+            for k in range(rc.alpha.shape[1])
+        ]
+        cons.append(rc.q[i] @ V + rc.c0[i] >= sum(terms))
+    return cons
+
+
+def _constraints(cp, V, filt: SafetyFilter, state: ImageState):
+    key = MODES[filt.mode].cvxpy_form
+    if key is None:
+        raise ValueError(f"no reference for mode {filt.mode!r}")
+    cons = [V <= filt.v_max, V >= -filt.v_max] + _FORMS[key].rebuild(cp, V, filt, state)
     if filt.fov:
         G, g = fov_rows(state, filt.gamma, filt.fov_shift)
         cons.append(G @ V >= g)
@@ -151,45 +165,10 @@ class DPPProjector:
         self.cp = cp
         self.filt = filt
         self.num_features = m
+        self._form = _FORMS[MODES[mode].cvxpy_form]
         V = self.V = cp.Variable(6)
         self.v_ref = cp.Parameter(6)
-        cons = [V <= filt.v_max, V >= -filt.v_max]
-        if mode == "cbc":
-            self.G = cp.Parameter((m, 6))
-            self.g = cp.Parameter(m)
-            cons.append(self.G @ V >= self.g)
-        elif mode == "prcbc":
-            self.P = [cp.Parameter((2, 6)) for _ in range(m)]
-            self.b = cp.Parameter((m, 6))
-            self.c = cp.Parameter(m)
-            for i in range(m):
-                cons.append(cp.sum_squares(self.P[i] @ V) + self.b[i] @ V + self.c[i] <= 0)
-        elif mode == "prcbc_tight":
-            gamma, r = filt.gamma, filt.tight_radius
-            self.P = [cp.Parameter((2, 6)) for _ in range(m)]
-            self.p = cp.Parameter((m, 2))
-            self.q = cp.Parameter((m, 6))
-            self.c0 = cp.Parameter(m)
-            for i in range(m):
-                pv = cp.Variable(2)
-                qv = cp.Variable(2)
-                cons += [
-                    pv + qv == self.P[i] @ V + self.p[i],
-                    cp.sum_squares(pv) / gamma + 2.0 * r * cp.norm(qv) <= self.q[i] @ V + self.c0[i],
-                ]
-        else:  # prcbc_robust
-            K = _ROBUST_TERMS
-            eps = np.array([ROBUST_NORM_EPS])
-            self.M = [[cp.Parameter((4, 6)) for _ in range(K)] for _ in range(m)]
-            self.n = [[cp.Parameter(4) for _ in range(K)] for _ in range(m)]
-            self.alpha = cp.Parameter((m, K), nonneg=True)
-            self.q = cp.Parameter((m, 6))
-            self.c0 = cp.Parameter(m)
-            s = cp.Variable((m, K))
-            for i in range(m):
-                for k in range(K):
-                    cons.append(cp.norm(cp.hstack([self.M[i][k] @ V + self.n[i][k], eps])) <= s[i, k])
-                cons.append(self.q[i] @ V + self.c0[i] >= self.alpha[i] @ s[i])
+        cons = [V <= filt.v_max, V >= -filt.v_max] + self._form.dpp_build(self, cp, V, filt, m)
         if filt.fov:
             self.G_fov = cp.Parameter((4 * m, 6))
             self.g_fov = cp.Parameter(4 * m)
@@ -204,38 +183,7 @@ class DPPProjector:
         if state.num_features != m:
             raise ValueError(f"this DPPProjector was built for {m} features, the state has {state.num_features}")
         self.v_ref.value = np.asarray(v_ref, float).reshape(6)
-        mode = f.mode
-        if mode == "cbc":
-            G, g = _cbc_from_terms(barrier_terms(state, f.radius_model, f.obstacle_drift), f.gamma)
-            self.G.value = G
-            self.g.value = g
-        elif mode == "prcbc":
-            t = barrier_terms(state, f.radius_model, f.obstacle_drift)
-            _, b, c = _prcbc_from_terms(t, f.gamma, f.halfwidth)
-            for i in range(m):
-                self.P[i].value = t.DL[i] / f.gamma
-            self.b.value = b
-            self.c.value = c
-        elif mode == "prcbc_tight":
-            tc = tight_coefficients(state, f.gamma, f.tight_radius, f.radius_model, f.obstacle_drift)
-            for i in range(m):
-                self.P[i].value = tc.P[i]
-            self.p.value = tc.p
-            self.q.value = tc.q
-            self.c0.value = tc.c0
-        else:
-            rc = robust_coefficients(state, f.gamma, f.robust_radius, f.radius_model, f.obstacle_drift)
-            if rc.alpha.shape[1] != _ROBUST_TERMS:
-                raise ValueError(f"expected {_ROBUST_TERMS} robust terms per feature, got {rc.alpha.shape[1]}")
-            if rc.eps != ROBUST_NORM_EPS:
-                raise ValueError(f"robust eps {rc.eps!r} differs from the {ROBUST_NORM_EPS!r} built in")
-            for i in range(m):
-                for k in range(_ROBUST_TERMS):
-                    self.M[i][k].value = rc.M[i, k]
-                    self.n[i][k].value = rc.n[i, k]
-            self.alpha.value = rc.alpha  # cvxpy rejects a negative value (nonneg=True)
-            self.q.value = rc.q
-            self.c0.value = rc.c0
+        self._form.dpp_set(self, f, state)
         if f.fov:
             Gf, gf = fov_rows(state, f.gamma, f.fov_shift)
             self.G_fov.value = Gf
@@ -252,3 +200,111 @@ class DPPProjector:
         if self.V.value is None:
             return None, self.prob.status
         return np.array(self.V.value), self.prob.status
+
+
+# ----------------------------------------------------------------------------- DPP forms
+# Each builds the mode's parametrised constraints on ``proj`` (a DPPProjector) and writes
+# their values; see the DPPProjector docstring for the forms.
+
+
+def _dpp_build_cbc(proj, cp, V, filt, m):
+    proj.G = cp.Parameter((m, 6))
+    proj.g = cp.Parameter(m)
+    return [proj.G @ V >= proj.g]
+
+
+def _dpp_set_cbc(proj, f, state):
+    G, g = _cbc_from_terms(barrier_terms(state, f.radius_model, f.obstacle_drift), f.gamma)
+    proj.G.value = G
+    proj.g.value = g
+
+
+def _dpp_build_prcbc(proj, cp, V, filt, m):
+    proj.P = [cp.Parameter((2, 6)) for _ in range(m)]
+    proj.b = cp.Parameter((m, 6))
+    proj.c = cp.Parameter(m)
+    return [cp.sum_squares(proj.P[i] @ V) + proj.b[i] @ V + proj.c[i] <= 0 for i in range(m)]
+
+
+def _dpp_set_prcbc(proj, f, state):
+    t = barrier_terms(state, f.radius_model, f.obstacle_drift)
+    _, b, c = _prcbc_from_terms(t, f.gamma, f.halfwidth)
+    for i in range(proj.num_features):
+        proj.P[i].value = t.DL[i] / f.gamma
+    proj.b.value = b
+    proj.c.value = c
+
+
+def _dpp_build_tight(proj, cp, V, filt, m):
+    gamma, r = filt.gamma, filt.tight_radius
+    proj.P = [cp.Parameter((2, 6)) for _ in range(m)]
+    proj.p = cp.Parameter((m, 2))
+    proj.q = cp.Parameter((m, 6))
+    proj.c0 = cp.Parameter(m)
+    cons = []
+    for i in range(m):
+        pv = cp.Variable(2)
+        qv = cp.Variable(2)
+        cons += [
+            pv + qv == proj.P[i] @ V + proj.p[i],
+            cp.sum_squares(pv) / gamma + 2.0 * r * cp.norm(qv) <= proj.q[i] @ V + proj.c0[i],
+        ]
+    return cons
+
+
+def _dpp_set_tight(proj, f, state):
+    tc = tight_coefficients(state, f.gamma, f.tight_radius, f.radius_model, f.obstacle_drift)
+    for i in range(proj.num_features):
+        proj.P[i].value = tc.P[i]
+    proj.p.value = tc.p
+    proj.q.value = tc.q
+    proj.c0.value = tc.c0
+
+
+def _dpp_build_robust(proj, cp, V, filt, m):
+    K = _ROBUST_TERMS
+    eps = np.array([ROBUST_NORM_EPS])
+    proj.M = [[cp.Parameter((4, 6)) for _ in range(K)] for _ in range(m)]
+    proj.n = [[cp.Parameter(4) for _ in range(K)] for _ in range(m)]
+    proj.alpha = cp.Parameter((m, K), nonneg=True)
+    proj.q = cp.Parameter((m, 6))
+    proj.c0 = cp.Parameter(m)
+    s = cp.Variable((m, K))
+    cons = []
+    for i in range(m):
+        for k in range(K):
+            cons.append(cp.norm(cp.hstack([proj.M[i][k] @ V + proj.n[i][k], eps])) <= s[i, k])
+        cons.append(proj.q[i] @ V + proj.c0[i] >= proj.alpha[i] @ s[i])
+    return cons
+
+
+def _dpp_set_robust(proj, f, state):
+    rc = robust_coefficients(state, f.gamma, f.robust_radius, f.radius_model, f.obstacle_drift)
+    if rc.alpha.shape[1] != _ROBUST_TERMS:
+        raise ValueError(f"expected {_ROBUST_TERMS} robust terms per feature, got {rc.alpha.shape[1]}")
+    if rc.eps != ROBUST_NORM_EPS:
+        raise ValueError(f"robust eps {rc.eps!r} differs from the {ROBUST_NORM_EPS!r} built in")
+    for i in range(proj.num_features):
+        for k in range(_ROBUST_TERMS):
+            proj.M[i][k].value = rc.M[i, k]
+            proj.n[i][k].value = rc.n[i, k]
+    proj.alpha.value = rc.alpha  # cvxpy rejects a negative value (nonneg=True)
+    proj.q.value = rc.q
+    proj.c0.value = rc.c0
+
+
+class _Form(NamedTuple):
+    """A mode's cvxpy formulation: the rebuilt constraints, the DPP build and its update."""
+
+    rebuild: Callable
+    dpp_build: Callable
+    dpp_set: Callable
+
+
+#: cvxpy formulations by the ``cvxpy_form`` key of :data:`safety.filter.MODES`.
+_FORMS = {
+    "cbc": _Form(_rebuild_cbc, _dpp_build_cbc, _dpp_set_cbc),
+    "prcbc": _Form(_rebuild_prcbc, _dpp_build_prcbc, _dpp_set_prcbc),
+    "prcbc_tight": _Form(_rebuild_tight, _dpp_build_tight, _dpp_set_tight),
+    "prcbc_robust": _Form(_rebuild_robust, _dpp_build_robust, _dpp_set_robust),
+}

@@ -68,6 +68,7 @@ QP_STATUS_NAMES = {
     _kernels.QP_INFEASIBLE_SET: "infeasible",
     _kernels.QP_ITERATION_LIMIT: "iteration_limit",
     _kernels.QP_NUMERICAL: "numerical",
+    _kernels.QP_INACCURATE: "inaccurate",
 }
 
 #: Names of the constraint arrays, by the index :func:`safety._kernels.data_finite` returns.
@@ -103,7 +104,8 @@ MAX_QP_TOTAL = 6000
 class QPResult:
     """Result of :func:`solve_qp`: ``x``, multipliers ``lam`` (one per row of ``C``),
     ``active`` row indices, ``feasible``, the number of ``iterations`` and ``status``
-    (``"optimal"``, ``"infeasible"``: proved, ``"iteration_limit"`` or ``"numerical"``)."""
+    (``"optimal"``, ``"infeasible"``: proved, ``"iteration_limit"``, ``"numerical"``: NaN or a
+    failed factorisation, or ``"inaccurate"``: the final check of the rows failed)."""
 
     x: np.ndarray
     lam: np.ndarray
@@ -172,11 +174,13 @@ class ProjectionResult:
     * ``"optimal"``: ``feasible``; the exact projection (``max_violation <= tol``);
     * ``"infeasible"``: no twist in the box satisfies every certificate; the
       least-violation twist (``slack`` its violation);
-    * ``"iteration_limit"``: a solve of the least-violation search reached its cap (per
-      solve, or the projection's budget :data:`MAX_SQP_TOTAL` / :data:`MAX_QP_TOTAL`);
-      the least violating twist found, not certified least-violating;
-    * ``"numerical"``: a solve met non-finite values (e.g. coefficients so large that their
-      products overflow) or a failed factorisation; the least violating twist found;
+    * ``"iteration_limit"``: the projection's work budget (:data:`MAX_SQP_TOTAL` SQP
+      iterations, :data:`MAX_QP_TOTAL` active-set steps) ran out, or a QP reached its own
+      cap, during the least-violation search; the least violating twist found, not
+      certified least-violating (a single SQP solve stopping at ``max_iter`` is normal in
+      that search and is not reported);
+    * ``"numerical"``: the search met non-finite values (e.g. coefficients so large that
+      their products overflow) or a failed factorisation; the least violating twist found;
     * ``"fallback"``: no candidate twist had a finite violation; the zero twist clipped to
       the box (docs/SHIELD.md, "Limits").
 
