@@ -99,6 +99,13 @@ WK_FLAGS = 4  #: bit 1: a cap was reached; bit 2: a numerical failure
 FLAG_CAP = 1
 FLAG_NUMERICAL = 2
 
+#: Work budget of one projection, over every solve it needs (first solve, slack problem,
+#: relaxed solves of phase 2): SQP iterations and active-set steps. The kernels cannot be
+#: interrupted, so this is what bounds the time of one call whatever the input. The largest
+#: totals measured on 400 random states per mode were 1176 and 1255 (robust; docs/SHIELD.md).
+MAX_SQP_TOTAL = 1500
+MAX_QP_TOTAL = 6000
+
 @njit(cache=True, error_model="numpy")
 def _cholesky(a, k):
     """In-place lower Cholesky factor of ``a[:k, :k]``; False if not (numerically) positive
@@ -1019,7 +1026,17 @@ def _final_status(wk):
 
 
 @njit(cache=True, error_model="numpy")
-def project(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total, max_qp_total):
+def project(v_ref, lb, ub, G, g, kind, A, q, c, P, p, alpha, gamma, radius, eps2, tol, max_iter, weight):
+    """:func:`project_block` with the :class:`KernelBlock` given field by field, in the
+    record's order (``*record``; arrays and scalars cross the Python/numba boundary through
+    the dispatcher's fast path, a tuple through its slow generic one, ~5 us), and the
+    budget :data:`MAX_SQP_TOTAL` / :data:`MAX_QP_TOTAL`."""
+    blk = KernelBlock(kind, A, q, c, P, p, alpha, gamma, radius, eps2)
+    return project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, MAX_SQP_TOTAL, MAX_QP_TOTAL)
+
+
+@njit(cache=True, error_model="numpy")
+def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total, max_qp_total):
     """``min ||V - v_ref||^2`` under the linear rows, the block and the box.
 
     Returns ``(V, feasible, slack, iterations, kkt, max_violation, multipliers (kl+m),

@@ -92,12 +92,10 @@ TOL_MIN = 1e-14
 MAX_ITER_RANGE = (1, 1000)
 #: Slack weights accepted by :func:`project`.
 SLACK_WEIGHT_RANGE = (1e2, 1e12)
-#: Work budget of one projection, over every solve it needs (first solve, slack problem,
-#: relaxed solves of phase 2): SQP iterations and active-set steps. The compiled kernels
-#: cannot be interrupted, so this is what bounds the time of one call whatever the input;
-#: the largest totals measured on random states are in docs/SHIELD.md ("Limits").
-MAX_SQP_TOTAL = 1500
-MAX_QP_TOTAL = 6000
+#: Work budget of one projection (SQP iterations and active-set steps over every solve it
+#: needs; defined with the kernels, which cannot be interrupted: see :mod:`safety._kernels`).
+MAX_SQP_TOTAL = _kernels.MAX_SQP_TOTAL
+MAX_QP_TOTAL = _kernels.MAX_QP_TOTAL
 
 
 @dataclass(frozen=True)
@@ -313,7 +311,7 @@ def project_unchecked(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, s
         g = np.ascontiguousarray(g, dtype=np.float64)
     kb = _NO_BLOCK if block is None else block.kernel
     V, feasible, slack, iters, kkt, viol, mult, box, status, qp_iters = _kernels.project(
-        v_ref, lb, ub, G, g, kb, float(tol), int(max_iter), float(slack_weight), MAX_SQP_TOTAL, MAX_QP_TOTAL
+        v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight)
     )
     name = "bad_data" if status == _kernels.BAD_DATA else STATUS_NAMES[status]
     return ProjectionResult(
