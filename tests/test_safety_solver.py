@@ -422,3 +422,185 @@ def test_solve_qp_ignores_repeated_guess_indices():
         if ref.feasible:
             np.testing.assert_allclose(res.x, ref.x, atol=1e-10)
             assert len(set(res.active)) == len(res.active)
+
+
+# ----------------------------------------------------------------------------- issue 11 §1
+
+
+def _overflowing_states(st):
+    """The issue's states: finite fields whose certificate data overflow."""
+    return {
+        "obstacle_radius=1e160": replace(st, obstacle_radius=1e160),
+        "obstacle_depth=1e-160": replace(st, obstacle_depth=1e-160),
+        "obstacle_depth=1e-200": replace(st, obstacle_depth=1e-200),
+        "features~1e155": replace(st, features=st.features * 0.0 + 1e155),
+    }
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+def test_overflowing_state_raises_input_error_never_feasible(mode):
+    """Was: cbc/tight/robust returned v_ref with feasible=True, prcbc raised OverflowError,
+    obstacle_depth=1e-200 ZeroDivisionError."""
+    from safety import InputError, ShieldError
+
+    st = random_state(np.random.default_rng(11))
+    filt = _filter(mode, fov=True)
+    for label, bad in _overflowing_states(st).items():
+        with pytest.raises(InputError) as info:
+            filt.project(bad, np.full(6, 0.05))
+        assert isinstance(info.value, ShieldError) and isinstance(info.value, ValueError)
+        msg = str(info.value)
+        assert ("not finite" in msg and "has" in msg) or "cannot be computed" in msg, (label, msg)
+        assert "obstacle_depth" in msg and "obstacle_radius" in msg, msg  # the state's magnitudes
+
+
+def test_non_finite_data_is_named_by_the_solver():
+    from safety import InputError
+    from safety.solver import project
+
+    G = np.array([[1.0, 0, 0, 0, 0, 0], [0, np.inf, 0, 0, 0, 0]])
+    with pytest.raises(InputError, match=r"G \(linear rows\) has 1 non-finite"):
+        project(np.zeros(6), -np.ones(6), np.ones(6), G, np.zeros(2))
+    with pytest.raises(InputError, match=r"g \(linear bounds\)"):
+        project(np.zeros(6), -np.ones(6), np.ones(6), G[:1], np.array([np.nan]))
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(tol=float("nan")), "tol"), (dict(tol=1.0), "tol"), (dict(tol=float("inf")), "tol"),
+        (dict(tol=0.0), "tol"), (dict(tol=-1e-10), "tol"), (dict(tol=2e-6), "tol"), (dict(tol="a"), "tol"),
+        (dict(gamma=0.0), "gamma"), (dict(gamma=float("inf")), "gamma"), (dict(gamma=1e300), "gamma"),
+        (dict(noise_std=1e300), "noise_std"), (dict(noise_std=-1e-3), "noise_std"),
+        (dict(noise_std=float("nan")), "noise_std"), (dict(confidence=float("nan")), "confidence"),
+        (dict(confidence=1.0 - 1e-17), "confidence"), (dict(confidence=1.0 - 1e-16, noise_std=0.01), "confidence"),
+        (dict(v_max=(1e300,) * 6), "v_max"), (dict(v_max=(0.1,) * 5 + (float("nan"),)), "v_max"),
+    ],
+)
+def test_every_numeric_setting_is_validated(kwargs, name):
+    """Was: tol never validated (tol=nan hung, tol=1 gave feasible=True at violation 0.02),
+    noise_std=1e300 hung in the compiled loop."""
+    from safety import ConfigError
+
+    with pytest.raises(ConfigError, match=name):
+        SafetyFilter(mode="prcbc_tight", fov=True, **kwargs)
+
+
+def test_largest_tolerance_still_means_feasible():
+    """At tol = TOL_MAX a feasible answer violates no certificate by more than tol."""
+    from safety.solver import TOL_MAX
+
+    rng = np.random.default_rng(12)
+    for mode in SOLVED_MODES:
+        filt = SafetyFilter(mode=mode, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX, fov=True, tol=TOL_MAX)
+        for _ in range(40):
+            st = random_state(rng)
+            res = filt.project(st, rng.uniform(-1.2, 1.2, 6) * VMAX)
+            if not res.feasible:
+                assert res.status != "optimal"
+                continue
+            G, g, block = filt.constraints(st)
+            worst = float(np.max(g - G @ res.twist))
+            if block is not None:
+                worst = max(worst, float(np.max(-block.values(res.twist))))
+            assert worst <= TOL_MAX * (1 + 1e-9), (mode, worst)
+
+
+def test_kernel_loops_terminate_and_flag_on_nan_and_overflow():
+    """The compiled loops cannot be interrupted: NaN comparisons must end them. A NaN
+    tolerance (refused by the filter, passed here below it) and a tight block whose
+    ``gamma r^2`` overflows (noise_std=1e300 hung before) come back flagged, in the box."""
+    from safety.barriers import tight_coefficients
+    from safety.constraints import HuberBlock
+    from safety.filter import STATUSES
+    from safety.solver import MAX_QP_TOTAL, MAX_SQP_TOTAL, project_unchecked
+
+    rng = np.random.default_rng(13)
+    filt = _filter("prcbc", fov=True)
+    for _ in range(15):
+        st = random_state(rng)
+        v = rng.uniform(-1.2, 1.2, 6) * VMAX
+        G, g, block = filt.constraints(st)
+        huge = HuberBlock(tight_coefficients(st, 1e4, 1e300))
+        for blk, tol in ((block, float("nan")), (huge, 1e-10)):
+            res = project_unchecked(v, -VMAX, VMAX.copy(), G, g, blk, tol=tol)
+            assert res.status in STATUSES and res.feasible == (res.status == "optimal")
+            assert np.all(np.isfinite(res.twist)) and np.all(np.abs(res.twist) <= VMAX)
+            assert res.iterations <= MAX_SQP_TOTAL and res.qp_iterations <= MAX_QP_TOTAL + MAX_SQP_TOTAL
+            if tol != tol:
+                assert not res.feasible  # nothing converges to a NaN tolerance
+
+
+def test_solve_qp_never_claims_a_nan_row_holds():
+    """Was: gi_qp returned feasible=True with a NaN bound (NaN >= thr is False, so the row
+    never counted as violated); the NaN step could also drive the active count negative."""
+    from safety import _kernels
+
+    C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    b = np.array([1.0, np.nan, 0.5])
+    out = _kernels.gi_qp(np.eye(2), np.zeros(2), C, b, np.zeros(1, dtype=np.int64), 0, 100)
+    assert out[4] is False or out[4] == 0
+    assert out[6] == _kernels.QP_NUMERICAL
+    with pytest.raises(ValueError, match="b must be finite"):
+        solve_qp(np.eye(2), np.zeros(2), C, b)
+
+
+def test_solver_errors_are_shield_errors():
+    """ShieldError is the base of every error the solver and filter raise."""
+    from safety import ConfigError, InputError, ShieldError
+    from safety.solver import project
+
+    G, g = np.array([[1.0, 0, 0, 0, 0, 0]]), np.array([-2.0])
+    ok = dict(v_ref=np.zeros(6), lb=-np.ones(6), ub=np.ones(6), G=G, g=g)
+    for bad, cls in ((dict(v_ref=[np.nan] * 6), InputError), (dict(lb=np.ones(6)), InputError),
+                     (dict(G=np.ones((1, 5))), InputError), (dict(tol=1.0), ConfigError),
+                     (dict(max_iter=0), ConfigError), (dict(slack_weight=0.0), ConfigError)):
+        with pytest.raises(cls) as info:
+            project(**{**ok, **bad})
+        assert isinstance(info.value, ShieldError) and isinstance(info.value, ValueError)
+    with pytest.raises(ShieldError):
+        solve_qp(np.eye(2), np.zeros(2), np.eye(2), -np.ones(2), max_iter=0)
+    with pytest.raises(ShieldError):
+        SafetyFilter(mode="magic")
+
+
+def test_status_is_reported_and_consistent_with_feasible():
+    from safety.filter import STATUSES
+
+    rng = np.random.default_rng(14)
+    seen = set()
+    for mode in SOLVED_MODES:
+        filt = _filter(mode)
+        for _ in range(40):
+            res = filt.project(random_state(rng), rng.uniform(-1.2, 1.2, 6) * VMAX)
+            assert res.status in STATUSES and res.feasible == (res.status == "optimal")
+            assert res.as_info()["status"] == res.status
+            seen.add(res.status)
+    assert {"optimal", "infeasible"} <= seen
+
+
+def test_a_mode_is_added_in_one_place(monkeypatch):
+    """The registry is the only dispatch: a new entry gives a working filter mode and a
+    cvxpy reference (here a copy of CBC under another name)."""
+    from safety import filter as filter_module
+    from safety import reference
+    from safety.filter import MODES, ModeSpec
+
+    assert FILTER_MODES == tuple(MODES)
+    for name, spec in MODES.items():  # every solved mode has its cvxpy form
+        assert (spec.cvxpy_form is None) == (name == "none")
+        if spec.cvxpy_form is not None:
+            assert spec.cvxpy_form in reference._FORMS
+    monkeypatch.setitem(MODES, "cbc_copy", replace(MODES["cbc"], name="cbc_copy"))
+    st = random_state(np.random.default_rng(15))
+    v = np.full(6, 0.3)
+    a = _filter("cbc").project(st, v)
+    b = _filter("cbc_copy").project(st, v)
+    np.testing.assert_array_equal(a.twist, b.twist)
+    assert b.mode == "cbc_copy" and filter_module.MODES["cbc_copy"].certificate is MODES["cbc"].certificate
+    pytest.importorskip("cvxpy")
+    V, status = reference.solve_rebuild(_filter("cbc_copy"), st, v)
+    if status == "optimal" and a.feasible:
+        np.testing.assert_allclose(V, a.twist, atol=1e-6)
+    assert isinstance(MODES["cbc_copy"], ModeSpec)
