@@ -53,8 +53,9 @@ from safety.barriers import (
 )
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
-from safety.solver import check_tol, nonfinite_message
-from safety.solver import project_unchecked as _project
+from safety._kernels import BAD_DATA
+from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
+from safety.solver import project_raw as _project
 
 #: Largest ``gamma`` accepted (1/s): a barrier decay time of 0.1 ms, far faster than any
 #: camera loop; beyond it the certificate data of ordinary states grow without meaning.
@@ -352,30 +353,28 @@ class SafetyFilter:
         ub = self._ub
         # The solver checks the box-clipped reference first (exact fast path, no
         # iterations): a safe ``v_ref`` comes back unchanged with ``iterations == 0``.
-        res = _project(v, self._lb, ub, G, g, block, tol=self.tol)
-        if res.status == "bad_data":
+        twist, feasible, slack, iters, kkt, viol, _, _, code, qp_iters = _project(v, self._lb, ub, G, g, block, self.tol)
+        if code == BAD_DATA:
             raise InputError(f"{nonfinite_message(G, g, block)} (mode {self.mode!r}; {_state_magnitudes(state)})")
-        if res.iterations == 0 and res.feasible and np.array_equal(res.twist, v):
+        if iters == 0 and feasible and (twist == v).all():
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
-        twist = res.twist
-        feasible = res.feasible
-        status = res.status
+        status = STATUS_NAMES[code]
         if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot, and say so
             twist = np.clip(np.nan_to_num(twist), self._lb, ub)
             feasible = False
             status = "numerical"
         return FilterResult(
             twist=twist,
-            feasible=feasible,
+            feasible=bool(feasible),
             intervened=True,
-            slack=res.slack,
-            max_violation=res.max_violation,
+            slack=float(slack),
+            max_violation=float(viol),
             solve_time_s=perf_counter() - t0,
-            iterations=res.iterations,
+            iterations=int(iters),
             mode=self.mode,
-            kkt_residual=res.kkt_residual,
+            kkt_residual=float(kkt),
             status=status,
-            qp_iterations=res.qp_iterations,
+            qp_iterations=int(qp_iters),
         )
 
 

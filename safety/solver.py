@@ -304,19 +304,27 @@ def project_unchecked(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, s
     Non-finite constraint data are still detected (in the kernel, before any solve): the
     result then has ``status == "bad_data"``, ``feasible=False`` and the fallback twist,
     and the caller raises (see :func:`nonfinite_message`)."""
+    V, feasible, slack, iters, kkt, viol, mult, box, status, qp_iters = project_raw(
+        v_ref, lb, ub, G, g, block, tol, max_iter, slack_weight
+    )
+    name = "bad_data" if status == _kernels.BAD_DATA else STATUS_NAMES[status]
+    return ProjectionResult(
+        V, bool(feasible), float(slack), int(iters), float(kkt), float(viol), mult, box, name, int(qp_iters)
+    )
+
+
+def project_raw(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_weight=1e8) -> tuple:
+    """The kernel's tuple ``(V, feasible, slack, iterations, kkt, max_violation,
+    multipliers, box_multipliers, status code, qp_iterations)`` for
+    :func:`project_unchecked`'s inputs: the filter's per-step path, which builds its own
+    result and saves the intermediate frozen record (~2 us of a ~30 us projection)."""
     if G is None or G.shape[0] == 0:
         G, g = _NO_G, _NO_g
     else:  # (a no-op for the filter's arrays; another layout would compile a second version)
         G = np.ascontiguousarray(G, dtype=np.float64)
         g = np.ascontiguousarray(g, dtype=np.float64)
     kb = _NO_BLOCK if block is None else block.kernel
-    V, feasible, slack, iters, kkt, viol, mult, box, status, qp_iters = _kernels.project(
-        v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight)
-    )
-    name = "bad_data" if status == _kernels.BAD_DATA else STATUS_NAMES[status]
-    return ProjectionResult(
-        V, bool(feasible), float(slack), int(iters), float(kkt), float(viol), mult, box, name, int(qp_iters)
-    )
+    return _kernels.project(v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight))
 
 
 def warmup() -> None:
