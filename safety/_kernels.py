@@ -282,10 +282,12 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
             for j in range(k):
                 lam[active[j]] = u[j]
             return x, lam, active, k, False, iters, QP_ITERATION_LIMIT
+        nan = False
         for row in range(nc):
             s[row] = _residual(C, b, row, x)
-            if s[row] != s[row]:  # NaN: x or the data are not finite
-                return x, lam, active, k, False, iters, QP_NUMERICAL
+            nan |= s[row] != s[row]
+        if nan:  # x or the data are not finite
+            return x, lam, active, k, False, iters, QP_NUMERICAL
         for j in range(k):
             s[active[j]] = _BIG
         p = 0
@@ -1017,6 +1019,18 @@ def _fallback(lb, ub):
 
 
 @njit(cache=True, error_model="numpy")
+def _start_candidate(V0, lb, ub, G, g, blk):
+    """The less violating of the clipped reference ``V0`` and the fallback twist, with its
+    violation: where the infeasible path starts (so it is never worse than either)."""
+    viol0 = _violation(V0, G, g, blk)
+    Vf = _fallback(lb, ub)
+    violf = _violation(Vf, G, g, blk)
+    if violf < viol0:
+        return Vf, violf
+    return V0.copy(), viol0
+
+
+@njit(cache=True, error_model="numpy")
 def _final_status(wk):
     if wk[WK_FLAGS] & FLAG_NUMERICAL:
         return NUMERICAL_FAILURE
@@ -1082,14 +1096,6 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
                 box[6 + a] = -d
         return V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box, OPTIMAL, 0
     no_guess = np.zeros(1, dtype=np.int64)
-    # the least violating of the clipped reference and the fallback: where every
-    # infeasible path starts (never worse than either)
-    V1 = V0.copy()
-    viol1 = _violation(V0, G, g, blk)
-    Vf = _fallback(lb, ub)
-    violf = _violation(Vf, G, g, blk)
-    if violf < viol1:
-        V1, viol1 = Vf, violf
     if m == 0:
         feas, z, lam, kkt, total = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp, wk)
         if feas:
@@ -1098,6 +1104,7 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
             if viol <= tol:
                 return (V, True, 0.0, total, kkt, viol, lam[:kl].copy(), lam[kl:kl + 12].copy(), OPTIMAL,
                         wk[WK_QP])
+        V1, viol1 = _start_candidate(V0, lb, ub, G, g, blk)
         # phase 1: the slack QP (its x is used even if the final check rejects it: that
         # problem is always feasible, a rejection is rounding in its ill-conditioned rows)
         feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp, wk)
@@ -1125,6 +1132,7 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
         status = NUMERICAL  # converged to tol but not after clipping: treat as a failed solve
     # phase 1: the slack problem; V1 is the least violating of the twists it visits, the
     # clipped reference and the fallback, t1 its estimate of the least achievable violation
+    V1, viol1 = _start_candidate(V0, lb, ub, G, g, blk)
     t1 = viol1
     lam_out = np.zeros(kl + m)
     box_out = np.zeros(12)
