@@ -1,9 +1,12 @@
 """Exceptions of the safety shield (after ``qpsolvers.exceptions``).
 
-``ShieldError`` is the base. ``ConfigError`` (bad filter or wrapper settings) and
-``InputError`` (bad state or twist, e.g. NaN) also derive from ``ValueError``, so callers
-that catch ``ValueError`` keep working. The filter never raises on an infeasible problem:
-that is a result (``FilterResult.feasible=False``), not an error.
+``ShieldError`` is the base. ``ConfigError`` (bad filter, solver or wrapper settings: the
+message names the argument and its value) and ``InputError`` (bad state, twist or
+constraint data, e.g. NaN, or certificate coefficients that overflow: the message names
+the quantity) also derive from ``ValueError``, so callers that catch ``ValueError`` keep
+working. The filter never raises on an infeasible problem, nor when a solve stops at its
+iteration cap: those are results (``FilterResult.feasible=False`` with a ``status``), not
+errors.
 """
 
 

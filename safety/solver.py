@@ -37,6 +37,14 @@ module solves it exactly with two pieces:
     its lower bound while the linearisations are feasible), and from the clipped reference
     if that does not converge.
 
+Robustness (docs/SHIELD.md, "Limits"): every loop has a hard cap and the projection one
+work budget (:data:`MAX_SQP_TOTAL`, :data:`MAX_QP_TOTAL`), because compiled loops cannot be
+interrupted; every test deciding "feasible", "converged" or "solved" fails on NaN; the
+constraint data are checked finite before any solve; ``feasible`` is reported only when
+the returned twist's recomputed violation is ``<= tol`` (``tol <= TOL_MAX = 1e-6``); and
+``status`` says why a result is not optimal. Errors are :class:`~safety.exceptions.InputError`
+(data) and :class:`~safety.exceptions.ConfigError` (settings), both ``ValueError``.
+
 Both run as compiled loops (:mod:`safety._kernels`, numba): the problem is so small that an
 interpreted version spends ~100 us per SQP iteration in call overhead, the compiled one a
 few microseconds. The first call in a fresh checkout compiles them (a few seconds, then
