@@ -36,6 +36,12 @@ _NO_P = np.zeros((0, 1, 1, 6))
 _NO_p = np.zeros((0, 1, 1))
 _NO_alpha = np.zeros((0, 1))
 
+#: ``KernelBlock`` from a plain tuple (``tuple.__new__``: the generated keyword-checking
+#: ``__new__`` costs more than the rest of a block's construction).
+def _new_record(fields: tuple) -> KernelBlock:
+    return tuple.__new__(KernelBlock, fields)
+
+
 #: The record of "no nonlinear block" (linear rows only).
 NO_BLOCK = KernelBlock(NONE, _NO_A, np.zeros((0, 6)), np.zeros(0), _NO_P, _NO_p, _NO_alpha, 0.0, 0.0, 0.0)
 
@@ -53,11 +59,9 @@ class QuadraticBlock:
         self.b = np.ascontiguousarray(b, dtype=float)
         self.c = np.ascontiguousarray(c, dtype=float)
         self.count = self.c.shape[0]
-        self._A2 = 2.0 * self.A.reshape(self.count, 36)
-        # f = q V + c - V^T A V with q = -b, c = -c
-        self.kernel = KernelBlock(
-            QUADRATIC, _f64(self.A), _f64(-self.b), _f64(-self.c), _NO_P, _NO_p, _NO_alpha, 0.0, 0.0, 0.0
-        )
+        self._A2 = None  # 2 A flattened, built by the first curvature() (the solver has its own)
+        # f = q V + c - V^T A V with q = -b, c = -c (negation returns fresh C-contiguous float64)
+        self.kernel = _new_record((QUADRATIC, self.A, -self.b, -self.c, _NO_P, _NO_p, _NO_alpha, 0.0, 0.0, 0.0))
 
     def evaluate(self, V: np.ndarray):
         AV = self.A @ V
@@ -68,6 +72,8 @@ class QuadraticBlock:
         return -((self.A @ V) @ V + self.b @ V + self.c)
 
     def curvature(self, lam: np.ndarray) -> np.ndarray:
+        if self._A2 is None:
+            self._A2 = 2.0 * self.A.reshape(self.count, 36)
         return (lam @ self._A2).reshape(6, 6)
 
 
@@ -97,10 +103,10 @@ class HuberBlock:
         self.count = self.c0.shape[0]
         self._u = None
         m = self.count
-        self.kernel = KernelBlock(
+        self.kernel = _new_record((
             HUBER, _NO_A, _f64(self.q), _f64(self.c0), _f64(self.P).reshape(m, 1, 2, 6),
             _f64(self.p).reshape(m, 1, 2), _NO_alpha, float(self.gamma), float(self.r), 0.0,
-        )
+        ))
         self._nu = None
 
     def _psi(self, V):
@@ -161,10 +167,10 @@ class NormSumBlock:
         self.eps2 = coeffs.eps**2
         self.count = self.c0.shape[0]
         self._z = None
-        self.kernel = KernelBlock(
+        self.kernel = _new_record((
             NORM_SUM, _NO_A, _f64(self.q), _f64(self.c0), _f64(self.M), _f64(self.n), _f64(self.alpha),
             0.0, 0.0, float(self.eps2),
-        )
+        ))
         self._nz = None
 
     def _norms(self, V):

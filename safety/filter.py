@@ -131,7 +131,7 @@ FILTER_MODES = tuple(MODES)
 _PROBABILISTIC = tuple(name for name, spec in MODES.items() if spec.probabilistic)
 
 #: ``FilterResult.status`` values (see :class:`safety.solver.ProjectionResult`).
-STATUSES = ("optimal", "infeasible", "iteration_limit", "numerical", "fallback")
+STATUSES = tuple(STATUS_NAMES.values())
 
 
 @dataclass(frozen=True)
