@@ -615,28 +615,50 @@ def block_curvature(blk, V, lam, H):
 
 
 @njit(cache=True, error_model="numpy")
+def _finite_sum(a):
+    """True if every entry of the flat array ``a`` is finite (``x * 0`` is 0 for finite
+    ``x``, NaN for inf and NaN; four accumulators keep the loop short)."""
+    n = a.shape[0]
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    i = 0
+    while i + 4 <= n:
+        s0 += a[i] * 0.0
+        s1 += a[i + 1] * 0.0
+        s2 += a[i + 2] * 0.0
+        s3 += a[i + 3] * 0.0
+        i += 4
+    while i < n:
+        s0 += a[i] * 0.0
+        i += 1
+    return s0 + s1 + s2 + s3 == 0.0
+
+
+@njit(cache=True, error_model="numpy")
 def data_finite(G, g, blk):
     """Index of the first non-finite constraint array, or -1 if every entry is finite.
 
     0: ``G``, 1: ``g``, 2: ``A``, 3: ``q``, 4: ``c``, 5: ``P``, 6: ``p``, 7: ``alpha``,
     8: the scalars ``gamma``, ``radius``, ``eps2`` (names in ``safety.solver``)."""
-    if not _finite(G.ravel()):
+    if not _finite_sum(G.ravel()):
         return 0
-    if not _finite(g):
+    if not _finite_sum(g):
         return 1
     if blk.kind < 0:
         return -1
-    if not _finite(blk.A.ravel()):
+    if not _finite_sum(blk.A.ravel()):
         return 2
-    if not _finite(blk.q.ravel()):
+    if not _finite_sum(blk.q.ravel()):
         return 3
-    if not _finite(blk.c):
+    if not _finite_sum(blk.c):
         return 4
-    if not _finite(blk.P.ravel()):
+    if not _finite_sum(blk.P.ravel()):
         return 5
-    if not _finite(blk.p.ravel()):
+    if not _finite_sum(blk.p.ravel()):
         return 6
-    if not _finite(blk.alpha.ravel()):
+    if not _finite_sum(blk.alpha.ravel()):
         return 7
     if not (np.isfinite(blk.gamma) and np.isfinite(blk.radius) and np.isfinite(blk.eps2)):
         return 8
@@ -648,8 +670,9 @@ def data_finite(G, g, blk):
 
 @njit(cache=True, error_model="numpy")
 def _violation(V, G, g, blk):
-    """``max(0, worst certificate violation)`` at ``V``; ``inf`` if any value is NaN, so a
-    point whose constraints cannot be evaluated is never taken for a feasible one."""
+    """``max(0, worst certificate violation)`` at ``V``; ``inf`` if any value is not finite
+    (NaN, or an overflow whose sign says nothing), so a point whose constraints cannot be
+    evaluated is never taken for a feasible one."""
     worst = 0.0
     for i in range(G.shape[0]):
         acc = g[i]
@@ -657,14 +680,18 @@ def _violation(V, G, g, blk):
             acc -= G[i, a] * V[a]
         if not acc <= worst:
             worst = acc if acc == acc else _BIG
+        elif not acc > -_BIG:
+            worst = _BIG
     m = block_count(blk)
     if m > 0:
         f = np.empty(m)
         J = np.empty((m, 6))
         block_eval(blk, V, f, J)
         for i in range(m):
-            if not -f[i] <= worst:
-                worst = -f[i] if f[i] == f[i] else _BIG
+            if not np.isfinite(f[i]):
+                worst = _BIG
+            elif -f[i] > worst:
+                worst = -f[i]
     return worst
 
 
@@ -982,14 +1009,18 @@ def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, gue
         viol = 0.0
         for i in range(m):
             v = -(f[i] + t)
-            if not v <= viol:
-                viol = v if v == v else _BIG
+            if not np.isfinite(v):  # NaN or overflow: not evaluable, never "converged"
+                viol = _BIG
+            elif v > viol:
+                viol = v
         for i in range(kl):
             acc = g[i] - t
             for a in range(6):
                 acc -= G[i, a] * z[a]
-            if not acc <= viol:
-                viol = acc if acc == acc else _BIG
+            if not np.isfinite(acc):
+                viol = _BIG
+            elif acc > viol:
+                viol = acc
         if viol <= tol and step == 1.0:
             for i in range(m):
                 for a in range(6):
@@ -1065,27 +1096,33 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
     wk = np.zeros(5, dtype=np.int64)
     wk[WK_SQP_CAP] = max_sqp_total
     wk[WK_QP_CAP] = max_qp_total
-    if data_finite(G, g, blk) >= 0:
-        return (_fallback(lb, ub), False, _BIG, 0, _BIG, _BIG, np.zeros(kl + m), np.zeros(12), BAD_DATA, 0)
     V0 = np.empty(6)
     for a in range(6):
         V0[a] = min(max(v_ref[a], lb[a]), ub[a])
+    # Every constraint value at the clipped reference: the fast-path test, and the data
+    # check. A non-finite coefficient that a constraint uses always makes its value at V0
+    # non-finite (inf * 0 is NaN, inf * x is inf), so only then is the data scanned
+    # (data_finite names the array); finite values from finite data that overflow leave
+    # the data check clean and go to the NaN-safe solve.
     ok = True
+    bad = not (np.isfinite(blk.gamma) and np.isfinite(blk.radius) and np.isfinite(blk.eps2))
     for i in range(kl):
         acc = -g[i]
         for a in range(6):
             acc += G[i, a] * V0[a]
-        if not acc >= 0.0:
+        if not (acc >= 0.0 and acc < _BIG):  # (an overflowing +inf is not "satisfied")
             ok = False
-            break
-    if ok and m > 0:
+            bad |= not np.isfinite(acc)
+    if m > 0:
         f0 = np.empty(m)
         J0 = np.empty((m, 6))
         block_eval(blk, V0, f0, J0)
         for i in range(m):
-            if not f0[i] >= 0.0:
+            if not (f0[i] >= 0.0 and f0[i] < _BIG):
                 ok = False
-                break
+                bad |= not np.isfinite(f0[i])
+    if bad and data_finite(G, g, blk) >= 0:
+        return (_fallback(lb, ub), False, _BIG, 0, _BIG, _BIG, np.zeros(kl + m), np.zeros(12), BAD_DATA, 0)
     if ok:
         box = np.zeros(12)
         for a in range(6):

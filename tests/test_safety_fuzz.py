@@ -132,8 +132,9 @@ def recomputed_violation(filt: SafetyFilter, st: ImageState, V: np.ndarray) -> t
                 m_i = np.abs(block.q) @ aV + np.abs(block.c0) + np.einsum("mk,mk->m", block.alpha, nz)
             mags.append(m_i)
     values = np.concatenate(parts)
-    # NaN-propagating: a constraint that cannot be evaluated counts as infinitely violated
-    viol = np.inf if np.isnan(values).any() else max(0.0, float(values.max()))
+    # a constraint that cannot be evaluated (NaN, or an overflow whose sign says nothing)
+    # counts as infinitely violated
+    viol = np.inf if not np.isfinite(values).all() else max(0.0, float(values.max()))
     mag = float(np.concatenate(mags).max())
     return viol, filt.tol + ROUNDING * mag
 
