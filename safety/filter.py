@@ -331,8 +331,9 @@ class SafetyFilter:
 
         Raises:
             InputError: (a ``ValueError``) if ``v_ref`` is not 6 finite numbers,
-                ``state`` is not an :class:`ImageState`, drift is requested and the
-                state carries none, or the certificate data at ``state`` are not finite
+                ``state`` is not an :class:`ImageState`, drift or FoV rows are requested
+                and the state carries no drift or image bounds, or the certificate data at
+                ``state`` are not finite
                 (the message names the array and the state's extreme values).
         """
         t0 = perf_counter()
@@ -347,6 +348,8 @@ class SafetyFilter:
             raise InputError(f"state must be an ImageState, got {type(state).__name__}")
         if self.obstacle_drift and not state.has_drift:
             raise InputError("obstacle_drift=True but the ImageState carries no obstacle drift")
+        if self.fov and state.image_bounds is None and self.spec.certificate is not None:
+            raise InputError("fov=True but the ImageState carries no image_bounds")
         if self.spec.certificate is None:
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, "none")
         G, g, block = self.constraints(state)

@@ -563,6 +563,9 @@ def test_solver_errors_are_shield_errors():
         solve_qp(np.eye(2), np.zeros(2), np.eye(2), -np.ones(2), max_iter=0)
     with pytest.raises(ShieldError):
         SafetyFilter(mode="magic")
+    st = replace(random_state(np.random.default_rng(16)), image_bounds=None)
+    with pytest.raises(InputError, match="image_bounds"):  # was barriers' plain ValueError
+        SafetyFilter(mode="prcbc", fov=True).project(st, np.zeros(6))
 
 
 def test_status_is_reported_and_consistent_with_feasible():
