@@ -80,7 +80,7 @@ QP_OPTIMAL = 0
 QP_INFEASIBLE_SET = 1
 QP_ITERATION_LIMIT = 2
 QP_NUMERICAL = 3
-QP_INACCURATE = 4  # the final row check failed: rounding in nearly dependent rows, not NaN
+QP_INACCURATE = 4  # nearly dependent rows: a failed factorisation or final row check, not NaN
 
 # status codes of project (names in safety.solver.STATUS_NAMES)
 OPTIMAL = 0  #: feasible: the exact projection (or the reference itself)
@@ -191,9 +191,9 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
     are the active row indices in the order they were added, ``status`` one of
     ``QP_OPTIMAL``, ``QP_INFEASIBLE_SET`` (no step can reduce a violation: a proof),
     ``QP_ITERATION_LIMIT`` (``max_iter`` active-set steps, counted in the inner
-    add/drop loop too), ``QP_NUMERICAL`` (a NaN step or residual, a failed
-    factorisation) and ``QP_INACCURATE`` (the final check of every row failed: rounding
-    in nearly dependent rows). Only ``QP_OPTIMAL`` is feasible.
+    add/drop loop too), ``QP_NUMERICAL`` (a NaN step or residual) and ``QP_INACCURATE``
+    (nearly dependent active normals: the factorisation after a drop or the final check of
+    every row failed, rounding with finite numbers). Only ``QP_OPTIMAL`` is feasible.
     See :func:`safety.solver.solve_qp`.
     """
     nc, n = C.shape
@@ -390,10 +390,10 @@ def gi_qp(Hinv, q, C, b, guess, nguess, max_iter):
                 # keeps M exact when the active normals are nearly dependent
                 NB = np.empty((k, k))
                 _gram(C, active, k, B, NB)
-                if not _spd_inverse(NB, k, M):
+                if not _spd_inverse(NB, k, M):  # nearly dependent normals (finite: NaN is caught above)
                     for l in range(k):
                         lam[active[l]] = u[l]
-                    return x, lam, active, k, False, iters, QP_NUMERICAL
+                    return x, lam, active, k, False, iters, QP_INACCURATE
     if k > 0:
         # Polish: the bordered updates of M lose accuracy when the active normals are
         # nearly dependent (multipliers ~1e6 in slack problems), so re-solve the
@@ -1222,8 +1222,8 @@ def _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             return V, True, viol, total, kkt, viol, lam, box, OPTIMAL, wk[WK_QP]
         return V, False, viol, total, kkt, viol, lam, box, _final_status(wk), wk[WK_QP]
     status = _final_status(wk)
-    if status == INFEASIBLE:  # even the achievable level viol1 failed without a reason: numerical
-        status = NUMERICAL_FAILURE
+    if status == INFEASIBLE:  # no relaxed solve converged, not even at the achievable level
+        status = ITERATION_LIMIT  # viol1: they stopped at their own SQP cap (max_iter)
     return V1, False, viol1, total, _BIG, viol1, lam_out, box_out, status, wk[WK_QP]
 
 

@@ -366,19 +366,9 @@ class SafetyFilter:
             twist = np.clip(np.nan_to_num(twist), self._lb, ub)
             feasible = False
             status = "numerical"
-        return FilterResult(
-            twist=twist,
-            feasible=bool(feasible),
-            intervened=True,
-            slack=float(slack),
-            max_violation=float(viol),
-            solve_time_s=perf_counter() - t0,
-            iterations=int(iters),
-            mode=self.mode,
-            kkt_residual=float(kkt),
-            status=status,
-            qp_iterations=int(qp_iters),
-        )
+        # (the kernel's scalars are already Python bool, float and int)
+        return FilterResult(twist, feasible, True, slack, viol, perf_counter() - t0, iters, self.mode, kkt, status,
+                            qp_iters)
 
 
 def _state_magnitudes(state: ImageState) -> str:

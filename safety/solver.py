@@ -110,8 +110,9 @@ MAX_QP_TOTAL = _kernels.MAX_QP_TOTAL
 class QPResult:
     """Result of :func:`solve_qp`: ``x``, multipliers ``lam`` (one per row of ``C``),
     ``active`` row indices, ``feasible``, the number of ``iterations`` and ``status``
-    (``"optimal"``, ``"infeasible"``: proved, ``"iteration_limit"``, ``"numerical"``: NaN or a
-    failed factorisation, or ``"inaccurate"``: the final check of the rows failed)."""
+    (``"optimal"``, ``"infeasible"``: proved, ``"iteration_limit"``, ``"numerical"``: a NaN step or
+    residual, or ``"inaccurate"``: nearly dependent active rows made a factorisation or the
+    final check of the rows fail)."""
 
     x: np.ndarray
     lam: np.ndarray
@@ -181,12 +182,13 @@ class ProjectionResult:
     * ``"infeasible"``: no twist in the box satisfies every certificate; the
       least-violation twist (``slack`` its violation);
     * ``"iteration_limit"``: the projection's work budget (:data:`MAX_SQP_TOTAL` SQP
-      iterations, :data:`MAX_QP_TOTAL` active-set steps) ran out, or a QP reached its own
-      cap, during the least-violation search; the least violating twist found, not
-      certified least-violating (a single SQP solve stopping at ``max_iter`` is normal in
-      that search and is not reported);
+      iterations, :data:`MAX_QP_TOTAL` active-set steps) ran out, a QP reached its own
+      cap, or no relaxed solve of the least-violation search converged within
+      ``max_iter``; the least violating twist found, not certified least-violating (one
+      relaxed solve stopping at ``max_iter`` is normal in that search and is not reported);
     * ``"numerical"``: the search met non-finite values (e.g. coefficients so large that
-      their products overflow) or a failed factorisation; the least violating twist found;
+      their products overflow, or a Lagrangian Hessian that is not positive definite);
+      the least violating twist found;
     * ``"fallback"``: no candidate twist had a finite violation; the zero twist clipped to
       the box (docs/SHIELD.md, "Limits").
 
