@@ -14,7 +14,17 @@ on the true state):
 * ``min_distance_px_min``: the smallest ``Dis`` over all steps of all episodes;
   ``min_distance_px_mean`` / ``_var``: mean and variance of ``Dis`` pooled over all steps
   (steps with the obstacle behind the camera, ``Dis = inf``, are left out).
-* ``steps_to_success_mean``: over the episodes that succeeded, the first successful step.
+* Liveness (:func:`liveness_metrics`, on the per-step ``info["is_success"]``, i.e. the true
+  mean feature error at most ``success_threshold_px`` and no failure): ``reached`` (the goal
+  was reached at some step); ``success`` (*held* success: the goal holds at every one of the
+  last ``hold_steps`` steps of the episode, or the episode ended on reaching it when the env
+  terminates on success); ``time_in_goal`` (fraction of the steps from the first goal step on
+  spent in the goal); ``stalled_steps`` (steps where the shield intervened, the executed
+  twist is below :data:`STALL_TWIST_NORM` in action units and the goal does not hold: the
+  shield is holding the task still). ``success_rate`` is the held success over episodes and
+  ``reached_rate`` the old "below threshold at some step"; ``time_in_goal_mean`` averages
+  over the episodes that reached the goal; ``stalled_step_fraction`` is over all steps.
+* ``steps_to_success_mean``: over the episodes that reached the goal, the first goal step.
 * ``intervention_rate``: fraction of steps where the shield changed the action;
   ``infeasible_steps``: steps where its problem was infeasible (a flagged least-violation
   twist was applied);
@@ -57,14 +67,19 @@ CONTROLLERS = ("ibvs", "mpc", "ppo")
 #: Slack (normalized^2 / s) below which a certificate counts as held; float32 observations
 #: alone move an active certificate by ~1e-8, while gamma h is of order 1e-2 here.
 CERTIFICATE_TOL = 1e-6
+#: Norm (action units: the twist divided by ``twist_scale`` component-wise, so 1 is a full-scale
+#: axis) below which an executed twist counts as standing still for ``stalled_steps``. At the
+#: default limits 0.01 is 2.5 mm/s or 6 mrad/s, which moves a feature of the 0.5 m target by
+#: about 4-5 px/s (``f v / Z`` or ``f w``, ``f = 800``): under 0.1 px per 20 ms step.
+STALL_TWIST_NORM = 0.01
 SUMMARY_KEYS = (
-    "episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
+    "episodes", "success_rate", "reached_rate", "time_in_goal_mean", "stalled_step_fraction", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
     "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median",
     "controller_time_us_median",
 )
 EPISODE_FIELDS = (
-    "episode", "seed", "steps", "success", "steps_to_success", "final_error_px", "occluded_steps",
+    "episode", "seed", "steps", "success", "reached", "time_in_goal", "stalled_steps", "steps_to_success", "final_error_px", "occluded_steps",
     "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
     "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return", "filter_time_us_median", "controller_time_us_median", "wall_time_s",
 )
@@ -81,6 +96,8 @@ class EvalConfig:
     its fields. Episode ``i`` resets with ``seed + i`` and, when ``reset_options`` is a
     non-empty list, with ``reset_options[i % len(reset_options)]``. ``workers``: processes
     (``0`` = all cores). ``max_steps`` overrides the env's episode length when set.
+    ``hold_steps``: the held-success window, the last ``hold_steps`` steps of an episode
+    (module docstring; an episode shorter than that must hold the goal at all its steps).
     """
 
     episodes: int = 50
@@ -94,6 +111,7 @@ class EvalConfig:
     reset_options: list = field(default_factory=list)
     workers: int = 1
     max_steps: int | None = None
+    hold_steps: int = 50
     plot_episode: int = 0
     early_step: int = 11
     name: str = ""
@@ -103,7 +121,7 @@ class EvalConfig:
             raise ConfigError(f"EvalConfig.{name} = {getattr(self, name)!r} is invalid: {why}", field=name)
 
         check_field_types(self)
-        check_integer_fields(self, positive=("episodes",), nonnegative=("seed", "workers", "plot_episode",
+        check_integer_fields(self, positive=("episodes", "hold_steps"), nonnegative=("seed", "workers", "plot_episode",
                                                                       "early_step"))
         if self.max_steps is not None and self.max_steps <= 0:
             bad("max_steps", "must be a positive integer or null")
@@ -245,9 +263,9 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     obs, info = env.reset(seed=seed, options=options)
     if hasattr(controller, "reset"):
         controller.reset()
-    dis, ctrl_t, filt_t, trace = [], [], [], []
+    dis, ctrl_t, filt_t, trace, in_goal, stall = [], [], [], [], [], []
+    twist_scale = np.asarray(env.unwrapped.twist_scale, dtype=float)
     occluded_steps = interventions = infeasible = 0
-    steps_to_success = None
     total_reward = 0.0
     out_of_view = False
     if record:
@@ -275,9 +293,10 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         out_of_view |= bool(info["out_of_view"])
         if math.isfinite(info["min_distance_px"]):
             dis.append(info["min_distance_px"])
-        if info["is_success"] and steps_to_success is None:
-            steps_to_success = step
+        in_goal.append(bool(info["is_success"]))
         shield = info.get("safety")
+        stall.append(shield is not None and bool(shield["intervened"]) and float(
+            np.linalg.norm(np.asarray(info["executed_twist"], float) / twist_scale)) < STALL_TWIST_NORM)
         if shield is not None:
             interventions += int(shield["intervened"])
             infeasible += int(not shield["feasible"])
@@ -288,11 +307,17 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
             break
     env.close()
     dis_arr = np.asarray(dis)
+    live = liveness_metrics(in_goal, stall, cfg.hold_steps,
+                            ended_on_success=bool(terminated and info["is_success"] and not info["failure"]))
+    steps_to_success = live["first_goal_step"]
     row = {
         "episode": index,
         "seed": seed,
         "steps": step,
-        "success": bool(steps_to_success is not None),
+        "success": live["success"],
+        "reached": live["reached"],
+        "time_in_goal": live["time_in_goal"] if live["time_in_goal"] is not None else "",
+        "stalled_steps": live["stalled_steps"],
         "steps_to_success": steps_to_success if steps_to_success is not None else "",
         "final_error_px": float(info["feature_error_px"]),
         "occluded_steps": occluded_steps,
@@ -316,6 +341,44 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     # pooled statistics travel beside the row, not in the CSV
     extras = {"dis": dis_arr, "controller_times": np.asarray(ctrl_t), "filter_times": np.asarray(filt_t)}
     return {"row": row, "extras": extras, "trace": _stack_trace(trace) if record else None}
+
+
+def liveness_metrics(in_goal, stalled_candidates, hold_steps: int, ended_on_success: bool = False) -> dict[str, Any]:
+    """The liveness metrics of one episode from its per-step flags (module docstring).
+
+    Args:
+        in_goal: ``(T,)`` bools, step ``t`` (after the ``t+1``-th action) is in the goal
+            (``info["is_success"]``: true error at most the threshold, no failure).
+        stalled_candidates: ``(T,)`` bools, the shield intervened at that step and the
+            executed twist was below :data:`STALL_TWIST_NORM`.
+        hold_steps: the held-success window (positive).
+        ended_on_success: the env terminated the episode because the goal was reached
+            (``terminate_on_success``): then reaching is holding.
+
+    Returns:
+        ``reached`` (bool), ``success`` (held success, bool), ``time_in_goal`` (float in
+        [0, 1], ``None`` when never reached), ``stalled_steps`` (int, stalled-candidate
+        steps that are not in the goal), ``first_goal_step`` (1-based, ``None`` if never).
+
+    Raises:
+        ValueError: if the two traces differ in length or ``hold_steps`` is not positive.
+    """
+    goal = np.asarray(in_goal, dtype=bool).reshape(-1)
+    stall = np.asarray(stalled_candidates, dtype=bool).reshape(-1)
+    if goal.shape != stall.shape:
+        raise ValueError(f"in_goal and stalled_candidates differ in length ({goal.size} vs {stall.size})")
+    if isinstance(hold_steps, bool) or not isinstance(hold_steps, (int, np.integer)) or hold_steps <= 0:
+        raise ValueError(f"hold_steps must be a positive integer, got {hold_steps!r}")
+    hits = np.flatnonzero(goal)
+    reached = hits.size > 0
+    held = bool(goal.size > 0 and goal[-int(hold_steps):].all())
+    return {
+        "reached": bool(reached),
+        "success": held or bool(ended_on_success and reached and goal[-1]),
+        "time_in_goal": float(goal[hits[0]:].mean()) if reached else None,
+        "stalled_steps": int(np.count_nonzero(stall & ~goal)),
+        "first_goal_step": int(hits[0]) + 1 if reached else None,
+    }
 
 
 def true_certificate_rows(env, obs, info, shield_filter):
@@ -367,10 +430,14 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
     dis = np.concatenate([e["dis"] for e in extras]) if extras else np.zeros(0)
     ctrl = np.concatenate([e["controller_times"] for e in extras]) if extras else np.zeros(0)
     filt = np.concatenate([e["filter_times"] for e in extras]) if extras else np.zeros(0)
-    succ = [r["steps_to_success"] for r in rows if r["success"]]
+    succ = [r["steps_to_success"] for r in rows if _reached(r)]
+    tig = [float(r["time_in_goal"]) for r in rows if _reached(r) and r.get("time_in_goal", "") != ""]
     return {
         "episodes": n,
         "success_rate": sum(r["success"] for r in rows) / n if n else 0.0,
+        "reached_rate": sum(_reached(r) for r in rows) / n if n else 0.0,
+        "time_in_goal_mean": float(np.mean(tig)) if tig else None,
+        "stalled_step_fraction": sum(r.get("stalled_steps", 0) for r in rows) / steps if steps else 0.0,
         "occlusion_episodes": int(sum(r["any_occlusion"] for r in rows)),
         "occluded_step_fraction": sum(r["occluded_steps"] for r in rows) / steps if steps else 0.0,
         "out_of_view_episodes": int(sum(r["out_of_view"] for r in rows)),
@@ -387,6 +454,13 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "controller_time_us_median": float(np.median(ctrl) * 1e6) if ctrl.size else None,
         "total_steps": int(steps),
     }
+
+
+def _reached(row) -> bool:
+    """``row["reached"]``; rows written before that column existed: a first goal step."""
+    if "reached" in row:
+        return bool(row["reached"])
+    return row.get("steps_to_success", "") not in ("", None)
 
 
 def _ratio(rows, num, den):
