@@ -1,0 +1,106 @@
+"""Liveness metrics of agents.evaluation: each definition on hand-made step traces, the
+summary keys, and one short real evaluation checked against its own recorded trace."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from agents.evaluation import (
+    EPISODE_FIELDS,
+    SUMMARY_KEYS,
+    EvalConfig,
+    liveness_metrics,
+    run_evaluation,
+    summarize,
+)
+from occlusion_ibvs_env.config_tools import ConfigError
+
+T, F = True, False
+
+
+def test_reached_is_some_step_success_is_the_last_hold_steps():
+    m = liveness_metrics([F, T, T, F, F], [F] * 5, hold_steps=2)
+    assert m["reached"] is True and m["success"] is False and m["first_goal_step"] == 2
+    m = liveness_metrics([F, F, T, T, T], [F] * 5, hold_steps=3)
+    assert m["reached"] is True and m["success"] is True
+    # one step more than the goal was held: not a success (the window is exactly hold_steps long)
+    assert liveness_metrics([F, F, T, T, T], [F] * 5, hold_steps=4)["success"] is False
+    # a single late drop-out inside the window breaks the hold
+    assert liveness_metrics([T, T, T, F, T], [F] * 5, hold_steps=3)["success"] is False
+
+
+def test_episode_shorter_than_the_window_must_hold_every_step():
+    assert liveness_metrics([T, T, T], [F] * 3, hold_steps=50)["success"] is True
+    assert liveness_metrics([F, T, T], [F] * 3, hold_steps=50)["success"] is False
+
+
+def test_an_episode_ended_by_reaching_the_goal_counts_as_held():
+    # terminate_on_success: the env stops at the first goal step, there is no window to hold
+    assert liveness_metrics([F, F, T], [F] * 3, hold_steps=50, ended_on_success=True)["success"] is True
+    assert liveness_metrics([F, F, F], [F] * 3, hold_steps=50, ended_on_success=True)["success"] is False
+
+
+def test_time_in_goal_counts_from_the_first_goal_step():
+    m = liveness_metrics([F, F, F, T, F, T], [F] * 6, hold_steps=1)
+    assert m["time_in_goal"] == pytest.approx(2 / 3)
+    assert liveness_metrics([F, T, T, T], [F] * 4, hold_steps=1)["time_in_goal"] == 1.0
+    never = liveness_metrics([F, F], [F, F], hold_steps=1)
+    assert never["reached"] is False and never["time_in_goal"] is None and never["first_goal_step"] is None
+
+
+def test_stalled_steps_are_shield_stalls_outside_the_goal():
+    # candidates at steps 0, 1, 3; step 1 is in the goal, so it is holding the goal, not stalling
+    m = liveness_metrics([F, T, F, F], [T, T, F, T], hold_steps=1)
+    assert m["stalled_steps"] == 2
+
+
+def test_liveness_metrics_refuse_bad_input():
+    with pytest.raises(ValueError, match="differ in length"):
+        liveness_metrics([T, F], [F], hold_steps=1)
+    for bad in (0, -3, True, 2.5):
+        with pytest.raises(ValueError, match="hold_steps"):
+            liveness_metrics([T], [F], hold_steps=bad)
+    with pytest.raises(ConfigError, match="hold_steps"):
+        EvalConfig(hold_steps=0)
+
+
+def _row(i, steps, success, reached, tig, stalled, sts):
+    return {"episode": i, "steps": steps, "success": success, "reached": reached, "time_in_goal": tig,
+            "stalled_steps": stalled, "steps_to_success": sts, "any_occlusion": False, "occluded_steps": 0,
+            "out_of_view": False, "interventions": 0, "infeasible_steps": 0, "final_error_px": 1.0}
+
+
+def test_summary_separates_held_success_from_reaching():
+    rows = [_row(0, 100, True, True, 1.0, 0, 40), _row(1, 100, False, True, 0.5, 7, 60),
+            _row(2, 100, False, False, "", 13, "")]
+    s = summarize(rows, [])
+    assert s["success_rate"] == pytest.approx(1 / 3) and s["reached_rate"] == pytest.approx(2 / 3)
+    assert s["time_in_goal_mean"] == pytest.approx(0.75)  # over the episodes that reached the goal
+    assert s["stalled_step_fraction"] == pytest.approx(20 / 300)
+    assert s["steps_to_success_mean"] == pytest.approx(50.0)  # first goal step, reached episodes
+
+
+def test_a_real_evaluation_writes_the_liveness_metrics_of_its_trace(tmp_path):
+    # MPC converges in about 50 steps, before the obstacle arrives: reached, and held over a
+    # short window, but not over a window reaching back before convergence
+    summaries = {}
+    for hold in (20, 79):
+        cfg = EvalConfig(episodes=1, controller="mpc", shield="prcbc", max_steps=80, hold_steps=hold, workers=1)
+        out = tmp_path / f"hold{hold}"
+        summaries[hold] = run_evaluation(cfg, out, progress=False, plots=False)
+        assert not [k for k in SUMMARY_KEYS if k not in json.loads((out / "summary.json").read_text())]
+        with open(out / "episodes.csv") as fh:
+            reader = csv.DictReader(fh)
+            assert tuple(reader.fieldnames) == EPISODE_FIELDS
+            (row,) = list(reader)
+        err = np.load(out / "trace_episode.npz")["feature_error_px"][1:]  # [0] is the reset
+        goal = err <= 5.0
+        assert row["reached"] == str(bool(goal.any()))
+        assert row["success"] == str(bool(goal[-hold:].all()))
+        first = int(np.flatnonzero(goal)[0])
+        assert int(row["steps_to_success"]) == first + 1
+        assert float(row["time_in_goal"]) == pytest.approx(goal[first:].mean())
+    assert summaries[20]["success_rate"] == 1.0 and summaries[20]["reached_rate"] == 1.0
+    assert summaries[79]["success_rate"] == 0.0 and summaries[79]["reached_rate"] == 1.0
