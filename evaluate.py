@@ -99,8 +99,8 @@ def _run(args, argv) -> int:
     out = check_out_dir(args.out, args.overwrite)
     prepare_out_dir(out, args.overwrite)
     summary = run_evaluation(cfg, out, command_line=command, progress=not args.no_progress)
-    keys = ("episodes", "success_rate", "occlusion_episodes", "min_distance_px_min", "steps_to_success_mean",
-            "intervention_rate", "filter_time_us_median")
+    keys = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "min_distance_px_min",
+            "steps_to_success_mean", "final_error_px_mean", "intervention_rate", "filter_time_us_median")
     print(" ".join(f"{k}={summary[k]:.4g}" if isinstance(summary[k], float) else f"{k}={summary[k]}" for k in keys))
     print(f"wrote {out / 'summary.json'}")
     return 0

@@ -27,7 +27,7 @@ PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "pr
               "prcbc_noise_drift")
 #: Names accepted by :func:`run_suite` (``evaluate.py --suite NAME``).
 SUITES = ("paper", "study")
-TABLE_KEYS = ("episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "min_distance_px_min",
+TABLE_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction", "min_distance_px_min",
               "min_distance_px_mean", "min_distance_px_var", "steps_to_success_mean", "intervention_rate",
               "infeasible_steps", "filter_time_us_median")
 
@@ -150,7 +150,7 @@ def plot_trials_csv(csv_path: Path, png_path: Path) -> Path:
 STUDY_SIGMAS = (0.5, 0.8, 0.9, 0.95, 0.99)
 STUDY_NOISE_PX = (0.0, 1.0, 3.1622776601683795, 6.0)
 STUDY_VARIANTS = ("prcbc", "prcbc_tight", "prcbc_robust")
-STUDY_KEYS = ("episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
+STUDY_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
               "min_distance_px_min", "steps_to_success_mean", "intervention_rate", "infeasible_steps",
               "certificate_violation_rate", "certificate_violation_rate_active", "filter_time_us_median")
 

@@ -12,3 +12,4 @@ shield_params:
 env_config: configs/env/default.yaml
 env_overrides: {}
 workers: 0
+hold_steps: 50  # held success: the goal holds at each of the last 50 steps (agents.evaluation)
