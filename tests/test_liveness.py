@@ -104,3 +104,42 @@ def test_a_real_evaluation_writes_the_liveness_metrics_of_its_trace(tmp_path):
         assert float(row["time_in_goal"]) == pytest.approx(goal[first:].mean())
     assert summaries[20]["success_rate"] == 1.0 and summaries[20]["reached_rate"] == 1.0
     assert summaries[79]["success_rate"] == 0.0 and summaries[79]["reached_rate"] == 1.0
+
+
+def test_run_episode_counts_shield_stalls_with_the_documented_norm(monkeypatch):
+    # IBVS at gain 0.5 is still far from the goal after 200 steps, and the obstacle's pass
+    # makes the shield intervene: with an unreachable norm threshold every intervened step
+    # is a stall, with a zero threshold none is.
+    import agents.evaluation as ev
+
+    cfg = EvalConfig(episodes=1, controller="ibvs", shield="prcbc", max_steps=200, hold_steps=10)
+    monkeypatch.setattr(ev, "STALL_TWIST_NORM", 1e9)
+    row = ev.run_episode(cfg, 0)["row"]
+    assert row["reached"] is False and row["interventions"] > 0
+    assert row["stalled_steps"] == row["interventions"]
+    monkeypatch.setattr(ev, "STALL_TWIST_NORM", 0.0)
+    assert ev.run_episode(cfg, 0)["row"]["stalled_steps"] == 0
+
+
+@pytest.mark.parametrize("gamma", [3.0, 10.0])
+def test_drift_standoff_of_a_still_camera_is_2_d_v_over_gamma(gamma):
+    # The reason for the wrapper's gamma default (safety/wrapper.py, docs/RESULTS.md section 4):
+    # an obstacle closing on a feature at image speed v makes the CBC of a *still* camera,
+    # dh/dt + gamma h = -2 d v + gamma (d^2 - R_n^2) >= 0, bind at d^2 - R_n^2 = 2 d v / gamma,
+    # i.e. at d = v/gamma + sqrt((v/gamma)^2 + R_n^2), v/gamma to 2 v/gamma outside the disc.
+    from safety import ImageState, cbc_rows
+
+    Z_o, R, v = 0.3, 0.015, 0.2  # R_n = 0.05 normalized (40 px), v = 160 px/s at f = 800
+    R_n = R / Z_o
+    d_bind = v / gamma + np.sqrt((v / gamma) ** 2 + R_n**2)
+
+    def still_camera_ok(d):
+        st = ImageState(features=np.array([[d, 0.0]]), depths=np.array([0.5]), obstacle_center=np.zeros(2),
+                        obstacle_depth=Z_o, obstacle_radius=R, obstacle_image_velocity=np.array([v, 0.0]),
+                        obstacle_radius_rate=0.0)
+        G, g = cbc_rows(st, gamma, "disc", drift=True)
+        return bool(np.all(G @ np.zeros(6) >= g))
+
+    assert still_camera_ok(d_bind * 1.001) and not still_camera_ok(d_bind * 0.999)
+    # the standoff d - R_n lies between v / gamma and 2 v / gamma (sqrt(a^2 + R^2) - R is in [0, a])
+    assert v / gamma <= d_bind - R_n <= 2 * v / gamma
