@@ -80,11 +80,11 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       ``fov=False, radius_model="disc", obstacle_drift=False``.
       Why ``gamma=10`` and not smaller: with the obstacle's drift in ``dh/dt``, a camera
       standing still already has ``dh/dt = -2 Ds^T sdot_o``, so the certificate
-      ``dh/dt + gamma h >= 0`` binds once ``h < 2 ||Ds|| |sdot_o| / gamma``: about
-      ``|sdot_o| / gamma`` outside the keep-out disc. At ``gamma=3`` that standoff was 55 px
-      for the default obstacle (165 px/s in the image), so the shield pushed the features
-      away long before any occlusion and the task often did not finish; ``gamma=10`` cuts
-      it to about 17 px and holds the goal more often with no more occlusion episodes
+      ``dh/dt + gamma h >= 0`` binds once ``h < 2 ||Ds|| |sdot_o| / gamma``: between
+      ``|sdot_o| / gamma`` and twice that outside the keep-out disc. At ``gamma=3`` that
+      standoff was 55-110 px for the default obstacle (165 px/s in the image), so the
+      shield pushed the features away long before any occlusion and the task often did
+      not finish; ``gamma=10`` cuts it to 17-33 px and holds the goal more often with no more occlusion episodes
       (docs/RESULTS.md, Liveness). Every
       certificate holds for any ``gamma > 0``; ``gamma * dt`` (0.2 at 20 ms) must stay
       well below 1 for the sampled loop.
