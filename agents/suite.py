@@ -45,10 +45,18 @@ def paper_configs(episodes: int | None = None, workers: int | None = None,
 
 
 def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
-    """Each claim of the paper with the measured figure and whether it reproduced."""
+    """Each claim of the paper with the measured figure and whether it reproduced.
+
+    The paper's "converges" is judged on ``reached_rate`` (the error reached the threshold),
+    its own meaning; the held ``success_rate`` is shown beside it.
+    """
 
     def get(run, key):
         return results.get(run, {}).get(key)
+
+    def reached(run):  # summaries written before reached_rate existed: success meant reached
+        value = get(run, "reached_rate")
+        return get(run, "success_rate") if value is None else value
 
     claims = []
 
@@ -60,8 +68,9 @@ def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
         f"occlusion_episodes={get('cbc_no_noise', 'occlusion_episodes')}",
         get("cbc_no_noise", "occlusion_episodes") == 0)
     add("CBC without noise converges", "cbc_no_noise",
-        f"success_rate={get('cbc_no_noise', 'success_rate')}, steps={get('cbc_no_noise', 'steps_to_success_mean')}",
-        get("cbc_no_noise", "success_rate") == 1.0)
+        f"reached_rate={reached('cbc_no_noise')} (held success_rate={get('cbc_no_noise', 'success_rate')}), "
+        f"steps={get('cbc_no_noise', 'steps_to_success_mean')}",
+        reached("cbc_no_noise") == 1.0)
     add("CBC with noise gets occluded", "cbc_noise",
         f"occlusion_episodes={get('cbc_noise', 'occlusion_episodes')}/{get('cbc_noise', 'episodes')}",
         (get("cbc_noise", "occlusion_episodes") or 0) > 0)
@@ -69,8 +78,9 @@ def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
         f"occlusion_episodes={get('prcbc_noise', 'occlusion_episodes')}/{get('prcbc_noise', 'episodes')}",
         get("prcbc_noise", "occlusion_episodes") == 0)
     add("PrCBC (sigma 0.8) with noise converges by step 400", "prcbc_noise",
-        f"success_rate={get('prcbc_noise', 'success_rate')}, steps={get('prcbc_noise', 'steps_to_success_mean')}",
-        get("prcbc_noise", "success_rate") == 1.0)
+        f"reached_rate={reached('prcbc_noise')} (held success_rate={get('prcbc_noise', 'success_rate')}), "
+        f"steps={get('prcbc_noise', 'steps_to_success_mean')}",
+        reached("prcbc_noise") == 1.0)
     add("Without a shield the scene provokes occlusion", "no_shield_noise",
         f"occlusion_episodes={get('no_shield_noise', 'occlusion_episodes')}/{get('no_shield_noise', 'episodes')}",
         (get("no_shield_noise", "occlusion_episodes") or 0) > 0.5 * (get("no_shield_noise", "episodes") or 1))

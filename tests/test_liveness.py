@@ -143,3 +143,17 @@ def test_drift_standoff_of_a_still_camera_is_2_d_v_over_gamma(gamma):
     assert still_camera_ok(d_bind * 1.001) and not still_camera_ok(d_bind * 0.999)
     # the standoff d - R_n lies between v / gamma and 2 v / gamma (sqrt(a^2 + R^2) - R is in [0, a])
     assert v / gamma <= d_bind - R_n <= 2 * v / gamma
+
+
+def test_paper_convergence_claims_are_judged_on_reaching_not_holding():
+    # the paper's "converges" is "reached the threshold"; a run that reached it in every
+    # episode but held it in 7 of 10 still reproduces the claim
+    from agents.suite import paper_claims
+
+    results = {"prcbc_noise": {"occlusion_episodes": 0, "episodes": 10, "success_rate": 0.7, "reached_rate": 1.0,
+                               "steps_to_success_mean": 48.2},
+               "cbc_no_noise": {"occlusion_episodes": 1, "success_rate": 0.0, "reached_rate": 0.0}}
+    claims = {c["claim"]: c for c in paper_claims(results)}
+    assert claims["PrCBC (sigma 0.8) with noise converges by step 400"]["reproduced"] is True
+    assert "held success_rate=0.7" in claims["PrCBC (sigma 0.8) with noise converges by step 400"]["measured"]
+    assert claims["CBC without noise converges"]["reproduced"] is False
