@@ -27,7 +27,7 @@ PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "pr
               "prcbc_noise_drift")
 #: Names accepted by :func:`run_suite` (``evaluate.py --suite NAME``).
 SUITES = ("paper", "study")
-TABLE_KEYS = ("episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "min_distance_px_min",
+TABLE_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction", "min_distance_px_min",
               "min_distance_px_mean", "min_distance_px_var", "steps_to_success_mean", "intervention_rate",
               "infeasible_steps", "filter_time_us_median")
 
@@ -45,10 +45,18 @@ def paper_configs(episodes: int | None = None, workers: int | None = None,
 
 
 def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
-    """Each claim of the paper with the measured figure and whether it reproduced."""
+    """Each claim of the paper with the measured figure and whether it reproduced.
+
+    The paper's "converges" is judged on ``reached_rate`` (the error reached the threshold),
+    its own meaning; the held ``success_rate`` is shown beside it.
+    """
 
     def get(run, key):
         return results.get(run, {}).get(key)
+
+    def reached(run):  # summaries written before reached_rate existed: success meant reached
+        value = get(run, "reached_rate")
+        return get(run, "success_rate") if value is None else value
 
     claims = []
 
@@ -60,8 +68,9 @@ def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
         f"occlusion_episodes={get('cbc_no_noise', 'occlusion_episodes')}",
         get("cbc_no_noise", "occlusion_episodes") == 0)
     add("CBC without noise converges", "cbc_no_noise",
-        f"success_rate={get('cbc_no_noise', 'success_rate')}, steps={get('cbc_no_noise', 'steps_to_success_mean')}",
-        get("cbc_no_noise", "success_rate") == 1.0)
+        f"reached_rate={reached('cbc_no_noise')} (held success_rate={get('cbc_no_noise', 'success_rate')}), "
+        f"steps={get('cbc_no_noise', 'steps_to_success_mean')}",
+        reached("cbc_no_noise") == 1.0)
     add("CBC with noise gets occluded", "cbc_noise",
         f"occlusion_episodes={get('cbc_noise', 'occlusion_episodes')}/{get('cbc_noise', 'episodes')}",
         (get("cbc_noise", "occlusion_episodes") or 0) > 0)
@@ -69,8 +78,9 @@ def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
         f"occlusion_episodes={get('prcbc_noise', 'occlusion_episodes')}/{get('prcbc_noise', 'episodes')}",
         get("prcbc_noise", "occlusion_episodes") == 0)
     add("PrCBC (sigma 0.8) with noise converges by step 400", "prcbc_noise",
-        f"success_rate={get('prcbc_noise', 'success_rate')}, steps={get('prcbc_noise', 'steps_to_success_mean')}",
-        get("prcbc_noise", "success_rate") == 1.0)
+        f"reached_rate={reached('prcbc_noise')} (held success_rate={get('prcbc_noise', 'success_rate')}), "
+        f"steps={get('prcbc_noise', 'steps_to_success_mean')}",
+        reached("prcbc_noise") == 1.0)
     add("Without a shield the scene provokes occlusion", "no_shield_noise",
         f"occlusion_episodes={get('no_shield_noise', 'occlusion_episodes')}/{get('no_shield_noise', 'episodes')}",
         (get("no_shield_noise", "occlusion_episodes") or 0) > 0.5 * (get("no_shield_noise", "episodes") or 1))
@@ -150,7 +160,7 @@ def plot_trials_csv(csv_path: Path, png_path: Path) -> Path:
 STUDY_SIGMAS = (0.5, 0.8, 0.9, 0.95, 0.99)
 STUDY_NOISE_PX = (0.0, 1.0, 3.1622776601683795, 6.0)
 STUDY_VARIANTS = ("prcbc", "prcbc_tight", "prcbc_robust")
-STUDY_KEYS = ("episodes", "success_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
+STUDY_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
               "min_distance_px_min", "steps_to_success_mean", "intervention_rate", "infeasible_steps",
               "certificate_violation_rate", "certificate_violation_rate_active", "filter_time_us_median")
 
@@ -159,7 +169,7 @@ def study_configs(episodes: int = 50, workers: int | None = None, max_steps: int
     """Calibration (sigma sweep), conservatism (noise sweep) and baselines, MPC expert throughout.
 
     Every config uses the default randomised scene (``configs/env/default.yaml``), the
-    library's shield defaults (gamma 3, cone radius, obstacle drift, FoV barriers) and
+    library's shield defaults (gamma 10, cone radius, obstacle drift, FoV barriers) and
     seeds ``0..episodes-1``, so all points share the same episodes.
     """
     base = dict(episodes=episodes, seed=0, controller="mpc", workers=workers or 0, max_steps=max_steps)
