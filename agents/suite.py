@@ -169,7 +169,7 @@ def study_configs(episodes: int = 50, workers: int | None = None, max_steps: int
     """Calibration (sigma sweep), conservatism (noise sweep) and baselines, MPC expert throughout.
 
     Every config uses the default randomised scene (``configs/env/default.yaml``), the
-    library's shield defaults (gamma 10, cone radius, obstacle drift, FoV barriers) and
+    library's shield defaults (gamma 3, cone radius, obstacle drift, FoV barriers) and
     seeds ``0..episodes-1``, so all points share the same episodes.
     """
     base = dict(episodes=episodes, seed=0, controller="mpc", workers=workers or 0, max_steps=max_steps)

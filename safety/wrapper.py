@@ -73,21 +73,20 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       :class:`SafetyFilter`. ``noise_std`` (normalized) defaults to
       ``noise_std_px / focal_px`` from the env's context.
     - Defaults are the configuration measured safe on ``OcclusionIBVS-v0``'s moving
-      obstacle (docs/RESULTS.md), not the paper's: ``gamma=10``, field-of-view barriers on
+      obstacle (docs/RESULTS.md), not the paper's: ``gamma=3``, field-of-view barriers on
       (``fov=True``), the conservative
       ``radius_model="cone"``, and ``obstacle_drift=None``, which uses the obstacle's image
       drift whenever the env provides ``obstacle_image_drift()``. The paper-exact shield is
       ``fov=False, radius_model="disc", obstacle_drift=False``.
-      Why ``gamma=10`` and not smaller: with the obstacle's drift in ``dh/dt``, a camera
-      standing still already has ``dh/dt = -2 Ds^T sdot_o``, so the certificate
-      ``dh/dt + gamma h >= 0`` binds once ``h < 2 ||Ds|| |sdot_o| / gamma``: between
-      ``|sdot_o| / gamma`` and twice that outside the keep-out disc. At ``gamma=3`` that
-      standoff was 55-110 px for the default obstacle (165 px/s in the image), so the
-      shield pushed the features away long before any occlusion and the task often did
-      not finish; ``gamma=10`` cuts it to 17-33 px and holds the goal more often with no more occlusion episodes
-      (docs/RESULTS.md, Liveness). Every
-      certificate holds for any ``gamma > 0``; ``gamma * dt`` (0.2 at 20 ms) must stay
-      well below 1 for the sampled loop.
+      Why ``gamma=3`` stays the default although it costs liveness: with the obstacle's
+      drift in ``dh/dt``, a camera standing still already has ``dh/dt = -2 Ds^T sdot_o``,
+      so the certificate ``dh/dt + gamma h >= 0`` binds once ``h < 2 ||Ds|| |sdot_o| /
+      gamma``: between ``|sdot_o| / gamma`` and twice that outside the keep-out disc
+      (55-110 px at ``gamma=3`` for the default obstacle). ``gamma=10`` cuts that standoff
+      to 17-33 px and holds the goal more often, but gives more flagged infeasible steps
+      and a higher certificate-violation rate for ``prcbc`` (docs/RESULTS.md, Liveness);
+      every published figure is at ``gamma=3``. Every certificate holds for any
+      ``gamma > 0``; ``gamma * dt`` must stay well below 1 for the sampled loop.
     - ``penalty``: reward penalty ``penalty * ||a_safe - a||_2`` (action units) for
       shield-aware training; 0 disables it.
 
@@ -99,7 +98,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         env: gym.Env,
         mode: str = "prcbc",
         confidence: float = 0.9,
-        gamma: float = 10.0,
+        gamma: float = 3.0,
         fov: bool = True,
         radius_model: str = "cone",
         obstacle_drift: bool | None = None,

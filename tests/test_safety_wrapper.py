@@ -205,7 +205,7 @@ def _occlusion_rate(mode, steps, seed=0, **kw):
 @pytest.mark.parametrize(
     "mode, kw",
     [
-        ("prcbc", {}),  # the wrapper's defaults: gamma 10, cone radius, obstacle drift, FoV barriers
+        ("prcbc", {}),  # the wrapper's defaults: gamma 3, cone radius, obstacle drift, FoV barriers
         ("prcbc_robust", {}),
     ],
 )
