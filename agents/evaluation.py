@@ -77,7 +77,8 @@ CERTIFICATE_TOL = 1e-6
 #: about 4-5 px/s (``f v / Z`` or ``f w``, ``f = 800``): under 0.1 px per 20 ms step.
 STALL_TWIST_NORM = 0.01
 SUMMARY_KEYS = (
-    "episodes", "success_rate", "reached_rate", "time_in_goal_mean", "stalled_step_fraction", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
+    "episodes", "success_rate", "reached_rate", "time_in_goal_mean", "stalled_step_fraction", "occlusion_episodes",
+    "occluded_step_fraction", "out_of_view_episodes",
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
     "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median",
     "controller_time_us_median", "controller_fallbacks", "controller_fallback_counts",
@@ -85,9 +86,11 @@ SUMMARY_KEYS = (
 #: ``episodes.csv`` columns of the controller's fallback steps: the total, then one per reason.
 FALLBACK_FIELDS = ("fallbacks",) + tuple(f"fallback_{r}" for r in FALLBACK_REASONS)
 EPISODE_FIELDS = (
-    "episode", "seed", "steps", "success", "reached", "time_in_goal", "stalled_steps", "steps_to_success", "final_error_px", "occluded_steps",
+    "episode", "seed", "steps", "success", "reached", "time_in_goal", "stalled_steps", "steps_to_success",
+    "final_error_px", "occluded_steps",
     "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
-    "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return", "filter_time_us_median", "controller_time_us_median", "wall_time_s",
+    "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return",
+    "filter_time_us_median", "controller_time_us_median", "wall_time_s",
 ) + FALLBACK_FIELDS
 
 

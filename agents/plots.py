@@ -177,11 +177,11 @@ def plot_learning_curves(runs: dict[str, str | Path], path: str | Path,
     fig, axes = plt.subplots(1, len(tags), figsize=(4.2 * len(tags), 3.3))
     for label, run_dir in runs.items():
         data = read_scalars(run_dir, tags)
-        for ax, tag in zip(np.atleast_1d(axes), tags):
+        for ax, tag in zip(np.atleast_1d(axes), tags, strict=True):
             steps, values = data[tag]
             if steps.size:
                 ax.plot(steps, values, label=label, lw=1.2)
-    for ax, tag in zip(np.atleast_1d(axes), tags):
+    for ax, tag in zip(np.atleast_1d(axes), tags, strict=True):
         ax.set_xlabel("timesteps")
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
         ax.set_title(tag.split("/")[-1].replace("_", " "))

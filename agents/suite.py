@@ -27,9 +27,9 @@ PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "pr
               "prcbc_noise_drift")
 #: Names accepted by :func:`run_suite` (``evaluate.py --suite NAME``).
 SUITES = ("paper", "study")
-TABLE_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction", "min_distance_px_min",
-              "min_distance_px_mean", "min_distance_px_var", "steps_to_success_mean", "intervention_rate",
-              "infeasible_steps", "filter_time_us_median")
+TABLE_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction",
+              "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "steps_to_success_mean",
+              "intervention_rate", "infeasible_steps", "filter_time_us_median")
 
 
 def paper_configs(episodes: int | None = None, workers: int | None = None,
@@ -160,9 +160,10 @@ def plot_trials_csv(csv_path: Path, png_path: Path) -> Path:
 STUDY_SIGMAS = (0.5, 0.8, 0.9, 0.95, 0.99)
 STUDY_NOISE_PX = (0.0, 1.0, 3.1622776601683795, 6.0)
 STUDY_VARIANTS = ("prcbc", "prcbc_tight", "prcbc_robust")
-STUDY_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction", "out_of_view_episodes",
-              "min_distance_px_min", "steps_to_success_mean", "intervention_rate", "infeasible_steps",
-              "certificate_violation_rate", "certificate_violation_rate_active", "filter_time_us_median")
+STUDY_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction",
+              "out_of_view_episodes", "min_distance_px_min", "steps_to_success_mean", "intervention_rate",
+              "infeasible_steps", "certificate_violation_rate", "certificate_violation_rate_active",
+              "filter_time_us_median")
 
 
 def study_configs(episodes: int = 50, workers: int | None = None, max_steps: int | None = None) -> list[EvalConfig]:
@@ -264,7 +265,7 @@ def plot_study(results: dict, out: Path) -> None:
             name = (f"calib_{variant}_s0.9" if noise == 3.1622776601683795 else f"noise_{variant}_n{noise:g}")
             if name in results:
                 rows.append((noise, results[name]))
-        for ax, (key, label) in zip(axes, panels):
+        for ax, (key, label) in zip(axes, panels, strict=True):
             ax.plot([n for n, _ in rows], [np.nan if r[key] is None else r[key] for _, r in rows], "o-",
                     label=variant)
             ax.set_xlabel("pixel noise std (px)")

@@ -252,7 +252,7 @@ class SafetyMetricsCallback(BaseCallback):
     """
 
     def _on_step(self) -> bool:
-        for info, done in zip(self.locals["infos"], self.locals["dones"]):
+        for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
             if not done or "episode_occluded_steps" not in info:
                 continue
             self.logger.record_mean("safety/occlusion_episode", float(info["episode_occluded_steps"] > 0))

@@ -170,7 +170,8 @@ class _ProxsuiteLinear:
         return x, x is not None
 
 
-def _bench(filt, problems, args, tqdm, label) -> dict:
+def _bench(filt, problems, args, tqdm, label) -> dict:  # noqa: C901 - one interleaved timing loop
+    # (the shield and the cvxpy baselines are timed state by state in the same loop, on purpose)
     times, t_int, n_inf = [], [], 0
     for st, v in tqdm(problems, desc=f"{label:13s} shield", leave=False):
         best = np.inf
@@ -307,7 +308,8 @@ def _print_table(title, modes):
         if "ratio_rebuild" in r:
             cv = (
                 f"{r['shield_median_us_on_cvxpy_subset']:8.1f}u "
-                f"{r['cvxpy_rebuild_median_us']:9.0f}u {r['ratio_rebuild']:6.1f} {r['ratio_rebuild_per_state_median']:6.1f} "
+                f"{r['cvxpy_rebuild_median_us']:9.0f}u {r['ratio_rebuild']:6.1f} "
+                f"{r['ratio_rebuild_per_state_median']:6.1f} "
                 f"{r['cvxpy_dpp_median_us']:8.0f}u {r['ratio_dpp']:6.1f} {r['ratio_dpp_per_state_median']:6.1f}"
             )
             dv = r["max_abs_twist_difference"]
@@ -385,7 +387,8 @@ def main(argv=None) -> dict:
         results["modes"][mode] = _bench(filt, problems, args, tqdm, mode)
     if args.rollout_episodes > 0:
         results["closed_loop"] = {
-            "description": "states from seeded MPC rollouts of OcclusionIBVS-v0 behind PrCBCSafetyWrapper(mode) defaults, obstacle in front",
+            "description": ("states from seeded MPC rollouts of OcclusionIBVS-v0 behind PrCBCSafetyWrapper(mode) "
+                            "defaults, obstacle in front"),
             "episodes": args.rollout_episodes,
             "seed": args.seed,
             "modes": {},

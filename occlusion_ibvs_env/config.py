@@ -197,12 +197,12 @@ class EnvConfig:
         return np.array([self.max_linear_speed] * 3 + [self.max_angular_speed] * 3)
 
     # ------------------------------------------------------------------ checks
-    def _validate(self):
-        """Ranges and relations; the types are already those of the annotations."""
+    def _bad(self, name, why):
+        raise ConfigError(f"EnvConfig.{name} = {getattr(self, name)!r} is invalid: {why}", field=name)
 
-        def bad(name, why):
-            raise ConfigError(f"EnvConfig.{name} = {getattr(self, name)!r} is invalid: {why}", field=name)
-
+    def _validate_ranges(self):
+        """Each number and list on its own: positive, non-negative, finite, of the right length."""
+        bad = self._bad
         for name in ("image_width", "image_height", "max_steps", "render_width", "render_height"):
             if getattr(self, name) <= 0:
                 bad(name, "must be a positive integer")
@@ -223,6 +223,11 @@ class EnvConfig:
             v = getattr(self, name)
             if len(v) != n or not all(math.isfinite(x) for x in v):
                 bad(name, f"must be {n} finite numbers")
+
+    def _validate(self):
+        """Ranges and relations; the types are already those of the annotations."""
+        self._validate_ranges()
+        bad = self._bad
         if self.principal_point is not None:
             px, py = self.principal_point
             if not (0 <= px <= self.image_width and 0 <= py <= self.image_height):

@@ -215,48 +215,49 @@ def check_field_types(cfg) -> None:
             object.__setattr__(cfg, f.name, normalized)
 
 
+#: Scalar annotations: ``(accepts(value), convert)``; ``convert`` returns an exact value of
+#: the type unchanged (``int(5) is 5``), so only numpy scalars and ints-for-floats change.
+_SCALARS = {
+    bool: (lambda v: isinstance(v, (bool, np.bool_)), bool),
+    int: (lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool), int),
+    float: (lambda v: isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)), float),
+    str: (lambda v: isinstance(v, str), str),
+    dict: (lambda v: isinstance(v, dict), None),
+    list: (lambda v: isinstance(v, list), None),
+}
+
+
 def _conform(value, tp):
     """``value`` normalized to the annotation ``tp``, or :class:`_Mismatch`."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        others = [a for a in args if a is not type(None)]
-        nullable = type(None) in args
-        if len(others) == 1:
-            try:
-                return _conform(value, others[0])
-            except _Mismatch as m:
-                raise _Mismatch(("null or " if nullable else "") + m.args[0], *m.args[1:]) from None
-        for a in others:
-            try:
-                return _conform(value, a)
-            except _Mismatch:
-                pass
-        raise _Mismatch(("null or " if nullable else "") + " or ".join(_describe(a) for a in others))
+        return _conform_union(value, args)
     if origin is tuple:
         return _conform_tuple(value, args)
-    if tp is bool:
-        if isinstance(value, (bool, np.bool_)):
-            return bool(value)
-    elif tp is int:
-        if isinstance(value, numbers.Integral) and not isinstance(value, bool):
-            return value if type(value) is int else int(value)
-    elif tp is float:
-        if isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)):
-            return value if type(value) is float else float(value)
-    elif tp is str:
-        if isinstance(value, str):
-            return value
-    elif tp is dict:
-        if isinstance(value, dict):
-            return value
-    elif tp is list:
-        if isinstance(value, list):
-            return value
-    else:  # pragma: no cover - an annotation this checker does not know is a programming error
+    if tp not in _SCALARS:  # pragma: no cover - an annotation this checker does not know is a programming error
         raise TypeError(f"check_field_types does not handle the annotation {tp!r}")
+    accepts, convert = _SCALARS[tp]
+    if accepts(value):
+        return value if convert is None else convert(value)
     raise _Mismatch(_describe(tp), _string_hint(value, tp))
+
+
+def _conform_union(value, args):
+    if value is None and type(None) in args:
+        return None
+    others = [a for a in args if a is not type(None)]
+    nullable = type(None) in args
+    if len(others) == 1:
+        try:
+            return _conform(value, others[0])
+        except _Mismatch as m:
+            raise _Mismatch(("null or " if nullable else "") + m.args[0], *m.args[1:]) from None
+    for a in others:
+        try:
+            return _conform(value, a)
+        except _Mismatch:
+            pass
+    raise _Mismatch(("null or " if nullable else "") + " or ".join(_describe(a) for a in others))
 
 
 def _string_hint(value, tp) -> str | None:

@@ -56,7 +56,8 @@ def draw_cross(img: np.ndarray, center, half: float, color, thickness: float = 1
     if win is None:
         return
     sl, dx, dy = win
-    mask = ((np.abs(dx - dy) <= thickness) | (np.abs(dx + dy) <= thickness)) & (np.maximum(np.abs(dx), np.abs(dy)) <= half)
+    on_diagonal = (np.abs(dx - dy) <= thickness) | (np.abs(dx + dy) <= thickness)
+    mask = on_diagonal & (np.maximum(np.abs(dx), np.abs(dy)) <= half)
     img[sl][mask] = color
 
 
@@ -70,7 +71,7 @@ def draw_overlay(img: np.ndarray, *, current_px, desired_px, measured_px, occlud
         draw_circle(out, obstacle_px, obstacle_radius_px, RED, thickness=2.5)
         if obstacle_cone_radius_px is not None:
             draw_circle(out, obstacle_px, obstacle_cone_radius_px, ORANGE, thickness=1.5, dashed=True)
-    for q, occ in zip(current_px, occluded):
+    for q, occ in zip(current_px, occluded, strict=True):
         draw_circle(out, q, 5, GREEN, filled=True)
         if occ:
             draw_circle(out, q, 10, RED, thickness=2.5)

@@ -70,7 +70,7 @@ class BulletSim:
     # ------------------------------------------------------------------ robot
     def set_joint_angles(self, q: np.ndarray):
         robot = self.bodies["robot"]
-        for j, qj in zip(self.arm_joints, q):
+        for j, qj in zip(self.arm_joints, q, strict=True):
             self.client.resetJointState(robot, j, float(qj))
 
     def link_pose(self, link_name: str) -> np.ndarray:

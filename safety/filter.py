@@ -356,7 +356,8 @@ class SafetyFilter:
         ub = self._ub
         # The solver checks the box-clipped reference first (exact fast path, no
         # iterations): a safe ``v_ref`` comes back unchanged with ``iterations == 0``.
-        twist, feasible, slack, iters, kkt, viol, _, _, code, qp_iters = _project(v, self._lb, ub, G, g, block, self.tol)
+        twist, feasible, slack, iters, kkt, viol, _, _, code, qp_iters = _project(v, self._lb, ub, G, g, block,
+                                                                                 self.tol)
         if code == BAD_DATA:
             raise InputError(f"{nonfinite_message(G, g, block)} (mode {self.mode!r}; {_state_magnitudes(state)})")
         if iters == 0 and feasible and (twist == v).all():

@@ -154,7 +154,8 @@ def solve_qp(
     b = np.ascontiguousarray(b, dtype=np.float64)
     n = q.shape[0] if q.ndim == 1 else -1
     if q.ndim != 1 or Hinv.shape != (n, n) or C.ndim != 2 or C.shape[1] != n or b.shape != (C.shape[0],):
-        raise InputError(f"need Hinv (n, n), q (n,), C (p, n), b (p,); got {Hinv.shape}, {q.shape}, {C.shape}, {b.shape}")
+        raise InputError(f"need Hinv (n, n), q (n,), C (p, n), b (p,); "
+                         f"got {Hinv.shape}, {q.shape}, {C.shape}, {b.shape}")
     for name, arr in (("Hinv", Hinv), ("q", q), ("C", C), ("b", b)):
         if not np.isfinite(arr).all():
             raise InputError(f"{name} must be finite, got {arr!r}")

@@ -157,7 +157,8 @@ def test_first_occlusion_row_is_the_shields_cbc_row(radius_model, obstacle):
         assert np.all(np.isfinite(a))
     state = safety.ImageState(
         features=d["features"].reshape(4, 2), depths=d["feature_depths"], obstacle_center=d["obstacle_center"],
-        obstacle_depth=float(d["obstacle_depth"][0]), obstacle_radius=float(d["obstacle_radius"][0] * d["obstacle_depth"][0]),
+        obstacle_depth=float(d["obstacle_depth"][0]),
+        obstacle_radius=float(d["obstacle_radius"][0] * d["obstacle_depth"][0]),
     )
     G, g = safety.cbc_rows(state, gamma, radius_model)
     # rows with a norm above 1 are normalised by the MPC (same half-space)

@@ -124,7 +124,7 @@ def test_ibvs_converges_without_obstacle_in_the_way():
                initial_joint_noise_deg=0.0)
     obs, info = env.reset(seed=0)
     e0 = info["feature_error_px"]
-    for t in range(300):
+    for t in range(300):  # noqa: B007 (t is reported by the assertion below)
         obs, r, term, trunc, info = env.step(ibvs_action(env, obs))
         if term:
             break
@@ -162,7 +162,7 @@ def test_feature_leaving_the_image_terminates_without_nan():
     env = make(noise_std_px=0.0)
     obs, _ = env.reset(seed=0)
     a = np.array([0, 0, 0, 0, 1.0, 0], dtype=np.float32)  # pan until the target leaves the view
-    for t in range(400):
+    for _ in range(400):
         obs, r, term, trunc, info = env.step(a)
         assert all(np.all(np.isfinite(v)) for v in obs.values())
         assert env.observation_space.contains(obs)
@@ -174,7 +174,7 @@ def test_feature_leaving_the_image_terminates_without_nan():
 def test_truncation_at_time_limit():
     env = make(max_steps=5, noise_std_px=0.0)
     env.reset(seed=0)
-    for t in range(5):
+    for _ in range(5):
         _, _, term, trunc, _ = env.step(np.zeros(6, dtype=np.float32))
     assert trunc and not term
 

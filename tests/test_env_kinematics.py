@@ -52,7 +52,7 @@ def _toolbox_fkine(q) -> np.ndarray:
     link): ``T = prod_i Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
     """
     T = np.eye(4)
-    for qi, d, a, alpha in zip(q, TOOLBOX_D, TOOLBOX_A, TOOLBOX_ALPHA):
+    for qi, d, a, alpha in zip(q, TOOLBOX_D, TOOLBOX_A, TOOLBOX_ALPHA, strict=True):
         T = T @ _elementary("Rz", qi) @ _elementary("Tz", d) @ _elementary("Tx", a) @ _elementary("Rx", alpha)
     return T
 

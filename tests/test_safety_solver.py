@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from dataclasses import replace
+from dataclasses import FrozenInstanceError, replace
 
 import numpy as np
 import pytest
@@ -24,7 +24,8 @@ def _filter(mode, fov=False, radius_model="disc", drift=False, gamma=2.0):
 
 
 def _with_drift(st, rng):
-    return replace(st, obstacle_image_velocity=rng.normal(size=2) * 0.05, obstacle_radius_rate=float(rng.normal() * 0.01))
+    return replace(st, obstacle_image_velocity=rng.normal(size=2) * 0.05,
+                   obstacle_radius_rate=float(rng.normal() * 0.01))
 
 
 def _kkt_check(filt, st, v_ref, res):
@@ -203,7 +204,8 @@ def test_nan_inputs_raise_value_error(mode):
         filt.project(st, np.array([0.0, np.nan, 0, 0, 0, 0]))
     with pytest.raises(ValueError, match="features"):
         ImageState(
-            features=np.array([[np.nan, 0.0]]), depths=[1.0], obstacle_center=[0, 0], obstacle_depth=1, obstacle_radius=0.1
+            features=np.array([[np.nan, 0.0]]), depths=[1.0], obstacle_center=[0, 0], obstacle_depth=1,
+            obstacle_radius=0.1
         )
     with pytest.raises(ValueError):
         filt.project(st, np.zeros(5))
@@ -295,7 +297,7 @@ def test_results_are_frozen_and_finite():
         res = filt.project(random_state(rng), rng.uniform(-3, 3, 6))
         assert np.all(np.isfinite(res.twist)) and np.isfinite(res.max_violation)
         assert res.solve_time_s > 0
-    with pytest.raises(Exception):
+    with pytest.raises(FrozenInstanceError):
         res.feasible = True
 
 
