@@ -19,6 +19,7 @@ from ibvs_geometry.camera import (
     project_points,
 )
 from ibvs_geometry.interaction import (
+    interaction_matrix_gradients,
     interaction_matrix_stack,
     point_interaction_matrix,
     point_velocity_camera,
@@ -35,6 +36,7 @@ from ibvs_geometry.sphere import (
 __all__ = [
     "SPHERE_RADIUS_MODELS",
     "cone_radius_interaction_row",
+    "interaction_matrix_gradients",
     "interaction_matrix_stack",
     "min_feature_obstacle_distance",
     "normalized_to_pixels",

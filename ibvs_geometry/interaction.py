@@ -59,6 +59,44 @@ def point_interaction_matrix(x, y, Z) -> np.ndarray:
     return out
 
 
+def interaction_matrix_gradients(x, y, Z) -> tuple[np.ndarray, np.ndarray]:
+    """Partial derivatives of ``L(x, y, Z)`` with respect to ``x`` and ``y``.
+
+    .. math::
+
+        \\partial_x L = \\begin{bmatrix} 0 & 0 & 1/Z & y & -2x & 0 \\\\
+                                         0 & 0 & 0 & 0 & -y & -1 \\end{bmatrix}, \\quad
+        \\partial_y L = \\begin{bmatrix} 0 & 0 & 0 & x & 0 & 1 \\\\
+                                         0 & 0 & 1/Z & 2y & -x & 0 \\end{bmatrix}
+
+    so the 2x2 Jacobian of the image velocity, ``J(V) = d(L V)/d(x, y)``, has columns
+    ``dLdx V`` and ``dLdy V``: it is linear in ``V``. Second derivatives of ``L V`` do not
+    involve ``Z`` and third derivatives vanish (``L V`` is quadratic in ``x, y``).
+
+    The shield's robust certificate (``safety.barriers.robust_coefficients``) builds its
+    first- and second-order noise terms from these; they are tested against central
+    differences of :func:`point_interaction_matrix`.
+
+    Returns:
+        ``dLdx``, ``dLdy``, each ``S + (2, 6)`` for inputs of shape ``S``.
+    """
+    x, y, Z = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(Z, float))
+    dx = np.zeros(x.shape + (2, 6))
+    dy = np.zeros(x.shape + (2, 6))
+    inv_z = 1.0 / Z
+    dx[..., 0, 2] = inv_z
+    dx[..., 0, 3] = y
+    dx[..., 0, 4] = -2.0 * x
+    dx[..., 1, 4] = -y
+    dx[..., 1, 5] = -1.0
+    dy[..., 0, 3] = x
+    dy[..., 0, 5] = 1.0
+    dy[..., 1, 2] = inv_z
+    dy[..., 1, 3] = 2.0 * y
+    dy[..., 1, 4] = -x
+    return dx, dy
+
+
 def interaction_matrix_stack(features: np.ndarray, depths: np.ndarray) -> np.ndarray:
     """Stacked interaction matrix ``(2n, 6)`` of ``n`` points, rows ``[x_1, y_1, x_2, ...]``.
 

@@ -47,10 +47,12 @@ from scipy.stats import norm
 from ibvs_geometry import (
     SPHERE_RADIUS_MODELS,
     cone_radius_interaction_row,
+    interaction_matrix_gradients,
     point_interaction_matrix,
     radius_interaction_row,
     sphere_image_radius,
 )
+from safety.exceptions import ConfigError, InputError
 
 RADIUS_MODELS = SPHERE_RADIUS_MODELS
 
@@ -68,11 +70,14 @@ _ZERO2.setflags(write=False)
 
 
 def _as_float_array(name: str, value, shape: tuple) -> np.ndarray:
-    arr = np.array(value, dtype=float)
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name} must be an array of numbers, got {value!r}") from e
     if arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape} (value {value!r})")
+        raise InputError(f"{name} must have shape {shape}, got {arr.shape} (value {value!r})")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr!r}")
+        raise InputError(f"{name} must be finite, got {arr!r}")
     arr.setflags(write=False)
     return arr
 
@@ -81,9 +86,9 @@ def _as_positive_float(name: str, value) -> float:
     try:
         out = float(np.asarray(value, dtype=float).reshape(()))
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{name} must be a positive scalar, got {value!r}") from e
+        raise InputError(f"{name} must be a positive scalar, got {value!r}") from e
     if not np.isfinite(out) or out <= 0.0:
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+        raise InputError(f"{name} must be finite and > 0, got {value!r}")
     return out
 
 
@@ -108,8 +113,9 @@ class ImageState:
             ``obstacle_image_velocity`` or not at all.
 
     Raises:
-        ValueError: on a wrong shape, a non-finite value or a non-positive depth, radius or
-            focal length; the message names the field and the value.
+        InputError: (a ``ValueError``) on a wrong shape, a non-numeric or non-finite value
+            or a non-positive depth, radius or focal length; the message names the field
+            and the value.
     """
 
     features: np.ndarray
@@ -123,14 +129,17 @@ class ImageState:
     obstacle_radius_rate: float | None = None
 
     def __post_init__(self):
-        feats = np.array(self.features, dtype=float)
+        try:
+            feats = np.array(self.features, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"features must be an (m, 2) array of numbers, got {self.features!r}") from e
         if feats.ndim != 2 or feats.shape[1] != 2 or feats.shape[0] < 1:
-            raise ValueError(f"features must have shape (m, 2) with m >= 1, got {feats.shape}")
+            raise InputError(f"features must have shape (m, 2) with m >= 1, got {feats.shape}")
         m = feats.shape[0]
         object.__setattr__(self, "features", _as_float_array("features", feats, (m, 2)))
         depths = _as_float_array("depths", self.depths, (m,))
         if np.any(depths <= 0.0):
-            raise ValueError(f"depths must be > 0, got {depths!r}")
+            raise InputError(f"depths must be > 0, got {depths!r}")
         object.__setattr__(self, "depths", depths)
         object.__setattr__(self, "obstacle_center", _as_float_array("obstacle_center", self.obstacle_center, (2,)))
         object.__setattr__(self, "obstacle_depth", _as_positive_float("obstacle_depth", self.obstacle_depth))
@@ -140,12 +149,12 @@ class ImageState:
         if self.image_bounds is not None:
             b = _as_float_array("image_bounds", self.image_bounds, (4,))
             if not (b[0] < b[1] and b[2] < b[3]):
-                raise ValueError(f"image_bounds must be (x_min, x_max, y_min, y_max) with min < max, got {tuple(b)}")
+                raise InputError(f"image_bounds must be (x_min, x_max, y_min, y_max) with min < max, got {tuple(b)}")
             object.__setattr__(self, "image_bounds", tuple(float(v) for v in b))
         has_v = self.obstacle_image_velocity is not None
         has_r = self.obstacle_radius_rate is not None
         if has_v != has_r:
-            raise ValueError(
+            raise InputError(
                 "obstacle_image_velocity and obstacle_radius_rate must be given together, got "
                 f"{self.obstacle_image_velocity!r} and {self.obstacle_radius_rate!r}"
             )
@@ -155,9 +164,12 @@ class ImageState:
                 "obstacle_image_velocity",
                 _as_float_array("obstacle_image_velocity", self.obstacle_image_velocity, (2,)),
             )
-            rate = float(np.asarray(self.obstacle_radius_rate, dtype=float).reshape(()))
+            try:
+                rate = float(np.asarray(self.obstacle_radius_rate, dtype=float).reshape(()))
+            except (TypeError, ValueError) as e:
+                raise InputError(f"obstacle_radius_rate must be a number, got {self.obstacle_radius_rate!r}") from e
             if not np.isfinite(rate):
-                raise ValueError(f"obstacle_radius_rate must be finite, got {self.obstacle_radius_rate!r}")
+                raise InputError(f"obstacle_radius_rate must be finite, got {self.obstacle_radius_rate!r}")
             object.__setattr__(self, "obstacle_radius_rate", rate)
 
         # Stacked layout for one call of point_interaction_matrix (features, then obstacle).
@@ -190,6 +202,11 @@ class BarrierTerms:
 
     ``Ds (m, 2)``, ``DL (m, 2, 6)``, ``a0 (2,)``, ``R_n``, ``L_r (6,)``, ``l0``,
     ``L (m, 2, 6)`` (features), ``L_o (2, 6)``, ``h (m,)``.
+
+    ``radius_capped`` is True when the cone radius is replaced by :data:`CONE_RADIUS_CAP`
+    (see :func:`obstacle_radius_terms`): then ``R_n = CONE_RADIUS_CAP`` and
+    ``L_r = 0``, ``l0 = 0`` (the rate of a constant), every ``h_i`` is far below 0 and the
+    filter reports the state infeasible; nothing is silently zeroed in a valid state.
     """
 
     Ds: np.ndarray
@@ -201,19 +218,22 @@ class BarrierTerms:
     L: np.ndarray
     L_o: np.ndarray
     h: np.ndarray
+    radius_capped: bool = False
 
 
 def _check_radius_model(radius_model: str) -> None:
     if radius_model not in RADIUS_MODELS:
-        raise ValueError(f"unknown radius_model {radius_model!r}; expected one of {RADIUS_MODELS}")
+        raise ConfigError(f"unknown radius_model {radius_model!r}; expected one of {RADIUS_MODELS}")
 
 
 def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tuple[float, np.ndarray]:
     """``(R_n, L_r)``: the obstacle's image radius under ``radius_model`` and its rate row.
 
     ``"disc"``: ``R_n = R / Z_o``, ``L_r = [0, 0, R/Z_o^2, R y_o/Z_o, -R x_o/Z_o, 0]``.
-    ``"cone"``: ``R_c`` and ``L_c`` from :mod:`ibvs_geometry.sphere`; an infinite ``R_c``
-    is replaced by :data:`CONE_RADIUS_CAP` with a zero row.
+    ``"cone"``: ``R_c`` and ``L_c`` from :mod:`ibvs_geometry.sphere`. A radius that is
+    infinite or above :data:`CONE_RADIUS_CAP` is replaced by the cap with a zero row (the
+    rate of a constant): every certificate is then violated and the state is reported
+    infeasible (:func:`barrier_terms` sets ``radius_capped``).
     """
     _check_radius_model(radius_model)
     Z_o, R = state.obstacle_depth, state.obstacle_radius
@@ -221,10 +241,29 @@ def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tupl
         x_o, y_o = state._points[-1].tolist()
         return R / Z_o, radius_interaction_row(x_o, y_o, Z_o, R)
     x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
-    R_c = sphere_image_radius(x_o, y_o, Z_o, R, "cone")
-    if not np.isfinite(R_c) or R_c > CONE_RADIUS_CAP:
+    R_c = _capped_cone_radius(x_o, y_o, Z_o, R)
+    if R_c is None:
         return CONE_RADIUS_CAP, np.zeros(6)
-    return float(R_c), cone_radius_interaction_row(x_o, y_o, Z_o, R)
+    return R_c, cone_radius_interaction_row(x_o, y_o, Z_o, R)
+
+
+def _capped_cone_radius(x_o: float, y_o: float, Z_o: float, R: float) -> float | None:
+    """The cone radius ``R_c``, or ``None`` when it is infinite or above the cap."""
+    R_c = sphere_image_radius(x_o, y_o, Z_o, R, "cone")
+    if not (R_c <= CONE_RADIUS_CAP):  # (also catches inf and NaN)
+        return None
+    return float(R_c)
+
+
+class _CapReached(Exception):
+    """A central-difference point of the cone radius lies beyond the cap (private)."""
+
+
+def _cone_rc(x: float, y: float, z: float, R: float) -> float:
+    R_c = _capped_cone_radius(x, y, z, R)
+    if R_c is None:
+        raise _CapReached
+    return R_c
 
 
 def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, float]:
@@ -234,9 +273,14 @@ def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, floa
     own motion changes ``R_c(x_o, y_o, Z_o)`` through all three arguments: with
     ``Zdot_o = -Z_o^2 Rdot_d / R`` (from ``R_n = R / Z_o``),
     ``Rdot_c = dR_c/dx_o xdot + dR_c/dy_o ydot + dR_c/dZ_o Zdot_o`` (central differences).
+
+    Raises:
+        InputError: if the state carries no drift.
+        _CapReached: (private, handled by :func:`barrier_terms`) when a difference point
+            lies beyond :data:`CONE_RADIUS_CAP`, where ``R_c`` has no derivative.
     """
     if not state.has_drift:
-        raise ValueError("obstacle drift requested but the ImageState carries no obstacle_image_velocity")
+        raise InputError("obstacle drift requested but the ImageState carries no obstacle_image_velocity")
     sdot = state.obstacle_image_velocity
     rdot = state.obstacle_radius_rate
     if radius_model == "cone":
@@ -245,24 +289,29 @@ def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, floa
         z_dot = -(Z_o**2) * rdot / R
         hstep = _CONE_FD_STEP
         hz = _CONE_FD_STEP * Z_o
-
-        def rc(x, y, z):
-            return min(sphere_image_radius(x, y, z, R, "cone"), CONE_RADIUS_CAP)
-
-        dx = (rc(x_o + hstep, y_o, Z_o) - rc(x_o - hstep, y_o, Z_o)) / (2 * hstep)
-        dy = (rc(x_o, y_o + hstep, Z_o) - rc(x_o, y_o - hstep, Z_o)) / (2 * hstep)
-        dz = (rc(x_o, y_o, Z_o + hz) - rc(x_o, y_o, Z_o - hz)) / (2 * hz)
+        dx = (_cone_rc(x_o + hstep, y_o, Z_o, R) - _cone_rc(x_o - hstep, y_o, Z_o, R)) / (2 * hstep)
+        dy = (_cone_rc(x_o, y_o + hstep, Z_o, R) - _cone_rc(x_o, y_o - hstep, Z_o, R)) / (2 * hstep)
+        dz = (_cone_rc(x_o, y_o, Z_o + hz, R) - _cone_rc(x_o, y_o, Z_o - hz, R)) / (2 * hz)
         rdot = dx * sdot[0] + dy * sdot[1] + dz * z_dot
-        if not np.isfinite(rdot):
-            rdot = 0.0
     return -sdot, float(rdot)
+
+
+def _capped_terms(t: BarrierTerms) -> BarrierTerms:
+    """``t`` with the obstacle radius at :data:`CONE_RADIUS_CAP` (rate 0), flagged."""
+    h = (t.Ds * t.Ds).sum(1) - CONE_RADIUS_CAP**2
+    return BarrierTerms(
+        Ds=t.Ds, DL=t.DL, a0=t.a0, R_n=CONE_RADIUS_CAP, L_r=np.zeros(6), l0=0.0, L=t.L, L_o=t.L_o, h=h,
+        radius_capped=True,
+    )
 
 
 def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = False) -> BarrierTerms:
     """Compute ``Ds``, ``DL``, ``R_n``, ``L_r``, the drift offsets and ``h`` for ``state``.
 
     One call of :func:`ibvs_geometry.point_interaction_matrix` evaluates ``L`` at the
-    ``m`` features and the obstacle centre together.
+    ``m`` features and the obstacle centre together. With ``"cone"``, a radius beyond
+    :data:`CONE_RADIUS_CAP` at the state, or (with drift) at one of the central-difference
+    points of its rate, gives the capped, flagged terms (``radius_capped=True``).
     """
     R_n, L_r = obstacle_radius_terms(state, radius_model)
     pts = state._points
@@ -270,12 +319,23 @@ def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = F
     L, L_o = L_all[:-1], L_all[-1]
     Ds = pts[:-1] - pts[-1]
     DL = L - L_o
+    capped = radius_model == "cone" and R_n == CONE_RADIUS_CAP and not L_r.any()
     if drift:
-        a0, l0 = _drift_terms(state, radius_model)
+        if not state.has_drift:
+            raise InputError("obstacle drift requested but the ImageState carries no obstacle_image_velocity")
+        if capped:
+            a0, l0 = -state.obstacle_image_velocity, 0.0
+        else:
+            try:
+                a0, l0 = _drift_terms(state, radius_model)
+            except _CapReached:
+                a0, l0 = -state.obstacle_image_velocity, 0.0
+                capped = True
     else:
         a0, l0 = _ZERO2, 0.0
     h = (Ds * Ds).sum(1) - R_n * R_n
-    return BarrierTerms(Ds=Ds, DL=DL, a0=a0, R_n=R_n, L_r=L_r, l0=l0, L=L, L_o=L_o, h=h)
+    t = BarrierTerms(Ds=Ds, DL=DL, a0=a0, R_n=R_n, L_r=L_r, l0=l0, L=L, L_o=L_o, h=h)
+    return _capped_terms(t) if capped else t
 
 
 def barrier_values(state: ImageState, radius_model: str = "disc") -> np.ndarray:
@@ -294,10 +354,23 @@ def _cbc_from_terms(t: BarrierTerms, gamma: float) -> tuple[np.ndarray, np.ndarr
     return G, g
 
 
+def _nonnegative(name: str, value) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}") from e
+    if not np.isfinite(out) or out < 0.0:
+        raise ConfigError(f"{name} must be finite and >= 0, got {value!r}")
+    return out
+
+
 def _check_gamma(gamma: float) -> float:
-    gamma = float(gamma)
+    try:
+        gamma = float(gamma)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"gamma must be a finite number > 0, got {gamma!r}") from e
     if not np.isfinite(gamma) or gamma <= 0.0:
-        raise ValueError(f"gamma must be finite and > 0, got {gamma!r}")
+        raise ConfigError(f"gamma must be finite and > 0, got {gamma!r}")
     return gamma
 
 
@@ -355,12 +428,15 @@ def disc_confidence_radius(prob: float, std: float) -> float:
 
 def _prob_and_std(name: str, p, std) -> tuple[float, float]:
     """``(p, std)`` as floats, checked: ``p`` in (0, 1) (called ``name``), ``std >= 0``."""
-    p = float(p)
-    std = float(std)
+    try:
+        p = float(p)
+        std = float(std)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{name} and std must be numbers, got {p!r} and {std!r}") from e
     if not 0.0 < p < 1.0:
-        raise ValueError(f"{name} must lie in (0, 1), got {p!r}")
+        raise ConfigError(f"{name} must lie in (0, 1), got {p!r}")
     if not np.isfinite(std) or std < 0.0:
-        raise ValueError(f"std must be finite and >= 0, got {std!r}")
+        raise ConfigError(f"std must be finite and >= 0, got {std!r}")
     return p, std
 
 
@@ -370,10 +446,15 @@ def fov_quantile_shift(sigma: float, std: float) -> float:
     For ``h = x_max - x`` with ``x = x_hat - w``, ``w ~ N(0, std^2)`` and ``L`` at the
     estimate, the measured certificate ``-L_x V + gamma (x_max - x_hat - q) >= 0`` implies
     the true one whenever ``w >= -q``, which has probability ``Phi(q / std) = sigma``.
+    (The true certificate is ``-L_x V + gamma (x_max - x_hat + w) >= 0``; the measured one
+    with ``q`` is it shifted by ``gamma (w + q)``.) ``q > 0`` for ``sigma > 1/2``: the
+    barrier is tightened, never loosened.
+
+    Raises:
+        ConfigError: if ``sigma`` is not in (0, 1) or ``std`` is negative or not finite.
     """
-    if not 0.0 < float(sigma) < 1.0:
-        raise ValueError(f"sigma must lie in (0, 1), got {sigma!r}")
-    return float(std) * float(norm.ppf(float(sigma)))
+    sigma, std = _prob_and_std("sigma", sigma, std)
+    return std * float(norm.ppf(sigma))
 
 
 def fov_rows(state: ImageState, gamma: float, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -388,11 +469,12 @@ def fov_rows(state: ImageState, gamma: float, shift: float = 0.0) -> tuple[np.nd
         ``G (4m, 6)``, ``g (4m,)``, rows ordered feature by feature.
 
     Raises:
-        ValueError: if ``state.image_bounds`` is ``None``.
+        InputError: if ``state.image_bounds`` is ``None``.
+        ConfigError: if ``gamma`` is not finite and positive.
     """
     gamma = _check_gamma(gamma)
     if state.image_bounds is None:
-        raise ValueError("field-of-view barriers need state.image_bounds, got None")
+        raise InputError("field-of-view barriers need state.image_bounds, got None")
     f = state.features
     return _fov_from_L(state, point_interaction_matrix(f[:, 0], f[:, 1], state.depths), gamma, shift)
 
@@ -400,7 +482,7 @@ def fov_rows(state: ImageState, gamma: float, shift: float = 0.0) -> tuple[np.nd
 def _fov_from_L(state: ImageState, L: np.ndarray, gamma: float, shift: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`fov_rows` with the features' interaction matrices ``L (m, 2, 6)`` given."""
     if state.image_bounds is None:
-        raise ValueError("field-of-view barriers need state.image_bounds, got None")
+        raise InputError("field-of-view barriers need state.image_bounds, got None")
     x_min, x_max, y_min, y_max = state.image_bounds
     f = state.features
     m = f.shape[0]
@@ -458,7 +540,7 @@ def prcbc_coefficients(
     """
     gamma = _check_gamma(gamma)
     t = barrier_terms(state, radius_model, drift)
-    return _prcbc_from_terms(t, gamma, float(e))
+    return _prcbc_from_terms(t, gamma, _nonnegative("e", e))
 
 
 def _prcbc_from_terms(t: BarrierTerms, gamma: float, e: float):
@@ -520,46 +602,12 @@ def tight_coefficients(
     ``||x - w||^2 >= ||x||^2/2 - ||w||^2``, so this set contains the paper's.
     """
     gamma = _check_gamma(gamma)
-    return _tight_from_terms(barrier_terms(state, radius_model, drift), gamma, float(r))
+    return _tight_from_terms(barrier_terms(state, radius_model, drift), gamma, _nonnegative("r", r))
 
 
 def _tight_from_terms(t: BarrierTerms, gamma: float, r: float) -> TightCoefficients:
     q, g = _cbc_from_terms(t, gamma)
     return TightCoefficients(q=q, c0=-g, P=t.DL, p=gamma * t.Ds + t.a0, gamma=gamma, r=r)
-
-
-def interaction_matrix_gradients(x, y, Z) -> tuple[np.ndarray, np.ndarray]:
-    """Partial derivatives of ``L(x, y, Z)`` with respect to ``x`` and ``y``.
-
-    .. math::
-
-        \\partial_x L = \\begin{bmatrix} 0 & 0 & 1/Z & y & -2x & 0 \\\\
-                                         0 & 0 & 0 & 0 & -y & -1 \\end{bmatrix}, \\quad
-        \\partial_y L = \\begin{bmatrix} 0 & 0 & 0 & x & 0 & 1 \\\\
-                                         0 & 0 & 1/Z & 2y & -x & 0 \\end{bmatrix}
-
-    so the 2x2 Jacobian of the image velocity, ``J(V) = d(L V)/d(x, y)``, has columns
-    ``dLdx V`` and ``dLdy V``: it is linear in ``V``. Second derivatives of ``L V`` do not
-    involve ``Z`` and third derivatives vanish (``L V`` is quadratic in ``x, y``).
-
-    Returns:
-        ``dLdx``, ``dLdy``, each ``S + (2, 6)`` for inputs of shape ``S``.
-    """
-    x, y, Z = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(Z, float))
-    dx = np.zeros(x.shape + (2, 6))
-    dy = np.zeros(x.shape + (2, 6))
-    inv_z = 1.0 / Z
-    dx[..., 0, 2] = inv_z
-    dx[..., 0, 3] = y
-    dx[..., 0, 4] = -2.0 * x
-    dx[..., 1, 4] = -y
-    dx[..., 1, 5] = -1.0
-    dy[..., 0, 3] = x
-    dy[..., 0, 5] = 1.0
-    dy[..., 1, 2] = inv_z
-    dy[..., 1, 3] = 2.0 * y
-    dy[..., 1, 4] = -x
-    return dx, dy
 
 
 def _radius_gradients(state: ImageState, radius_model: str) -> tuple[np.ndarray, np.ndarray]:
@@ -568,6 +616,10 @@ def _radius_gradients(state: ImageState, radius_model: str) -> tuple[np.ndarray,
     Disc: ``grad R_n = 0`` and ``JLr = [[0, 0, 0, 0, -R/Z_o, 0], [0, 0, 0, R/Z_o, 0, 0]]``
     (``L_r`` is linear in ``s_o``). Cone: central differences of the
     :mod:`ibvs_geometry` functions.
+
+    Raises:
+        _CapReached: (private, handled by :func:`robust_coefficients`) when a difference
+            point lies beyond :data:`CONE_RADIUS_CAP`.
     """
     x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
     Z_o, R = state.obstacle_depth, state.obstacle_radius
@@ -580,11 +632,7 @@ def _radius_gradients(state: ImageState, radius_model: str) -> tuple[np.ndarray,
     JLr = np.zeros((2, 6))
     hstep = _CONE_FD_STEP
     for k, (dx, dy) in enumerate(((hstep, 0.0), (0.0, hstep))):
-        rp = sphere_image_radius(x_o + dx, y_o + dy, Z_o, R, "cone")
-        rm = sphere_image_radius(x_o - dx, y_o - dy, Z_o, R, "cone")
-        if not (np.isfinite(rp) and np.isfinite(rm)):
-            return np.zeros(2), np.zeros((2, 6))
-        grad[k] = (rp - rm) / (2 * hstep)
+        grad[k] = (_cone_rc(x_o + dx, y_o + dy, Z_o, R) - _cone_rc(x_o - dx, y_o - dy, Z_o, R)) / (2 * hstep)
         JLr[k] = (
             cone_radius_interaction_row(x_o + dx, y_o + dy, Z_o, R)
             - cone_radius_interaction_row(x_o - dx, y_o - dy, Z_o, R)
@@ -665,67 +713,43 @@ def robust_coefficients(
         ``g_i, g_o, J_i, J_o, (wx, wy)``.
     """
     gamma = _check_gamma(gamma)
-    r1 = float(r1)
+    r1 = _nonnegative("r1", r1)
     t = barrier_terms(state, radius_model, drift)
+    if t.radius_capped:  # the cap is a constant: its derivatives vanish
+        gradR, JLr = np.zeros(2), np.zeros((2, 6))
+    else:
+        try:
+            gradR, JLr = _radius_gradients(state, radius_model)
+        except _CapReached:  # a difference point is beyond the cap: use the capped terms
+            t = _capped_terms(t)
+            gradR, JLr = np.zeros(2), np.zeros((2, 6))
     q, g = _cbc_from_terms(t, gamma)
     m = state.num_features
     Ds = t.Ds
     pts = state._points
-    x_i = pts[:-1, 0]
-    y_i = pts[:-1, 1]
-    x_o, y_o = pts[-1].tolist()
-    gradR, JLr = _radius_gradients(state, radius_model)
+    # J(V) = d(L V)/d(x, y) at the features and the obstacle centre: rows 0-1 of a block
+    # are d(L V)/dx, rows 2-3 d(L V)/dy (one call for the m + 1 points).
+    dLdx, dLdy = interaction_matrix_gradients(pts[:, 0], pts[:, 1], state._point_depths)
+    Jall = np.concatenate((dLdx, dLdy), axis=1)  # (m + 1, 4, 6)
     M = np.zeros((m, 5, 4, 6))
     n = np.zeros((m, 5, 4))
-    # J_i and J_o blocks written in place (the entries of interaction_matrix_gradients):
-    # rows 0-1 of block k are d(L V)/dx, rows 2-3 d(L V)/dy.
-    Mi = M[:, 2]
-    Mi[:, 0, 2] = 1.0 / state.depths
-    Mi[:, 0, 3] = y_i
-    Mi[:, 0, 4] = -2.0 * x_i
-    Mi[:, 1, 4] = -y_i
-    Mi[:, 1, 5] = -1.0
-    Mi[:, 2, 3] = x_i
-    Mi[:, 2, 5] = 1.0
-    Mi[:, 3, 2] = Mi[:, 0, 2]
-    Mi[:, 3, 3] = 2.0 * y_i
-    Mi[:, 3, 4] = -x_i
-    Jo = np.zeros((4, 6))
-    Jo[0, 2] = 1.0 / state.obstacle_depth
-    Jo[0, 3] = y_o
-    Jo[0, 4] = -2.0 * x_o
-    Jo[1, 4] = -y_o
-    Jo[1, 5] = -1.0
-    Jo[2, 3] = x_o
-    Jo[2, 5] = 1.0
-    Jo[3, 2] = Jo[0, 2]
-    Jo[3, 3] = 2.0 * y_o
-    Jo[3, 4] = -x_o
+    M[:, 2] = Jall[:-1]
+    Jo = Jall[-1]
     M[:, 3] = Jo
+    # (wx, wy): the Hessians of L V depend on V through these two entries only
     M[:, 4, 0, 3] = 1.0
     M[:, 4, 1, 4] = 1.0
-    # K_i = J_i(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
-    dx = Ds[:, 0, None, None]
-    dy = Ds[:, 1, None, None]
-    K_i = dx * Mi[:, 0::2] + dy * Mi[:, 1::2]
-    K_o = np.empty((m, 2, 6))
-    K_o[:, 0] = Ds @ Jo[:2]
-    K_o[:, 1] = Ds @ Jo[2:]
+    # K = J(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
+    K_i = np.concatenate(
+        ((Ds[:, None, :] @ dLdx[:-1]), (Ds[:, None, :] @ dLdy[:-1])), axis=1
+    )  # (m, 2, 6)
+    K_o = np.stack((Ds @ dLdx[-1], Ds @ dLdy[-1]), axis=1)  # (m, 2, 6)
     DL2 = 2.0 * t.DL
     M[:, 0, :2] = DL2 + 2.0 * K_i
     gDs2 = 2.0 * gamma * Ds
     n[:, 0, :2] = 2.0 * t.a0 + gDs2
-    Mo = -DL2 - 2.0 * K_o
-    no = -2.0 * t.a0 - gDs2
-    if radius_model == "disc":
-        # JLr has two entries, gradR = 0
-        Mo[:, 0, 4] -= 2.0 * t.R_n * JLr[0, 4]
-        Mo[:, 1, 3] -= 2.0 * t.R_n * JLr[1, 3]
-    else:
-        Mo = Mo - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
-        no -= 2.0 * (t.l0 + gamma * t.R_n) * gradR
-    M[:, 1, :2] = Mo
-    n[:, 1, :2] = no
+    M[:, 1, :2] = -DL2 - 2.0 * K_o - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
+    n[:, 1, :2] = -2.0 * t.a0 - gDs2 - 2.0 * (t.l0 + gamma * t.R_n) * gradR
     ds_norm = np.sqrt(np.einsum("mk,mk->m", Ds, Ds))
     alpha = np.empty((m, 5))
     r12 = r1 * r1

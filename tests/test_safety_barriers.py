@@ -27,7 +27,8 @@ from safety import (
     robust_coefficients,
     tight_coefficients,
 )
-from safety.barriers import barrier_terms, barrier_values, interaction_matrix_gradients
+from ibvs_geometry import interaction_matrix_gradients
+from safety.barriers import barrier_terms, barrier_values
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.testing import random_state, true_cbc_values, with_measurement
 
