@@ -483,8 +483,11 @@ def _fov_from_L(state: ImageState, L: np.ndarray, gamma: float, shift: float) ->
     """:func:`fov_rows` with the features' interaction matrices ``L (m, 2, 6)`` given."""
     if state.image_bounds is None:
         raise InputError("field-of-view barriers need state.image_bounds, got None")
-    x_min, x_max, y_min, y_max = state.image_bounds
-    f = state.features
+    return _fov_arrays(state.features, L, state.image_bounds, gamma, shift)
+
+
+def _fov_arrays(f: np.ndarray, L: np.ndarray, bounds, gamma: float, shift: float) -> tuple[np.ndarray, np.ndarray]:
+    x_min, x_max, y_min, y_max = bounds
     m = f.shape[0]
     G = np.empty((m, 4, 6))
     G[:, 0] = -L[:, 0]
@@ -498,6 +501,46 @@ def _fov_from_L(state: ImageState, L: np.ndarray, gamma: float, shift: float) ->
     h[:, 3] = f[:, 1] - y_min
     h -= shift
     return G.reshape(4 * m, 6), (-gamma * h).reshape(4 * m)
+
+
+def fov_rows_of_features(
+    features, depths, image_bounds, gamma: float, shift: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fov_rows` from plain arrays, for a scene with no obstacle in front.
+
+    The field-of-view certificates involve only the features, their depths and the image
+    bounds, so they hold (and must be imposed) whether or not an obstacle is visible; the
+    wrapper calls this when the observation reports no obstacle.
+
+    Args:
+        features: ``(m, 2)`` normalized coordinates.
+        depths: ``(m,)`` depths in metres, > 0.
+        image_bounds: ``(x_min, x_max, y_min, y_max)``, normalized, min < max.
+        gamma: class-K gain, > 0.
+        shift: the barrier shift ``q`` (:func:`fov_quantile_shift`), finite.
+
+    Raises:
+        InputError: on a wrong shape, a non-finite value, a non-positive depth or
+            inverted bounds (the message names the field and the value).
+        ConfigError: on a bad ``gamma`` or ``shift``.
+    """
+    gamma = _check_gamma(gamma)
+    try:
+        shift = float(shift)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"shift must be a finite number, got {shift!r}") from e
+    if not np.isfinite(shift):
+        raise ConfigError(f"shift must be finite, got {shift!r}")
+    f = _as_float_array("features", features, np.shape(features))
+    if f.ndim != 2 or f.shape[1] != 2 or f.shape[0] < 1:
+        raise InputError(f"features must have shape (m, 2) with m >= 1, got {f.shape}")
+    z = _as_float_array("depths", depths, (f.shape[0],))
+    if np.any(z <= 0.0):
+        raise InputError(f"depths must be > 0, got {z!r}")
+    b = _as_float_array("image_bounds", image_bounds, (4,))
+    if not (b[0] < b[1] and b[2] < b[3]):
+        raise InputError(f"image_bounds must be (x_min, x_max, y_min, y_max) with min < max, got {tuple(b)}")
+    return _fov_arrays(f, point_interaction_matrix(f[:, 0], f[:, 1], z), tuple(b), gamma, shift)
 
 
 def prcbc_coefficients(

@@ -28,12 +28,15 @@ and its observations must be a ``Dict`` with ``features`` (8,) ``[x1, y1, ..., x
 
 from __future__ import annotations
 
+from time import perf_counter
+
 import gymnasium as gym
 import numpy as np
 
-from safety.barriers import ImageState
-from safety.exceptions import ConfigError
+from safety.barriers import ImageState, fov_rows_of_features
+from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
+from safety.solver import project as _project
 
 _CONTEXT_KEYS = ("focal_px", "principal_point", "image_size", "noise_std_px", "twist_scale")
 
@@ -50,18 +53,30 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
     """Project every action onto the certified (occlusion-free, optionally in-view) set.
 
     ## Behaviour
-    At each ``step(action)`` the wrapper builds an :class:`ImageState` from the *latest
-    observation* (the noisy measurement: all that a real robot has) and the env's camera
-    constants, maps ``action`` to the twist ``V_ref = action * twist_scale``, calls
-    :meth:`SafetyFilter.project`, and steps the env with ``twist / twist_scale`` (float32,
-    clipped to ``[-1, 1]``). The twist bounds of the filter are ``twist_scale``, i.e. the
-    action box. If the obstacle is not in front of the camera (``obstacle_depth <= 0`` or
-    ``obstacle_radius <= 0``) there is nothing to avoid and the action passes unchanged.
+    At each ``step(action)`` the wrapper checks the action as the env does (shape
+    ``(6,)``, finite, else :class:`~safety.exceptions.InputError`, a ``ValueError``; no
+    broadcasting or reshaping), clips it to the action box ``[-1, 1]`` (flagged in
+    ``info["action_clipped"]``: the env would clip it too, and projecting a huge reference
+    would make the shield's correction and the penalty meaningless), builds an
+    :class:`ImageState` from the *latest observation* (the noisy measurement: all that a
+    real robot has) and the env's camera constants, maps the clipped action to the twist
+    ``V_ref = action * twist_scale``, calls :meth:`SafetyFilter.project`, and steps the
+    env with ``twist / twist_scale`` (float32, clipped to ``[-1, 1]``). The twist bounds of
+    the filter are ``twist_scale``, i.e. the action box. If the obstacle is not in front
+    of the camera (``obstacle_depth <= 0`` or ``obstacle_radius <= 0``) there is nothing to
+    avoid, but with ``fov=True`` the action is still projected onto the field-of-view
+    certificates (they involve the features only, and must hold whether or not an
+    obstacle is visible); otherwise it passes unchanged.
 
     ## Info
     ``info["safety"]``: the :class:`FilterResult` fields as a dict (``twist``,
     ``feasible``, ``intervened``, ``slack``, ``max_violation``, ``solve_time_s``,
-    ``iterations``, ``mode``, ``kkt_residual``) plus ``correction_norm`` (action units).
+    ``iterations``, ``mode``, ``kkt_residual``) plus ``correction_norm`` (action units,
+    ``||a_safe - clip(a)||``: the shield's correction, not the clipping) and
+    ``action_clipped``. ``kkt_residual`` is always finite or NaN: NaN means "not
+    applicable", on a step where the solver found no KKT point (an infeasible step whose
+    least-violating twist did not come from a converged relaxed solve), so loggers never
+    see ``inf``. ``info["action_clipped"]`` is True when the wrapper or the env clipped.
     On the step that ends an episode (terminated or truncated), the flat keys
     :data:`EPISODE_INFO_KEYS` hold the episode's statistics, ready for
     ``Monitor(env, info_keywords=EPISODE_INFO_KEYS)``.
@@ -138,6 +153,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         )
         self._last_obs = None
         self._last_result: FilterResult | None = None
+        self._last_clipped = False
         self._reset_stats()
 
     # ------------------------------------------------------------------ helpers
@@ -177,33 +193,91 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         self._reset_stats()
         return obs, info
 
+    def _checked_action(self, action) -> tuple[np.ndarray, bool]:
+        """``(clip(a), clipped)`` for an action of shape ``(6,)`` with finite entries.
+
+        Raises:
+            InputError: on another shape (no broadcasting of a scalar or a ``(1,)`` array,
+                no reshaping of ``(6, 1)`` or ``(2, 3)``) or a non-finite entry, with the
+                env's messages.
+        """
+        try:
+            a = np.array(action, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"action must be 6 numbers, got {action!r}") from e
+        if a.shape != (6,):
+            raise InputError(f"action must have shape (6,), got shape {a.shape}: {action!r}")
+        if not np.isfinite(a).all():
+            raise InputError(f"action must be finite, got {action!r}")
+        clipped = bool((a < -1.0).any() or (a > 1.0).any())
+        if clipped:
+            a = np.clip(a, -1.0, 1.0)
+        return a, clipped
+
     def action(self, action):
         """Shielded action for ``action`` given the latest observation."""
+        return self._shield(*self._checked_action(action))[0]
+
+    def _shield(self, a: np.ndarray, clipped: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``(safe action float32, checked action)``; stores the filter result."""
         if self._last_obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        a = np.asarray(action, dtype=float).reshape(-1)
         v_ref = a * self.twist_scale
-        state = None if self.mode == "none" else self.image_state(self._last_obs)
-        if state is None:
+        if self.mode == "none":
             res = FilterResult(v_ref, True, False, 0.0, 0.0, 0.0, 0, self.mode)
-            if not np.all(np.isfinite(v_ref)):
-                raise ValueError(f"action must be finite, got {action!r}")
         else:
-            res = self.filter.project(state, v_ref)
+            state = self.image_state(self._last_obs)
+            if state is not None:
+                res = self.filter.project(state, v_ref)
+            elif self.filter.fov:
+                res = self._project_fov_only(v_ref)
+            else:
+                res = FilterResult(v_ref, True, False, 0.0, 0.0, 0.0, 0, self.mode)
         self._last_result = res
-        return np.clip(res.twist / self.twist_scale, -1.0, 1.0).astype(np.float32)
+        self._last_clipped = clipped
+        return np.clip(res.twist / self.twist_scale, -1.0, 1.0).astype(np.float32), a
+
+    def _project_fov_only(self, v_ref: np.ndarray) -> FilterResult:
+        """Project onto the field-of-view certificates alone (no obstacle in front)."""
+        obs = self._last_obs
+        f = self.filter
+        G, g = fov_rows_of_features(
+            np.asarray(obs["features"], dtype=float).reshape(-1, 2),
+            np.asarray(obs["feature_depths"], dtype=float).reshape(-1),
+            self.image_bounds,
+            f.gamma,
+            f.fov_shift,
+        )
+        t0 = perf_counter()
+        r = _project(v_ref, -f.v_max, f.v_max, G, g, tol=f.tol)
+        intervened = not np.array_equal(r.twist, v_ref)
+        return FilterResult(
+            twist=r.twist if intervened else v_ref,
+            feasible=r.feasible,
+            intervened=intervened,
+            slack=r.slack,
+            max_violation=r.max_violation,
+            solve_time_s=perf_counter() - t0,
+            iterations=r.iterations,
+            mode=self.mode,
+            kkt_residual=r.kkt_residual,
+        )
 
     def step(self, action):
-        safe_action = self.action(action)
+        safe_action, a = self._shield(*self._checked_action(action))
         obs, reward, terminated, truncated, info = self.env.step(safe_action)
         self._last_obs = obs
         res = self._last_result
-        correction = float(np.linalg.norm(safe_action - np.asarray(action, dtype=float).reshape(-1)))
+        correction = float(np.linalg.norm(safe_action - a))
         if self.penalty > 0.0:
             reward = float(reward) - self.penalty * correction
         safety = res.as_info()
+        if not np.isfinite(safety["kkt_residual"]):
+            safety["kkt_residual"] = float("nan")  # not applicable (see the class docstring)
         safety["correction_norm"] = correction
+        safety["action_clipped"] = self._last_clipped
         info = dict(info)
+        info["action_clipped"] = bool(self._last_clipped or info.get("action_clipped", False))
         info["safety"] = safety
         self._n_steps += 1
         self._n_interventions += int(res.intervened)

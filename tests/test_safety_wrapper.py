@@ -28,7 +28,7 @@ class FakeIBVSEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, obstacle_speed=0.0, max_steps=50):
+    def __init__(self, obstacle_speed=0.0, max_steps=50, obstacle_visible=True, obstacle_start=(0.1, 0.3)):
         self.observation_space = spaces.Dict(
             {
                 "features": spaces.Box(-2, 2, (8,), np.float32),
@@ -44,6 +44,8 @@ class FakeIBVSEnv(gym.Env):
         self.dt = 0.02
         self.obstacle_speed = obstacle_speed
         self.max_steps = max_steps
+        self.obstacle_visible = obstacle_visible
+        self.obstacle_start = obstacle_start
 
     def safety_context(self):
         return {
@@ -60,14 +62,14 @@ class FakeIBVSEnv(gym.Env):
             "desired_features": np.zeros(8, np.float32),
             "feature_depths": np.ones(4, np.float32),
             "obstacle_center": self.s_o.astype(np.float32),
-            "obstacle_depth": np.array([0.5], np.float32),
-            "obstacle_radius": np.array([0.08], np.float32),
+            "obstacle_depth": np.array([0.5 if self.obstacle_visible else -1.0], np.float32),
+            "obstacle_radius": np.array([0.08 if self.obstacle_visible else 0.0], np.float32),
         }
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         self.s = np.array([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1], [0.1, -0.1]])
-        self.s_o = np.array([0.1, 0.3])
+        self.s_o = np.array(self.obstacle_start, dtype=float)
         self.t = 0
         return self._obs(), {}
 
@@ -81,6 +83,8 @@ class FakeIBVSEnv(gym.Env):
         self.s_o = self.s_o + self.dt * (Lo @ V + np.array([0.0, -self.obstacle_speed]))
         self.t += 1
         occluded = np.linalg.norm(self.s - self.s_o, axis=1) < 0.08
+        if not self.obstacle_visible:
+            occluded[:] = False
         return self._obs(), -1.0, False, self.t >= self.max_steps, {"occluded": occluded}
 
 
@@ -181,6 +185,82 @@ def test_protocol_errors_are_clear():
     env.reset(seed=0)
     with pytest.raises(ValueError):
         env.step(np.array([np.nan, 0, 0, 0, 0, 0], np.float32))
+
+
+@pytest.mark.parametrize(
+    "bad", [0.5, np.array([0.5]), np.zeros((6, 1)), np.zeros((2, 3)), np.zeros(7), np.zeros((1, 6))],
+    ids=["scalar", "(1,)", "(6,1)", "(2,3)", "(7,)", "(1,6)"],
+)
+def test_wrong_shaped_actions_raise_like_the_env(bad):
+    """No broadcasting of a scalar or (1,) action, no reshaping of (6,1) or (2,3)."""
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(), mode="cbc")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(6,\)"):
+        env.step(bad)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0, 0, np.inf, 0, 0, 0]))
+
+
+@pytest.mark.parametrize("scale", [1e6, 1e12])
+def test_out_of_range_actions_are_clipped_before_projection(scale):
+    """A huge action is the clipped action: same twist, flagged, bounded correction."""
+    results = {}
+    for k in (1.0, scale):
+        env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=60), mode="prcbc", gamma=2.0, penalty=1.0)
+        env.reset(seed=0)
+        out = []
+        for _ in range(60):
+            _, r, _, _, info = env.step(k * PUSH)
+            out.append((info["safety"]["twist"], info["safety"]["correction_norm"], r, info["safety"]["feasible"],
+                        info["action_clipped"], info["safety"]["action_clipped"]))
+        results[k] = out
+    for (t1, c1, r1, f1, clip1, sclip1), (t2, c2, r2, f2, clip2, sclip2) in zip(results[1.0], results[scale]):
+        assert not clip1 and not sclip1
+        assert clip2 and sclip2
+        np.testing.assert_array_equal(t2, t1)
+        assert c2 == c1 and r2 == r1 and f2 == f1
+        assert c2 <= 2.0 * np.sqrt(6.0)  # both actions lie in [-1, 1]^6
+
+
+@pytest.mark.parametrize("mode", ["cbc", "prcbc", "prcbc_robust"])
+def test_fov_barriers_hold_without_a_visible_obstacle(mode):
+    """fov=True keeps the features in view even when no obstacle is in front."""
+    right = np.array([-1.0, 0.0, 0.0, 0.0, 0.0, 0.0], np.float32)  # vx < 0: features move to +x
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=200, obstacle_visible=False), mode=mode, gamma=2.0, fov=True)
+    obs, _ = env.reset(seed=0)
+    x_max = env.image_bounds[1]
+    shift = env.filter.fov_shift
+    worst = -np.inf
+    n_intervened = 0
+    for _ in range(200):
+        obs, _, _, _, info = env.step(right)
+        worst = max(worst, float(np.max(obs["features"][0::2])))
+        n_intervened += info["safety"]["intervened"]
+        assert info["safety"]["feasible"]
+    assert worst <= x_max - shift + 1e-4, f"feature left the image: x = {worst:.4f} > {x_max - shift:.4f}"
+    assert n_intervened > 0
+    # without the FoV barriers the same actions push the features out
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=200, obstacle_visible=False), mode=mode, gamma=2.0, fov=False)
+    obs, _ = env.reset(seed=0)
+    for _ in range(200):
+        obs, _, _, _, info = env.step(right)
+    assert np.max(obs["features"][0::2]) > x_max
+
+
+def test_kkt_residual_is_never_infinite():
+    """Infeasible steps report a finite residual or NaN ("not applicable"), never inf."""
+    # obstacle centred on feature 0 and a steep gain: the certificate cannot hold in the box
+    env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=20, obstacle_start=(0.1, 0.1)), mode="prcbc_robust", gamma=50.0)
+    env.reset(seed=0)
+    n_infeasible = 0
+    for _ in range(20):
+        _, _, _, _, info = env.step(np.zeros(6, np.float32))
+        kkt = info["safety"]["kkt_residual"]
+        n_infeasible += not info["safety"]["feasible"]
+        assert not np.isinf(kkt), kkt
+        if info["safety"]["feasible"]:
+            assert np.isfinite(kkt)
+    assert n_infeasible > 0
 
 
 # ---------------------------------------------------------------------- the real env
