@@ -4,7 +4,8 @@ cvxpy and clarabel are test dependencies (``pip install .[test]``); they are imp
 lazily and nothing in the shield's control path uses this module. Every mode is written
 directly from its definition in :mod:`safety.barriers` as a disciplined convex program:
 
-* ``cbc`` / FoV: linear rows;
+* ``cbc`` / FoV: linear rows (the FoV rows and their noise-quantile shift are computed
+  here from their definition, :func:`reference_fov_rows`, not taken from the filter);
 * ``prcbc``: ``||DL V||^2 / gamma^2 + b V + c <= 0`` (``A = DL^T DL / gamma^2``);
 * ``prcbc_tight``: ``g0(V) >= min_{p + q = u(V)} ||p||^2 / gamma + 2 r ||q||`` (the
   inf-convolution form of the negative Huber function);
@@ -20,6 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from scipy.stats import norm
+
+from ibvs_geometry import point_interaction_matrix
 from safety.filter import SafetyFilter
 from safety.barriers import (  # noqa: I001
     ROBUST_NORM_EPS,
@@ -27,7 +31,6 @@ from safety.barriers import (  # noqa: I001
     _cbc_from_terms,
     _prcbc_from_terms,
     barrier_terms,
-    fov_rows,
     robust_coefficients,
     tight_coefficients,
 )
@@ -51,6 +54,38 @@ _DPP_MODES = ("cbc", "prcbc", "prcbc_tight", "prcbc_robust")
 
 #: Norm terms per feature in :func:`safety.barriers.robust_coefficients`.
 _ROBUST_TERMS = 5
+
+
+#: Modes whose field-of-view barriers are shifted by the noise quantile.
+_SHIFTED_FOV_MODES = ("prcbc", "prcbc_tight", "prcbc_robust")
+
+
+def reference_fov_shift(filt: SafetyFilter) -> float:
+    """The FoV barrier shift from its definition, not from the filter's own attribute.
+
+    ``q = s Phi^-1(sigma)`` (one coordinate's noise ``w ~ N(0, s^2)``; the true barrier
+    ``x_max - x_hat + w`` is ``>= x_max - x_hat - q`` exactly when ``w >= -q``, probability
+    ``Phi(q / s) = sigma``) in the probabilistic modes, 0 in ``"cbc"``.
+    """
+    if filt.mode not in _SHIFTED_FOV_MODES:
+        return 0.0
+    return float(filt.noise_std * norm.ppf(filt.confidence))
+
+
+def reference_fov_rows(filt: SafetyFilter, state: ImageState) -> tuple[np.ndarray, np.ndarray]:
+    """FoV certificates ``G V >= g`` written from their definition (independent of
+    :func:`safety.barriers.fov_rows`): for each feature the barriers
+    ``h = (x_max - x - q, x - x_min - q, y_max - y - q, y - y_min - q)`` with rates
+    ``(-L_x V, L_x V, -L_y V, L_y V)`` and ``dh/dt + gamma h >= 0``."""
+    q = reference_fov_shift(filt)
+    x_min, x_max, y_min, y_max = state.image_bounds
+    G, g = [], []
+    for (x, y), Z in zip(state.features, state.depths):
+        L = point_interaction_matrix(float(x), float(y), float(Z))
+        for row, h in ((-L[0], x_max - x), (L[0], x - x_min), (-L[1], y_max - y), (L[1], y - y_min)):
+            G.append(row)
+            g.append(-filt.gamma * (h - q))
+    return np.array(G), np.array(g)
 
 
 def _cp():
@@ -90,7 +125,7 @@ def _constraints(cp, V, filt: SafetyFilter, state: ImageState):
     else:
         raise ValueError(f"no reference for mode {mode!r}")
     if filt.fov:
-        G, g = fov_rows(state, filt.gamma, filt.fov_shift)
+        G, g = reference_fov_rows(filt, state)
         cons.append(G @ V >= g)
     return cons
 
@@ -237,7 +272,7 @@ class DPPProjector:
             self.q.value = rc.q
             self.c0.value = rc.c0
         if f.fov:
-            Gf, gf = fov_rows(state, f.gamma, f.fov_shift)
+            Gf, gf = reference_fov_rows(f, state)
             self.G_fov.value = Gf
             self.g_fov.value = gf
 

@@ -19,6 +19,7 @@ from ibvs_geometry import (
 )
 from safety import (
     ImageState,
+    SafetyFilter,
     cbc_rows,
     confidence_halfwidth,
     disc_confidence_radius,
@@ -28,7 +29,7 @@ from safety import (
     tight_coefficients,
 )
 from ibvs_geometry import interaction_matrix_gradients
-from safety.barriers import barrier_terms, barrier_values
+from safety.barriers import barrier_terms, barrier_values, fov_quantile_shift, fov_rows_of_features
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.testing import random_state, true_cbc_values, with_measurement
 
@@ -379,3 +380,148 @@ def test_image_state_is_immutable():
         st.features[0, 0] = 1.0
     st2 = with_measurement(st, st.features + 0.01, st.obstacle_center)
     assert not np.allclose(st2.features, st.features)
+
+
+# ------------------------------------------------------- robust remainder, piece by piece
+def _jacobian_and_hessians(x, y, Z, V):
+    """J = d(L V)/d(x, y) (2, 2) and the Hessians (2, 2, 2) of the two rows of L V, by
+    central differences of point_interaction_matrix (exact: L V is quadratic in x, y)."""
+    e, h = 1e-3, 1e-2
+
+    def LV(a, b):
+        return point_interaction_matrix(a, b, Z) @ V
+
+    J = np.column_stack([(LV(x + e, y) - LV(x - e, y)) / (2 * e), (LV(x, y + e) - LV(x, y - e)) / (2 * e)])
+    Hxx = (LV(x + h, y) - 2 * LV(x, y) + LV(x - h, y)) / h**2
+    Hyy = (LV(x, y + h) - 2 * LV(x, y) + LV(x, y - h)) / h**2
+    Hxy = (LV(x + h, y + h) - LV(x + h, y - h) - LV(x - h, y + h) + LV(x - h, y - h)) / (4 * h * h)
+    return J, np.array([[[Hxx[k], Hxy[k]], [Hxy[k], Hyy[k]]] for k in range(2)])
+
+
+def _disc_grid(r1, n=48):
+    """Noise pairs (w_i, w_o): n x n angles on the circles of radius r1 and r1/2."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ai, ao = np.meshgrid(a, a, indexing="ij")
+    wi, wo = [], []
+    for ri in (r1, 0.5 * r1):
+        for ro in (r1, 0.5 * r1):
+            wi.append(ri * np.stack([np.cos(ai), np.sin(ai)], -1).reshape(-1, 2))
+            wo.append(ro * np.stack([np.cos(ao), np.sin(ao)], -1).reshape(-1, 2))
+    return np.concatenate(wi), np.concatenate(wo)
+
+
+def test_robust_remainder_terms_bound_their_pieces_and_are_tight():
+    """Each second-order term of robust_coefficients bounds its piece of the exact CBC.
+
+    With ``d = w_o - w_i`` and ``q(w) = (w^T H1 w, w^T H2 w)`` the exact disc-model CBC at
+    the true state ``s_hat - w`` is (checked here to 1e-12 against true_cbc_values)
+
+        C = C_hat + first order + gamma ||d||^2 + P2 + Pk,
+        P2 = 2 d^T (-J_i w_i + J_o w_o),
+        Pk = Ds_hat^T (q(w_i) - q(w_o)) + d^T (q(w_i) - q(w_o)),
+
+    and the norm terms 2-3 (``4 r1^2 ||J||_F``) must bound ``max |P2|``, term 4
+    (``sqrt(6) ||(wx, wy)|| (2 r1^2 ||Ds_hat|| + 4 r1^3)``) ``max |Pk|`` over the two discs
+    (brute force on a grid). Tightness: the worst ratio of P2 reaches 0.8 of its bound
+    (pure rotations with a feature near the obstacle), so halving ``alpha[:, 2]`` or
+    ``alpha[:, 3]`` breaks rigour; term 4 is loose by exactly sqrt(6) in its leading part
+    (the spread of ``Ds^T q(w)`` over the circle is ``2 ||(wx, wy)|| ||Ds|| r1^2``), and
+    the ratio must reach 0.38: a doubled term fails.
+    """
+    rng = np.random.default_rng(21)
+    gamma, r1 = 1.3, 0.01
+    W_i, W_o = _disc_grid(r1)
+    d = W_o - W_i
+    ratio23, ratio4 = [], []
+    for _ in range(12):
+        st = random_state(rng)
+        rc = robust_coefficients(st, gamma, r1)
+        x_o, y_o = st.obstacle_center
+        Z_o, R = st.obstacle_depth, st.obstacle_radius
+        Lo = point_interaction_matrix(x_o, y_o, Z_o)
+        twists = [rng.normal(size=6) * np.array([0.5, 0.5, 0.5, 1, 1, 1]) for _ in range(2)]
+        twists += [np.array([0, 0, 0, 1.0, 0, 0]), np.array([0, 0, 0, 0, -1.0, 0])]
+        for V in twists:
+            Jo, Ho = _jacobian_and_hessians(x_o, y_o, Z_o, V)
+            dLr = np.array([(radius_interaction_row(x_o - w[0], y_o - w[1], Z_o, R) - radius_interaction_row(x_o, y_o, Z_o, R)) @ V for w in W_o])
+            C_hat = true_cbc_values(st, V, np.zeros((1, 4, 2)), np.zeros((1, 2)), gamma)[0]
+            for i in range(st.num_features):
+                x, y = st.features[i]
+                Ji, Hi = _jacobian_and_hessians(x, y, st.depths[i], V)
+                Dh = st.features[i] - st.obstacle_center
+                jw = -W_i @ Ji.T + W_o @ Jo.T
+                P2 = 2 * np.einsum("nk,nk->n", d, jw)
+                dq = np.einsum("na,kab,nb->nk", W_i, Hi, W_i) - np.einsum("na,kab,nb->nk", W_o, Ho, W_o)
+                Pk = dq @ Dh + np.einsum("nk,nk->n", d, dq)
+                # the decomposition is exact (so the pieces below are the true ones)
+                wi = np.zeros((len(W_i), 4, 2))
+                wi[:, i] = W_i
+                C = true_cbc_values(st, V, wi, W_o, gamma)[:, i]
+                a_hat = (point_interaction_matrix(x, y, st.depths[i]) - Lo) @ V
+                first = 2 * d @ a_hat + 2 * jw @ Dh + 2 * gamma * d @ Dh - 2 * (R / Z_o) * dLr
+                rest = C - (C_hat[i] + first + gamma * np.einsum("nk,nk->n", d, d) + P2 + Pk)
+                assert np.abs(rest).max() < 1e-11, np.abs(rest).max()
+                b = rc.alpha[i] * np.sqrt(((rc.M[i] @ V + rc.n[i]) ** 2).sum(-1) + rc.eps**2)
+                ratio23.append(np.abs(P2).max() / (b[2] + b[3]))
+                ratio4.append(np.abs(Pk).max() / b[4])
+    assert max(ratio23) <= 1.0, f"J terms do not bound the second-order cross term: ratio {max(ratio23):.3f}"
+    assert max(ratio4) <= 1.0, f"(wx, wy) term does not bound the curvature terms: ratio {max(ratio4):.3f}"
+    assert max(ratio23) >= 0.8, f"J terms looser than derived: best ratio {max(ratio23):.3f}"
+    assert max(ratio4) >= 0.38, f"(wx, wy) term looser than sqrt(6) x exact: best ratio {max(ratio4):.3f}"
+
+
+def test_fov_quantile_shift_has_its_probability():
+    """q = std Phi^-1(sigma) (hand value) and Pr(shifted measured barrier <= true one) = sigma."""
+    std = 0.004
+    q = fov_quantile_shift(0.9, std)
+    assert q == pytest.approx(std * 1.2815515655446004, rel=1e-12)
+    assert fov_quantile_shift(0.5, std) == pytest.approx(0.0, abs=1e-18)
+    rng = np.random.default_rng(22)
+    x_true = 0.35
+    x_hat = x_true + rng.normal(0.0, std, 400_000)  # measurement = truth + noise
+    x_max = 0.4
+    holds = (x_max - x_hat - q) <= (x_max - x_true)  # measured, shifted barrier is the smaller
+    assert abs(holds.mean() - 0.9) < 3e-3, holds.mean()
+    # the same shift on the lower bound: x - x_min - q
+    holds_lo = (x_hat - (-0.4) - q) <= (x_true - (-0.4))
+    assert abs(holds_lo.mean() - 0.9) < 3e-3, holds_lo.mean()
+    with pytest.raises(ValueError, match="sigma"):
+        fov_quantile_shift(1.0, std)
+    with pytest.raises(ValueError, match="std"):
+        fov_quantile_shift(0.9, -1.0)
+
+
+def test_filter_uses_the_quantile_shift_in_probabilistic_modes_only():
+    for mode, expected in (("cbc", 0.0), ("prcbc", 0.004 * norm.ppf(0.8)), ("prcbc_robust", 0.004 * norm.ppf(0.8))):
+        f = SafetyFilter(mode=mode, confidence=0.8, noise_std=0.004, fov=True)
+        assert f.fov_shift == pytest.approx(expected, rel=1e-12, abs=1e-18)
+
+
+def test_fov_rows_of_features_equal_fov_rows():
+    st = replace(random_state(np.random.default_rng(23)), image_bounds=(-0.4, 0.4, -0.3, 0.3))
+    G, g = fov_rows(st, 1.7, 0.003)
+    G2, g2 = fov_rows_of_features(st.features, st.depths, st.image_bounds, 1.7, 0.003)
+    np.testing.assert_array_equal(G, G2)
+    np.testing.assert_array_equal(g, g2)
+    with pytest.raises(ValueError, match="depths"):
+        fov_rows_of_features(st.features, -st.depths, st.image_bounds, 1.7)
+    with pytest.raises(ValueError, match="image_bounds"):
+        fov_rows_of_features(st.features, st.depths, (0.4, -0.4, -0.3, 0.3), 1.7)
+
+
+def test_barrier_errors_are_shield_errors():
+    from safety.exceptions import ConfigError, InputError
+
+    st = random_state(np.random.default_rng(24))
+    with pytest.raises(ConfigError, match="gamma"):
+        cbc_rows(st, -1.0)
+    with pytest.raises(ConfigError, match="radius_model"):
+        cbc_rows(st, 1.0, radius_model="ellipse")
+    with pytest.raises(InputError, match="drift"):
+        cbc_rows(st, 1.0, drift=True)
+    with pytest.raises(InputError, match="image_bounds"):
+        fov_rows(replace(st, image_bounds=None), 1.0)
+    with pytest.raises(InputError, match="features"):
+        ImageState(features=[["a", "b"]], depths=[1.0], obstacle_center=[0, 0], obstacle_depth=1, obstacle_radius=0.1)
+    with pytest.raises(ConfigError, match="r1"):
+        robust_coefficients(st, 1.0, float("nan"))
