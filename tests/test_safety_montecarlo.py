@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from safety import SafetyFilter
-from safety.testing import DEFAULT_NOISE_STD, monte_carlo_success, probe_twists, random_state
+from safety.testing import DEFAULT_NOISE_STD, monte_carlo_success, probe_twists, random_state, true_cbc_values
 
 SIGMA = 0.9
 VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
@@ -57,16 +57,43 @@ def test_certified_twists_hold_with_probability_sigma(mode, at, _, gamma):
     assert worst >= SIGMA, f"{mode} (gamma={gamma}, L at {at}): worst success {worst:.4f} < {SIGMA} over {n} twists"
 
 
+def _paired(mode, gamma, n_states, draws, seed):
+    """Per certified twist, the worst per-feature success with L at the true state and with
+    L at the estimate, from the *same* noise draws: ``(p_true (n,), p_est (n,))``."""
+    rng = np.random.default_rng(seed)
+    filt = SafetyFilter(mode=mode, confidence=SIGMA, gamma=gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
+    p_true, p_est = [], []
+    for _ in range(n_states):
+        st = random_state(rng)
+        for V in probe_twists(filt, st, rng):
+            w_i = rng.normal(0.0, DEFAULT_NOISE_STD, size=(draws, st.num_features, 2))
+            w_o = rng.normal(0.0, DEFAULT_NOISE_STD, size=(draws, 2))
+            p_true.append((true_cbc_values(st, V, w_i, w_o, gamma, "true") >= 0).mean(0).min())
+            p_est.append((true_cbc_values(st, V, w_i, w_o, gamma, "estimate") >= 0).mean(0).min())
+    return np.array(p_true), np.array(p_est)
+
+
 @pytest.mark.parametrize("gamma", [0.5, 2.0])
 def test_paper_bound_with_true_interaction_matrix_is_measured(gamma):
-    """The weakness DESIGN.md reports: with L at the true state the paper's bound can fail."""
-    worst, n = _worst("prcbc", gamma, n_states=200, draws=2000, seed=1, interaction_at="true")
-    worst_tight, _ = _worst("prcbc_tight", gamma, n_states=200, draws=2000, seed=1, interaction_at="true")
-    print(f"\npaper PrCBC gamma={gamma}, L at true state: worst {worst:.4f}; tight: {worst_tight:.4f} ({n} twists)")
-    assert 0.0 < worst <= 1.0
-    if gamma == 0.5:
-        # measured here: 0.55 (paper) and 0.47 (tight); the robust variant is the fix
-        assert worst < SIGMA, f"expected the paper's bound to break at gamma=0.5, worst {worst:.4f}"
+    """The weakness DESIGN.md reports: with L at the true state the paper's bound can fail.
+
+    On the same twists and noise draws, each bound holds with probability >= sigma under
+    its own assumption (L at the estimate), so a shortfall with L at the truth is the error
+    of L alone. The exact robust set over the difference disc ("tight") has no slack for
+    that error and breaks at both gains (measured: 0.50 at gamma 0.5, 0.69 at 2); the
+    paper's looser set breaks at gamma 0.5 (measured 0.52). The robust mode, certified with
+    L at the truth, is the fix (``CASES`` above).
+    """
+    for mode in ("prcbc", "prcbc_tight"):
+        p_true, p_est = _paired(mode, gamma, n_states=120, draws=2000, seed=1)
+        k = int(np.argmin(p_true))
+        print(f"\n{mode} gamma={gamma}: worst with L at truth {p_true[k]:.4f} (at the estimate {p_est[k]:.4f}), "
+              f"worst at the estimate {p_est.min():.4f}, {len(p_true)} twists")
+        assert len(p_true) >= 200, f"only {len(p_true)} certified twists"
+        assert p_est.min() >= SIGMA, f"{mode}: the bound fails under its own assumption: {p_est.min():.4f}"
+        if mode == "prcbc_tight" or gamma == 0.5:
+            assert p_true[k] < SIGMA, f"{mode} gamma={gamma}: expected the L error to break the bound, worst {p_true[k]:.4f}"
+            assert p_est[k] >= SIGMA  # the same twist is safe when L is exact: the error of L did it
 
 
 def test_plain_cbc_under_noise_fails_the_check():

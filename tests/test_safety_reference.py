@@ -89,3 +89,36 @@ def test_dpp_other_feature_count_and_errors():
         dpp.solve(random_state(rng, num_features=4), np.zeros(6))
     with pytest.raises(ValueError, match="modes"):
         DPPProjector(_filter("none"), 4)
+
+
+@pytest.mark.parametrize("mode", ["cbc", "prcbc", "prcbc_robust"])
+def test_filter_matches_reference_with_active_fov_rows(mode):
+    """The filter's FoV rows and noise-quantile shift against the reference's own ones.
+
+    A feature is put 0.002 inside the right image edge (within the shift band
+    ``s Phi^-1(0.9) = 0.005``) and the reference twist pushes it out: the FoV rows are
+    active, so a wrong shift (or sign) moves the solution far beyond the tolerance.
+    """
+    from safety.reference import reference_fov_shift
+
+    filt = _filter(mode, fov=True)
+    assert reference_fov_shift(filt) == pytest.approx(filt.fov_shift, rel=1e-12, abs=1e-18)
+    rng = np.random.default_rng(31)
+    compared = tried = 0
+    while compared < 3 and tried < MAX_STATES:
+        tried += 1
+        st = random_state(rng, near_occlusion=0.0)
+        f = st.features.copy()
+        k = int(np.argmax(f[:, 0]))
+        f[:, 0] += (st.image_bounds[1] - 0.002) - f[k, 0]
+        st = replace(st, features=f)
+        v_ref = np.array([-0.5, 0.0, 0.0, 0.0, 0.0, 0.0]) + rng.normal(size=6) * 0.05  # vx < 0: image moves to +x
+        res = filt.project(st, v_ref)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            V, status = solve_rebuild(filt, st, v_ref)
+        if status == "optimal" and res.feasible:
+            compared += 1
+            assert res.intervened
+            np.testing.assert_allclose(res.twist, V, rtol=0, atol=1e-6)
+    assert compared >= 3, f"only {compared} of {tried} states solved by both"
