@@ -167,6 +167,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         """The :class:`ImageState` of an observation, or None when no obstacle is in front."""
         Z_o = float(np.asarray(obs["obstacle_depth"]).reshape(-1)[0])
         R_n = float(np.asarray(obs["obstacle_radius"]).reshape(-1)[0])
+        if not (np.isfinite(Z_o) and np.isfinite(R_n)):  # NaN must not read as "no obstacle"
+            raise InputError(f"observation has a non-finite obstacle_depth {Z_o!r} or obstacle_radius {R_n!r}")
         if not (Z_o > 0.0 and R_n > 0.0):
             return None
         drift_v = drift_r = None

@@ -247,6 +247,19 @@ def test_fov_barriers_hold_without_a_visible_obstacle(mode):
     assert np.max(obs["features"][0::2]) > x_max
 
 
+def test_nan_obstacle_is_not_read_as_no_obstacle():
+    class NaNObstacle(FakeIBVSEnv):
+        def _obs(self):
+            obs = super()._obs()
+            obs["obstacle_depth"] = np.array([np.nan], np.float32)
+            return obs
+
+    env = PrCBCSafetyWrapper(NaNObstacle(), mode="cbc")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="obstacle_depth"):
+        env.step(np.zeros(6, np.float32))
+
+
 def test_kkt_residual_is_never_infinite():
     """Infeasible steps report a finite residual or NaN ("not applicable"), never inf."""
     # obstacle centred on feature 0 and a steep gain: the certificate cannot hold in the box
