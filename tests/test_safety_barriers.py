@@ -525,3 +525,59 @@ def test_barrier_errors_are_shield_errors():
         ImageState(features=[["a", "b"]], depths=[1.0], obstacle_center=[0, 0], obstacle_depth=1, obstacle_radius=0.1)
     with pytest.raises(ConfigError, match="r1"):
         robust_coefficients(st, 1.0, float("nan"))
+
+
+def _cap_state(x_o, Z_o, R, drift=True):
+    f = np.array([[0.05, 0.02], [-0.05, 0.02], [-0.05, -0.03], [0.05, -0.03]])
+    kw = dict(features=f, depths=np.full(4, 1.5), obstacle_center=np.array([x_o, 0.01]), obstacle_depth=Z_o, obstacle_radius=R)
+    if drift:
+        kw.update(obstacle_image_velocity=np.array([0.03, -0.02]), obstacle_radius_rate=0.01)
+    return ImageState(**kw)
+
+
+def _check_capped(st, gamma=1.5):
+    from safety.barriers import CONE_RADIUS_CAP
+
+    t = barrier_terms(st, "cone", drift=True)
+    assert t.radius_capped and t.R_n == CONE_RADIUS_CAP and not t.L_r.any() and t.l0 == 0.0
+    Ds = st.features - st.obstacle_center
+    h = (Ds**2).sum(1) - CONE_RADIUS_CAP**2
+    np.testing.assert_allclose(t.h, h, rtol=1e-15)
+    G, g = cbc_rows(st, gamma, "cone", drift=True)
+    # CBC with the constant cap: G = 2 Ds^T DL, g = -gamma h - 2 Ds^T a0 with a0 = -sdot
+    np.testing.assert_allclose(g, -gamma * h + 2.0 * Ds @ st.obstacle_image_velocity, rtol=1e-14)
+    np.testing.assert_allclose(G, 2.0 * np.einsum("mk,mkj->mj", Ds, t.DL), rtol=1e-14, atol=1e-17)
+    filt = SafetyFilter(mode="cbc", gamma=gamma, radius_model="cone", obstacle_drift=True)
+    assert not filt.project(st, np.zeros(6)).feasible
+
+
+def test_cone_radius_beyond_the_cap_gives_flagged_capped_terms():
+    """Camera inside the sphere: R_c = inf, replaced by the cap (rate 0), flagged, infeasible."""
+    _check_capped(_cap_state(0.0, 0.5, 0.6))
+
+
+def test_cone_radius_cap_reached_at_a_difference_point_is_flagged():
+    """R_c just below the cap, but the central difference of its drift rate crosses it."""
+    from safety.barriers import _CONE_FD_STEP, CONE_RADIUS_CAP
+
+    Z_o, R = 0.5, 0.45  # R < Z_o: R_c is finite everywhere and grows past the cap off axis
+
+    def rc(x):
+        return sphere_image_radius(x, 0.01, Z_o, R, "cone")
+
+    lo, hi = 0.0, 2.0  # rc(lo) < cap < rc(hi) (inf beyond the horizon)
+    assert rc(lo) < CONE_RADIUS_CAP and not rc(hi) <= CONE_RADIUS_CAP
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if rc(mid) <= CONE_RADIUS_CAP else (lo, mid)
+    x_o = lo - 0.25 * _CONE_FD_STEP
+    assert rc(x_o) <= CONE_RADIUS_CAP < rc(x_o + _CONE_FD_STEP)
+    st = _cap_state(x_o, Z_o, R)
+    assert not barrier_terms(st, "cone", drift=False).radius_capped  # at the state it is below the cap
+    _check_capped(st)
+    # the robust variant's radius gradients cross it too: same capped certificate
+    gamma = 1.5
+    rc_ = robust_coefficients(replace(st, obstacle_image_velocity=None, obstacle_radius_rate=None), gamma, 0.01, "cone")
+    Ds = st.features - st.obstacle_center
+    np.testing.assert_allclose(rc_.c0, gamma * ((Ds**2).sum(1) - CONE_RADIUS_CAP**2), rtol=1e-14)
+    np.testing.assert_allclose(rc_.n[:, 1, :2], -2.0 * gamma * Ds, rtol=1e-14)

@@ -9,6 +9,8 @@ file with ``PYTHONPATH`` set to the copy, and reports each mutant as
 * ``killed``: a test failed (what we want);
 * ``survived``: every test passed (the suite cannot see this wrong formula);
 * ``timeout``: the tests ran past ``--timeout`` (counted apart; usually a solver loop);
+* ``equivalent``: listed in ``[[equivalent]]`` of ``tools/mutants.toml`` with the reason it
+  cannot change the maths (e.g. halving a finite-difference step); not run;
 * ``error``: the mutant could not be applied (its snippet is no longer in the file, e.g. after
   a refactor) or the mutated module does not import.
 
@@ -292,9 +294,13 @@ def generate(file: str, functions) -> tuple[list[Mutant], list[str]]:
         for stmt in body:
             gen.visit(stmt)
         for e in gen.edits:
-            # the snippet is the whole source line(s) of the edit, so that it is unique
-            ls = lines[e.line]
+            # the snippet is the whole source line(s) of the edit, widened by the lines
+            # above it until it occurs once in the file
+            first = e.line
             last = text.index("\n", e.end) if "\n" in text[e.end:] else len(text)
+            while text.count(text[lines[first]:last]) > 1 and first > 1:
+                first -= 1
+            ls = lines[first]
             find = text[ls:last]
             new = text[ls:e.start] + e.text + text[e.end:last]
             key = (find, new)
@@ -316,6 +322,24 @@ def load_toml(path: Path) -> list[Mutant]:
             )
         )
     return out
+
+
+def load_equivalents(path: Path) -> list[dict]:
+    """``[[equivalent]]`` entries of the TOML file: mutants known not to change the maths.
+
+    Each has ``file``, ``contains`` (text the mutant's ``why`` must contain) and ``reason``.
+    A matching mutant is reported as ``equivalent`` and not run.
+    """
+    if not path.exists():
+        return []
+    return tomllib.loads(path.read_text()).get("equivalent", [])
+
+
+def _equivalent(m: Mutant, equivalents: list[dict]) -> str | None:
+    for e in equivalents:
+        if e["file"] == m.file and e["contains"] in m.why and e.get("function", m.function) == m.function:
+            return e["reason"]
+    return None
 
 
 def tests_for(m: Mutant) -> tuple[str, ...]:
@@ -492,6 +516,12 @@ def main(argv=None) -> int:
     if not args.no_toml and args.toml.exists():
         mutants += load_toml(args.toml)
     mutants = [m for m in mutants if args.only in m.file]
+    equivalents = [] if args.no_toml else load_equivalents(args.toml)
+    for m in mutants:
+        reason = _equivalent(m, equivalents)
+        if reason is not None:
+            m.status = "equivalent"
+            m.detail = reason
     for p in problems:
         print("ERROR:", p)
     if args.list:
@@ -506,7 +536,7 @@ def main(argv=None) -> int:
         copy_repo(copy)
         cwd = os.getcwd()
         args.json = args.json if args.json.is_absolute() else Path(cwd) / args.json
-        groups = sorted({tests_for(m) for m in mutants})
+        groups = sorted({tests_for(m) for m in mutants if m.status != "equivalent"})
         for tests in groups:  # the unmutated code must pass (this also fills the numba cache)
             status, detail = run_tests(copy, tests, args.timeout, args.python)
             if status != "passed":
@@ -521,6 +551,9 @@ def main(argv=None) -> int:
             return run_forked(copy, tests_for(m), args.timeout, fresh_kernels=m.file == "safety/_kernels.py")
 
         for i, m in enumerate(mutants):
+            if m.status == "equivalent":
+                print(f"[{i + 1}/{len(mutants)}] equivalent {m.file}:{m.line} {m.why} ({m.detail})", flush=True)
+                continue
             saved = apply(copy, m)
             if saved is not None:
                 t0 = time.perf_counter()
@@ -532,15 +565,18 @@ def main(argv=None) -> int:
             print(f"[{i + 1}/{len(mutants)}] {m.status:8s} {m.seconds:5.1f}s {m.file}:{m.line} {m.why}", flush=True)
         os.chdir(cwd)
 
-    counts = {s: sum(m.status == s for m in mutants) for s in ("killed", "survived", "timeout", "error")}
+    counts = {s: sum(m.status == s for m in mutants) for s in ("killed", "survived", "equivalent", "timeout", "error")}
     print()
     print(f"{'status':9s} {'file:line':34s} {'function':28s} mutant")
     for m in mutants:
         if m.status != "killed":
-            print(f"{m.status:9s} {m.file + ':' + str(m.line):34s} {m.function:28s} {m.why}")
+            print(f"{m.status:10s} {m.file + ':' + str(m.line):34s} {m.function:28s} {m.why}")
+            if m.status in ("equivalent", "error"):
+                print(f"{'':10s} -> {m.detail}")
     print(
         f"\n{len(mutants)} mutants: {counts['killed']} killed, {counts['survived']} survived, "
-        f"{counts['timeout']} timeout, {counts['error']} error ({time.perf_counter() - t_start:.0f} s)"
+        f"{counts['equivalent']} equivalent (not run), {counts['timeout']} timeout, {counts['error']} error "
+        f"({time.perf_counter() - t_start:.0f} s)"
     )
     report = {"counts": counts, "problems": problems, "mutants": [asdict(m) for m in mutants]}
     args.json.write_text(json.dumps(report, indent=1))
