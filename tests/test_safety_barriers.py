@@ -581,3 +581,72 @@ def test_cone_radius_cap_reached_at_a_difference_point_is_flagged():
     Ds = st.features - st.obstacle_center
     np.testing.assert_allclose(rc_.c0, gamma * ((Ds**2).sum(1) - CONE_RADIUS_CAP**2), rtol=1e-14)
     np.testing.assert_allclose(rc_.n[:, 1, :2], -2.0 * gamma * Ds, rtol=1e-14)
+
+
+@pytest.mark.parametrize("drift", [False, True])
+def test_robust_gradients_with_the_cone_radius_match_finite_differences(drift):
+    """g_i, g_o of the cone model: dC/ds of C(V; s_i, s_o) = 2 Ds^T (DL(s) V + a0)
+    - 2 R_c(s_o) (L_c(s_o) V + l0) + gamma (||Ds||^2 - R_c(s_o)^2), written here from
+    ibvs_geometry (a0, l0 held at the measurement, as in the derivation)."""
+    rng = np.random.default_rng(25)
+    gamma = 1.2
+    for _ in range(8):
+        st = random_state(rng)
+        if drift:
+            st = replace(st, obstacle_image_velocity=rng.normal(size=2) * 0.05, obstacle_radius_rate=0.02)
+        t = barrier_terms(st, "cone", drift)
+        rc = robust_coefficients(st, gamma, 0.01, "cone", drift)
+        Z_o, R = st.obstacle_depth, st.obstacle_radius
+
+        def C(V, s_i, s_o, Z_i):
+            Rc = sphere_image_radius(s_o[0], s_o[1], Z_o, R, "cone")
+            Lc = cone_radius_interaction_row(s_o[0], s_o[1], Z_o, R)
+            Ds = s_i - s_o
+            a = (point_interaction_matrix(s_i[0], s_i[1], Z_i) - point_interaction_matrix(s_o[0], s_o[1], Z_o)) @ V + t.a0
+            return 2 * Ds @ a - 2 * Rc * (Lc @ V + t.l0) + gamma * (Ds @ Ds - Rc**2)
+
+        e = 1e-6
+        for _ in range(2):
+            V = rng.normal(size=6) * 0.4
+            for i in range(st.num_features):
+                s_i, s_o, Z_i = st.features[i], st.obstacle_center, st.depths[i]
+                fd_i = np.array([(C(V, s_i + e * d, s_o, Z_i) - C(V, s_i - e * d, s_o, Z_i)) / (2 * e) for d in np.eye(2)])
+                fd_o = np.array([(C(V, s_i, s_o + e * d, Z_i) - C(V, s_i, s_o - e * d, Z_i)) / (2 * e) for d in np.eye(2)])
+                np.testing.assert_allclose(rc.M[i, 0, :2] @ V + rc.n[i, 0, :2], fd_i, rtol=1e-5, atol=1e-7)
+                np.testing.assert_allclose(rc.M[i, 1, :2] @ V + rc.n[i, 1, :2], fd_o, rtol=1e-5, atol=1e-7)
+
+
+def test_robust_coefficients_follow_design_formula():
+    """The five norm terms are, as documented, r1 ||g_i||, r1 ||g_o||, 4 r1^2 ||J_i(V)||_F,
+    4 r1^2 ||J_o(V)||_F and sqrt(6) (2 r1^2 ||Ds_hat|| + 4 r1^3) ||(wx, wy)||, with J from
+    central differences of point_interaction_matrix (exact: L is quadratic in x, y). The
+    rigour of the sum is tested above; this pins each factor (a halved one that happened to
+    stay a valid bound would pass the rigour test)."""
+    rng = np.random.default_rng(26)
+    gamma, r1 = 1.1, 0.007
+    e = 1e-3
+    for _ in range(10):
+        st = random_state(rng)
+        rc = robust_coefficients(st, gamma, r1)
+        for _ in range(3):
+            V = rng.normal(size=6)
+
+            def J(x, y, Z):
+                return np.column_stack([
+                    (point_interaction_matrix(x + e, y, Z) - point_interaction_matrix(x - e, y, Z)) @ V / (2 * e),
+                    (point_interaction_matrix(x, y + e, Z) - point_interaction_matrix(x, y - e, Z)) @ V / (2 * e),
+                ])
+
+            Jo = np.linalg.norm(J(*st.obstacle_center, st.obstacle_depth))
+            for i in range(st.num_features):
+                Ji = np.linalg.norm(J(*st.features[i], st.depths[i]))
+                Ds = np.linalg.norm(st.features[i] - st.obstacle_center)
+                norms = np.linalg.norm(rc.M[i] @ V + rc.n[i], axis=1)
+                terms = rc.alpha[i] * norms
+                np.testing.assert_allclose(rc.alpha[i, :2], [r1, r1], rtol=1e-15)
+                np.testing.assert_allclose(terms[2], 4 * r1**2 * Ji, rtol=1e-8)
+                np.testing.assert_allclose(terms[3], 4 * r1**2 * Jo, rtol=1e-8)
+                np.testing.assert_allclose(
+                    terms[4], np.sqrt(6) * (2 * r1**2 * Ds + 4 * r1**3) * np.hypot(V[3], V[4]), rtol=1e-12
+                )
+        assert rc.eps == pytest.approx(1e-6)
