@@ -149,3 +149,28 @@ def test_segment_sphere_occlusion_hand_cases():
 def test_min_feature_obstacle_distance():
     s = np.array([[0.1, 0.0], [0.0, 0.3]])
     assert min_feature_obstacle_distance(s, np.array([0.0, 0.0]), 0.05) == pytest.approx(0.05)
+    # off-centre obstacle (hand numbers): distances 0.5 and sqrt(0.2^2 + 0.1^2) from (0.1, 0.2)
+    s = np.array([[0.1, -0.3], [-0.1, 0.3]])
+    assert min_feature_obstacle_distance(s, np.array([0.1, 0.2]), 0.05) == pytest.approx(np.sqrt(0.05) - 0.05)
+
+
+def test_cone_radius_smoothing_keeps_the_axis_rate_defined():
+    """rho is smoothed to sqrt(rho^2 + eps^2): on the axis R_c is strictly inflated and its
+    rate row finite (it would divide by rho = 0), equal to central differences."""
+    from ibvs_geometry.sphere import CONE_RHO_EPS
+
+    R, Z = 0.05, 0.5
+    tau = R / np.sqrt(Z**2 - R**2)
+    on_axis = sphere_image_radius(0.0, 0.0, Z, R, "cone")
+    t = CONE_RHO_EPS
+    assert on_axis == pytest.approx(tau * (1 + t * t) / (1 - t * tau), rel=1e-14)
+    assert on_axis > tau
+    row = cone_radius_interaction_row(0.0, 0.0, Z, R)
+    assert np.all(np.isfinite(row))
+    V = np.array([0.1, -0.2, 0.3, 0.2, -0.1, 0.4])
+    C = np.array([0.0, 0.0, Z])
+    h = 1e-7
+    Cp, Cm = _move_points(C[None], V, h)[0], _move_points(C[None], V, -h)[0]
+    fd = (sphere_image_radius(Cp[0] / Cp[2], Cp[1] / Cp[2], Cp[2], R, "cone")
+          - sphere_image_radius(Cm[0] / Cm[2], Cm[1] / Cm[2], Cm[2], R, "cone")) / (2 * h)
+    np.testing.assert_allclose(row @ V, fd, rtol=1e-5, atol=1e-8)

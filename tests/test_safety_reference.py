@@ -14,7 +14,7 @@ from safety.testing import DEFAULT_NOISE_STD, random_state
 pytest.importorskip("cvxpy")
 pytest.importorskip("clarabel")
 
-from safety.reference import DPPProjector, solve_rebuild  # noqa: E402
+from safety.reference import CLARABEL_TIGHT, DPPProjector, solve_rebuild  # noqa: E402
 
 VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
 SOLVED_MODES = [m for m in FILTER_MODES if m != "none"]
@@ -122,3 +122,60 @@ def test_filter_matches_reference_with_active_fov_rows(mode):
             assert res.intervened
             np.testing.assert_allclose(res.twist, V, rtol=0, atol=1e-6)
     assert compared >= 3, f"only {compared} of {tried} states solved by both"
+
+
+def test_tight_block_inside_the_huber_kink_matches_clarabel_and_numpy():
+    """The negative Huber function's quadratic piece (``||u|| < gamma r``), which random
+    near-occlusion states rarely reach at the solution: a synthetic tight block whose
+    ``u(V)`` stays inside the kink on the whole box. The projection must match clarabel, and
+    the compiled block's values, gradients and curvature the numpy block's."""
+    import cvxpy as cp
+
+    from safety import _kernels
+    from safety.barriers import TightCoefficients
+    from safety.constraints import HuberBlock
+    from safety.solver import project
+
+    rng = np.random.default_rng(41)
+    gamma, r = 1.5, 10.0  # ||u|| <= ||P|| ||V|| + ||p|| < 6 < gamma r on the unit box
+    lb, ub = -np.ones(6), np.ones(6)
+    n_checked = 0
+    for _ in range(10):
+        m = 3
+        P = rng.normal(size=(m, 2, 6)) * 0.3
+        p = rng.normal(size=(m, 2)) * 0.2
+        q = rng.normal(size=(m, 6))
+        c0 = rng.uniform(0.05, 0.3, m)
+        tc = TightCoefficients(q=q, c0=c0, P=P, p=p, gamma=gamma, r=r)
+        blk = HuberBlock(tc)
+        v_ref = rng.uniform(-1, 1, 6)
+        res = project(v_ref, lb, ub, None, None, blk)
+        V = cp.Variable(6)
+        cons = [V >= lb, V <= ub] + [cp.sum_squares(P[i] @ V + p[i]) / gamma <= q[i] @ V + c0[i] for i in range(m)]
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(V - v_ref)), cons)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            prob.solve(solver=cp.CLARABEL, **CLARABEL_TIGHT)
+        if prob.status != "optimal":
+            continue
+        assert res.feasible
+        np.testing.assert_allclose(res.twist, V.value, rtol=0, atol=1e-6)
+        # compiled block against the numpy block, inside the kink
+        kind, A3, Bq, c1, P4, p3, al, s1, s2 = blk.kernel_data
+        for _ in range(3):
+            W = rng.uniform(-1, 1, 6)
+            assert np.all(np.linalg.norm(P @ W + p, axis=1) < gamma * r)
+            f = np.empty(m)
+            J = np.empty((m, 6))
+            _kernels.block_eval(kind, W, A3, Bq, c1, P4, p3, al, s1, s2, f, J)
+            f_np, J_np = blk.evaluate(W)
+            np.testing.assert_allclose(f, f_np, rtol=1e-13, atol=1e-14)
+            np.testing.assert_allclose(J, J_np, rtol=1e-13, atol=1e-14)
+            lam = rng.uniform(0.1, 1.0, m)
+            H = np.zeros((6, 6))
+            _kernels.block_curvature(kind, W, lam, A3, P4, p3, al, s1, s2, H)
+            # -Hess of g0 + psi inside the kink is 2 P^T P / gamma, per feature
+            H_ref = sum(lam[i] * 2.0 * P[i].T @ P[i] / gamma for i in range(m))
+            np.testing.assert_allclose(H, H_ref, rtol=1e-12, atol=1e-14)
+        n_checked += 1
+    assert n_checked >= 5, n_checked

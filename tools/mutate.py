@@ -41,6 +41,7 @@ Usage (from the repository root)::
     python tools/mutate.py --only barriers      # mutants whose file contains "barriers"
     python tools/mutate.py --list               # print the mutants, run nothing
     python tools/mutate.py --no-auto --toml tools/mutants.toml --json out.json
+    python tools/mutate.py --rerun mutation_report.json   # only last run's survivors
 
 The exit status is 0 when no mutant survived or errored, 1 otherwise.
 """
@@ -101,7 +102,7 @@ AUTO_TARGETS: dict[str, tuple[str, ...]] = {
 TESTS_FOR: dict[str, tuple[str, ...]] = {
     "safety/barriers.py": ("tests/test_safety_barriers.py", "tests/test_safety_reference.py"),
     "ibvs_geometry/": ("tests/test_geometry.py", "tests/test_safety_barriers.py"),
-    "safety/_kernels.py": ("tests/test_safety_barriers.py", "tests/test_safety_solver.py", "tests/test_safety_reference.py"),
+    "safety/_kernels.py": ("tests/test_safety_solver.py", "tests/test_safety_reference.py"),
     "safety/": ("tests/test_safety_barriers.py", "tests/test_safety_solver.py", "tests/test_safety_reference.py"),
 }
 
@@ -499,6 +500,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=Path("mutation_report.json"), help="report file")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant")
     ap.add_argument("--list", action="store_true", help="print the mutants and exit")
+    ap.add_argument(
+        "--rerun", type=Path, default=None,
+        help="a previous JSON report: run only the mutants that were not killed there",
+    )
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument(
         "--no-fork", action="store_true",
@@ -516,6 +521,10 @@ def main(argv=None) -> int:
     if not args.no_toml and args.toml.exists():
         mutants += load_toml(args.toml)
     mutants = [m for m in mutants if args.only in m.file]
+    if args.rerun is not None:
+        old = json.loads(args.rerun.read_text())["mutants"]
+        keep = {(o["file"], o["function"], o["line"], o["why"]) for o in old if o["status"] != "killed"}
+        mutants = [m for m in mutants if (m.file, m.function, m.line, m.why) in keep]
     equivalents = [] if args.no_toml else load_equivalents(args.toml)
     for m in mutants:
         reason = _equivalent(m, equivalents)
