@@ -149,9 +149,9 @@ def test_segment_sphere_occlusion_hand_cases():
 def test_min_feature_obstacle_distance():
     s = np.array([[0.1, 0.0], [0.0, 0.3]])
     assert min_feature_obstacle_distance(s, np.array([0.0, 0.0]), 0.05) == pytest.approx(0.05)
-    # off-centre obstacle (hand numbers): distances 0.5 and sqrt(0.2^2 + 0.1^2) from (0.1, 0.2)
-    s = np.array([[0.1, -0.3], [-0.1, 0.3]])
-    assert min_feature_obstacle_distance(s, np.array([0.1, 0.2]), 0.05) == pytest.approx(np.sqrt(0.05) - 0.05)
+    # off-centre obstacle (hand numbers): distances 0.5 and sqrt(0.2^2 + 0.15^2) = 0.25 from (0.1, 0.2)
+    s = np.array([[0.1, -0.3], [-0.1, 0.35]])
+    assert min_feature_obstacle_distance(s, np.array([0.1, 0.2]), 0.05) == pytest.approx(0.2)
 
 
 def test_cone_radius_smoothing_keeps_the_axis_rate_defined():
