@@ -275,9 +275,9 @@ def _function_nodes(tree: ast.Module, names) -> dict[str, ast.FunctionDef]:
     return out
 
 
-def generate(file: str, functions) -> tuple[list[Mutant], list[str]]:
+def generate(file: str, functions, root: Path = ROOT) -> tuple[list[Mutant], list[str]]:
     """Auto mutants of ``functions`` in ``file``; also the names that were not found."""
-    text = (ROOT / file).read_text()
+    text = (root / file).read_text()
     tree = ast.parse(text)
     lines = _offsets(text)
     nodes = _function_nodes(tree, functions)
