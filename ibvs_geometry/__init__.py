@@ -20,6 +20,7 @@ from ibvs_geometry.camera import (
 )
 from ibvs_geometry.interaction import (
     depth_rate,
+    interaction_matrix_gradients,
     interaction_matrix_stack,
     point_interaction_matrix,
     point_velocity_camera,
@@ -40,6 +41,7 @@ __all__ = [
     "SPHERE_RADIUS_MODELS",
     "cone_radius_interaction_row",
     "depth_rate",
+    "interaction_matrix_gradients",
     "interaction_matrix_stack",
     "min_feature_obstacle_distance",
     "normalized_to_pixels",
