@@ -83,7 +83,7 @@ def reference_fov_rows(filt: SafetyFilter, state: ImageState) -> tuple[np.ndarra
     q = reference_fov_shift(filt)
     x_min, x_max, y_min, y_max = state.image_bounds
     G, g = [], []
-    for (x, y), Z in zip(state.features, state.depths):
+    for (x, y), Z in zip(state.features, state.depths, strict=True):
         L = point_interaction_matrix(float(x), float(y), float(Z))
         for row, h in ((-L[0], x_max - x), (L[0], x - x_min), (-L[1], y_max - y), (L[1], y - y_min)):
             G.append(row)

@@ -142,7 +142,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         self.focal_px = float(ctx["focal_px"])
         px, py = (float(v) for v in ctx["principal_point"])
         width, height = (float(v) for v in ctx["image_size"])
-        self.image_bounds = (-px / self.focal_px, (width - px) / self.focal_px, -py / self.focal_px, (height - py) / self.focal_px)
+        f = self.focal_px
+        self.image_bounds = (-px / f, (width - px) / f, -py / f, (height - py) / f)
         self.twist_scale = np.array(ctx["twist_scale"], dtype=float)
         if self.twist_scale.shape != (6,) or np.any(self.twist_scale <= 0.0):
             raise ConfigError(f"safety_context()['twist_scale'] must be 6 positive values, got {ctx['twist_scale']!r}")

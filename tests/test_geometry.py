@@ -116,7 +116,7 @@ def test_cone_disc_is_conservative_and_paper_disc_is_not():
     # features behind the sphere, in random directions
     P = np.column_stack((rng.uniform(-0.6, 0.6, n), rng.uniform(-0.6, 0.6, n), rng.uniform(0.9, 1.5, n)))
     missed_cone = missed_disc = 0
-    for Ci, Pi in zip(C, P):
+    for Ci, Pi in zip(C, P, strict=True):
         occ = segment_sphere_occluded(Pi[None], Ci, R)[0]
         s, so = Pi[:2] / Pi[2], Ci[:2] / Ci[2]
         d = np.linalg.norm(s - so)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import FrozenInstanceError, replace
 
 import numpy as np
 import pytest
@@ -149,7 +149,8 @@ def test_fov_rows_match_finite_differences():
 
         def hv(P):
             s = project_points(P)
-            return np.stack([bounds[1] - s[:, 0], s[:, 0] - bounds[0], bounds[3] - s[:, 1], s[:, 1] - bounds[2]], 1).ravel() - 0.01
+            margins = [bounds[1] - s[:, 0], s[:, 0] - bounds[0], bounds[3] - s[:, 1], s[:, 1] - bounds[2]]
+            return np.stack(margins, 1).ravel() - 0.01
 
         dh = (hv(_moved(pts, V, H)) - hv(_moved(pts, V, -H))) / (2 * H)
         np.testing.assert_allclose(G @ V, dh, rtol=1e-5, atol=1e-8)
@@ -280,11 +281,13 @@ def test_robust_gradients_are_the_true_cbc_state_gradients():
                 w[0, i, k] = e
                 wo = np.zeros((1, 2))
                 # true state = s_hat - w, so dC/ds = -(C(w=+e) - C(w=-e)) / 2e
-                fd_i[k] = -(true_cbc_values(st, V, w, wo, gamma)[0, i] - true_cbc_values(st, V, -w, wo, gamma)[0, i]) / (2 * e)
+                fd_i[k] = -(true_cbc_values(st, V, w, wo, gamma)[0, i]
+                            - true_cbc_values(st, V, -w, wo, gamma)[0, i]) / (2 * e)
                 wo2 = np.zeros((1, 2))
                 wo2[0, k] = e
                 z = np.zeros((1, 4, 2))
-                fd_o[k] = -(true_cbc_values(st, V, z, wo2, gamma)[0, i] - true_cbc_values(st, V, z, -wo2, gamma)[0, i]) / (2 * e)
+                fd_o[k] = -(true_cbc_values(st, V, z, wo2, gamma)[0, i]
+                            - true_cbc_values(st, V, z, -wo2, gamma)[0, i]) / (2 * e)
             np.testing.assert_allclose(g_i, fd_i, rtol=1e-5, atol=1e-7)
             np.testing.assert_allclose(g_o, fd_o, rtol=1e-5, atol=1e-7)
 
@@ -374,7 +377,7 @@ def test_image_state_rejects_bad_values_naming_the_field(field, value):
 
 def test_image_state_is_immutable():
     st = random_state(np.random.default_rng(14))
-    with pytest.raises(Exception):
+    with pytest.raises(FrozenInstanceError):
         st.obstacle_depth = 3.0
     with pytest.raises(ValueError):
         st.features[0, 0] = 1.0
@@ -443,7 +446,8 @@ def test_robust_remainder_terms_bound_their_pieces_and_are_tight():
         twists += [np.array([0, 0, 0, 1.0, 0, 0]), np.array([0, 0, 0, 0, -1.0, 0])]
         for V in twists:
             Jo, Ho = _jacobian_and_hessians(x_o, y_o, Z_o, V)
-            dLr = np.array([(radius_interaction_row(x_o - w[0], y_o - w[1], Z_o, R) - radius_interaction_row(x_o, y_o, Z_o, R)) @ V for w in W_o])
+            Lr0 = radius_interaction_row(x_o, y_o, Z_o, R)
+            dLr = np.array([(radius_interaction_row(x_o - w[0], y_o - w[1], Z_o, R) - Lr0) @ V for w in W_o])
             C_hat = true_cbc_values(st, V, np.zeros((1, 4, 2)), np.zeros((1, 2)), gamma)[0]
             for i in range(st.num_features):
                 x, y = st.features[i]
@@ -529,7 +533,8 @@ def test_barrier_errors_are_shield_errors():
 
 def _cap_state(x_o, Z_o, R, drift=True):
     f = np.array([[0.05, 0.02], [-0.05, 0.02], [-0.05, -0.03], [0.05, -0.03]])
-    kw = dict(features=f, depths=np.full(4, 1.5), obstacle_center=np.array([x_o, 0.01]), obstacle_depth=Z_o, obstacle_radius=R)
+    kw = dict(features=f, depths=np.full(4, 1.5), obstacle_center=np.array([x_o, 0.01]), obstacle_depth=Z_o,
+              obstacle_radius=R)
     if drift:
         kw.update(obstacle_image_velocity=np.array([0.03, -0.02]), obstacle_radius_rate=0.01)
     return ImageState(**kw)
@@ -602,7 +607,8 @@ def test_robust_gradients_with_the_cone_radius_match_finite_differences(drift):
             Rc = sphere_image_radius(s_o[0], s_o[1], Z_o, R, "cone")
             Lc = cone_radius_interaction_row(s_o[0], s_o[1], Z_o, R)
             Ds = s_i - s_o
-            a = (point_interaction_matrix(s_i[0], s_i[1], Z_i) - point_interaction_matrix(s_o[0], s_o[1], Z_o)) @ V + t.a0
+            DL = point_interaction_matrix(s_i[0], s_i[1], Z_i) - point_interaction_matrix(s_o[0], s_o[1], Z_o)
+            a = DL @ V + t.a0
             return 2 * Ds @ a - 2 * Rc * (Lc @ V + t.l0) + gamma * (Ds @ Ds - Rc**2)
 
         e = 1e-6
@@ -610,8 +616,10 @@ def test_robust_gradients_with_the_cone_radius_match_finite_differences(drift):
             V = rng.normal(size=6) * 0.4
             for i in range(st.num_features):
                 s_i, s_o, Z_i = st.features[i], st.obstacle_center, st.depths[i]
-                fd_i = np.array([(C(V, s_i + e * d, s_o, Z_i) - C(V, s_i - e * d, s_o, Z_i)) / (2 * e) for d in np.eye(2)])
-                fd_o = np.array([(C(V, s_i, s_o + e * d, Z_i) - C(V, s_i, s_o - e * d, Z_i)) / (2 * e) for d in np.eye(2)])
+                fd_i = np.array([(C(V, s_i + e * d, s_o, Z_i) - C(V, s_i - e * d, s_o, Z_i)) / (2 * e)
+                                 for d in np.eye(2)])
+                fd_o = np.array([(C(V, s_i, s_o + e * d, Z_i) - C(V, s_i, s_o - e * d, Z_i)) / (2 * e)
+                                 for d in np.eye(2)])
                 np.testing.assert_allclose(rc.M[i, 0, :2] @ V + rc.n[i, 0, :2], fd_i, rtol=1e-5, atol=1e-7)
                 np.testing.assert_allclose(rc.M[i, 1, :2] @ V + rc.n[i, 1, :2], fd_o, rtol=1e-5, atol=1e-7)
 

@@ -92,7 +92,8 @@ def test_paper_bound_with_true_interaction_matrix_is_measured(gamma):
         assert len(p_true) >= 200, f"only {len(p_true)} certified twists"
         assert p_est.min() >= SIGMA, f"{mode}: the bound fails under its own assumption: {p_est.min():.4f}"
         if mode == "prcbc_tight" or gamma == 0.5:
-            assert p_true[k] < SIGMA, f"{mode} gamma={gamma}: expected the L error to break the bound, worst {p_true[k]:.4f}"
+            assert p_true[k] < SIGMA, (f"{mode} gamma={gamma}: expected the L error to break the bound, "
+                                       f"worst {p_true[k]:.4f}")
             assert p_est[k] >= SIGMA  # the same twist is safe when L is exact: the error of L did it
 
 

@@ -33,7 +33,8 @@ def _filter(mode, fov=False, radius_model="disc", drift=False):
 
 
 def _with_drift(st, rng):
-    return replace(st, obstacle_image_velocity=rng.normal(size=2) * 0.05, obstacle_radius_rate=float(rng.normal() * 0.01))
+    return replace(st, obstacle_image_velocity=rng.normal(size=2) * 0.05,
+                   obstacle_radius_rate=float(rng.normal() * 0.01))
 
 
 @pytest.mark.parametrize("mode", SOLVED_MODES)

@@ -116,7 +116,8 @@ def test_wrapper_keeps_the_disc_clear_and_none_mode_does_not():
 def test_drift_protects_against_a_moving_obstacle():
     occ = {}
     for drift in (False, True):
-        env = PrCBCSafetyWrapper(FakeIBVSEnv(obstacle_speed=0.5, max_steps=100), mode="cbc", gamma=1.0, obstacle_drift=drift)
+        env = PrCBCSafetyWrapper(FakeIBVSEnv(obstacle_speed=0.5, max_steps=100), mode="cbc", gamma=1.0,
+                                 obstacle_drift=drift)
         env.reset(seed=0)
         n = 0
         for _ in range(100):
@@ -214,7 +215,8 @@ def test_out_of_range_actions_are_clipped_before_projection(scale):
             out.append((info["safety"]["twist"], info["safety"]["correction_norm"], r, info["safety"]["feasible"],
                         info["action_clipped"], info["safety"]["action_clipped"]))
         results[k] = out
-    for (t1, c1, r1, f1, clip1, sclip1), (t2, c2, r2, f2, clip2, sclip2) in zip(results[1.0], results[scale]):
+    pairs = zip(results[1.0], results[scale], strict=True)
+    for (t1, c1, r1, f1, clip1, sclip1), (t2, c2, r2, f2, clip2, sclip2) in pairs:
         assert not clip1 and not sclip1
         assert clip2 and sclip2
         np.testing.assert_array_equal(t2, t1)

@@ -58,7 +58,7 @@ import sys
 import tempfile
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -262,7 +262,9 @@ class _Generator(ast.NodeVisitor):
             flip = "-" if isinstance(node.op, ast.Add) else "+"
             a, _ = _span(node, self.lines)
             b = _span(node.value, self.lines)[1]
-            self.edits.append(_Edit(a, b, f"{tgt} {flip}= {v}", f"flip `{tgt} {'+' if flip == '-' else '-'}= ...` to `{flip}=`", node.lineno, self.function))
+            old_op = "+" if flip == "-" else "-"
+            self.edits.append(_Edit(a, b, f"{tgt} {flip}= {v}", f"flip `{tgt} {old_op}= ...` to `{flip}=`", node.lineno,
+                                    self.function))
             self.add(node.value, f"0.5 * ({v})", f"halve the increment of `{tgt}`")
         self.visit(node.value)
 
@@ -491,7 +493,7 @@ def restore(copy: Path, m: Mutant, saved) -> None:
     os.utime(path, ns=(mtime_ns, mtime_ns))
 
 
-def main(argv=None) -> int:
+def main(argv=None) -> int:  # noqa: C901 - a flat command line: parse, select, run, report
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--toml", type=Path, default=ROOT / "tools" / "mutants.toml", help="hand-written mutants")
     ap.add_argument("--no-auto", action="store_true", help="only the TOML mutants")
