@@ -1,6 +1,6 @@
 """The one interface every controller in :mod:`agents` shares.
 
-A controller maps the environment's observation (DESIGN.md §4: a dict of ``float32``
+A controller maps the environment's observation (docs/DESIGN.md §4: a dict of ``float32``
 arrays ``features`` (2n,), ``desired_features`` (2n,), ``feature_depths`` (n,),
 ``obstacle_center`` (2,), ``obstacle_depth`` (1,), ``obstacle_radius`` (1,); the env's
 square target has ``n = 4``) to a *normalized* action in ``[-1, 1]^6``; the env scales it
@@ -49,7 +49,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-#: Keys and sizes of the obstacle part of the observation dict (DESIGN.md §4).
+#: Keys and sizes of the obstacle part of the observation dict (docs/DESIGN.md §4).
 OBSTACLE_OBS_SIZES: dict[str, int] = {"obstacle_center": 2, "obstacle_depth": 1, "obstacle_radius": 1}
 
 ACTION_DIM = 6

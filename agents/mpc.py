@@ -39,7 +39,7 @@ with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
     but its derivative with respect to the state is not included.
 
 ``occlusion_constraints=True`` (beyond the paper; MPC-CBF)
-    The control barrier certificate of DESIGN.md §3 at every step of the horizon,
+    The control barrier certificate of docs/DESIGN.md §3 at every step of the horizon,
     ``G_i(k) V(k) + gamma h_i(k) + xi_{k,i} >= 0`` with slack ``xi >= 0``, where
     ``h_i = ||s_i - s_o||^2 - R_n^2`` and ``G_i = 2 Ds_i^T (L_i - L_o) - 2 R_n L_r``.
     An obstacle with ``Z_o <= 1 mm`` (beside or behind the camera) occludes nothing: its

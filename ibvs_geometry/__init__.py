@@ -1,13 +1,13 @@
 """Pinhole-camera geometry shared by the environment and the safety shield.
 
-Why a package of its own: DESIGN.md §6 requires that ``safety/`` imports nothing from
+Why a package of its own: docs/DESIGN.md §6 requires that ``safety/`` imports nothing from
 ``occlusion_ibvs_env/`` and that the environment imports nothing from ``safety/``, yet both
 need the *same* projection, interaction matrices and sphere-image formulas (the env for its
 ground-truth metrics and rendering, the shield for its barriers). Writing them twice would
 give two drifting copies of one formula, so they live here, once, in pure numpy, and both
 wings import them. Nothing in this package knows about PyBullet, Gymnasium or any solver.
 
-Conventions (DESIGN.md §2): the camera frame has ``z`` along the optical axis, ``x`` to the
+Conventions (docs/DESIGN.md §2): the camera frame has ``z`` along the optical axis, ``x`` to the
 right and ``y`` down. Normalized coordinates are ``x = X/Z, y = Y/Z``; pixels are
 ``u = f x + px``. A static point moves in the camera frame as ``dP/dt = -v - w x P`` under
 the camera twist ``V = (v, w)``.

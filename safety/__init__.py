@@ -1,6 +1,6 @@
 """Probabilistic occlusion-free safety shield for image-based visual servoing.
 
-Layers (DESIGN.md §6), each in its own module:
+Layers (docs/DESIGN.md §6), each in its own module:
 
 * :mod:`safety.barriers` -- the maths: :class:`ImageState`, CBC rows, PrCBC coefficients
   and the variants beyond the paper (pure numpy);

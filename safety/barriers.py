@@ -7,9 +7,9 @@ coefficients as concave functions ``f(V) >= 0`` for the solver, and
 :mod:`safety.filter` picks which ones to use. The image geometry itself (projection,
 ``L(x, y, Z)``, the radius rows, the cone radius) is imported from :mod:`ibvs_geometry`,
 which the environment imports too, so the shield and the ground truth share one copy of
-every formula (DESIGN.md §6).
+every formula (docs/DESIGN.md §6).
 
-Notation (DESIGN.md §3): feature ``i`` is ``s_i = (x_i, y_i)`` (normalized), the obstacle
+Notation (docs/DESIGN.md §3): feature ``i`` is ``s_i = (x_i, y_i)`` (normalized), the obstacle
 centre is ``s_o``, ``Ds_i = s_i - s_o``, ``DL_i = L(x_i, y_i, Z_i) - L(x_o, y_o, Z_o)``, the
 obstacle's image radius is ``R_n`` with rate row ``dR_n/dt = L_r V``, and ``gamma > 0`` is
 the class-K gain. With an optional obstacle drift (the image motion caused by the
@@ -370,7 +370,7 @@ def _check_gamma(gamma: float) -> float:
 def cbc_rows(
     state: ImageState, gamma: float, radius_model: str = "disc", drift: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Control barrier certificate rows ``G V >= g`` (DESIGN.md §3, the paper's CBC).
+    """Control barrier certificate rows ``G V >= g`` (docs/DESIGN.md §3, the paper's CBC).
 
     .. math::
 
@@ -402,7 +402,7 @@ def confidence_halfwidth(sigma: float, std: float) -> float:
     .. math::  e = s \\, \\Phi^{-1}\\left(\\frac{1 + \\sqrt{\\sigma}}{2}\\right)
 
     with ``s`` the per-axis standard deviation (``sqrt(2)`` times the per-measurement std
-    for the difference ``w_i - w_o``, DESIGN.md §3).
+    for the difference ``w_i - w_o``, docs/DESIGN.md §3).
     """
     sigma, std = _prob_and_std("sigma", sigma, std)
     return std * float(norm.ppf((1.0 + np.sqrt(sigma)) / 2.0))
@@ -541,7 +541,7 @@ def prcbc_coefficients(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The paper's PrCBC, one convex quadratic ``V^T A_i V + b_i V + c_i <= 0`` per feature.
 
-    Derivation (DESIGN.md §3, with the paper's typo in ``b`` corrected). Divide the CBC by
+    Derivation (docs/DESIGN.md §3, with the paper's typo in ``b`` corrected). Divide the CBC by
     ``gamma`` and complete the square, ``a = DL V + a_0``, ``l = L_r V + l_0``:
 
     .. math::
@@ -568,7 +568,7 @@ def prcbc_coefficients(
               + \\frac{\\|a_0\\|^2}{\\gamma^2} + \\frac{4}{\\gamma} R_n \\ell_0
               - \\frac{2}{\\gamma} \\hat{\\Delta s}_i^T a_0 .
 
-    Without drift these are the paper's ``A`` and ``c`` and DESIGN.md's corrected ``b``.
+    Without drift these are the paper's ``A`` and ``c`` and docs/DESIGN.md's corrected ``b``.
     ``DL``, ``L_r`` and ``s_o`` are evaluated at the measurement (the paper's assumption).
 
     Returns:
@@ -627,7 +627,7 @@ def tight_coefficients(
     ``w`` along ``u``, ``w = t u / ||u||``: ``min_{0<=t<=r} gamma t^2 - 2 t ||u||`` is
     ``-||u||^2 / gamma`` at ``t = ||u|| / gamma`` when that is ``<= r``, else
     ``gamma r^2 - 2 r ||u||`` at ``t = r``. So ``phi(V) = g0(V) + psi(u(V))`` with ``psi``
-    the negative Huber function, concave and ``C^1``. Equivalently (DESIGN.md §3)
+    the negative Huber function, concave and ``C^1``. Equivalently (docs/DESIGN.md §3)
     ``(||x|| - r)_+^2 >= ||a||^2/gamma^2 + R_n^2 + (2/gamma) R_n l`` with
     ``x = Ds_hat + a/gamma``. As a second-order cone program it is the inf-convolution
     ``-psi(u) = min_{p+q=u} ||p||^2/gamma + 2 r ||q||``.

@@ -16,7 +16,7 @@ from safety.barriers import ImageState
 #: Image of 640 x 480 pixels at f = 800 px, in normalized coordinates.
 DEFAULT_FOCAL_PX = 800.0
 DEFAULT_BOUNDS = (-0.4, 0.4, -0.3, 0.3)
-#: Pixel variance 10 (DESIGN.md §5): std sqrt(10) px, normalized by f = 800.
+#: Pixel variance 10 (docs/DESIGN.md §5): std sqrt(10) px, normalized by f = 800.
 DEFAULT_NOISE_STD = float(np.sqrt(10.0) / DEFAULT_FOCAL_PX)
 
 

@@ -3,7 +3,7 @@
 The wrapper is thin: it turns the latest observation into an :class:`ImageState`, converts
 the normalized action to a twist, projects it, and converts back. All maths lives in
 :mod:`safety.barriers`, all solving in :mod:`safety.solver`. It imports nothing from the
-environment package (DESIGN.md §6): what it needs comes from the wrapped env at run time.
+environment package (docs/DESIGN.md §6): what it needs comes from the wrapped env at run time.
 
 Env protocol
 ------------

@@ -1,4 +1,4 @@
-"""Monte Carlo check of the PrCBC derivations (DESIGN.md §3, "Known weakness").
+"""Monte Carlo check of the PrCBC derivations (docs/DESIGN.md §3, "Known weakness").
 
 For each random *measured* state ``s_hat`` we take twists the filter certifies (its outputs
 for a random reference and for far-away references, i.e. points on the boundary of the
@@ -75,7 +75,7 @@ def _paired(mode, gamma, n_states, draws, seed):
 
 @pytest.mark.parametrize("gamma", [0.5, 2.0])
 def test_paper_bound_with_true_interaction_matrix_is_measured(gamma):
-    """The weakness DESIGN.md reports: with L at the true state the paper's bound can fail.
+    """The weakness docs/DESIGN.md reports: with L at the true state the paper's bound can fail.
 
     On the same twists and noise draws, each bound holds with probability >= sigma under
     its own assumption (L at the estimate), so a shortfall with L at the truth is the error
