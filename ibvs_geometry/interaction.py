@@ -101,7 +101,9 @@ def interaction_matrix_gradients(x, y, Z) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         ``dLdx``, ``dLdy``, each ``S + (2, 6)`` for inputs of shape ``S``.
     """
-    x, y, Z = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(Z, float))
+    x, y, Z = np.asarray(x, float), np.asarray(y, float), np.asarray(Z, float)
+    if not x.shape == y.shape == Z.shape:  # (same-shape inputs, the shield's case, skip broadcasting)
+        x, y, Z = np.broadcast_arrays(x, y, Z)
     dx = np.zeros(x.shape + (2, 6))
     dy = np.zeros(x.shape + (2, 6))
     inv_z = 1.0 / Z

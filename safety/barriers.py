@@ -765,27 +765,41 @@ def robust_coefficients(
     pts = state._points
     # J(V) = d(L V)/d(x, y) at the features and the obstacle centre: rows 0-1 of a block
     # are d(L V)/dx, rows 2-3 d(L V)/dy (one call for the m + 1 points).
-    dLdx, dLdy = interaction_matrix_gradients(pts[:, 0], pts[:, 1], state._point_depths)
-    Jall = np.concatenate((dLdx, dLdy), axis=1)  # (m + 1, 4, 6)
+    dLdx, dLdy = interaction_matrix_gradients(pts[:, 0], pts[:, 1], state._point_depths)  # (m + 1, 2, 6)
     M = np.zeros((m, 5, 4, 6))
     n = np.zeros((m, 5, 4))
-    M[:, 2] = Jall[:-1]
-    Jo = Jall[-1]
-    M[:, 3] = Jo
+    M[:, 2, :2] = dLdx[:-1]
+    M[:, 2, 2:] = dLdy[:-1]
+    Jo_x, Jo_y = dLdx[-1], dLdy[-1]
+    M[:, 3, :2] = Jo_x
+    M[:, 3, 2:] = Jo_y
     # (wx, wy): the Hessians of L V depend on V through these two entries only
     M[:, 4, 0, 3] = 1.0
     M[:, 4, 1, 4] = 1.0
     # K = J(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
-    K_i = np.concatenate(
-        ((Ds[:, None, :] @ dLdx[:-1]), (Ds[:, None, :] @ dLdy[:-1])), axis=1
-    )  # (m, 2, 6)
-    K_o = np.stack((Ds @ dLdx[-1], Ds @ dLdy[-1]), axis=1)  # (m, 2, 6)
+    dsx, dsy = Ds[:, 0, None], Ds[:, 1, None]
+    K_i = np.empty((m, 2, 6))  # (filled in place: np.stack costs more than the arithmetic here)
+    K_i[:, 0] = dsx * dLdx[:-1, 0] + dsy * dLdx[:-1, 1]
+    K_i[:, 1] = dsx * dLdy[:-1, 0] + dsy * dLdy[:-1, 1]
+    K_o = np.empty((m, 2, 6))
+    K_o[:, 0] = Ds @ Jo_x
+    K_o[:, 1] = Ds @ Jo_y
     DL2 = 2.0 * t.DL
     M[:, 0, :2] = DL2 + 2.0 * K_i
     gDs2 = 2.0 * gamma * Ds
     n[:, 0, :2] = 2.0 * t.a0 + gDs2
-    M[:, 1, :2] = -DL2 - 2.0 * K_o - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
-    n[:, 1, :2] = -2.0 * t.a0 - gDs2 - 2.0 * (t.l0 + gamma * t.R_n) * gradR
+    Mo = -DL2 - 2.0 * K_o
+    no = -2.0 * t.a0 - gDs2
+    if radius_model == "disc" or t.radius_capped:
+        # grad R_n = 0: only -2 R_n J_r remains, and the disc's J_r has two entries
+        # (the capped cone radius is a constant: JLr = 0 too)
+        Mo[:, 0, 4] -= 2.0 * t.R_n * JLr[0, 4]
+        Mo[:, 1, 3] -= 2.0 * t.R_n * JLr[1, 3]
+    else:
+        Mo = Mo - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
+        no -= 2.0 * (t.l0 + gamma * t.R_n) * gradR
+    M[:, 1, :2] = Mo
+    n[:, 1, :2] = no
     ds_norm = np.sqrt(np.einsum("mk,mk->m", Ds, Ds))
     alpha = np.empty((m, 5))
     r12 = r1 * r1
