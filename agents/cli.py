@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -37,7 +38,13 @@ EXIT_INTERRUPTED = 130
 
 
 def run_main(prog: str, body: Callable[[], int | None]) -> int:
-    """Run ``body()`` with the scripts' error path (module docstring); returns the exit code."""
+    """Run ``body()`` with the scripts' error path (module docstring); returns the exit code.
+
+    Ctrl-C raises ``KeyboardInterrupt`` during ``body()`` even when SIGINT was inherited as
+    ignored (a job started in the background by a non-interactive shell, as CI runners and
+    scripts do): otherwise the interrupt would be dropped and the run go on to the end.
+    """
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(body() or 0)
     except USER_ERRORS as e:
@@ -49,6 +56,8 @@ def run_main(prog: str, body: Callable[[], int | None]) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted before any result was written", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @contextlib.contextmanager

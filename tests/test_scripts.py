@@ -312,11 +312,17 @@ def test_user_errors_are_the_documented_tuple():
 
 
 # ---------------------------------------------------------------------- killed processes
-def _popen_eval(out, *extra):
+def _popen_eval(out, *extra, sigint_ignored=False):
+    """``evaluate.py`` in a subprocess; ``sigint_ignored``: start it with SIGINT ignored, as
+    a job put in the background by a non-interactive shell (a CI runner) inherits it."""
+    def ignore_sigint():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     return subprocess.Popen([sys.executable, "evaluate.py", "--controller", "ibvs", "--shield", "prcbc",
                              "--episodes", "40", "--max-steps", "60", "--out", str(out), "--no-progress", *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+                            env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            preexec_fn=ignore_sigint if sigint_ignored else None)
 
 
 def _wait_rows(proc, csv_path, n, timeout=120.0):
@@ -339,10 +345,10 @@ def _rows(csv_path):
     return rows
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_ctrl_c_writes_a_partial_summary_and_exits_130(workers, tmp_path):
+@pytest.mark.parametrize("workers, sigint_ignored", [(1, False), (2, False), (1, True)])
+def test_ctrl_c_writes_a_partial_summary_and_exits_130(workers, sigint_ignored, tmp_path):
     out = tmp_path / "run"
-    proc = _popen_eval(out, "--workers", str(workers))
+    proc = _popen_eval(out, "--workers", str(workers), sigint_ignored=sigint_ignored)
     _wait_rows(proc, out / "episodes.csv", 2)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
