@@ -68,6 +68,17 @@ _ZERO2 = np.zeros(2)
 _ZERO2.setflags(write=False)
 
 
+def finite_float(name: str, value) -> float:
+    """``float(value)``, or :class:`ConfigError` naming ``name`` if it is not a finite number."""
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{name} must be a number, got {value!r}") from e
+    if not np.isfinite(out):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    return out
+
+
 def _as_float_array(name: str, value, shape: tuple) -> np.ndarray:
     try:
         arr = np.array(value, dtype=float)
@@ -518,12 +529,7 @@ def fov_rows_of_features(
         ConfigError: on a bad ``gamma`` or ``shift``.
     """
     gamma = _check_gamma(gamma)
-    try:
-        shift = float(shift)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"shift must be a finite number, got {shift!r}") from e
-    if not np.isfinite(shift):
-        raise ConfigError(f"shift must be finite, got {shift!r}")
+    shift = finite_float("shift", shift)
     f = _as_float_array("features", features, np.shape(features))
     if f.ndim != 2 or f.shape[1] != 2 or f.shape[0] < 1:
         raise InputError(f"features must have shape (m, 2) with m >= 1, got {f.shape}")

@@ -47,6 +47,7 @@ from safety.barriers import (
     barrier_terms,
     confidence_halfwidth,
     disc_confidence_radius,
+    finite_float,
     fov_quantile_shift,
     fov_rows,
     robust_coefficients,
@@ -187,16 +188,6 @@ class FilterResult:
         }
 
 
-def _finite_float(name: str, value) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{name} must be a number, got {value!r}") from e
-    if not np.isfinite(out):
-        raise ConfigError(f"{name} must be finite, got {value!r}")
-    return out
-
-
 class SafetyFilter:
     """Project a reference twist onto the certified set of a mode (see module docstring).
 
@@ -238,13 +229,13 @@ class SafetyFilter:
     ):
         if not isinstance(mode, str) or mode not in MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
-        confidence = _finite_float("confidence", confidence)
+        confidence = finite_float("confidence", confidence)
         if not 0.0 < confidence < 1.0:
             raise ConfigError(f"confidence must lie in (0, 1), got {confidence!r}")
-        gamma = _finite_float("gamma", gamma)
+        gamma = finite_float("gamma", gamma)
         if not 0.0 < gamma <= GAMMA_MAX:
             raise ConfigError(f"gamma must be finite and in (0, {GAMMA_MAX}], got {gamma!r}")
-        noise_std = _finite_float("noise_std", noise_std)
+        noise_std = finite_float("noise_std", noise_std)
         if not 0.0 <= noise_std <= NOISE_STD_MAX:
             raise ConfigError(f"noise_std must be finite and in [0, {NOISE_STD_MAX}], got {noise_std!r}")
         try:
