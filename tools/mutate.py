@@ -38,7 +38,7 @@ is reported as ``error``, never silently skipped.
 Usage (from the repository root)::
 
     python tools/mutate.py                      # every mutant, table + mutation_report.json
-    python tools/mutate.py --only barriers      # mutants whose file contains "barriers"
+    python tools/mutate.py --only barriers      # mutants whose file (or function) contains "barriers"
     python tools/mutate.py --list               # print the mutants, run nothing
     python tools/mutate.py --no-auto --toml tools/mutants.toml --json out.json
     python tools/mutate.py --rerun mutation_report.json   # only last run's survivors
@@ -498,7 +498,7 @@ def main(argv=None) -> int:  # noqa: C901 - a flat command line: parse, select, 
     ap.add_argument("--toml", type=Path, default=ROOT / "tools" / "mutants.toml", help="hand-written mutants")
     ap.add_argument("--no-auto", action="store_true", help="only the TOML mutants")
     ap.add_argument("--no-toml", action="store_true", help="only the generated mutants")
-    ap.add_argument("--only", default="", help="keep mutants whose file contains this text")
+    ap.add_argument("--only", default="", help="keep mutants whose file or function contains this text")
     ap.add_argument("--json", type=Path, default=Path("mutation_report.json"), help="report file")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant")
     ap.add_argument("--list", action="store_true", help="print the mutants and exit")
@@ -522,7 +522,7 @@ def main(argv=None) -> int:  # noqa: C901 - a flat command line: parse, select, 
             problems += [f"{file}: function {f!r} not found (refactored? update AUTO_TARGETS)" for f in missing]
     if not args.no_toml and args.toml.exists():
         mutants += load_toml(args.toml)
-    mutants = [m for m in mutants if args.only in m.file]
+    mutants = [m for m in mutants if args.only in m.file or args.only in m.function]
     if args.rerun is not None:
         old = json.loads(args.rerun.read_text())["mutants"]
         keep = {(o["file"], o["function"], o["line"], o["why"]) for o in old if o["status"] != "killed"}
