@@ -527,7 +527,8 @@ def main(argv=None) -> int:  # noqa: C901 - a flat command line: parse, select, 
         old = json.loads(args.rerun.read_text())["mutants"]
         keep = {(o["file"], o["function"], o["line"], o["why"]) for o in old if o["status"] != "killed"}
         mutants = [m for m in mutants if (m.file, m.function, m.line, m.why) in keep]
-    equivalents = [] if args.no_toml else load_equivalents(args.toml)
+    # the equivalence list applies to every mutant, generated ones too, even with --no-toml
+    equivalents = load_equivalents(args.toml) if args.toml.exists() else []
     for m in mutants:
         reason = _equivalent(m, equivalents)
         if reason is not None:
