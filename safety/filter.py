@@ -31,6 +31,8 @@ adds the obstacle's own image motion carried by the state.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from time import perf_counter
 from typing import Callable
@@ -49,6 +51,7 @@ from safety.barriers import (
     disc_confidence_radius,
     finite_float,
     fov_quantile_shift,
+    fov_rows_of_features,
     fov_rows,
     robust_coefficients,
 )
@@ -152,7 +155,8 @@ class FilterResult:
         solve_time_s: wall time of ``project`` (building the constraints included).
         iterations: solver iterations (active-set steps, or SQP iterations).
         mode: the filter mode.
-        kkt_residual: stationarity residual of the returned point (0 when not solved).
+        kkt_residual: stationarity residual of the returned point (0 when not solved; may be
+            inf when no KKT point exists, which :meth:`as_info` reports as NaN).
         status: why the result is what it is: ``"optimal"`` (feasible), ``"infeasible"``
             (least-violation twist), ``"iteration_limit"``, ``"numerical"`` or
             ``"fallback"`` (see :class:`safety.solver.ProjectionResult`).
@@ -182,7 +186,8 @@ class FilterResult:
             "solve_time_s": float(self.solve_time_s),
             "iterations": int(self.iterations),
             "mode": self.mode,
-            "kkt_residual": float(self.kkt_residual),
+            # NaN = "not applicable" (no KKT point, e.g. an infeasible step): loggers never see inf
+            "kkt_residual": float(self.kkt_residual) if math.isfinite(self.kkt_residual) else math.nan,
             "status": self.status,
             "qp_iterations": int(self.qp_iterations),
         }
@@ -344,13 +349,37 @@ class SafetyFilter:
         if self.spec.certificate is None:
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, "none")
         G, g, block = self.constraints(state)
+        return self._solve(v, G, g, block, t0, lambda: _state_magnitudes(state))
+
+    def project_fov_only(self, features, depths, image_bounds, v_ref) -> FilterResult:
+        """Project ``v_ref`` onto the field-of-view certificates and the box alone.
+
+        For a scene with no obstacle in front (nothing to occlude): the FoV rows involve
+        only the features, their depths and the image bounds, with this filter's
+        ``gamma`` and noise shift (:func:`safety.barriers.fov_rows_of_features`). Same
+        result contract as :meth:`project`.
+
+        Raises:
+            InputError: on bad features, depths or bounds, or a ``v_ref`` that is not 6
+                finite numbers.
+        """
+        t0 = perf_counter()
+        v = np.array(v_ref, dtype=float)
+        if v.shape != (6,) or not np.isfinite(v).all():
+            raise InputError(f"v_ref must be 6 finite numbers, got {v_ref!r}")
+        G, g = fov_rows_of_features(features, depths, image_bounds, self.gamma, self.fov_shift)
+        return self._solve(v, G, g, None, t0, lambda: f"{len(g) // 4} features, no obstacle")
+
+    def _solve(self, v, G, g, block, t0, describe) -> FilterResult:
+        """The compiled projection of ``v`` and its :class:`FilterResult` (``describe()``
+        names the state in the error for non-finite data)."""
         ub = self._ub
         # The solver checks the box-clipped reference first (exact fast path, no
         # iterations): a safe ``v_ref`` comes back unchanged with ``iterations == 0``.
         twist, feasible, slack, iters, kkt, viol, _, _, code, qp_iters = _project(v, self._lb, ub, G, g, block,
                                                                                  self.tol)
         if code == BAD_DATA:
-            raise InputError(f"{nonfinite_message(G, g, block)} (mode {self.mode!r}; {_state_magnitudes(state)})")
+            raise InputError(f"{nonfinite_message(G, g, block)} (mode {self.mode!r}; {describe()})")
         if iters == 0 and feasible and (twist == v).all():
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
         status = STATUS_NAMES[code]

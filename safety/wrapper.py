@@ -28,15 +28,12 @@ and its observations must be a ``Dict`` with ``features`` (8,) ``[x1, y1, ..., x
 
 from __future__ import annotations
 
-from time import perf_counter
-
 import gymnasium as gym
 import numpy as np
 
-from safety.barriers import ImageState, fov_rows_of_features
+from safety.barriers import ImageState
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
-from safety.solver import project as _project
 
 _CONTEXT_KEYS = ("focal_px", "principal_point", "image_size", "noise_std_px", "twist_scale")
 
@@ -241,39 +238,16 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             state = self.image_state(self._last_obs)
             if state is not None:
                 res = self.filter.project(state, v_ref)
-            elif self.filter.fov:
-                res = self._project_fov_only(v_ref)
+            elif self.filter.fov:  # no obstacle in front: the FoV barriers still hold
+                obs = self._last_obs
+                res = self.filter.project_fov_only(np.asarray(obs["features"], dtype=float).reshape(-1, 2),
+                                                   np.asarray(obs["feature_depths"], dtype=float).reshape(-1),
+                                                   self.image_bounds, v_ref)
             else:
                 res = FilterResult(v_ref, True, False, 0.0, 0.0, 0.0, 0, self.mode)
         self._last_result = res
         self._last_clipped = clipped
         return np.clip(res.twist / self.twist_scale, -1.0, 1.0).astype(np.float32), a
-
-    def _project_fov_only(self, v_ref: np.ndarray) -> FilterResult:
-        """Project onto the field-of-view certificates alone (no obstacle in front)."""
-        obs = self._last_obs
-        f = self.filter
-        G, g = fov_rows_of_features(
-            np.asarray(obs["features"], dtype=float).reshape(-1, 2),
-            np.asarray(obs["feature_depths"], dtype=float).reshape(-1),
-            self.image_bounds,
-            f.gamma,
-            f.fov_shift,
-        )
-        t0 = perf_counter()
-        r = _project(v_ref, -f.v_max, f.v_max, G, g, tol=f.tol)
-        intervened = not np.array_equal(r.twist, v_ref)
-        return FilterResult(
-            twist=r.twist if intervened else v_ref,
-            feasible=r.feasible,
-            intervened=intervened,
-            slack=r.slack,
-            max_violation=r.max_violation,
-            solve_time_s=perf_counter() - t0,
-            iterations=r.iterations,
-            mode=self.mode,
-            kkt_residual=r.kkt_residual,
-        )
 
     def step(self, action):
         safe_action, a = self._shield(*self._checked_action(action))
@@ -283,9 +257,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         correction = float(np.linalg.norm(safe_action - a))
         if self.penalty > 0.0:
             reward = float(reward) - self.penalty * correction
-        safety = res.as_info()
-        if not np.isfinite(safety["kkt_residual"]):
-            safety["kkt_residual"] = float("nan")  # not applicable (see the class docstring)
+        safety = res.as_info()  # (kkt_residual: finite or NaN, never inf)
         safety["correction_norm"] = correction
         safety["action_clipped"] = self._last_clipped
         info = dict(info)
