@@ -11,7 +11,7 @@ could execute code on ``evaluate.py --controller ppo:PATH``. What loading reads:
 
 * ``<stem>_vecnormalize.npz``: plain arrays (``np.load(allow_pickle=False)``), see
   :func:`save_normalizer` for the keys.
-* ``<stem>_policy.yaml``: ``yaml.safe_load`` (data only).
+* ``<stem>_policy.yaml``: the project's strict YAML loader (data only).
 * the ``.zip``: stable-baselines3 stores JSON in its ``data`` entry, except entries with a
   ``":serialized:"`` field, which ``PPO.load`` would ``cloudpickle.loads`` (arbitrary code).
   :func:`rebuilt_objects` passes, as ``custom_objects``, an object the project builds itself
@@ -324,15 +324,16 @@ def load_policy(path: str | Path, device: str = "cpu", trust_pickle: bool = Fals
 
 
 def _read_settings(settings: Path) -> dict:
+    """``<stem>_policy.yaml`` through the project's strict YAML loader (data only: no
+    duplicate keys, a mapping at the top), or ``{}`` when there is none."""
+    from occlusion_ibvs_env.config_tools import ConfigError as EnvConfigError, load_yaml_mapping
+
     if not settings.is_file():
         return {}
     try:
-        meta = yaml.safe_load(settings.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ModelFileError(f"policy settings {str(settings)!r} are not valid YAML: {e}") from e
-    if not isinstance(meta, dict):
-        raise ModelFileError(f"policy settings {str(settings)!r} must hold a mapping")
-    return meta
+        return load_yaml_mapping(settings, "policy settings")[0]
+    except EnvConfigError as e:
+        raise ModelFileError(str(e)) from e
 
 
 def _load_stats(path: Path, meta: dict, trust_pickle: bool) -> ObsNormalizer | None:
