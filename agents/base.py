@@ -2,10 +2,14 @@
 
 A controller maps the environment's observation (docs/DESIGN.md §4: a dict of ``float32``
 arrays ``features`` (2n,), ``desired_features`` (2n,), ``feature_depths`` (n,),
-``obstacle_center`` (2,), ``obstacle_depth`` (1,), ``obstacle_radius`` (1,); the env's
-square target has ``n = 4``) to a *normalized* action in ``[-1, 1]^6``; the env scales it
-to the camera twist with ``V = action * twist_scale``. The number of features ``n`` is read
-from each observation (``features.size // 2``), never assumed.
+``obstacle_center`` (2M,) ``[x_1, y_1, ..., x_M, y_M]``, ``obstacle_depth`` (M,),
+``obstacle_radius`` (M,) ``R / Z_o``; the default scene has ``n = 4``, ``M = 1``) to a
+*normalized* action in ``[-1, 1]^6``; the env scales it to the camera twist with
+``V = action * twist_scale``. The number of features ``n`` (``features.size // 2``) and of
+obstacle slots ``M`` (``obstacle_depth.size``) are read from each observation, never
+assumed. A slot with ``obstacle_depth <= 0`` or ``obstacle_radius <= 0`` is *absent*
+(behind the camera, or padding of a scene with fewer spheres): it occludes nothing
+(:func:`present_obstacles`).
 
 Two entry points:
 
@@ -49,7 +53,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-#: Keys and sizes of the obstacle part of the observation dict (docs/DESIGN.md §4).
+#: Keys and sizes of the obstacle part of the observation dict with one obstacle slot
+#: (docs/DESIGN.md §4); :func:`obstacle_observation_sizes` gives them for ``M`` slots.
 OBSTACLE_OBS_SIZES: dict[str, int] = {"obstacle_center": 2, "obstacle_depth": 1, "obstacle_radius": 1}
 
 ACTION_DIM = 6
@@ -59,10 +64,43 @@ ACTION_DIM = 6
 FALLBACK_REASONS = ("bad_observation", "linalg_error", "non_finite_action", "singular_interaction", "qp_failed")
 
 
-def observation_sizes(n_features: int) -> dict[str, int]:
-    """Key -> number of values of an observation with ``n_features`` point features."""
-    return {"features": 2 * n_features, "desired_features": 2 * n_features, "feature_depths": n_features,
-            **OBSTACLE_OBS_SIZES}
+def _check_count(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def obstacle_observation_sizes(n_obstacles: int = 1) -> dict[str, int]:
+    """Key -> number of values of the obstacle part of an observation with ``n_obstacles`` slots.
+
+    Raises:
+        ValueError: unless ``n_obstacles`` is an integer >= 1.
+    """
+    m = _check_count("n_obstacles", n_obstacles)
+    return {"obstacle_center": 2 * m, "obstacle_depth": m, "obstacle_radius": m}
+
+
+def observation_sizes(n_features: int, n_obstacles: int = 1) -> dict[str, int]:
+    """Key -> number of values of an observation with ``n_features`` features and ``n_obstacles`` slots.
+
+    Raises:
+        ValueError: unless both counts are integers >= 1.
+    """
+    n = _check_count("n_features", n_features)
+    return {"features": 2 * n, "desired_features": 2 * n, "feature_depths": n,
+            **obstacle_observation_sizes(n_obstacles)}
+
+
+def present_obstacles(obs: Mapping[str, Any]) -> np.ndarray:
+    """``(M,)`` bools: obstacle slot ``k`` is in front of the camera (``Z_o > 0`` and ``R_n > 0``).
+
+    A slot that is behind the camera or absent (the env reads it as centre ``(10, 10)``,
+    depth ``<= 0``, radius 0) is ``False``: it occludes nothing and gets no certificate.
+    ``obs`` is an unpacked or a raw single observation.
+    """
+    depth = np.asarray(obs["obstacle_depth"], dtype=float).reshape(-1)
+    radius = np.asarray(obs["obstacle_radius"], dtype=float).reshape(-1)
+    return (depth > 0.0) & (radius > 0.0)
 
 
 class ObservationError(ValueError):
@@ -119,34 +157,42 @@ def twist_to_action(V: np.ndarray, twist_scale: np.ndarray) -> np.ndarray:
 def unpack_observation(obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """Single observation dict -> flat float64 arrays with the sizes of :func:`observation_sizes`.
 
-    The number of features ``n`` is ``features.size // 2``; ``features`` must have a
-    positive even size, and the other arrays the sizes that ``n`` implies.
+    The number of features ``n`` is ``features.size // 2`` (``features`` must have a
+    positive even size) and the number of obstacle slots ``M`` is ``obstacle_depth.size``
+    (positive); the other arrays must have the sizes that ``n`` and ``M`` imply
+    (``obstacle_center`` ``2M``, ``obstacle_radius`` ``M``).
 
     Raises:
         ObservationError: on a missing key, a wrong size, a non-finite value or a
             non-positive feature depth, naming the key.
     """
-    if "features" not in obs:
-        raise ObservationError("observation has no 'features'")
+    for key in ("features", "obstacle_depth"):
+        if key not in obs:
+            raise ObservationError(f"observation has no {key!r}")
     n_coords = np.size(obs["features"])
     if n_coords == 0 or n_coords % 2:
         raise ObservationError(f"observation 'features' must hold 2 values per feature (a positive even number), "
                                f"got shape {np.shape(obs['features'])}")
+    n_obst = np.size(obs["obstacle_depth"])
+    if n_obst == 0:
+        raise ObservationError(f"observation 'obstacle_depth' must hold one depth per obstacle slot (at least one), "
+                               f"got shape {np.shape(obs['obstacle_depth'])}")
     out = {}
-    for key, size in observation_sizes(n_coords // 2).items():
+    for key, size in observation_sizes(n_coords // 2, n_obst).items():
         if key not in obs:
             raise ObservationError(f"observation has no {key!r}")
         arr = np.asarray(obs[key], dtype=float).reshape(-1)
         if arr.size != size:
-            raise ObservationError(f"observation {key!r} must have {size} values for {n_coords // 2} features, "
-                                   f"got shape {np.shape(obs[key])}")
+            raise ObservationError(f"observation {key!r} must have {size} values for {n_coords // 2} features and "
+                                   f"{n_obst} obstacle slots, got shape {np.shape(obs[key])}")
         if not np.all(np.isfinite(arr)):
             raise ObservationError(f"observation {key!r} is not finite: {arr}")
         out[key] = arr
     if np.any(out["feature_depths"] <= 0.0):
         raise ObservationError(f"observation 'feature_depths' must be > 0, got {out['feature_depths']}")
-    # obstacle_depth <= 0 is legal: the obstacle is beside or behind the camera and can
-    # occlude nothing (controllers that use it must handle that case).
+    # obstacle_depth <= 0 (or a zero radius) is legal: that slot is beside or behind the
+    # camera, or absent, and occludes nothing (present_obstacles; controllers that use the
+    # obstacles must skip it).
     return out
 
 

@@ -39,19 +39,23 @@ with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
     but its derivative with respect to the state is not included.
 
 ``occlusion_constraints=True`` (beyond the paper; MPC-CBF)
-    The control barrier certificate of docs/DESIGN.md §3 at every step of the horizon,
-    ``G_i(k) V(k) + gamma h_i(k) + xi_{k,i} >= 0`` with slack ``xi >= 0``, where
-    ``h_i = ||s_i - s_o||^2 - R_n^2`` and ``G_i = 2 Ds_i^T (L_i - L_o) - 2 R_n L_r``.
-    An obstacle with ``Z_o <= 1 mm`` (beside or behind the camera) occludes nothing: its
-    rows are kept (same QP size, same warm start) but cannot bind.
-    The obstacle is assumed static in the world: its image is predicted with ``L_o V`` and
-    its radius with ``L_r V`` (frozen or along the nominal, like the features). ``h_i(k)``
+    The control barrier certificate of docs/DESIGN.md §3 at every step of the horizon and
+    for every (obstacle, feature) pair,
+    ``G_{o,i}(k) V(k) + gamma h_{o,i}(k) + xi_{k,o,i} >= 0`` with slack ``xi >= 0``, where
+    ``h_{o,i} = ||s_i - s_o||^2 - R_{n,o}^2`` and
+    ``G_{o,i} = 2 Ds_{o,i}^T (L_i - L_o) - 2 R_{n,o} L_{r,o}``. The rows are ordered
+    ``(k, o, i)``: at each step obstacle-major, as the shield stacks its certificates
+    (row ``o n + i`` is the pair (obstacle ``o``, feature ``i``)). An obstacle slot with
+    ``Z_o <= 1 mm`` (beside or behind the camera) or ``R_n <= 0`` (absent) occludes nothing:
+    its rows are kept (same QP size, same warm start) but cannot bind.
+    Each obstacle is assumed static in the world: its image is predicted with ``L_o V`` and
+    its radius with ``L_r V`` (frozen or along the nominal, like the features). ``h(k)``
     is linearised in ``U`` around the nominal plan,
-    ``h_i(k) ~ h_i^nom(k) + dt sum_{j<k} G_i(k, j) D (u(j) - u_nom(j))``, so the
-    constraint at step ``k > 0`` sees how the earlier inputs move the features; ``G_i(k)``
+    ``h(k) ~ h^nom(k) + dt sum_{j<k} G(k, j) D (u(j) - u_nom(j))``, so the
+    constraint at step ``k > 0`` sees how the earlier inputs move the features; ``G(k)``
     itself is held at the nominal. The slack enters the cost as
     ``slack_weight * sum(xi) + slack_quadratic / 2 * ||xi||^2`` (an exact penalty), so the
-    QP is always feasible. At ``k = 0`` the row is exactly the shield's CBC row (rows with
+    QP is always feasible. At ``k = 0`` the rows are exactly the shield's CBC rows (rows with
     a norm above 1 are normalised, which keeps the half-space).
     ``radius_model`` chooses the paper's disc ``R_n = R / Z_o`` or the conservative cone
     radius of :mod:`ibvs_geometry.sphere`, both through
@@ -60,9 +64,11 @@ with ``Q_bar = blkdiag(Q, ..., Q, F)`` and ``R_bar = blkdiag(D R D, ...)``.
     :data:`ibvs_geometry.CONE_RADIUS_CAP` enters as that cap with a zero rate row, so every
     row stays finite and the state reads as unsafe.
 
-The number of features ``n`` is read from each observation (``features`` has ``2 n``
-values); ``Q`` and ``F`` given as numbers are expanded to ``2 n x 2 n`` then, and a
-diagonal or matrix weight fixes ``n`` (a mismatching observation raises ``ValueError``).
+The number of features ``n`` and of obstacle slots ``M`` are read from each observation
+(``features`` has ``2 n`` values, ``obstacle_depth`` ``M``); ``Q`` and ``F`` given as
+numbers are expanded to ``2 n x 2 n`` then, and a diagonal or matrix weight fixes ``n`` (a
+mismatching observation raises ``ValueError``). The QP has ``6 N`` inputs and, with
+occlusion constraints, ``N M n`` rows and slacks.
 
 Fallback: when the QP is not solved (proxsuite status other than ``PROXQP_SOLVED``, or a
 non-finite result) the controller plays the next input of the shifted previous plan
@@ -189,14 +195,19 @@ class MPCSolution:
 
 @dataclass(frozen=True)
 class _Nominal:
-    """Nominal trajectory and the matrices evaluated along it (k = 0..N)."""
+    """Nominal trajectory and the matrices evaluated along it (k = 0..N), M obstacle slots.
+
+    An absent slot (``present[o]`` false) is not predicted: its centre stays at the
+    observed value and its radius, ``L_o`` and ``L_r`` are zero.
+    """
 
     s: np.ndarray  # (N+1, n, 2) features
-    so: np.ndarray  # (N+1, 2) obstacle centre
-    rn: np.ndarray  # (N+1,) obstacle image radius
+    so: np.ndarray  # (N+1, M, 2) obstacle centres
+    rn: np.ndarray  # (N+1, M) obstacle image radii
     L: np.ndarray  # (N, 2n, 6) feature interaction used for step k -> k+1
-    Lo: np.ndarray  # (N, 2, 6)
-    Lr: np.ndarray  # (N, 6)
+    Lo: np.ndarray  # (N, M, 2, 6)
+    Lr: np.ndarray  # (N, M, 6)
+    present: np.ndarray  # (M,) bool: the slot is in front of the camera and gets rows
 
 
 class ProxQPWorkspace:
@@ -435,59 +446,80 @@ class MPCController(Controller):
     def _radius_and_row(self, so: np.ndarray, Zo: float, R_metric: float) -> tuple[float, np.ndarray]:
         return sphere_radius_terms(so[0], so[1], Zo, R_metric, self.radius_model)
 
+    @staticmethod
+    def present_obstacles(obs: dict[str, np.ndarray]) -> np.ndarray:
+        """``(M,)`` bools: the slots that get occlusion rows, ``Z_o > 1 mm`` and ``R_n > 0``.
+
+        Stricter than :func:`agents.base.present_obstacles` by the 1 mm depth floor (an
+        obstacle touching the camera plane has no usable image).
+        """
+        return (obs["obstacle_depth"] > _MIN_OBSTACLE_DEPTH) & (obs["obstacle_radius"] > 0.0)
+
     def nominal(self, obs: dict[str, np.ndarray], plan: np.ndarray) -> _Nominal:
-        """Predict features, obstacle image and radius under ``plan`` ``(N, 6)`` (normalized)."""
+        """Predict features, obstacle images and radii under ``plan`` ``(N, 6)`` (normalized).
+
+        Every present obstacle (:meth:`present_obstacles`) is predicted as a static sphere;
+        an absent slot keeps its observed centre with zero radius and zero rows.
+        """
         N = self.horizon
         V = plan * self.twist_scale
         s0 = obs["features"].reshape(-1, 2)
         n = s0.shape[0]
+        M = obs["obstacle_depth"].size
+        present = self.present_obstacles(obs)
+        act = np.flatnonzero(present)
         Z = obs["feature_depths"].copy()
-        so = obs["obstacle_center"].copy()
-        # An obstacle at Z_o <= 0 occludes nothing and gets no rows (build_qp); clamp its
-        # depth here only so that its (unused) prediction stays finite.
-        Zo = max(float(obs["obstacle_depth"][0]), _MIN_OBSTACLE_DEPTH)
-        R_metric = abs(float(obs["obstacle_radius"][0])) * Zo
+        so_all = obs["obstacle_center"].reshape(M, 2)
+        so = so_all[act].copy()  # (P, 2) present obstacles only
+        Zo = obs["obstacle_depth"][act].copy()
+        R_metric = np.abs(obs["obstacle_radius"][act]) * Zo
         s_traj = np.empty((N + 1, n, 2))
-        so_traj = np.empty((N + 1, 2))
-        rn_traj = np.empty(N + 1)
+        so_traj = np.broadcast_to(so_all, (N + 1, M, 2)).copy()
+        rn_traj = np.zeros((N + 1, M))
         Ls = np.empty((N, 2 * n, 6))
-        Los = np.empty((N, 2, 6))
-        Lrs = np.empty((N, 6))
+        Los = np.zeros((N, M, 2, 6))
+        Lrs = np.zeros((N, M, 6))
         s = s0.copy()
-        rn, Lr = self._radius_and_row(so, Zo, R_metric)
+        rn, Lr = self._radii_and_rows(so, Zo, R_metric)
         L = interaction_matrix_stack(s, Z)
-        Lo = point_interaction_matrix(so[0], so[1], Zo)
+        Lo = point_interaction_matrix(so[:, 0], so[:, 1], Zo).reshape(-1, 2, 6)
         if self.linearization == "frozen":
-            # Linear prediction with frozen matrices: cumulative sums, no loop.
+            # Linear prediction with frozen matrices: cumulative sums, no loop over k.
             zero = np.zeros((1, 6))
             cum = self.dt * np.cumsum(np.vstack([zero, V]), axis=0)  # (N+1, 6)
             s_traj = s0[None] + (cum @ L.T).reshape(N + 1, n, 2)
-            so_traj = so[None] + cum @ Lo.T
-            rn_traj = rn + cum @ Lr
-            return _Nominal(
-                s_traj, so_traj, rn_traj, np.broadcast_to(L, (N,) + L.shape),
-                np.broadcast_to(Lo, (N, 2, 6)), np.broadcast_to(Lr, (N, 6)),
-            )
+            for p, o in enumerate(act):  # one obstacle at a time: the 1-obstacle arithmetic, bit for bit
+                so_traj[:, o] = so[p][None] + cum @ Lo[p].T
+                rn_traj[:, o] = rn[p] + cum @ Lr[p]
+                Los[:, o], Lrs[:, o] = Lo[p], Lr[p]
+            return _Nominal(s_traj, so_traj, rn_traj, np.broadcast_to(L, (N,) + L.shape), Los, Lrs, present)
         for k in range(N):
             if k > 0:
-                # Features and obstacle centre in one call: rows 0..2n-1 features, then obstacle.
+                # Features and obstacle centres in one call: rows 0..2n-1 features, then obstacles.
                 Lall = point_interaction_matrix(
-                    np.append(s[:, 0], so[0]), np.append(s[:, 1], so[1]), np.append(Z, Zo)
+                    np.concatenate([s[:, 0], so[:, 0]]), np.concatenate([s[:, 1], so[:, 1]]), np.concatenate([Z, Zo])
                 ).reshape(-1, 6)
-                L, Lo = Lall[: 2 * n], Lall[2 * n :]
-                rn, Lr = self._radius_and_row(so, Zo, R_metric)
-            s_traj[k], so_traj[k], rn_traj[k] = s, so, rn
-            Ls[k], Los[k], Lrs[k] = L, Lo, Lr
+                L, Lo = Lall[: 2 * n], Lall[2 * n :].reshape(-1, 2, 6)
+                rn, Lr = self._radii_and_rows(so, Zo, R_metric)
+            s_traj[k], so_traj[k, act], rn_traj[k, act] = s, so, rn
+            Ls[k], Los[k, act], Lrs[k, act] = L, Lo, Lr
             v = V[k]
             Z_dot = depth_rate(s[:, 0], s[:, 1], Z, v)
-            Zo_dot = depth_rate(so[0], so[1], Zo, v)
+            Zo_dot = depth_rate(so[:, 0], so[:, 1], Zo, v)
             s = s + self.dt * (L @ v).reshape(n, 2)
-            so = so + self.dt * (Lo @ v)
+            so = so + self.dt * np.array([Lo[p] @ v for p in range(act.size)]).reshape(-1, 2)
             Z = np.maximum(Z + self.dt * Z_dot, _MIN_PREDICTED_DEPTH)
-            Zo = max(Zo + self.dt * Zo_dot, _MIN_PREDICTED_DEPTH)
-        rn, _ = self._radius_and_row(so, Zo, R_metric)
-        s_traj[N], so_traj[N], rn_traj[N] = s, so, rn
-        return _Nominal(s_traj, so_traj, rn_traj, Ls, Los, Lrs)
+            Zo = np.maximum(Zo + self.dt * Zo_dot, _MIN_PREDICTED_DEPTH)
+        rn, _ = self._radii_and_rows(so, Zo, R_metric)
+        s_traj[N], so_traj[N, act], rn_traj[N, act] = s, so, rn
+        return _Nominal(s_traj, so_traj, rn_traj, Ls, Los, Lrs, present)
+
+    def _radii_and_rows(self, so: np.ndarray, Zo: np.ndarray, R_metric: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(R_n (P,), L_r (P, 6))`` of ``P`` obstacles (:meth:`_radius_and_row` each)."""
+        rn, Lr = np.empty(Zo.size), np.empty((Zo.size, 6))
+        for p in range(Zo.size):
+            rn[p], Lr[p] = self._radius_and_row(so[p], float(Zo[p]), float(R_metric[p]))
+        return rn, Lr
 
     def build_qp(self, obs: dict[str, np.ndarray], nominal_plan: np.ndarray | None = None) -> MPCQP:
         """The condensed QP (module docstring) for an unpacked observation.
@@ -513,25 +545,34 @@ class MPCController(Controller):
             return MPCQP(H, g, np.zeros((0, n_u)), np.zeros(0), np.zeros(0), -np.ones(n_u), np.ones(n_u), n_u, nom.L)
 
         gamma, dt = self.cbf_gamma, self.dt
-        n_xi = N * n
-        if float(obs["obstacle_depth"][0]) <= _MIN_OBSTACLE_DEPTH:
-            # Obstacle beside or behind the camera: it occludes nothing. Keep the QP's
-            # dimensions (and the warm start) with rows that cannot bind.
+        M = nom.present.size
+        n_pairs = M * n  # pair p = o n + i (obstacle-major, as the shield stacks them)
+        n_xi = N * n_pairs
+        if not nom.present.any():
+            # Every obstacle beside or behind the camera, or absent: nothing to occlude. Keep
+            # the QP's dimensions (and the warm start) with rows that cannot bind.
             C_u, lower = np.zeros((n_xi, n_u)), np.full(n_xi, -_SLACK_UPPER)
             return self._with_slack(H, g, C_u, lower, nom.L)
-        ds = nom.s[:N] - nom.so[:N, None, :]  # (N, n, 2) nominal Ds_i(k)
-        h = np.einsum("kia,kia->ki", ds, ds) - nom.rn[:N, None] ** 2  # (N, n)
-        DL = nom.L.reshape(N, n, 2, 6) - nom.Lo[:, None]  # (N_j, n, 2, 6)
-        # G_i(k, j) = 2 Ds_i(k)^T (L_i(j) - L_o(j)) - 2 R_n(k) L_r(j), shape (k, j, i, 6)
-        G = 2.0 * np.einsum("kia,jiac->kjic", ds, DL) - 2.0 * nom.rn[:N, None, None, None] * nom.Lr[None, :, None, :]
+        # Pair-indexed arrays (N, M n, ...): for M = 1 exactly the 1-obstacle arrays.
+        ds = (nom.s[:N, None] - nom.so[:N, :, None, :]).reshape(N, n_pairs, 2)  # nominal Ds_{o,i}(k)
+        rn = np.repeat(nom.rn[:N], n, axis=1)  # (N, M n)
+        h = np.einsum("kia,kia->ki", ds, ds) - rn**2  # (N, M n)
+        DL = (nom.L.reshape(N, 1, n, 2, 6) - nom.Lo[:, :, None]).reshape(N, n_pairs, 2, 6)  # (N_j, M n, 2, 6)
+        Lr = np.repeat(nom.Lr, n, axis=1)  # (N_j, M n, 6)
+        # G_p(k, j) = 2 Ds_p(k)^T (L_i(j) - L_o(j)) - 2 R_n,o(k) L_r,o(j), shape (k, j, p, 6)
+        G = 2.0 * np.einsum("kia,jiac->kjic", ds, DL) - 2.0 * rn[:, None, :, None] * Lr[None, :, :, :]
         GD = G @ self._D
-        # Row (k, i): G(k,k,i) D u(k) + gamma dt sum_{j<k} G(k,j,i) D u(j)
+        # Row (k, p): G(k,k,p) D u(k) + gamma dt sum_{j<k} G(k,j,p) D u(j)
         coef = np.where(self._strict[:, :, None, None], gamma * dt * GD, 0.0)
         idx = np.arange(N)
         coef[idx, idx] = GD[idx, idx]
-        C_u = coef.transpose(0, 2, 1, 3).reshape(N * n, n_u)  # rows (k, i), cols (j, c)
+        C_u = coef.transpose(0, 2, 1, 3).reshape(n_xi, n_u)  # rows (k, p), cols (j, c)
         shift = dt * np.einsum("kjic,jc->ki", np.where(self._strict[:, :, None, None], GD, 0.0), plan)
         lower = (-gamma * (h - shift)).reshape(-1)
+        if not nom.present.all():
+            absent = np.tile(np.repeat(~nom.present, n), N)  # rows (k, o, i) of absent slots
+            C_u[absent] = 0.0
+            lower[absent] = -_SLACK_UPPER
         return self._with_slack(H, g, C_u, lower, nom.L)
 
     def _with_slack(self, H: np.ndarray, g: np.ndarray, C_u: np.ndarray, lower: np.ndarray, L: np.ndarray) -> MPCQP:

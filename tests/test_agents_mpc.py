@@ -184,8 +184,8 @@ def test_occlusion_rows_are_the_gradient_of_the_predicted_barrier():
 
     def h_of(p):
         nom = ctrl.nominal(d, p)
-        ds = nom.s - nom.so[:, None, :]
-        return np.einsum("kia,kia->ki", ds, ds) - nom.rn[:, None] ** 2
+        ds = nom.s - nom.so[:, 0, None, :]  # the one obstacle slot
+        return np.einsum("kia,kia->ki", ds, ds) - nom.rn[:, 0, None] ** 2
 
     eps = 1e-6
     k, i, j = 4, 2, 1

@@ -1,11 +1,17 @@
 """Record the MPC's 4-feature, 1-obstacle outputs (run once on the code before issue 12).
 
-Writes ``mpc_4x1_reference.npz`` beside this file: for each case of :data:`CASES`, the plans of
-an 8-step closed loop on the kinematic test scene, and the SHA-256 of the bytes of every QP array
-(``H, g, C, l, u, lb, ub``) built at each step. ``tests/test_agents_mpc_multi.py`` rebuilds them
-and demands equality to the bit.
+Writes ``mpc_4x1_reference.npz`` beside this file: for each case of :data:`CASES`, along an
+8-step closed loop on the kinematic test scene, the observation and the nominal plan of each
+step, the SHA-256 of the bytes of every QP array (``H, g, C, l, u, lb, ub``) that
+``build_qp(observation, nominal)`` returns, and the solved plan.
+``tests/test_agents_mpc_multi.py`` rebuilds the QPs from the recorded inputs and demands
+equality to the bit. (The QP *solution* is not reproducible to the bit: proxsuite returns
+plans that differ by ~1e-13 between two identical calls, so a closed loop drifts; the test
+compares the plans to 1e-5 instead: a cold and a warm solve of one QP differ by up to ~1.5e-6 in a plan entry at eps_abs = 1e-9.)
 
-    PYTHONPATH=$PWD python tests/data/make_mpc_4x1_reference.py
+Run with the *old* code first on the path, e.g. from a checkout of main::
+
+    PYTHONPATH=/work/main python tests/data/make_mpc_4x1_reference.py
 """
 
 from __future__ import annotations
@@ -56,32 +62,37 @@ def digest(a: np.ndarray) -> str:
     return hashlib.sha256(a.dtype.str.encode() + str(a.shape).encode() + a.tobytes()).hexdigest()
 
 
-def record(kwargs: dict, variant: int):
-    """``(plans (STEPS, N, 6), actions (STEPS, 6) float32, digests [STEPS][len(QP_FIELDS)])``."""
+def qp_digests(ctrl, obs: dict, nominal) -> list[str]:
+    """SHA-256 of every array of ``ctrl.build_qp(unpack_observation(obs), nominal)``."""
+    qp = ctrl.build_qp(unpack_observation(obs), nominal)
+    return [digest(getattr(qp, f)) for f in QP_FIELDS]
+
+
+def record(kwargs: dict, variant: int) -> dict[str, np.ndarray]:
+    """The closed loop's ``obs/<key>`` (STEPS, ...) float32, ``nominal`` (STEPS, N, 6) (NaN
+    where the controller had no previous plan), ``plans`` (STEPS, N, 6) and ``digests``."""
     scene = scene_for(variant)
     ctrl = MPCController(TWIST_SCALE, DT, **kwargs)
-    plans, actions, digests = [], [], []
+    out: dict[str, list] = {"nominal": [], "plans": [], "digests": []}
     for _ in range(STEPS):
         obs = scene.obs()
-        d = unpack_observation(obs)
+        for key, value in obs.items():
+            out.setdefault(f"obs/{key}", []).append(value)
         nominal = ctrl.shifted_plan()
-        qp = ctrl.build_qp(d, nominal)
-        digests.append([digest(getattr(qp, f)) for f in QP_FIELDS])
+        out["digests"].append(qp_digests(ctrl, obs, nominal))
+        out["nominal"].append(np.full((ctrl.horizon, 6), np.nan) if nominal is None else nominal)
         a = ctrl.act(obs)
-        plans.append(ctrl.last_solution.plan.copy())
-        actions.append(a)
+        out["plans"].append(ctrl.last_solution.plan.copy())
         scene.step(a.astype(float) * TWIST_SCALE, DT)
-    return np.array(plans), np.array(actions), np.array(digests)
+    return {k: np.array(v) for k, v in out.items()}
 
 
 def main():
     out = {}
     for name, kwargs in CASES.items():
         for variant in (0, 1):
-            plans, actions, digests = record(kwargs, variant)
-            out[f"{name}/{variant}/plans"] = plans
-            out[f"{name}/{variant}/actions"] = actions
-            out[f"{name}/{variant}/digests"] = digests
+            for key, value in record(kwargs, variant).items():
+                out[f"{name}/{variant}/{key}"] = value
     with open(HERE / "mpc_4x1_reference.npz", "wb") as fh:
         np.savez_compressed(fh, **out)
 
