@@ -128,6 +128,58 @@ def scene_with_points(points, variant: int = 0) -> KinematicScene:
     return KinematicScene(ref.T_wc, camera_pose([0.0, 0.0, -0.5], [0.0, 0.0, 0.0]), points)
 
 
+#: A 3 x 3 grid on the 0.2 m square: the 9 features of the multi-obstacle tests.
+POINTS_9 = np.array([[x, y, 0.0] for y in (-0.1, 0.0, 0.1) for x in (-0.1, 0.0, 0.1)])
+
+
+class MultiObstacleScene(KinematicScene):
+    """:class:`KinematicScene` with ``M`` static spheres (world frame) in the observation.
+
+    The observation's obstacle part has the env's multi-obstacle layout
+    (``obstacle_center`` ``(2M,)``, ``obstacle_depth`` ``(M,)``, ``obstacle_radius`` ``(M,)``);
+    a sphere whose centre is behind the camera (``Z_o <= 1 mm``) reads centre ``(10, 10)``,
+    depth 0, radius 0, as the env writes an absent slot.
+    """
+
+    def __init__(self, T_wc, T_wc_desired, points_w, centers_w, radii):
+        super().__init__(T_wc, T_wc_desired, points_w)
+        self.centers_w = np.atleast_2d(np.asarray(centers_w, float))
+        self.radii = np.asarray(radii, float).reshape(-1)
+
+    def centers_cam(self) -> np.ndarray:
+        T_cw = np.linalg.inv(self.T_wc)
+        return self.centers_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+
+    def pair_barriers(self) -> np.ndarray:
+        """``(M, n)`` disc barriers ``||s_i - s_o||^2 - (R/Z_o)^2`` on the true state (``inf`` behind)."""
+        C = self.centers_cam()
+        s = self.features().reshape(-1, 2)
+        out = np.full((len(C), len(s)), np.inf)
+        for o, (c, r) in enumerate(zip(C, self.radii, strict=True)):
+            if c[2] > 1e-3:
+                d = s - c[:2] / c[2]
+                out[o] = np.einsum("ij,ij->i", d, d) - (r / c[2]) ** 2
+        return out
+
+    def occluded_pairs(self) -> np.ndarray:
+        """``(n, M)`` bools: the 3-D segment camera -> feature meets sphere ``o``."""
+        from ibvs_geometry import segment_sphere_occluded
+
+        P = self.points_cam()
+        return np.stack([segment_sphere_occluded(P, c, r) for c, r in zip(self.centers_cam(), self.radii,
+                                                                              strict=True)], axis=1)
+
+    def obs(self) -> dict[str, np.ndarray]:
+        out = super().obs()
+        C = self.centers_cam()
+        front = C[:, 2] > 1e-3
+        z = np.where(front, C[:, 2], 1.0)
+        out["obstacle_center"] = np.where(front[:, None], C[:, :2] / z[:, None], 10.0).reshape(-1).astype(np.float32)
+        out["obstacle_depth"] = np.where(front, C[:, 2], 0.0).astype(np.float32)
+        out["obstacle_radius"] = np.where(front, self.radii / z, 0.0).astype(np.float32)
+        return out
+
+
 def run_closed_loop(controller, scene: KinematicScene, steps: int, tol: float = 1e-3) -> int | None:
     """Step the scene under ``controller.act``; return the first step with error < ``tol``."""
     controller.reset()

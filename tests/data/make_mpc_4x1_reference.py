@@ -7,7 +7,8 @@ step, the SHA-256 of the bytes of every QP array (``H, g, C, l, u, lb, ub``) tha
 ``tests/test_agents_mpc_multi.py`` rebuilds the QPs from the recorded inputs and demands
 equality to the bit. (The QP *solution* is not reproducible to the bit: proxsuite returns
 plans that differ by ~1e-13 between two identical calls, so a closed loop drifts; the test
-compares the plans to 1e-5 instead: a cold and a warm solve of one QP differ by up to ~1.5e-6 in a plan entry at eps_abs = 1e-9.)
+compares the plans to 1e-5 instead: a cold and a warm solve of one QP differ by up
+to ~1.5e-6 in a plan entry at eps_abs = 1e-9.)
 
 Run with the *old* code first on the path, e.g. from a checkout of main::
 
