@@ -1,5 +1,5 @@
 """Gymnasium environment for occlusion-free IBVS: ``import occlusion_ibvs_env`` registers
-``OcclusionIBVS-v0``.
+``OcclusionIBVS-v0`` and the scenes of :mod:`scenes` (ids in :data:`SCENE_IDS`).
 
 Modules, one job each: :mod:`config` (typed defaults and validation), :mod:`config_tools`
 (the strict YAML loader, the annotation checks and :class:`ConfigError`, shared with the
@@ -11,10 +11,12 @@ obstacle), :mod:`sim` (the only PyBullet importer), :mod:`render` (image overlay
 
 from gymnasium.envs.registration import register
 
-from occlusion_ibvs_env.config import EnvConfig
+from occlusion_ibvs_env.config import EnvConfig, ObstacleConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import OcclusionIBVSEnv
+from occlusion_ibvs_env.scenes import SCENE_ENTRY_POINTS, SCENE_IDS
 
-register(id="OcclusionIBVS-v0", entry_point="occlusion_ibvs_env.env:OcclusionIBVSEnv")
+for _id in SCENE_IDS:
+    register(id=_id, entry_point=SCENE_ENTRY_POINTS[_id])
 
-__all__ = ["ConfigError", "EnvConfig", "OcclusionIBVSEnv"]
+__all__ = ["SCENE_IDS", "ConfigError", "EnvConfig", "ObstacleConfig", "OcclusionIBVSEnv"]

@@ -29,8 +29,59 @@ from occlusion_ibvs_env.config_tools import (
 )
 from occlusion_ibvs_env.scene import OBSTACLE_MOTIONS
 
-#: The fields ``reset(options=...)`` may override for one episode.
-RESET_OPTIONS = ("initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacle_speed")
+#: The fields ``reset(options=...)`` may override for one episode. ``obstacles`` (a list of
+#: :class:`ObstacleConfig` mappings, as many as the env has slots) replaces the obstacle list;
+#: the other three set the single obstacle (``M = 1`` configs without an ``obstacles`` list).
+RESET_OPTIONS = ("initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacle_speed", "obstacles")
+_SINGLE_OBSTACLE_OPTIONS = ("obstacle_start", "obstacle_end", "obstacle_speed")
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """One spherical obstacle of :attr:`EnvConfig.obstacles` (metres, seconds).
+
+    A sphere of ``radius`` moving from ``start`` towards ``end`` (world frame) at ``speed``
+    with ``motion`` ``"pingpong"`` (bounces between them), ``"constant"`` (keeps going) or
+    ``"static"`` (stays at ``start``). At reset ``start`` and ``end`` move together by a
+    uniform jitter of ``+-start_jitter`` per axis and the speed is scaled by
+    ``1 +- speed_jitter``. In YAML an entry is a mapping of these keys; left-out keys take
+    the defaults below.
+
+    Raises:
+        ConfigError: naming the field and the value, for a non-positive radius, a start or
+            end that is not 3 finite numbers, a negative speed or jitter, a speed jitter
+            ``>= 1``, an unknown motion or ``end == start`` for a moving sphere.
+    """
+
+    radius: float = 0.025
+    start: tuple[float, float, float] = (0.95, 0.10, 0.57)
+    end: tuple[float, float, float] = (0.95, -0.30, 0.69)
+    speed: float = 0.05
+    motion: str = "pingpong"
+    start_jitter: float = 0.0
+    speed_jitter: float = 0.0
+
+    def __post_init__(self):
+        check_field_types(self)
+        bad = self._bad
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            bad("radius", "must be a finite number > 0")
+        for name in ("speed", "start_jitter", "speed_jitter"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0:
+                bad(name, "must be a finite number >= 0")
+        for name in ("start", "end"):
+            if not all(math.isfinite(x) for x in getattr(self, name)):
+                bad(name, "must be 3 finite numbers")
+        if self.motion not in OBSTACLE_MOTIONS:
+            bad("motion", f"must be one of {OBSTACLE_MOTIONS}")
+        if self.motion != "static" and np.allclose(self.start, self.end):
+            bad("end", "must differ from start for a moving obstacle")
+        if self.speed_jitter >= 1.0:
+            bad("speed_jitter", "must be < 1 (a fraction of speed)")
+
+    def _bad(self, name, why):
+        raise ConfigError(f"ObstacleConfig.{name} = {getattr(self, name)!r} is invalid: {why}", field=name)
 
 
 @dataclass(frozen=True)
@@ -50,6 +101,12 @@ class EnvConfig:
     Scene
         ``desired_joint_angles_deg`` fixes the desired camera pose; the target square
         (side ``target_size``) faces it at ``target_distance`` along the optical axis.
+        The feature points (``n >= 4``) are, by default, the square's 4 corners
+        (top-left, top-right, bottom-right, bottom-left). ``target_grid = (rows, cols)``
+        (each ``>= 2``) puts a ``rows x cols`` grid over the same square instead, row by
+        row from the top-left; ``target_points`` gives them explicitly as 3-D points in
+        the desired camera frame (m, each in front of the camera and in the image). At
+        most one of the two may be set.
         ``initial_joint_angles_deg`` is the start; ``initial_joint_noise_deg`` adds a
         uniform perturbation per joint at reset.
     Obstacle
@@ -57,7 +114,10 @@ class EnvConfig:
         ``obstacle_end`` (world, m) at ``obstacle_speed`` (m/s): ``"pingpong"`` bounces
         between them, ``"constant"`` keeps going, ``"static"`` stays at the start.
         ``obstacle_start_jitter`` (m) and ``obstacle_speed_jitter`` (fraction) randomise
-        them at reset.
+        them at reset. These single ``obstacle_*`` fields are the one-obstacle case; a
+        non-empty ``obstacles`` (a list of :class:`ObstacleConfig`) replaces them with
+        ``M = len(obstacles)`` spheres, each with its own radius, path, speed, motion and
+        jitter (:attr:`obstacle_configs` is the list in force either way).
     Measurement
         ``noise_std_px``: standard deviation of the Gaussian pixel noise on every observed
         feature and on the obstacle centre (default ``sqrt(10)``, the paper's variance of
@@ -89,6 +149,8 @@ class EnvConfig:
     initial_joint_noise_deg: float = 2.0
     target_distance: float = 0.5
     target_size: float = 0.16
+    target_grid: tuple[int, int] | None = None
+    target_points: tuple[tuple[float, float, float], ...] | None = None
     # obstacle
     obstacle_radius: float = 0.025
     obstacle_start: tuple[float, float, float] = (0.95, 0.10, 0.57)
@@ -97,6 +159,7 @@ class EnvConfig:
     obstacle_motion: str = "pingpong"
     obstacle_start_jitter: float = 0.03
     obstacle_speed_jitter: float = 0.2
+    obstacles: tuple[ObstacleConfig, ...] = ()
     # measurement
     noise_std_px: float = math.sqrt(10.0)
     # episode
@@ -123,12 +186,15 @@ class EnvConfig:
         return tuple(f.name for f in dataclasses.fields(cls))
 
     @classmethod
-    def from_dict(cls, values: Mapping[str, Any] | None = None) -> "EnvConfig":
-        return cls().replace(**mapping_with_str_keys(values, "EnvConfig values"))
+    def from_dict(cls, values: Mapping[str, Any] | None = None, base: "EnvConfig | None" = None) -> "EnvConfig":
+        """``base`` (default: the defaults) with ``values`` applied as field overrides."""
+        return (cls() if base is None else base).replace(**mapping_with_str_keys(values, "EnvConfig values"))
 
     @classmethod
-    def from_yaml(cls, path: str | Path, **overrides) -> "EnvConfig":
+    def from_yaml(cls, path: str | Path, base: "EnvConfig | None" = None, **overrides) -> "EnvConfig":
         """Load overrides from a YAML mapping, then apply keyword ``overrides``.
+
+        The overrides apply to ``base`` (default: the defaults; a scene passes its preset).
 
         Raises:
             ConfigError: for a missing, unreadable, binary or malformed file, a duplicate
@@ -137,7 +203,7 @@ class EnvConfig:
         """
         data, lines = load_yaml_mapping(path, "env")
         with located_in(path, "env", lines, overridden=overrides):
-            return cls.from_dict({**data, **overrides})
+            return cls.from_dict({**data, **overrides}, base=base)
 
     def replace(self, **changes) -> "EnvConfig":
         """A validated copy with ``changes`` applied; unknown names raise :class:`ConfigError`."""
@@ -166,15 +232,45 @@ class EnvConfig:
         unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
         if unknown:
             raise ConfigError(f"unknown reset option(s) {unknown}; valid: {list(RESET_OPTIONS)}", field=unknown[0])
+        single = sorted(k for k in options if k in _SINGLE_OBSTACLE_OPTIONS)
+        if single and (self.obstacles or "obstacles" in options):
+            raise ConfigError(f"invalid reset option: {single} set the single obstacle, but this config has an "
+                              "obstacles list; pass options={'obstacles': [...]} instead", field=single[0])
+        if "obstacles" in options:
+            given = options["obstacles"]
+            m = len(self.obstacle_configs)
+            if not isinstance(given, (list, tuple)) or len(given) != m:
+                raise ConfigError(f"invalid reset option: obstacles = {given!r} must be a list of {m} obstacle "
+                                  f"mapping(s), one per slot of this env", field="obstacles")
         try:
             return self.replace(**options)
         except ConfigError as e:
             raise ConfigError(f"invalid reset option: {e}", field=e.field) from None
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        """Plain values (tuples as lists, obstacles as mappings), as a YAML file would hold them."""
+        return {k: _plain(v) for k, v in dataclasses.asdict(self).items()}
 
     # ------------------------------------------------------------------ derived
+    @property
+    def obstacle_configs(self) -> tuple[ObstacleConfig, ...]:
+        """The obstacles in force: :attr:`obstacles`, or the single ``obstacle_*`` fields as one."""
+        if self.obstacles:
+            return self.obstacles
+        return (ObstacleConfig(radius=self.obstacle_radius, start=self.obstacle_start, end=self.obstacle_end,
+                               speed=self.obstacle_speed, motion=self.obstacle_motion,
+                               start_jitter=self.obstacle_start_jitter, speed_jitter=self.obstacle_speed_jitter),)
+
+    @property
+    def target_local_points(self) -> np.ndarray:
+        """``(n, 3)`` feature points in the desired camera frame (m), in their observation order.
+
+        See :func:`occlusion_ibvs_env.scene.target_layout`.
+        """
+        from occlusion_ibvs_env.scene import target_layout
+
+        return target_layout(self.target_distance, self.target_size, self.target_grid, self.target_points)
+
     @property
     def principal(self) -> tuple[float, float]:
         if self.principal_point is None:
@@ -224,6 +320,30 @@ class EnvConfig:
             if len(v) != n or not all(math.isfinite(x) for x in v):
                 bad(name, f"must be {n} finite numbers")
 
+    def _validate_target(self):
+        """The feature layout: one of grid / points, ``n >= 4``, every desired feature in the image."""
+        bad = self._bad
+        if self.target_grid is not None and self.target_points is not None:
+            bad("target_points", "cannot be set together with target_grid (pick one layout)")
+        if self.target_grid is not None and min(self.target_grid) < 2:
+            bad("target_grid", "must be (rows, cols) with rows >= 2 and cols >= 2 (n >= 4 features, not collinear)")
+        if self.target_points is not None:
+            pts = np.array(self.target_points, dtype=float).reshape(-1, 3)
+            if len(pts) < 4:
+                bad("target_points", f"must hold at least 4 points, got {len(pts)}")
+            if not np.all(np.isfinite(pts)) or np.any(pts[:, 2] <= 0.0):
+                bad("target_points", "must be finite points with Z > 0 (in front of the desired camera)")
+            if np.unique(pts.round(9), axis=0).shape[0] != len(pts):
+                bad("target_points", "must be distinct points")
+        s = self.target_local_points
+        s = s[:, :2] / s[:, 2:3]
+        x_min, x_max, y_min, y_max = self.image_bounds
+        inside = (s[:, 0] > x_min) & (s[:, 0] < x_max) & (s[:, 1] > y_min) & (s[:, 1] < y_max)
+        if not inside.all():
+            name = "target_points" if self.target_points is not None else "target_size"
+            bad(name, f"with target_distance {self.target_distance} the desired features "
+                f"{np.round(s[~inside], 3).tolist()} (normalized) fall outside the image bounds {self.image_bounds}")
+
     def _validate(self):
         """Ranges and relations; the types are already those of the annotations."""
         self._validate_ranges()
@@ -238,14 +358,19 @@ class EnvConfig:
             bad("obstacle_end", "must differ from obstacle_start for a moving obstacle")
         if self.obstacle_speed_jitter >= 1.0:
             bad("obstacle_speed_jitter", "must be < 1 (a fraction of obstacle_speed)")
-        half = self.target_size / (2.0 * self.target_distance)
-        x_min, x_max, y_min, y_max = self.image_bounds
-        if not (x_min < -half and half < x_max and y_min < -half and half < y_max):
-            bad("target_size", f"with target_distance {self.target_distance} the desired features "
-                f"(+-{half:.3f} normalized) fall outside the image bounds {self.image_bounds}")
+        self._validate_target()
         from occlusion_ibvs_env.puma import JOINT_LIMITS
 
         for name in ("desired_joint_angles_deg", "initial_joint_angles_deg"):
             q = np.radians(getattr(self, name))
             if np.any(q < JOINT_LIMITS[:, 0]) or np.any(q > JOINT_LIMITS[:, 1]):
                 bad(name, f"outside the PUMA 560 joint limits {np.degrees(JOINT_LIMITS).round(1).tolist()} deg")
+
+
+def _plain(v):
+    """``v`` with tuples turned into lists, recursively (dicts kept)."""
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v

@@ -196,8 +196,9 @@ def check_field_types(cfg) -> None:
     bools, floats or strings; ``float`` real numbers, not bools or strings (stored as
     ``float``); ``str`` strings; ``dict`` mappings; ``list`` lists; ``tuple[T, T]`` a list,
     tuple or 1-D array of exactly that many ``T`` and ``tuple[T, ...]`` of any length (stored
-    as tuples); ``X | None`` also ``None``. Works on frozen dataclasses (the normalized value
-    is stored with ``object.__setattr__``).
+    as tuples); a dataclass an instance of it or a mapping of its fields (built, so its own
+    checks run; an unknown key is refused); ``X | None`` also ``None``. Works on frozen
+    dataclasses (the normalized value is stored with ``object.__setattr__``).
 
     Raises:
         ConfigError: ``"<Class>.<field> = <value> is invalid: must be <what>, got <type>"``.
@@ -234,12 +235,30 @@ def _conform(value, tp):
         return _conform_union(value, args)
     if origin is tuple:
         return _conform_tuple(value, args)
+    if dataclasses.is_dataclass(tp):
+        return _conform_dataclass(value, tp)
     if tp not in _SCALARS:  # pragma: no cover - an annotation this checker does not know is a programming error
         raise TypeError(f"check_field_types does not handle the annotation {tp!r}")
     accepts, convert = _SCALARS[tp]
     if accepts(value):
         return value if convert is None else convert(value)
     raise _Mismatch(_describe(tp), _string_hint(value, tp))
+
+
+def _conform_dataclass(value, tp):
+    """An instance of the dataclass ``tp`` (kept) or a mapping of its fields (built and checked)."""
+    if isinstance(value, tp):
+        return value
+    if not isinstance(value, Mapping):
+        raise _Mismatch(_describe(tp))
+    names = [f.name for f in dataclasses.fields(tp)]
+    unknown = sorted(str(k) for k in value if k not in names)
+    if unknown:
+        raise _Mismatch(_describe(tp), f"unknown key(s) {unknown}; valid keys are {names}")
+    try:
+        return tp(**value)
+    except ConfigError as e:
+        raise _Mismatch(_describe(tp), str(e)) from None
 
 
 def _conform_union(value, args):
@@ -295,8 +314,9 @@ def _conform_tuple(value, args) -> tuple:
     for i, v in enumerate(value):
         try:
             out.append(_conform(v, element if variadic else args[i]))
-        except _Mismatch:
-            raise _Mismatch(what, f"item {i} is {v!r}") from None
+        except _Mismatch as m:
+            inner = m.args[1] if len(m.args) > 1 and m.args[1] else None
+            raise _Mismatch(what, f"item {i} is {v!r}: {inner}" if inner else f"item {i} is {v!r}") from None
     return tuple(out)
 
 
@@ -308,9 +328,13 @@ def _describe(tp) -> str:
         if len(set(args)) == 1:
             return f"a list of {len(args)} {_plural(args[0])}"
         return "a list of " + ", ".join(_describe(a) for a in args)
+    if dataclasses.is_dataclass(tp):
+        return f"a mapping of {tp.__name__} fields"
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a mapping",
             list: "a list"}.get(tp, repr(tp))
 
 
 def _plural(tp) -> str:
+    if dataclasses.is_dataclass(tp):
+        return f"mappings of {tp.__name__} fields"
     return {bool: "bools", int: "integers", float: "numbers", str: "strings"}.get(tp, f"{_describe(tp)} items")

@@ -22,13 +22,15 @@ from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.puma import JOINT_LIMITS, Puma560, dh_frames, puma_urdf
-from occlusion_ibvs_env.scene import MovingSphere, target_points
+from occlusion_ibvs_env.scene import MovingSphere, board_half_extent, target_points
 
 #: Depth below which a point counts as behind the camera (m).
 MIN_DEPTH = 1e-3
 _COORD_BOUND = 2.0     # normalized-coordinate bound of the observation space
 _OBSTACLE_BOUND = 10.0  # bound on the obstacle's normalized centre (it may be far off-image)
 _DEPTH_BOUND = 10.0
+#: Where an absent obstacle slot's sphere is parked in the PyBullet scene (far below the floor).
+_PARKED = (0.0, 0.0, -50.0)
 #: Executed-vs-commanded twist difference (relative, for |V| > 1) above which ``twist_clamped`` is set.
 _TRACKING_TOL = 1e-3
 
@@ -123,9 +125,9 @@ class OcclusionIBVSEnv(gym.Env):
     def __init__(self, config: EnvConfig | str | None = None, render_mode: str | None = None,
                  render_view: str = "camera", **overrides):
         if config is None:
-            config = EnvConfig()
+            config = self.default_config()
         elif isinstance(config, (str, os.PathLike)):
-            config = EnvConfig.from_yaml(config)
+            config = EnvConfig.from_yaml(config, base=self.default_config())
         elif not isinstance(config, EnvConfig):
             raise ConfigError(f"config = {config!r} is invalid: must be an EnvConfig, the path of a YAML file, "
                               "or None", field="config")
@@ -145,35 +147,38 @@ class OcclusionIBVSEnv(gym.Env):
         self.twist_scale = cfg.twist_scale
         self._q_desired = np.radians(cfg.desired_joint_angles_deg)
         self._q_initial = np.radians(cfg.initial_joint_angles_deg)
-        T_desired = self.robot.camera_pose(self._q_desired)
-        self.target_world, self._board_pose = target_points(T_desired, cfg.target_distance, cfg.target_size)
+        self._T_desired = self.robot.camera_pose(self._q_desired)
+        local = cfg.target_local_points
+        self._set_target(*target_points(self._T_desired, cfg.target_distance, cfg.target_size, local),
+                         board_half_extent(local))
         #: Number of point features ``n``: every observation and info shape follows it.
         self.n_features = len(self.target_world)
-        P_des = self.camera.to_camera(T_desired, self.target_world)
-        self._desired = project_points(P_des).astype(np.float32).reshape(-1)
-        self._desired_px = self.camera.to_pixels(self._desired.reshape(-1, 2).astype(float))
-        self.desired_depths = P_des[:, 2].copy()
-        self._desired_flat = self._desired.astype(float)
         self._principal = np.asarray(self.camera.principal_point, dtype=float)
         self._image_size = np.array([self.camera.width, self.camera.height], dtype=float)
-        self.obstacle = MovingSphere(cfg.obstacle_radius, cfg.obstacle_start, cfg.obstacle_end,
-                                     cfg.obstacle_speed, cfg.obstacle_motion)
+        #: The spheres, one per obstacle slot (``M`` of them); slot ``k`` is present in an
+        #: episode when ``obstacle_present[k]`` (always, except in scenes that pad slots).
+        self.obstacles = [MovingSphere(o.radius, o.start, o.end, o.speed, o.motion) for o in cfg.obstacle_configs]
+        #: Number of obstacle slots ``M``: the obstacle observation shapes follow it.
+        self.n_obstacles = len(self.obstacles)
+        self.obstacle_present = np.ones(self.n_obstacles, dtype=bool)
+        self._obstacle_cams = np.zeros((self.n_obstacles, 3))
         if not np.all(self._visible(self._q_initial)):
             raise ValueError(f"EnvConfig.initial_joint_angles_deg = {cfg.initial_joint_angles_deg!r} is invalid: "
                              "some target features are out of view at the initial pose")
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
-        b, ob, db, n = _COORD_BOUND, _OBSTACLE_BOUND, _DEPTH_BOUND, self.n_features
+        b, ob, db, n, m = _COORD_BOUND, _OBSTACLE_BOUND, _DEPTH_BOUND, self.n_features, self.n_obstacles
         self.observation_space = spaces.Dict({
             "features": spaces.Box(-b, b, shape=(2 * n,), dtype=np.float32),
             "desired_features": spaces.Box(-b, b, shape=(2 * n,), dtype=np.float32),
             "feature_depths": spaces.Box(0.0, db, shape=(n,), dtype=np.float32),
-            "obstacle_center": spaces.Box(-ob, ob, shape=(2,), dtype=np.float32),
-            "obstacle_depth": spaces.Box(-db, db, shape=(1,), dtype=np.float32),
-            "obstacle_radius": spaces.Box(0.0, ob, shape=(1,), dtype=np.float32),
+            "obstacle_center": spaces.Box(-ob, ob, shape=(2 * m,), dtype=np.float32),
+            "obstacle_depth": spaces.Box(-db, db, shape=(m,), dtype=np.float32),
+            "obstacle_radius": spaces.Box(0.0, ob, shape=(m,), dtype=np.float32),
         })
         self._sim = None
         self._sim_dirty = True
+        self._sim_radii: dict[str, float] = {}
         self._noise_std = cfg.noise_std_normalized
         self._rate_limit = cfg.joint_rate_limit
         self._damping_eye = cfg.dls_damping**2 * np.eye(6)
@@ -182,6 +187,14 @@ class OcclusionIBVSEnv(gym.Env):
         self._steps = 0
         self._prev_error_px = 0.0
         self._last = None
+
+    #: The scene's :class:`EnvConfig` field overrides (none for v0); see :mod:`occlusion_ibvs_env.scenes`.
+    scene_overrides: dict[str, Any] = {}
+
+    @classmethod
+    def default_config(cls) -> EnvConfig:
+        """The config used for ``config=None``, and under a YAML file's overrides: the scene's preset."""
+        return EnvConfig().replace(**cls.scene_overrides)
 
     # ------------------------------------------------------------------ public helpers
     def action_to_twist(self, action: np.ndarray) -> np.ndarray:
@@ -208,21 +221,47 @@ class OcclusionIBVSEnv(gym.Env):
             "dt": float(cfg.dt),
         }
 
-    def obstacle_image_drift(self) -> tuple[np.ndarray, float]:
-        """Image motion of the obstacle caused by its *own* velocity (known in simulation).
+    def obstacle_image_drifts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Image motion of every obstacle caused by its *own* velocity (known in simulation).
 
         With ``u`` the obstacle velocity in the camera frame and ``C = (X, Y, Z)`` its centre,
         ``d/dt (X/Z, Y/Z) = ((u_x - x u_z) / Z, (u_y - y u_z) / Z)`` and
-        ``d/dt (R/Z) = -R u_z / Z^2``. Returns ``(sdot_o (2,), dR_n/dt)``; zeros when the
-        obstacle is behind the camera.
+        ``d/dt (R/Z) = -R u_z / Z^2``.
+
+        Returns:
+            ``(sdot (M, 2), rdot (M,))``, one row per obstacle slot; zeros for a slot that
+            is behind the camera (``Z <= 1 mm``) or absent.
         """
-        C = self._obstacle_cam
-        Z = C[2]
-        if Z <= MIN_DEPTH:
-            return np.zeros(2), 0.0
-        u = self._T_wc[:3, :3].T @ self.obstacle.velocity
-        x, y = project_points(C[None])[0]
-        return np.array([(u[0] - x * u[2]) / Z, (u[1] - y * u[2]) / Z]), float(-self.obstacle.radius * u[2] / Z**2)
+        m = self.n_obstacles
+        sdot, rdot = np.zeros((m, 2)), np.zeros(m)
+        R_wc = self._T_wc[:3, :3]
+        for k, sphere in enumerate(self.obstacles):
+            C = self._obstacle_cams[k]
+            Z = C[2]
+            if not self.obstacle_present[k] or Z <= MIN_DEPTH:
+                continue
+            u = R_wc.T @ sphere.velocity
+            x, y = project_points(C[None])[0]
+            sdot[k] = ((u[0] - x * u[2]) / Z, (u[1] - y * u[2]) / Z)
+            rdot[k] = -sphere.radius * u[2] / Z**2
+        return sdot, rdot
+
+    def obstacle_image_drift(self) -> tuple[np.ndarray, float]:
+        """The single obstacle's drift ``(sdot_o (2,), dR_n/dt)`` (see :meth:`obstacle_image_drifts`).
+
+        Raises:
+            ValueError: when the env has more than one obstacle slot.
+        """
+        if self.n_obstacles != 1:
+            raise ValueError(f"obstacle_image_drift() is the one-obstacle API, but this env has "
+                             f"{self.n_obstacles} obstacle slots; use obstacle_image_drifts()")
+        sdot, rdot = self.obstacle_image_drifts()
+        return sdot[0], float(rdot[0])
+
+    @property
+    def obstacle(self) -> MovingSphere:
+        """Obstacle slot 0 (the single obstacle of a one-obstacle config)."""
+        return self.obstacles[0]
 
     @property
     def joint_angles(self) -> np.ndarray:
@@ -238,7 +277,32 @@ class OcclusionIBVSEnv(gym.Env):
         super().reset(seed=seed)
         options = {} if options is None else options
         cfg = self.config.with_reset_options(options)  # the config's own checks, or ConfigError
-        rng = self.np_random
+        q0 = self._draw_episode(cfg, options, self.np_random)
+        self._q = q0
+        self._set_kinematics(q0)
+        self._steps = 0
+        self._sim_dirty = True
+        obs, info = self._observe(action=np.zeros(6), commanded=np.zeros(6), executed=np.zeros(6),
+                                  clipped=False, clamped=False)
+        self._prev_error_px = info["feature_error_px"]
+        info.update({k: 0.0 for k in _REWARD_TERMS})
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def _draw_episode(self, cfg: EnvConfig, options: dict, rng: np.random.Generator) -> np.ndarray:
+        """Draw the episode's start pose and obstacles from ``rng``; returns the start joint angles.
+
+        Order of the draws: the start-pose perturbation (redrawn until every feature is in
+        view), then each obstacle's jitter (:meth:`_reset_obstacles`). A scene that draws
+        more (the target pose, the obstacle count) overrides this.
+        """
+        q0 = self._draw_start(cfg, options, rng)
+        self._reset_obstacles(cfg.obstacle_configs, rng)
+        return q0
+
+    def _draw_start(self, cfg: EnvConfig, options: dict, rng: np.random.Generator) -> np.ndarray:
+        """The start joint angles: the option, or the configured ones perturbed (redrawn until in view)."""
         if "initial_joint_angles_deg" in options:
             q0 = np.radians(cfg.initial_joint_angles_deg)
             if not np.all(self._visible(q0)):
@@ -254,26 +318,8 @@ class OcclusionIBVSEnv(gym.Env):
                     if np.all(self._visible(q_try)):
                         q0 = q_try
                         break
-        start = np.array(cfg.obstacle_start)
-        end = np.array(cfg.obstacle_end)
-        speed = cfg.obstacle_speed
-        if cfg.obstacle_start_jitter > 0:
-            jitter = rng.uniform(-cfg.obstacle_start_jitter, cfg.obstacle_start_jitter, 3)
-            start, end = start + jitter, end + jitter
-        if cfg.obstacle_speed_jitter > 0:
-            speed *= 1.0 + rng.uniform(-cfg.obstacle_speed_jitter, cfg.obstacle_speed_jitter)
-        self.obstacle.reset(start, end, speed)
-        self._q = q0
-        self._set_kinematics(q0)
-        self._steps = 0
-        self._sim_dirty = True
-        obs, info = self._observe(action=np.zeros(6), commanded=np.zeros(6), executed=np.zeros(6),
-                                  clipped=False, clamped=False)
-        self._prev_error_px = info["feature_error_px"]
-        info.update({k: 0.0 for k in _REWARD_TERMS})
-        if self.render_mode == "human":
-            self.render()
-        return obs, info
+        self._q_start = q0
+        return q0
 
     def step(self, action):
         a = np.asarray(action, dtype=float)
@@ -310,7 +356,8 @@ class OcclusionIBVSEnv(gym.Env):
             clamped = True
         self._q = q_new
         self._set_kinematics(q_new)
-        self.obstacle.step(self.dt)
+        for sphere in self.obstacles:
+            sphere.step(self.dt)
         self._steps += 1
         self._sim_dirty = True
 
@@ -340,21 +387,22 @@ class OcclusionIBVSEnv(gym.Env):
         cam = self.camera
         img = self._sim.render(self._T_wc, cam.width, cam.height, cam.fov_y_deg)
         last = self._last
-        C = self._obstacle_cam
-        obstacle_px = radius_px = cone_px = None
-        if C[2] > MIN_DEPTH:
+        discs = []
+        for k, sphere in enumerate(self.obstacles):
+            C = self._obstacle_cams[k]
+            if not self.obstacle_present[k] or C[2] <= MIN_DEPTH:
+                continue
             s_o = project_points(C[None])[0]
-            obstacle_px = cam.to_pixels(s_o)
-            radius_px = cam.focal_px * sphere_image_radius(s_o[0], s_o[1], C[2], self.obstacle.radius, "disc")
-            cone = sphere_image_radius(s_o[0], s_o[1], C[2], self.obstacle.radius, "cone")
-            cone_px = cam.focal_px * cone if np.isfinite(cone) else None
+            radius_px = cam.focal_px * sphere_image_radius(s_o[0], s_o[1], C[2], sphere.radius, "disc")
+            cone = sphere_image_radius(s_o[0], s_o[1], C[2], sphere.radius, "cone")
+            discs.append((cam.to_pixels(s_o), radius_px, cam.focal_px * cone if np.isfinite(cone) else None))
         return draw_overlay(
             img,
             current_px=cam.to_pixels(last["true_features"].reshape(-1, 2)),
             desired_px=self._desired_px,
             measured_px=cam.to_pixels(last["features"].reshape(-1, 2).astype(float)),
             occluded=last["occluded"],
-            obstacle_px=obstacle_px, obstacle_radius_px=radius_px, obstacle_cone_radius_px=cone_px,
+            obstacles=discs,
         )
 
     def render_external(self) -> np.ndarray:
@@ -377,6 +425,33 @@ class OcclusionIBVSEnv(gym.Env):
             self._sim = None
 
     # ------------------------------------------------------------------ internals
+    def _set_target(self, points_world: np.ndarray, board_pose: np.ndarray, board_half: float):
+        """Place the target: world feature points, board pose and size; desired features follow."""
+        self.target_world, self._board_pose, self._board_half = points_world, board_pose, board_half
+        P_des = self.camera.to_camera(self._T_desired, self.target_world)
+        self._desired = project_points(P_des).astype(np.float32).reshape(-1)
+        self._desired_px = self.camera.to_pixels(self._desired.reshape(-1, 2).astype(float))
+        self.desired_depths = P_des[:, 2].copy()
+        self._desired_flat = self._desired.astype(float)
+        self._target_dirty = True
+
+    def _reset_obstacles(self, configs, rng, present=None):
+        """New spheres for the episode: each config's start and speed jittered from ``rng``.
+
+        Draws, per slot in order, the start jitter (3 uniforms) then the speed jitter (1),
+        each only when non-zero. ``present`` (``(M,)`` bool, default all) marks padded slots.
+        """
+        for k, oc in enumerate(configs):
+            start, end, speed = np.array(oc.start), np.array(oc.end), oc.speed
+            if oc.start_jitter > 0:
+                jitter = rng.uniform(-oc.start_jitter, oc.start_jitter, 3)
+                start, end = start + jitter, end + jitter
+            if oc.speed_jitter > 0:
+                speed *= 1.0 + rng.uniform(-oc.speed_jitter, oc.speed_jitter)
+            self.obstacles[k] = MovingSphere(oc.radius, start, end, speed, oc.motion)
+        self.obstacle_present = (np.ones(self.n_obstacles, dtype=bool) if present is None
+                                 else np.asarray(present, dtype=bool).copy())
+
     def _set_kinematics(self, q: np.ndarray):
         frames = dh_frames(q)
         self._J_cam, self._T_wc = self.robot.camera_jacobian(q, frames)
@@ -394,56 +469,83 @@ class OcclusionIBVSEnv(gym.Env):
 
             cfg = self.config
             self._sim = BulletSim(puma_urdf(cfg.camera_offset, np.radians(cfg.camera_rpy_deg)), gui=gui)
-            self._sim.add_board("target", self._board_pose, [0.7 * cfg.target_size, 0.7 * cfg.target_size, 0.002])
-            for i, p in enumerate(self.target_world):
+            for i in range(self.n_features):
                 self._sim.add_sphere(f"feature{i}", 0.008, rgba=(0.05, 0.05, 0.05, 1.0))
+            self._sim_radii = {}
+            self._sim_dirty = self._target_dirty = True
+        if self._target_dirty:
+            self._sim.remove("target")
+            self._sim.add_board("target", self._board_pose, [self._board_half, self._board_half, 0.002])
+            for i, p in enumerate(self.target_world):
                 self._sim.set_position(f"feature{i}", p)
-            self._sim.add_sphere("obstacle", self.obstacle.radius)
-            self._sim_dirty = True
+            self._target_dirty = False
         if self._sim_dirty:
             self._sim.set_joint_angles(self._q)
-            self._sim.set_position("obstacle", self.obstacle.position)
+            for k, sphere in enumerate(self.obstacles):
+                name = _obstacle_body(k)
+                if self._sim_radii.get(name) != sphere.radius:  # a new radius needs a new visual shape
+                    self._sim.remove(name)
+                    self._sim.add_sphere(name, sphere.radius, rgba=_OBSTACLE_RGBA[k % len(_OBSTACLE_RGBA)])
+                    self._sim_radii[name] = sphere.radius
+                self._sim.set_position(name, sphere.position if self.obstacle_present[k] else _PARKED)
             self._sim_dirty = False
 
     def _observe(self, action, commanded, executed, clipped, clamped):
         """Observation and info of the current state.
 
         Projection, pixels, ``R / Z_o``, ``Dis`` and the occlusion test are
-        :mod:`ibvs_geometry`'s functions, the frames :class:`PinholeCamera`'s.
+        :mod:`ibvs_geometry`'s functions, the frames :class:`PinholeCamera`'s. The noise
+        vector has ``2 n + 2 M`` entries (features, then each slot's centre, drawn for every
+        slot so the stream does not depend on which are present).
         """
         cam = self.camera
         f = cam.focal_px
-        n = self.n_features
+        n, m = self.n_features, self.n_obstacles
         P = cam.to_camera(self._T_wc, self.target_world)
-        C = cam.to_camera(self._T_wc, self.obstacle.position)
-        self._obstacle_cam = C
         Z = P[:, 2]
         behind = bool((Z <= MIN_DEPTH).any())
         # a point behind the camera is projected from depth MIN_DEPTH: finite values, and the
         # step is flagged (failure "feature_behind_camera", terminated)
         s_true = project_points(np.column_stack((P[:, :2], np.maximum(Z, MIN_DEPTH))) if behind else P)
         if self._noise_std > 0:
-            noise = self.np_random.normal(0.0, self._noise_std, 2 * n + 2)
+            noise = self.np_random.normal(0.0, self._noise_std, 2 * n + 2 * m)
         else:
-            noise = np.zeros(2 * n + 2)
+            noise = np.zeros(2 * n + 2 * m)
         flat = s_true.reshape(-1)
         features = np.minimum(np.maximum(flat + noise[: 2 * n], -_COORD_BOUND), _COORD_BOUND)
-        R_obs = self.obstacle.radius
-        cx, cy, cz = float(C[0]), float(C[1]), float(C[2])
-        if cz > MIN_DEPTH:
-            xo, yo = (float(v) for v in project_points(C[None])[0])
-            true_center = (xo, yo)
-            b = _OBSTACLE_BOUND
-            obstacle_center = np.array([min(max(xo + noise[2 * n], -b), b), min(max(yo + noise[2 * n + 1], -b), b)],
-                                       dtype=np.float32)
-            radius_n = sphere_image_radius(xo, yo, cz, R_obs, "disc")
-            min_dist_px = f * min_feature_obstacle_distance(s_true, (xo, yo), radius_n)
+        bo, db = _OBSTACLE_BOUND, _DEPTH_BOUND
+        obstacle_center = np.full(2 * m, bo, dtype=np.float32)
+        obstacle_depth = np.zeros(m, dtype=np.float32)
+        obstacle_radius = np.zeros(m, dtype=np.float32)
+        true_centers = np.full((m, 2), bo)
+        pairs = np.zeros((n, m), dtype=bool)
+        min_dist_px = math.inf
+        inside = False
+        for k, sphere in enumerate(self.obstacles):
+            if not self.obstacle_present[k]:
+                continue
+            C = cam.to_camera(self._T_wc, sphere.position)
+            self._obstacle_cams[k] = C
+            R_obs = sphere.radius
+            cx, cy, cz = float(C[0]), float(C[1]), float(C[2])
+            obstacle_depth[k] = min(max(cz, -db), db)
+            if cz > MIN_DEPTH:
+                xo, yo = (float(v) for v in project_points(C[None])[0])
+                true_centers[k] = (xo, yo)
+                j = 2 * n + 2 * k
+                obstacle_center[2 * k] = min(max(xo + noise[j], -bo), bo)
+                obstacle_center[2 * k + 1] = min(max(yo + noise[j + 1], -bo), bo)
+                radius_n = sphere_image_radius(xo, yo, cz, R_obs, "disc")
+                obstacle_radius[k] = min(radius_n, bo)
+                min_dist_px = min(min_dist_px, f * min_feature_obstacle_distance(s_true, (xo, yo), radius_n))
+            if not behind:
+                pairs[:, k] = segment_sphere_occluded(P, C, R_obs)
+            inside = inside or cx * cx + cy * cy + cz * cz <= R_obs * R_obs
+        if behind:  # every line of sight counts as lost (the episode ends on this step)
+            occluded = np.ones(n, dtype=bool)
+            pairs[:, self.obstacle_present] = True
         else:
-            obstacle_center = np.full(2, _OBSTACLE_BOUND, dtype=np.float32)
-            true_center = (_OBSTACLE_BOUND, _OBSTACLE_BOUND)
-            radius_n = 0.0
-            min_dist_px = math.inf
-        occluded = segment_sphere_occluded(P, C, R_obs) if not behind else np.ones(n, dtype=bool)
+            occluded = pairs.any(axis=1)
         e = (flat - self._desired_flat) * f
         ex, ey = e[0::2], e[1::2]
         err_px = float(np.sqrt(ex * ex + ey * ey).mean())
@@ -454,7 +556,7 @@ class OcclusionIBVSEnv(gym.Env):
             failure = "feature_behind_camera"
         elif not in_view:
             failure = "feature_out_of_view"
-        elif cx * cx + cy * cy + cz * cz <= R_obs * R_obs:
+        elif inside:
             failure = "camera_inside_obstacle"
         n_occ = int(occluded.sum())
         obs = {
@@ -462,13 +564,15 @@ class OcclusionIBVSEnv(gym.Env):
             "desired_features": self._desired.copy(),
             "feature_depths": np.minimum(np.maximum(Z, 0.0), _DEPTH_BOUND).astype(np.float32),
             "obstacle_center": obstacle_center,
-            "obstacle_depth": np.array([min(max(cz, -_DEPTH_BOUND), _DEPTH_BOUND)], dtype=np.float32),
-            "obstacle_radius": np.array([min(radius_n, _OBSTACLE_BOUND)], dtype=np.float32),
+            "obstacle_depth": obstacle_depth,
+            "obstacle_radius": obstacle_radius,
         }
         info = {
             "true_features": flat,
-            "true_obstacle_center": true_center,
+            "true_obstacle_center": (float(true_centers[0, 0]), float(true_centers[0, 1])),
+            "true_obstacle_centers": true_centers,
             "occluded": occluded,
+            "occluded_pairs": pairs,
             "n_occluded": n_occ,
             "min_distance_px": min_dist_px,
             "feature_error_px": err_px,
@@ -497,6 +601,14 @@ class OcclusionIBVSEnv(gym.Env):
         }
         self._prev_error_px = err
         return float(sum(terms.values())), terms
+
+
+_OBSTACLE_RGBA = ((0.85, 0.15, 0.1, 1.0), (0.9, 0.55, 0.1, 1.0), (0.6, 0.2, 0.75, 1.0), (0.15, 0.5, 0.8, 1.0))
+
+
+def _obstacle_body(k: int) -> str:
+    """PyBullet body name of obstacle slot ``k`` (``"obstacle"`` for slot 0, as before)."""
+    return "obstacle" if k == 0 else f"obstacle{k}"
 
 
 _REWARD_TERMS = ("reward_error", "reward_progress", "reward_occlusion", "reward_success",

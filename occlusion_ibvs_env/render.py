@@ -1,7 +1,7 @@
 """Overlays drawn on rendered camera images (pure numpy rasterisation).
 
 Colours: desired features are blue squares, true current features green discs, the noisy
-measurements yellow crosses, an occluded feature is ringed in red, and the obstacle's image
+measurements yellow crosses, an occluded feature is ringed in red, and each obstacle's image
 is outlined in red (the paper's disc ``R / Z_o``) with its conservative cone disc dashed.
 """
 
@@ -62,15 +62,32 @@ def draw_cross(img: np.ndarray, center, half: float, color, thickness: float = 1
 
 
 def draw_overlay(img: np.ndarray, *, current_px, desired_px, measured_px, occluded,
-                 obstacle_px=None, obstacle_radius_px=None, obstacle_cone_radius_px=None) -> np.ndarray:
-    """Draw the IBVS overlay on a copy of ``img`` (scaled if ``img`` is not camera-sized)."""
+                 obstacle_px=None, obstacle_radius_px=None, obstacle_cone_radius_px=None,
+                 obstacles=()) -> np.ndarray:
+    """Draw the IBVS overlay on a copy of ``img``.
+
+    Args:
+        img: ``(H, W, 3)`` uint8 camera image.
+        current_px, desired_px, measured_px: ``(n, 2)`` pixel positions of the features.
+        occluded: ``(n,)`` bools (occluded by any obstacle).
+        obstacle_px, obstacle_radius_px, obstacle_cone_radius_px: one obstacle's centre
+            (px), disc radius and cone radius (px, or ``None``); kept for one-obstacle callers.
+        obstacles: ``(centre_px, disc_radius_px, cone_radius_px or None)`` per obstacle in
+            front of the camera, all drawn.
+
+    Returns:
+        The drawn copy.
+    """
     out = img.copy()
     for q in desired_px:
         draw_square(out, q, 7, BLUE)
+    discs = list(obstacles)
     if obstacle_px is not None:
-        draw_circle(out, obstacle_px, obstacle_radius_px, RED, thickness=2.5)
-        if obstacle_cone_radius_px is not None:
-            draw_circle(out, obstacle_px, obstacle_cone_radius_px, ORANGE, thickness=1.5, dashed=True)
+        discs.append((obstacle_px, obstacle_radius_px, obstacle_cone_radius_px))
+    for centre, radius, cone in discs:
+        draw_circle(out, centre, radius, RED, thickness=2.5)
+        if cone is not None:
+            draw_circle(out, centre, cone, ORANGE, thickness=1.5, dashed=True)
     for q, occ in zip(current_px, occluded, strict=True):
         draw_circle(out, q, 5, GREEN, filled=True)
         if occ:

@@ -1,4 +1,4 @@
-"""The static target (4 coplanar points) and the moving spherical obstacle. Pure numpy."""
+"""The static target (``n >= 4`` points) and the moving spherical obstacles. Pure numpy."""
 
 from __future__ import annotations
 
@@ -12,26 +12,59 @@ from occlusion_ibvs_env.config_tools import ConfigError
 OBSTACLE_MOTIONS = ("static", "pingpong", "constant")
 
 
-def target_points(T_world_desired_camera: np.ndarray, distance: float, size: float) -> tuple[np.ndarray, np.ndarray]:
-    """World points of a square target facing the desired camera.
+def target_layout(distance: float, size: float, grid: tuple[int, int] | None = None,
+                  points=None) -> np.ndarray:
+    """Feature points in the desired camera frame, ``(n, 3)`` metres, in observation order.
 
-    The square (side ``size``) lies in the plane ``Z = distance`` of the desired camera
-    frame, centred on the optical axis. Its corners, in the order used everywhere, are
-    ``(-h, -h), (h, -h), (h, h), (-h, h)`` in camera ``(X, Y)`` with ``h = size / 2``:
-    top-left, top-right, bottom-right, bottom-left in the desired image.
+    Default (``grid`` and ``points`` both ``None``): the 4 corners of the square of side
+    ``size`` in the plane ``Z = distance``, centred on the optical axis, in the order
+    ``(-h, -h), (h, -h), (h, h), (-h, h)`` (``h = size / 2``): top-left, top-right,
+    bottom-right, bottom-left in the desired image. ``grid = (rows, cols)``: a grid over the
+    same square, ``X = linspace(-h, h, cols)``, ``Y = linspace(-h, h, rows)``, row by row
+    from the top-left. ``points``: the given 3-D points as they are.
+    """
+    if points is not None:
+        return np.array(points, dtype=float).reshape(-1, 3)
+    h = size / 2.0
+    if grid is None:
+        return np.array([[-h, -h, distance], [h, -h, distance], [h, h, distance], [-h, h, distance]])
+    rows, cols = grid
+    X, Y = np.meshgrid(np.linspace(-h, h, cols), np.linspace(-h, h, rows))
+    return np.column_stack((X.ravel(), Y.ravel(), np.full(rows * cols, float(distance))))
+
+
+def target_points(T_world_desired_camera: np.ndarray, distance: float, size: float,
+                  local: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World points of a target facing the desired camera, and the pose of its board.
+
+    Args:
+        T_world_desired_camera: ``(4, 4)`` world pose of the desired camera.
+        distance, size: the default square (see :func:`target_layout`), used when ``local``
+            is ``None``.
+        local: ``(n, 3)`` points in the desired camera frame (:func:`target_layout`).
 
     Returns:
-        ``(points_world (4, 3), board_pose (4, 4))``; the board's local ``z`` points back
-        at the camera.
+        ``(points_world (n, 3), board_pose (4, 4))``. The board is a plane parallel to the
+        desired image plane, centred on the points' mean ``(X, Y)``, just behind the
+        farthest point; its local ``z`` points back at the camera.
     """
-    h = size / 2.0
-    local = np.array([[-h, -h, distance], [h, -h, distance], [h, h, distance], [-h, h, distance]])
+    if local is None:
+        local = target_layout(distance, size)
+    local = np.asarray(local, dtype=float)
     R, p = T_world_desired_camera[:3, :3], T_world_desired_camera[:3, 3]
     points = local @ R.T + p
     board = np.eye(4)
     board[:3, :3] = R @ np.diag([1.0, -1.0, -1.0])
-    board[:3, 3] = p + R[:, 2] * (distance + 0.003)  # just behind the feature points
+    centre = np.array([local[:, 0].mean(), local[:, 1].mean(), local[:, 2].max() + 0.003])
+    board[:3, 3] = p + R @ centre  # just behind the feature points
     return points, board
+
+
+def board_half_extent(local: np.ndarray) -> float:
+    """Half side (m) of a square board behind the points ``local`` (desired camera frame)."""
+    local = np.asarray(local, dtype=float)
+    spread = np.abs(local[:, :2] - local[:, :2].mean(axis=0)).max()
+    return float(0.7 * 2.0 * spread)
 
 
 class MovingSphere:

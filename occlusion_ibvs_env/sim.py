@@ -18,7 +18,7 @@ from pybullet_utils import bullet_client
 
 
 class BulletSim:
-    """A PyBullet world holding the PUMA, the target board and the obstacle sphere.
+    """A PyBullet world holding the PUMA, the target board and the obstacle spheres.
 
     Args:
         urdf_text: robot URDF (see :func:`occlusion_ibvs_env.puma.puma_urdf`).
@@ -59,6 +59,12 @@ class BulletSim:
         self.bodies[name] = body
         self.set_pose(name, pose)
         return body
+
+    def remove(self, name: str) -> None:
+        """Remove the body ``name`` if there is one (a sphere's radius is fixed, so a new one replaces it)."""
+        body = self.bodies.pop(name, None)
+        if body is not None:
+            self.client.removeBody(body)
 
     def set_pose(self, name: str, pose: np.ndarray):
         quat = _quat_from_matrix(pose[:3, :3])

@@ -102,7 +102,7 @@ def test_noise_statistics_match_configured_std():
     for _ in range(1250):  # 1250 steps x 8 feature coordinates = 10^4 draws
         obs, _, _, _, info = env.step(a)
         errs.append((obs["features"] - info["true_features"]) * f)
-        C = env._obstacle_cam
+        C = env._obstacle_cams[0]
         obst.append((obs["obstacle_center"] - C[:2] / C[2]) * f)
         env._steps = 0  # stay clear of truncation; the camera does not move
     errs, obst = np.concatenate(errs), np.concatenate(obst)
@@ -234,10 +234,10 @@ def test_drift_and_safety_context():
     np.testing.assert_allclose(ctx["twist_scale"], [0.25] * 3 + [0.6] * 3)
     u = env.unwrapped
     sdot, rdot = u.obstacle_image_drift()
-    C0 = u._obstacle_cam.copy()
+    C0 = u._obstacle_cams[0].copy()
     u.obstacle.step(1e-4)
     u._observe(np.zeros(6), np.zeros(6), np.zeros(6), False, False)  # camera static, obstacle moved
-    C1 = u._obstacle_cam
+    C1 = u._obstacle_cams[0]
     np.testing.assert_allclose(sdot, (C1[:2] / C1[2] - C0[:2] / C0[2]) / 1e-4, rtol=1e-3, atol=1e-6)
     assert rdot == pytest.approx((u.obstacle.radius / C1[2] - u.obstacle.radius / C0[2]) / 1e-4, rel=1e-3, abs=1e-9)
 
@@ -268,7 +268,7 @@ def test_min_distance_px_is_the_papers_dis_on_the_true_scene(seed):
     rng = np.random.default_rng(seed)
     checked = 0
     for t in range(60):
-        if t % 5 == 0 and u._obstacle_cam[2] > 0.05:
+        if t % 5 == 0 and u._obstacle_cams[0][2] > 0.05:
             assert info["min_distance_px"] == pytest.approx(_dis_from_3d(u), rel=1e-9, abs=1e-9)
             checked += 1
         obs, _, term, trunc, info = env.step(rng.uniform(-0.3, 0.3, 6).astype(np.float32))
@@ -299,18 +299,11 @@ def test_min_distance_px_hand_case(offset, expected):
     assert info["min_distance_px"] == pytest.approx(expected, abs=1e-6)
 
 
-def test_counts_follow_the_target_points(monkeypatch):
+def test_counts_follow_the_target_points():
     """A 5-point target (the square plus its centre): spaces, noise, occlusion and reward follow n = 5."""
-    import occlusion_ibvs_env.env as env_module
-
-    square = env_module.target_points
-
-    def five_points(T, distance, size):
-        pts, board = square(T, distance, size)
-        return np.vstack([pts, pts.mean(axis=0)]), board
-
-    monkeypatch.setattr(env_module, "target_points", five_points)
-    env = OcclusionIBVSEnv(noise_std_px=1.0)
+    h = 0.08
+    five = [[-h, -h, 0.5], [h, -h, 0.5], [h, h, 0.5], [-h, h, 0.5], [0.0, 0.0, 0.5]]
+    env = OcclusionIBVSEnv(noise_std_px=1.0, target_points=five)
     assert env.n_features == 5
     assert env.observation_space["features"].shape == (10,)
     assert env.observation_space["desired_features"].shape == (10,)
@@ -470,7 +463,7 @@ def test_render_rgb_array_shows_the_obstacle():
     img = env.render()
     assert img.shape == (480, 640, 3) and img.dtype == np.uint8
     u = env.unwrapped
-    C = u._obstacle_cam
+    C = u._obstacle_cams[0]
     cx, cy = u.camera.to_pixels(C[:2] / C[2])
     r = u.camera.focal_px * u.obstacle.radius / C[2]
     patch = img[int(cy - r / 3): int(cy + r / 3), int(cx - r / 3): int(cx + r / 3)].astype(int)

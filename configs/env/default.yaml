@@ -25,6 +25,8 @@ initial_joint_angles_deg: [-6.6, 58.8, -216.9, -8.1, 72.3, 33.1]
 initial_joint_noise_deg: 2.0
 target_distance: 0.5
 target_size: 0.16
+target_grid: null    # [rows, cols]: a grid over the square instead of its 4 corners
+target_points: null  # or explicit [[X, Y, Z], ...] points in the desired camera frame (m)
 
 # --- obstacle
 obstacle_radius: 0.025
@@ -34,6 +36,10 @@ obstacle_speed: 0.05
 obstacle_motion: pingpong
 obstacle_start_jitter: 0.03
 obstacle_speed_jitter: 0.2
+# a non-empty list replaces the single obstacle_* fields above, one mapping per sphere:
+#   obstacles: [{radius: 0.02, start: [0.95, 0.1, 0.57], end: [0.95, -0.3, 0.69], speed: 0.05,
+#                motion: pingpong, start_jitter: 0.02, speed_jitter: 0.2}, ...]
+obstacles: []
 
 # --- measurement
 noise_std_px: 3.1622776601683795  # sqrt(10): the paper's pixel variance of 10 px^2
