@@ -23,6 +23,12 @@ the relative image velocity and radius rate are the affine maps
 
 Without drift ``a_0 = 0`` and ``ell_0 = 0``, which is the paper's model.
 
+Several obstacles (``M`` spheres, :attr:`ImageState.num_obstacles`): a feature is occluded
+when it lies in *any* keep-out disc, so the safe set is the intersection of the safe sets of
+the (obstacle, feature) pairs and every certificate below is imposed once per pair. Rows
+are stacked obstacle-major: row ``k m + i`` is obstacle ``k``, feature ``i`` (``m``
+features). The features' ``L`` is computed once for all obstacles.
+
 Barrier and certificate (CBC, exact measurements)::
 
     h_i = ||Ds_i||^2 - R_n^2
@@ -40,6 +46,7 @@ line of sight to feature ``i`` misses the sphere; ``||Ds_i|| >= R / Z_o`` does n
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.stats import norm
@@ -102,41 +109,69 @@ def _as_positive_float(name: str, value) -> float:
     return out
 
 
+def _as_obstacle_array(name: str, value, shape: tuple) -> np.ndarray:
+    """``value`` as a read-only float array of ``shape``; the error names ``name`` and the
+    shapes (the obstacle fields must agree on the number of obstacles ``M``)."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name} must be an array of numbers, got {value!r}") from e
+    if arr.shape != shape:
+        raise InputError(
+            f"{name} must have shape {shape} (one entry per obstacle, M = {shape[0]} from obstacle_center), "
+            f"got shape {arr.shape} (value {value!r})"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite, got {arr!r}")
+    arr.setflags(write=False)
+    return arr
+
+
 @dataclass(frozen=True)
 class ImageState:
     """One measured image state, everything the shield needs at one control step.
 
+    The state holds ``M >= 1`` spherical obstacles. One obstacle is given as today
+    (``obstacle_center`` of shape ``(2,)``, scalar depth, radius and radius rate); several
+    as arrays with one row or entry per obstacle (``(M, 2)`` centres, ``(M,)`` depths,
+    radii and rates, ``(M, 2)`` drift velocities). A ``(1, 2)`` centre with ``(1,)`` arrays
+    is the single-obstacle state in array form: every certificate is bit-identical to the
+    scalar form. The fields keep the form they were given in.
+
     Attributes:
         features: ``(m, 2)`` normalized feature coordinates ``s_i`` (measured, noisy).
         depths: ``(m,)`` feature depths ``Z_i`` in metres (> 0).
-        obstacle_center: ``(2,)`` normalized obstacle centre ``s_o`` (measured, noisy).
-        obstacle_depth: depth ``Z_o`` of the obstacle centre, metres (> 0).
-        obstacle_radius: *metric* sphere radius ``R`` in metres (> 0); the paper's
-            normalized radius is ``R_n = R / Z_o``.
+        obstacle_center: ``(2,)`` or ``(M, 2)`` normalized obstacle centres ``s_o``
+            (measured, noisy).
+        obstacle_depth: depth ``Z_o`` of each obstacle centre, metres (> 0): a float, or
+            ``(M,)`` with an ``(M, 2)`` centre.
+        obstacle_radius: *metric* sphere radius ``R`` in metres (> 0), float or ``(M,)``;
+            the paper's normalized radius is ``R_n = R / Z_o``.
         focal_px: focal length in pixels, or ``None``. Only used to convert to pixels.
         image_bounds: ``(x_min, x_max, y_min, y_max)`` in normalized coordinates, needed by
             the field-of-view barriers; ``None`` if unknown.
-        obstacle_image_velocity: ``(2,)`` image velocity ``sdot_d`` of the obstacle centre
-            caused by the obstacle's own motion (1/s), or ``None``.
-        obstacle_radius_rate: rate ``Rdot_d`` of ``R_n = R / Z_o`` caused by the
-            obstacle's own motion (1/s), or ``None``. Given together with
-            ``obstacle_image_velocity`` or not at all.
+        obstacle_image_velocity: ``(2,)`` or ``(M, 2)`` image velocity ``sdot_d`` of each
+            obstacle centre caused by the obstacle's own motion (1/s), or ``None``.
+        obstacle_radius_rate: rate ``Rdot_d`` of ``R_n = R / Z_o`` caused by each
+            obstacle's own motion (1/s), float or ``(M,)``, or ``None``. Given together
+            with ``obstacle_image_velocity`` or not at all.
 
     Raises:
-        InputError: (a ``ValueError``) on a wrong shape, a non-numeric or non-finite value
-            or a non-positive depth, radius or focal length; the message names the field
-            and the value.
+        InputError: (a ``ValueError``) on a wrong shape (including centres, depths, radii
+            and drifts that disagree on ``M``), a non-numeric or non-finite value or a
+            non-positive depth, radius or focal length; the message names the field, the
+            shapes and the value.
     """
 
     features: np.ndarray
     depths: np.ndarray
     obstacle_center: np.ndarray
-    obstacle_depth: float
-    obstacle_radius: float
+    obstacle_depth: float | np.ndarray
+    obstacle_radius: float | np.ndarray
     focal_px: float | None = None
     image_bounds: tuple[float, float, float, float] | None = None
     obstacle_image_velocity: np.ndarray | None = None
-    obstacle_radius_rate: float | None = None
+    obstacle_radius_rate: float | np.ndarray | None = None
 
     def __post_init__(self):
         try:
@@ -151,9 +186,6 @@ class ImageState:
         if np.any(depths <= 0.0):
             raise InputError(f"depths must be > 0, got {depths!r}")
         object.__setattr__(self, "depths", depths)
-        object.__setattr__(self, "obstacle_center", _as_float_array("obstacle_center", self.obstacle_center, (2,)))
-        object.__setattr__(self, "obstacle_depth", _as_positive_float("obstacle_depth", self.obstacle_depth))
-        object.__setattr__(self, "obstacle_radius", _as_positive_float("obstacle_radius", self.obstacle_radius))
         if self.focal_px is not None:
             object.__setattr__(self, "focal_px", _as_positive_float("focal_px", self.focal_px))
         if self.image_bounds is not None:
@@ -168,50 +200,119 @@ class ImageState:
                 "obstacle_image_velocity and obstacle_radius_rate must be given together, got "
                 f"{self.obstacle_image_velocity!r} and {self.obstacle_radius_rate!r}"
             )
+        if np.ndim(self.obstacle_center) == 1:
+            self._init_single(has_v)
+        else:
+            self._init_multi(has_v)
+
+        # Stacked layout for one call of point_interaction_matrix (features, then obstacles).
+        M = self._obs_centers.shape[0]
+        pts = np.empty((m + M, 2))
+        pts[:m] = self.features
+        pts[m:] = self._obs_centers
+        zs = np.empty(m + M)
+        zs[:m] = self.depths
+        zs[m:] = self._obs_depths
+        object.__setattr__(self, "_points", pts)
+        object.__setattr__(self, "_point_depths", zs)
+
+    def _init_single(self, has_v: bool) -> None:
+        """The single-obstacle form: ``(2,)`` centre, scalar depth, radius and rate."""
+        c = _as_float_array("obstacle_center", self.obstacle_center, (2,))
+        object.__setattr__(self, "obstacle_center", c)
+        Z_o = _as_positive_float("obstacle_depth", self.obstacle_depth)
+        R = _as_positive_float("obstacle_radius", self.obstacle_radius)
+        object.__setattr__(self, "obstacle_depth", Z_o)
+        object.__setattr__(self, "obstacle_radius", R)
+        sdot = rate = None
         if has_v:
-            object.__setattr__(
-                self,
-                "obstacle_image_velocity",
-                _as_float_array("obstacle_image_velocity", self.obstacle_image_velocity, (2,)),
-            )
+            sdot = _as_float_array("obstacle_image_velocity", self.obstacle_image_velocity, (2,))
+            object.__setattr__(self, "obstacle_image_velocity", sdot)
             try:
                 rate = float(np.asarray(self.obstacle_radius_rate, dtype=float).reshape(()))
             except (TypeError, ValueError) as e:
-                raise InputError(f"obstacle_radius_rate must be a number, got {self.obstacle_radius_rate!r}") from e
+                raise InputError(
+                    f"obstacle_radius_rate must be a number for one obstacle (obstacle_center of shape (2,)), "
+                    f"got {self.obstacle_radius_rate!r}"
+                ) from e
             if not np.isfinite(rate):
                 raise InputError(f"obstacle_radius_rate must be finite, got {self.obstacle_radius_rate!r}")
             object.__setattr__(self, "obstacle_radius_rate", rate)
+        object.__setattr__(self, "_obs_centers", c.reshape(1, 2))
+        object.__setattr__(self, "_obs_depths", np.array([Z_o]))
+        object.__setattr__(self, "_obstacles", (_Obstacle(c, Z_o, R, sdot, rate),))
 
-        # Stacked layout for one call of point_interaction_matrix (features, then obstacle).
-        pts = np.empty((m + 1, 2))
-        pts[:m] = self.features
-        pts[m] = self.obstacle_center
-        zs = np.empty(m + 1)
-        zs[:m] = self.depths
-        zs[m] = self.obstacle_depth
-        object.__setattr__(self, "_points", pts)
-        object.__setattr__(self, "_point_depths", zs)
+    def _init_multi(self, has_v: bool) -> None:
+        """The array form: ``(M, 2)`` centres and ``(M,)`` depths, radii and rates."""
+        try:
+            c = np.array(self.obstacle_center, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"obstacle_center must be a (2,) or (M, 2) array of numbers, got "
+                             f"{self.obstacle_center!r}") from e
+        if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 1:
+            raise InputError(f"obstacle_center must have shape (2,) or (M, 2) with M >= 1, got {c.shape}")
+        M = c.shape[0]
+        c = _as_float_array("obstacle_center", c, (M, 2))
+        Z_o = _as_obstacle_array("obstacle_depth", self.obstacle_depth, (M,))
+        R = _as_obstacle_array("obstacle_radius", self.obstacle_radius, (M,))
+        if np.any(Z_o <= 0.0):
+            raise InputError(f"obstacle_depth must be > 0 for every obstacle, got {Z_o!r}")
+        if np.any(R <= 0.0):
+            raise InputError(f"obstacle_radius must be > 0 for every obstacle, got {R!r}")
+        object.__setattr__(self, "obstacle_center", c)
+        object.__setattr__(self, "obstacle_depth", Z_o)
+        object.__setattr__(self, "obstacle_radius", R)
+        sdot = rate = None
+        if has_v:
+            sdot = _as_obstacle_array("obstacle_image_velocity", self.obstacle_image_velocity, (M, 2))
+            rate = _as_obstacle_array("obstacle_radius_rate", self.obstacle_radius_rate, (M,))
+            object.__setattr__(self, "obstacle_image_velocity", sdot)
+            object.__setattr__(self, "obstacle_radius_rate", rate)
+        object.__setattr__(self, "_obs_centers", c)
+        object.__setattr__(self, "_obs_depths", np.array(Z_o))
+        obstacles = tuple(
+            _Obstacle(c[k], float(Z_o[k]), float(R[k]), None if sdot is None else sdot[k],
+                      None if rate is None else float(rate[k]))
+            for k in range(M)
+        )
+        object.__setattr__(self, "_obstacles", obstacles)
 
     @property
     def num_features(self) -> int:
         return self.features.shape[0]
 
     @property
+    def num_obstacles(self) -> int:
+        """``M``, the number of obstacles (1 for the single-obstacle form)."""
+        return len(self._obstacles)
+
+    @property
     def has_drift(self) -> bool:
         return self.obstacle_image_velocity is not None
 
     @property
-    def normalized_radius(self) -> float:
-        """The paper's ``R_n = R / Z_o``."""
+    def normalized_radius(self) -> float | np.ndarray:
+        """The paper's ``R_n = R / Z_o`` (float, or ``(M,)`` for the array form)."""
         return self.obstacle_radius / self.obstacle_depth
+
+
+class _Obstacle(NamedTuple):
+    """One obstacle of an :class:`ImageState` (private): centre ``(2,)``, depth ``Z_o``,
+    metric radius ``R``, drift velocity ``(2,)`` and radius rate (or ``None``)."""
+
+    center: np.ndarray
+    depth: float
+    radius: float
+    velocity: np.ndarray | None
+    rate: float | None
 
 
 @dataclass(frozen=True)
 class BarrierTerms:
-    """The per-feature quantities every certificate is built from (see module docstring).
+    """The per-feature quantities of one obstacle that every certificate is built from.
 
     ``Ds (m, 2)``, ``DL (m, 2, 6)``, ``a0 (2,)``, ``R_n``, ``L_r (6,)``, ``l0``,
-    ``L (m, 2, 6)`` (features), ``L_o (2, 6)``, ``h (m,)``.
+    ``L (m, 2, 6)`` (features), ``L_o (2, 6)``, ``h (m,)`` (see the module docstring).
 
     ``radius_capped`` is True when the cone radius is replaced by :data:`CONE_RADIUS_CAP`
     (see :func:`obstacle_radius_terms`): then ``R_n = CONE_RADIUS_CAP`` and
@@ -231,13 +332,75 @@ class BarrierTerms:
     radius_capped: bool = False
 
 
+@dataclass(frozen=True)
+class StackedTerms:
+    """The :class:`BarrierTerms` of ``M > 1`` obstacles, one per obstacle in ``parts``.
+
+    The keep-out set of several spheres is the union of their discs, so the safe set is
+    the intersection of one barrier per (obstacle, feature) pair. The pair fields are
+    stacked obstacle-major: row ``k m + i`` is the pair (obstacle ``k``, feature ``i``):
+    ``Ds (M m, 2)``, ``DL (M m, 2, 6)``, ``h (M m,)``. The per-obstacle fields have one
+    row per obstacle: ``R_n (M,)``, ``L_r (M, 6)``, ``a0 (M, 2)``, ``l0 (M,)``,
+    ``L_o (M, 2, 6)``, ``radius_capped (M,)``; ``L (m, 2, 6)`` is the features' (computed
+    once for all obstacles).
+    """
+
+    parts: tuple
+
+    @property
+    def L(self) -> np.ndarray:
+        return self.parts[0].L
+
+    def _rows(self, name: str) -> np.ndarray:
+        return np.concatenate([getattr(p, name) for p in self.parts])
+
+    def _per_obstacle(self, name: str) -> np.ndarray:
+        return np.array([getattr(p, name) for p in self.parts])
+
+    @property
+    def Ds(self) -> np.ndarray:
+        return self._rows("Ds")
+
+    @property
+    def DL(self) -> np.ndarray:
+        return self._rows("DL")
+
+    @property
+    def h(self) -> np.ndarray:
+        return self._rows("h")
+
+    @property
+    def R_n(self) -> np.ndarray:
+        return self._per_obstacle("R_n")
+
+    @property
+    def L_r(self) -> np.ndarray:
+        return self._per_obstacle("L_r")
+
+    @property
+    def a0(self) -> np.ndarray:
+        return self._per_obstacle("a0")
+
+    @property
+    def l0(self) -> np.ndarray:
+        return self._per_obstacle("l0")
+
+    @property
+    def L_o(self) -> np.ndarray:
+        return self._per_obstacle("L_o")
+
+    @property
+    def radius_capped(self) -> np.ndarray:
+        return self._per_obstacle("radius_capped")
+
+
 def _check_radius_model(radius_model: str) -> None:
     if radius_model not in RADIUS_MODELS:
         raise ConfigError(f"unknown radius_model {radius_model!r}; expected one of {RADIUS_MODELS}")
 
 
-def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tuple[float, np.ndarray]:
-    """``(R_n, L_r)``: the obstacle's image radius under ``radius_model`` and its rate row.
+def obstacle_radius_terms(state: ImageState, radius_model: str = "disc"):
+    """``(R_n, L_r)``: each obstacle's image radius under ``radius_model`` and its rate row.
 
     ``"disc"``: ``R_n = R / Z_o``, ``L_r = [0, 0, R/Z_o^2, R y_o/Z_o, -R x_o/Z_o, 0]``.
     ``"cone"``: ``R_c`` and ``L_c`` from :mod:`ibvs_geometry.sphere`. A radius that is
@@ -245,10 +408,20 @@ def obstacle_radius_terms(state: ImageState, radius_model: str = "disc") -> tupl
     rate of a constant; :func:`ibvs_geometry.sphere_radius_terms`, shared with the
     MPC-CBF): every certificate is then violated and the state is reported infeasible
     (:func:`barrier_terms` sets ``radius_capped``).
+
+    Returns:
+        ``(float, (6,))`` for a single-obstacle state, ``((M,), (M, 6))`` for the array form.
     """
     _check_radius_model(radius_model)
-    x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
-    return sphere_radius_terms(x_o, y_o, state.obstacle_depth, state.obstacle_radius, radius_model)
+    if np.ndim(state.obstacle_center) == 1:
+        return _radius_terms(state._obstacles[0], radius_model)
+    pairs = [_radius_terms(ob, radius_model) for ob in state._obstacles]
+    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+
+def _radius_terms(ob: _Obstacle, radius_model: str) -> tuple[float, np.ndarray]:
+    x_o, y_o = ob.center.tolist()  # Python floats: faster scalar maths
+    return sphere_radius_terms(x_o, y_o, ob.depth, ob.radius, radius_model)
 
 
 def _capped_cone_radius(x_o: float, y_o: float, Z_o: float, R: float) -> float | None:
@@ -270,8 +443,8 @@ def _cone_rc(x: float, y: float, z: float, R: float) -> float:
     return R_c
 
 
-def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, float]:
-    """``(a0, l0) = (-sdot_d, Rdot_d)`` in the chosen radius model.
+def _drift_terms(ob: _Obstacle, radius_model: str) -> tuple[np.ndarray, float]:
+    """``(a0, l0) = (-sdot_d, Rdot_d)`` of obstacle ``ob`` in the chosen radius model.
 
     The state carries ``Rdot_d`` for ``R_n = R / Z_o``. For the cone model the obstacle's
     own motion changes ``R_c(x_o, y_o, Z_o)`` through all three arguments: with
@@ -279,17 +452,14 @@ def _drift_terms(state: ImageState, radius_model: str) -> tuple[np.ndarray, floa
     ``Rdot_c = dR_c/dx_o xdot + dR_c/dy_o ydot + dR_c/dZ_o Zdot_o`` (central differences).
 
     Raises:
-        InputError: if the state carries no drift.
         _CapReached: (private, handled by :func:`barrier_terms`) when a difference point
             lies beyond :data:`CONE_RADIUS_CAP`, where ``R_c`` has no derivative.
     """
-    if not state.has_drift:
-        raise InputError("obstacle drift requested but the ImageState carries no obstacle_image_velocity")
-    sdot = state.obstacle_image_velocity
-    rdot = state.obstacle_radius_rate
+    sdot = ob.velocity
+    rdot = ob.rate
     if radius_model == "cone":
-        x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
-        Z_o, R = state.obstacle_depth, state.obstacle_radius
+        x_o, y_o = ob.center.tolist()  # Python floats: faster scalar maths
+        Z_o, R = ob.depth, ob.radius
         z_dot = -(Z_o**2) * rdot / R
         hstep = _CONE_FD_STEP
         hz = _CONE_FD_STEP * Z_o
@@ -309,31 +479,52 @@ def _capped_terms(t: BarrierTerms) -> BarrierTerms:
     )
 
 
-def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = False) -> BarrierTerms:
+def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = False):
     """Compute ``Ds``, ``DL``, ``R_n``, ``L_r``, the drift offsets and ``h`` for ``state``.
 
     One call of :func:`ibvs_geometry.point_interaction_matrix` evaluates ``L`` at the
-    ``m`` features and the obstacle centre together. With ``"cone"``, a radius beyond
+    ``m`` features and the ``M`` obstacle centres together. With ``"cone"``, a radius beyond
     :data:`CONE_RADIUS_CAP` at the state, or (with drift) at one of the central-difference
-    points of its rate, gives the capped, flagged terms (``radius_capped=True``).
+    points of its rate, gives the capped, flagged terms (``radius_capped=True``) of that
+    obstacle.
+
+    Returns:
+        :class:`BarrierTerms` for one obstacle; :class:`StackedTerms` (one
+        :class:`BarrierTerms` per obstacle, pair rows obstacle-major) for ``M > 1``.
+
+    Raises:
+        InputError: if ``drift`` is requested and the state carries no drift.
+        ConfigError: on an unknown ``radius_model``.
     """
-    R_n, L_r = obstacle_radius_terms(state, radius_model)
+    _check_radius_model(radius_model)
+    if drift and not state.has_drift:
+        raise InputError("obstacle drift requested but the ImageState carries no obstacle_image_velocity")
     pts = state._points
+    m = state.num_features
     L_all = point_interaction_matrix(pts[:, 0], pts[:, 1], state._point_depths)
-    L, L_o = L_all[:-1], L_all[-1]
-    Ds = pts[:-1] - pts[-1]
+    L, feats = L_all[:m], pts[:m]
+    obstacles = state._obstacles
+    if len(obstacles) == 1:
+        return _terms_one(obstacles[0], feats, L, L_all[m], radius_model, drift)
+    return StackedTerms(tuple(_terms_one(ob, feats, L, L_all[m + k], radius_model, drift)
+                              for k, ob in enumerate(obstacles)))
+
+
+def _terms_one(ob: _Obstacle, feats: np.ndarray, L: np.ndarray, L_o: np.ndarray, radius_model: str,
+               drift: bool) -> BarrierTerms:
+    """The :class:`BarrierTerms` of obstacle ``ob`` for features ``feats`` with ``L``."""
+    R_n, L_r = _radius_terms(ob, radius_model)
+    Ds = feats - ob.center
     DL = L - L_o
     capped = radius_model == "cone" and R_n == CONE_RADIUS_CAP and not L_r.any()
     if drift:
-        if not state.has_drift:
-            raise InputError("obstacle drift requested but the ImageState carries no obstacle_image_velocity")
         if capped:
-            a0, l0 = -state.obstacle_image_velocity, 0.0
+            a0, l0 = -ob.velocity, 0.0
         else:
             try:
-                a0, l0 = _drift_terms(state, radius_model)
+                a0, l0 = _drift_terms(ob, radius_model)
             except _CapReached:
-                a0, l0 = -state.obstacle_image_velocity, 0.0
+                a0, l0 = -ob.velocity, 0.0
                 capped = True
     else:
         a0, l0 = _ZERO2, 0.0
@@ -343,13 +534,30 @@ def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = F
 
 
 def barrier_values(state: ImageState, radius_model: str = "disc") -> np.ndarray:
-    """``h_i = ||s_i - s_o||^2 - R_n^2`` for every feature, ``(m,)``; ``h_i >= 0`` is safe."""
-    R_n, _ = obstacle_radius_terms(state, radius_model)
-    Ds = state.features - state.obstacle_center
-    return np.einsum("ij,ij->i", Ds, Ds) - R_n * R_n
+    """``h = ||s_i - s_o||^2 - R_n^2`` for every (obstacle, feature) pair; ``h >= 0`` is safe.
+
+    Returns:
+        ``(M m,)``, obstacle-major (entry ``k m + i`` is obstacle ``k``, feature ``i``);
+        ``(m,)`` for one obstacle.
+    """
+    _check_radius_model(radius_model)
+    f = state.features
+    out = []
+    for ob in state._obstacles:
+        R_n, _ = _radius_terms(ob, radius_model)
+        Ds = f - ob.center
+        out.append(np.einsum("ij,ij->i", Ds, Ds) - R_n * R_n)
+    return out[0] if len(out) == 1 else np.concatenate(out)
 
 
-def _cbc_from_terms(t: BarrierTerms, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+def _cbc_from_terms(t, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    if type(t) is StackedTerms:
+        rows = [_cbc_one(p, gamma) for p in t.parts]
+        return np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows])
+    return _cbc_one(t, gamma)
+
+
+def _cbc_one(t: BarrierTerms, gamma: float) -> tuple[np.ndarray, np.ndarray]:
     # (matmul rather than einsum: this runs at every control step and einsum's dispatch dominates)
     G = 2.0 * (t.Ds[:, None, :] @ t.DL)[:, 0] - (2.0 * t.R_n) * t.L_r
     if t.a0 is _ZERO2 and t.l0 == 0.0:
@@ -399,7 +607,9 @@ def cbc_rows(
         drift: include the obstacle's own image motion carried by ``state``.
 
     Returns:
-        ``G (m, 6)``, ``g (m,)``.
+        ``G (M m, 6)``, ``g (M m,)``: one row per (obstacle, feature) pair, obstacle-major
+        (row ``k m + i`` is obstacle ``k``, feature ``i``); ``(m, 6)``, ``(m,)`` for one
+        obstacle.
     """
     gamma = _check_gamma(gamma)
     return _cbc_from_terms(barrier_terms(state, radius_model, drift), gamma)
@@ -578,14 +788,22 @@ def prcbc_coefficients(
     ``DL``, ``L_r`` and ``s_o`` are evaluated at the measurement (the paper's assumption).
 
     Returns:
-        ``A (m, 6, 6)``, ``b (m, 6)``, ``c (m,)``.
+        ``A (M m, 6, 6)``, ``b (M m, 6)``, ``c (M m,)``, one quadratic per (obstacle,
+        feature) pair, obstacle-major (row ``k m + i``); ``M = 1`` gives ``(m, ...)``.
     """
     gamma = _check_gamma(gamma)
     t = barrier_terms(state, radius_model, drift)
     return _prcbc_from_terms(t, gamma, _nonnegative("e", e))
 
 
-def _prcbc_from_terms(t: BarrierTerms, gamma: float, e: float):
+def _prcbc_from_terms(t, gamma: float, e: float):
+    if type(t) is StackedTerms:
+        parts = [_prcbc_one(p, gamma, e) for p in t.parts]
+        return tuple(np.concatenate([q[j] for q in parts]) for j in range(3))
+    return _prcbc_one(t, gamma, e)
+
+
+def _prcbc_one(t: BarrierTerms, gamma: float, e: float):
     DL, Ds, a0 = t.DL, t.Ds, t.a0
     A = (DL.transpose(0, 2, 1) @ DL) * (1.0 / gamma**2)
     b = -(2.0 / gamma) * ((Ds[:, None, :] @ DL)[:, 0] - 2.0 * t.R_n * t.L_r)
@@ -642,18 +860,28 @@ def tight_coefficients(
     difference std ``s_w = sqrt(2) std``) the disc has probability exactly ``sigma``; the
     paper's square-based bound needs ``||w|| <= sqrt(2) e`` and also loses the factor 1/2 of
     ``||x - w||^2 >= ||x||^2/2 - ||w||^2``, so this set contains the paper's.
+
+    Returns:
+        :class:`TightCoefficients` with one constraint per (obstacle, feature) pair,
+        obstacle-major (row ``k m + i``).
     """
     gamma = _check_gamma(gamma)
     return _tight_from_terms(barrier_terms(state, radius_model, drift), gamma, _nonnegative("r", r))
 
 
-def _tight_from_terms(t: BarrierTerms, gamma: float, r: float) -> TightCoefficients:
-    q, g = _cbc_from_terms(t, gamma)
+def _tight_from_terms(t, gamma: float, r: float) -> TightCoefficients:
+    if type(t) is StackedTerms:
+        parts = [_tight_from_terms(p, gamma, r) for p in t.parts]
+        return TightCoefficients(
+            q=np.concatenate([c.q for c in parts]), c0=np.concatenate([c.c0 for c in parts]),
+            P=np.concatenate([c.P for c in parts]), p=np.concatenate([c.p for c in parts]), gamma=gamma, r=r,
+        )
+    q, g = _cbc_one(t, gamma)
     return TightCoefficients(q=q, c0=-g, P=t.DL, p=gamma * t.Ds + t.a0, gamma=gamma, r=r)
 
 
-def _radius_gradients(state: ImageState, radius_model: str) -> tuple[np.ndarray, np.ndarray]:
-    """``grad R_n`` (2,) and ``d(L_r V)/d(x_o, y_o)`` as a ``(2, 6)`` matrix ``JLr``.
+def _radius_gradients(ob: _Obstacle, radius_model: str) -> tuple[np.ndarray, np.ndarray]:
+    """Of obstacle ``ob``: ``grad R_n`` (2,) and ``d(L_r V)/d(x_o, y_o)`` as a ``(2, 6)`` matrix ``JLr``.
 
     Disc: ``grad R_n = 0`` and ``JLr = [[0, 0, 0, 0, -R/Z_o, 0], [0, 0, 0, R/Z_o, 0, 0]]``
     (``L_r`` is linear in ``s_o``). Cone: central differences of the
@@ -663,8 +891,8 @@ def _radius_gradients(state: ImageState, radius_model: str) -> tuple[np.ndarray,
         _CapReached: (private, handled by :func:`robust_coefficients`) when a difference
             point lies beyond :data:`CONE_RADIUS_CAP`.
     """
-    x_o, y_o = state.obstacle_center.tolist()  # Python floats: faster scalar maths
-    Z_o, R = state.obstacle_depth, state.obstacle_radius
+    x_o, y_o = ob.center.tolist()  # Python floats: faster scalar maths
+    Z_o, R = ob.depth, ob.radius
     if radius_model == "disc":
         JLr = np.zeros((2, 6))
         JLr[0, 4] = -R / Z_o
@@ -750,33 +978,54 @@ def robust_coefficients(
     For ``"cone"`` the derivatives of ``R_c`` and ``L_c`` are central differences and the
     remainder of the radius terms is not bounded (checked by Monte Carlo only).
 
+    With ``M > 1`` obstacles there is one constraint per (obstacle, feature) pair,
+    obstacle-major (row ``k m + i``), each with its own pair of discs: per-pair
+    probability ``>= sigma``.
+
     Returns:
-        :class:`NormSumCoefficients` with ``K = 5`` terms per feature, in the order
+        :class:`NormSumCoefficients` with ``K = 5`` terms per pair, in the order
         ``g_i, g_o, J_i, J_o, (wx, wy)``.
     """
     gamma = _check_gamma(gamma)
     r1 = _nonnegative("r1", r1)
     t = barrier_terms(state, radius_model, drift)
+    pts = state._points
+    m = state.num_features
+    # J(V) = d(L V)/d(x, y) at the features and the obstacle centres: rows 0-1 of a block
+    # are d(L V)/dx, rows 2-3 d(L V)/dy (one call for the m + M points).
+    dLdx, dLdy = interaction_matrix_gradients(pts[:, 0], pts[:, 1], state._point_depths)  # (m + M, 2, 6)
+    if type(t) is not StackedTerms:
+        return _robust_one(t, state._obstacles[0], dLdx, dLdy, m, gamma, r1, radius_model)
+    parts = [_robust_one(tk, ob, dLdx, dLdy, m + k, gamma, r1, radius_model)
+             for k, (tk, ob) in enumerate(zip(t.parts, state._obstacles, strict=True))]
+    return NormSumCoefficients(
+        q=np.concatenate([c.q for c in parts]), c0=np.concatenate([c.c0 for c in parts]),
+        M=np.concatenate([c.M for c in parts]), n=np.concatenate([c.n for c in parts]),
+        alpha=np.concatenate([c.alpha for c in parts]), eps=ROBUST_NORM_EPS,
+    )
+
+
+def _robust_one(t: BarrierTerms, ob: _Obstacle, dLdx: np.ndarray, dLdy: np.ndarray, o: int, gamma: float,
+                r1: float, radius_model: str) -> NormSumCoefficients:
+    """:func:`robust_coefficients` of one obstacle: ``t`` its terms, ``dLdx``/``dLdy`` the
+    gradients of ``L V`` at the features (rows ``:m``) and the obstacle centres (row ``o``
+    is this obstacle's)."""
     if t.radius_capped:  # the cap is a constant: its derivatives vanish
         gradR, JLr = np.zeros(2), np.zeros((2, 6))
     else:
         try:
-            gradR, JLr = _radius_gradients(state, radius_model)
+            gradR, JLr = _radius_gradients(ob, radius_model)
         except _CapReached:  # a difference point is beyond the cap: use the capped terms
             t = _capped_terms(t)
             gradR, JLr = np.zeros(2), np.zeros((2, 6))
-    q, g = _cbc_from_terms(t, gamma)
-    m = state.num_features
+    q, g = _cbc_one(t, gamma)
     Ds = t.Ds
-    pts = state._points
-    # J(V) = d(L V)/d(x, y) at the features and the obstacle centre: rows 0-1 of a block
-    # are d(L V)/dx, rows 2-3 d(L V)/dy (one call for the m + 1 points).
-    dLdx, dLdy = interaction_matrix_gradients(pts[:, 0], pts[:, 1], state._point_depths)  # (m + 1, 2, 6)
+    m = Ds.shape[0]
     M = np.zeros((m, 5, 4, 6))
     n = np.zeros((m, 5, 4))
-    M[:, 2, :2] = dLdx[:-1]
-    M[:, 2, 2:] = dLdy[:-1]
-    Jo_x, Jo_y = dLdx[-1], dLdy[-1]
+    M[:, 2, :2] = dLdx[:m]
+    M[:, 2, 2:] = dLdy[:m]
+    Jo_x, Jo_y = dLdx[o], dLdy[o]
     M[:, 3, :2] = Jo_x
     M[:, 3, 2:] = Jo_y
     # (wx, wy): the Hessians of L V depend on V through these two entries only
@@ -785,8 +1034,8 @@ def robust_coefficients(
     # K = J(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
     dsx, dsy = Ds[:, 0, None], Ds[:, 1, None]
     K_i = np.empty((m, 2, 6))  # (filled in place: np.stack costs more than the arithmetic here)
-    K_i[:, 0] = dsx * dLdx[:-1, 0] + dsy * dLdx[:-1, 1]
-    K_i[:, 1] = dsx * dLdy[:-1, 0] + dsy * dLdy[:-1, 1]
+    K_i[:, 0] = dsx * dLdx[:m, 0] + dsy * dLdx[:m, 1]
+    K_i[:, 1] = dsx * dLdy[:m, 0] + dsy * dLdy[:m, 1]
     K_o = np.empty((m, 2, 6))
     K_o[:, 0] = Ds @ Jo_x
     K_o[:, 1] = Ds @ Jo_y

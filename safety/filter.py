@@ -394,9 +394,15 @@ class SafetyFilter:
 
 def _state_magnitudes(state: ImageState) -> str:
     """The state's extreme values, for error messages."""
+    if state.num_obstacles == 1 and np.ndim(state.obstacle_center) == 1:
+        obstacles = (f"obstacle_depth = {state.obstacle_depth:.3g}, "
+                     f"obstacle_radius = {state.obstacle_radius:.3g}")
+    else:
+        Z_o, R = np.asarray(state.obstacle_depth), np.asarray(state.obstacle_radius)
+        obstacles = (f"{state.num_obstacles} obstacles, obstacle_depth in [{Z_o.min():.3g}, {Z_o.max():.3g}], "
+                     f"obstacle_radius in [{R.min():.3g}, {R.max():.3g}]")
     return (
         f"max |features| = {np.abs(state.features).max():.3g}, depths in [{state.depths.min():.3g}, "
-        f"{state.depths.max():.3g}], obstacle_depth = {state.obstacle_depth:.3g}, "
-        f"obstacle_radius = {state.obstacle_radius:.3g}, "
+        f"{state.depths.max():.3g}], {obstacles}, "
         f"max |obstacle_center| = {np.abs(state.obstacle_center).max():.3g}"
     )
