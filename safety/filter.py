@@ -11,7 +11,7 @@ exactly (:mod:`safety.solver`) and returns a frozen :class:`FilterResult`. The c
 come from :mod:`safety.barriers`:
 
 ========================  ===============================================================
-mode                      occlusion certificate per feature
+mode                      occlusion certificate per (obstacle, feature) pair
 ========================  ===============================================================
 ``"none"``                nothing: ``v_ref`` passes through (baseline behind the same API)
 ``"cbc"``                 exact-measurement CBC row ``G_i V >= g_i`` (paper, eq. for CBC)
@@ -22,6 +22,10 @@ mode                      occlusion certificate per feature
 ``"prcbc_robust"``        SOC constraint robust to both measurements' noise, including the
                           error of ``L``, ``L_r`` evaluated at the noisy measurement
 ========================  ===============================================================
+
+With ``M`` obstacles in the state every occlusion certificate is imposed once per
+(obstacle, feature) pair (``M m`` of them, obstacle-major: row ``k m + i``); the
+field-of-view rows depend on the features only and appear once.
 
 ``fov=True`` adds four linear field-of-view rows per feature (shifted by the noise quantile
 ``noise_std * Phi^-1(sigma)`` in the probabilistic modes); ``radius_model="cone"`` replaces
@@ -198,8 +202,8 @@ class SafetyFilter:
 
     Args:
         mode: one of :data:`FILTER_MODES`.
-        confidence: ``sigma`` in (0, 1), the per-feature, per-step probability of the
-            probabilistic modes (ignored by ``"cbc"`` and ``"none"``); the noise quantiles
+        confidence: ``sigma`` in (0, 1), the per-pair (obstacle, feature), per-step
+            probability of the probabilistic modes (ignored by ``"cbc"`` and ``"none"``); the noise quantiles
             it implies must be finite (``sigma`` too close to 1 is refused).
         gamma: class-K gain (1/s), in ``(0, GAMMA_MAX]``.
         noise_std: standard deviation of one normalized measurement (pixel std / f), the

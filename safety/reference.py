@@ -11,14 +11,21 @@ directly from its definition in :mod:`safety.barriers` as a disciplined convex p
   inf-convolution form of the negative Huber function);
 * ``prcbc_robust``: ``q V + c0 >= sum_k alpha_k ||(M_k V + n_k, eps)||``.
 
+Several obstacles: the reference never uses the stacked multi-obstacle code of
+:mod:`safety.barriers`. It splits the state into one single-obstacle state per obstacle
+(:func:`single_obstacle_states`), writes the pair constraints of each from the
+single-obstacle definitions, and lists them obstacle by obstacle (the pair (obstacle ``k``,
+feature ``i``) is the ``k m + i``-th constraint, the order the filter's rows claim).
+
 Two builds are offered: :func:`solve_rebuild` constructs a fresh problem each call (what
 typical research code does) and :class:`DPPProjector` builds a parametrised problem once
-per filter and feature count and only updates parameter values (cvxpy's DPP fast path);
+per filter, feature count and obstacle count and only updates parameter values (cvxpy's DPP fast path);
 it covers every mode, with or without FoV rows, either radius model and obstacle drift.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -91,6 +98,30 @@ def reference_fov_rows(filt: SafetyFilter, state: ImageState) -> tuple[np.ndarra
     return np.array(G), np.array(g)
 
 
+def single_obstacle_states(state: ImageState) -> list[ImageState]:
+    """One single-obstacle :class:`ImageState` per obstacle of ``state`` (scalar form),
+    in obstacle order; ``[state]`` itself for a single-obstacle state."""
+    if np.ndim(state.obstacle_center) == 1:
+        return [state]
+    drift = state.has_drift
+    return [
+        replace(
+            state,
+            obstacle_center=np.array(state.obstacle_center[k]),
+            obstacle_depth=float(state.obstacle_depth[k]),
+            obstacle_radius=float(state.obstacle_radius[k]),
+            obstacle_image_velocity=np.array(state.obstacle_image_velocity[k]) if drift else None,
+            obstacle_radius_rate=float(state.obstacle_radius_rate[k]) if drift else None,
+        )
+        for k in range(state.num_obstacles)
+    ]
+
+
+def _pairwise(fn, state: ImageState) -> list:
+    """``fn(single)`` for every single-obstacle state of ``state``, in obstacle order."""
+    return [fn(single) for single in single_obstacle_states(state)]
+
+
 def _cp():
     try:
         import cvxpy as cp
@@ -100,17 +131,30 @@ def _cp():
 
 
 def _rebuild_cbc(cp, V, filt: SafetyFilter, state: ImageState):
-    G, g = _cbc_from_terms(barrier_terms(state, filt.radius_model, filt.obstacle_drift), filt.gamma)
-    return [G @ V >= g]
+    cons = []
+    for single in single_obstacle_states(state):
+        G, g = _cbc_from_terms(barrier_terms(single, filt.radius_model, filt.obstacle_drift), filt.gamma)
+        cons.append(G @ V >= g)
+    return cons
 
 
 def _rebuild_prcbc(cp, V, filt: SafetyFilter, state: ImageState):
-    t = barrier_terms(state, filt.radius_model, filt.obstacle_drift)
-    _, b, c = _prcbc_from_terms(t, filt.gamma, filt.halfwidth)
-    return [cp.sum_squares(t.DL[i] @ V) / filt.gamma**2 + b[i] @ V + c[i] <= 0 for i in range(c.shape[0])]
+    cons = []
+    for single in single_obstacle_states(state):
+        t = barrier_terms(single, filt.radius_model, filt.obstacle_drift)
+        _, b, c = _prcbc_from_terms(t, filt.gamma, filt.halfwidth)
+        cons += [cp.sum_squares(t.DL[i] @ V) / filt.gamma**2 + b[i] @ V + c[i] <= 0 for i in range(c.shape[0])]
+    return cons
 
 
 def _rebuild_tight(cp, V, filt: SafetyFilter, state: ImageState):
+    cons = []
+    for single in single_obstacle_states(state):
+        cons += _rebuild_tight_one(cp, V, filt, single)
+    return cons
+
+
+def _rebuild_tight_one(cp, V, filt: SafetyFilter, state: ImageState):
     tc = tight_coefficients(state, filt.gamma, filt.tight_radius, filt.radius_model, filt.obstacle_drift)
     cons = []
     for i in range(tc.c0.shape[0]):
@@ -122,14 +166,15 @@ def _rebuild_tight(cp, V, filt: SafetyFilter, state: ImageState):
 
 
 def _rebuild_robust(cp, V, filt: SafetyFilter, state: ImageState):
-    rc = robust_coefficients(state, filt.gamma, filt.robust_radius, filt.radius_model, filt.obstacle_drift)
     cons = []
-    for i in range(rc.c0.shape[0]):
-        terms = [
-            rc.alpha[i, k] * cp.norm(cp.hstack([rc.M[i, k] @ V + rc.n[i, k], np.array([rc.eps])]))
-            for k in range(rc.alpha.shape[1])
-        ]
-        cons.append(rc.q[i] @ V + rc.c0[i] >= sum(terms))
+    for single in single_obstacle_states(state):
+        rc = robust_coefficients(single, filt.gamma, filt.robust_radius, filt.radius_model, filt.obstacle_drift)
+        for i in range(rc.c0.shape[0]):
+            terms = [
+                rc.alpha[i, k] * cp.norm(cp.hstack([rc.M[i, k] @ V + rc.n[i, k], np.array([rc.eps])]))
+                for k in range(rc.alpha.shape[1])
+            ]
+            cons.append(rc.q[i] @ V + rc.c0[i] >= sum(terms))
     return cons
 
 
@@ -163,12 +208,13 @@ def solve_rebuild(filt: SafetyFilter, state: ImageState, v_ref, solver_opts: dic
 
 
 class DPPProjector:
-    """A parametrised (DPP) cvxpy problem for one filter and feature count, built once.
+    """A parametrised (DPP) cvxpy problem for one filter, feature and obstacle count, built once.
 
     Every solved mode of :data:`safety.filter.FILTER_MODES` (``cbc``, ``prcbc``,
     ``prcbc_tight``, ``prcbc_robust``), with or without the field-of-view rows, either
     radius model and with or without obstacle drift. The problem's structure depends only
-    on the mode, ``fov`` and ``num_features``; the certificate data and ``v_ref`` are
+    on the mode, ``fov``, ``num_features`` and ``num_obstacles`` (one constraint per
+    (obstacle, feature) pair, obstacle-major); the certificate data and ``v_ref`` are
     :class:`cvxpy.Parameter` values set by :meth:`solve` (drift and the radius model only
     change those values). Written, like :func:`_constraints`, from the definitions in
     :mod:`safety.barriers`:
@@ -189,7 +235,8 @@ class DPPProjector:
       :func:`solve_rebuild`'s constant ``alpha`` times a norm.
     """
 
-    def __init__(self, filt: SafetyFilter, num_features: int, solver_opts: dict | None = None):
+    def __init__(self, filt: SafetyFilter, num_features: int, solver_opts: dict | None = None,
+                 num_obstacles: int = 1):
         cp = _cp()
         mode = filt.mode
         if mode not in _DPP_MODES:
@@ -197,13 +244,18 @@ class DPPProjector:
         m = int(num_features)
         if m < 1:
             raise ValueError(f"num_features must be >= 1, got {num_features!r}")
+        n_obs = int(num_obstacles)
+        if n_obs < 1:
+            raise ValueError(f"num_obstacles must be >= 1, got {num_obstacles!r}")
         self.cp = cp
         self.filt = filt
         self.num_features = m
+        self.num_obstacles = n_obs
+        self.num_pairs = n_obs * m
         self._form = _FORMS[MODES[mode].cvxpy_form]
         V = self.V = cp.Variable(6)
         self.v_ref = cp.Parameter(6)
-        cons = [V <= filt.v_max, V >= -filt.v_max] + self._form.dpp_build(self, cp, V, filt, m)
+        cons = [V <= filt.v_max, V >= -filt.v_max] + self._form.dpp_build(self, cp, V, filt, self.num_pairs)
         if filt.fov:
             self.G_fov = cp.Parameter((4 * m, 6))
             self.g_fov = cp.Parameter(4 * m)
@@ -215,8 +267,11 @@ class DPPProjector:
         """Write the certificate data of ``state`` and ``v_ref`` into the parameters."""
         f = self.filt
         m = self.num_features
-        if state.num_features != m:
-            raise ValueError(f"this DPPProjector was built for {m} features, the state has {state.num_features}")
+        if state.num_features != m or state.num_obstacles != self.num_obstacles:
+            raise ValueError(
+                f"this DPPProjector was built for {m} features and {self.num_obstacles} obstacles, the state has "
+                f"{state.num_features} and {state.num_obstacles}"
+            )
         self.v_ref.value = np.asarray(v_ref, float).reshape(6)
         self._form.dpp_set(self, f, state)
         if f.fov:
@@ -238,8 +293,9 @@ class DPPProjector:
 
 
 # ----------------------------------------------------------------------------- DPP forms
-# Each builds the mode's parametrised constraints on ``proj`` (a DPPProjector) and writes
-# their values; see the DPPProjector docstring for the forms.
+# Each builds the mode's parametrised constraints on ``proj`` (a DPPProjector), one per
+# (obstacle, feature) pair (``m`` below is the number of pairs), and writes their values
+# from the single-obstacle states, obstacle by obstacle; see the DPPProjector docstring.
 
 
 def _dpp_build_cbc(proj, cp, V, filt, m):
@@ -249,9 +305,9 @@ def _dpp_build_cbc(proj, cp, V, filt, m):
 
 
 def _dpp_set_cbc(proj, f, state):
-    G, g = _cbc_from_terms(barrier_terms(state, f.radius_model, f.obstacle_drift), f.gamma)
-    proj.G.value = G
-    proj.g.value = g
+    rows = _pairwise(lambda st: _cbc_from_terms(barrier_terms(st, f.radius_model, f.obstacle_drift), f.gamma), state)
+    proj.G.value = np.concatenate([r[0] for r in rows])
+    proj.g.value = np.concatenate([r[1] for r in rows])
 
 
 def _dpp_build_prcbc(proj, cp, V, filt, m):
@@ -262,12 +318,13 @@ def _dpp_build_prcbc(proj, cp, V, filt, m):
 
 
 def _dpp_set_prcbc(proj, f, state):
-    t = barrier_terms(state, f.radius_model, f.obstacle_drift)
-    _, b, c = _prcbc_from_terms(t, f.gamma, f.halfwidth)
-    for i in range(proj.num_features):
-        proj.P[i].value = t.DL[i] / f.gamma
-    proj.b.value = b
-    proj.c.value = c
+    terms = _pairwise(lambda st: barrier_terms(st, f.radius_model, f.obstacle_drift), state)
+    coeffs = [_prcbc_from_terms(t, f.gamma, f.halfwidth) for t in terms]
+    DL = np.concatenate([t.DL for t in terms])
+    for i in range(proj.num_pairs):
+        proj.P[i].value = DL[i] / f.gamma
+    proj.b.value = np.concatenate([c[1] for c in coeffs])
+    proj.c.value = np.concatenate([c[2] for c in coeffs])
 
 
 def _dpp_build_tight(proj, cp, V, filt, m):
@@ -288,12 +345,14 @@ def _dpp_build_tight(proj, cp, V, filt, m):
 
 
 def _dpp_set_tight(proj, f, state):
-    tc = tight_coefficients(state, f.gamma, f.tight_radius, f.radius_model, f.obstacle_drift)
-    for i in range(proj.num_features):
-        proj.P[i].value = tc.P[i]
-    proj.p.value = tc.p
-    proj.q.value = tc.q
-    proj.c0.value = tc.c0
+    tcs = _pairwise(lambda st: tight_coefficients(st, f.gamma, f.tight_radius, f.radius_model, f.obstacle_drift),
+                    state)
+    P = np.concatenate([tc.P for tc in tcs])
+    for i in range(proj.num_pairs):
+        proj.P[i].value = P[i]
+    proj.p.value = np.concatenate([tc.p for tc in tcs])
+    proj.q.value = np.concatenate([tc.q for tc in tcs])
+    proj.c0.value = np.concatenate([tc.c0 for tc in tcs])
 
 
 def _dpp_build_robust(proj, cp, V, filt, m):
@@ -314,18 +373,22 @@ def _dpp_build_robust(proj, cp, V, filt, m):
 
 
 def _dpp_set_robust(proj, f, state):
-    rc = robust_coefficients(state, f.gamma, f.robust_radius, f.radius_model, f.obstacle_drift)
-    if rc.alpha.shape[1] != _ROBUST_TERMS:
-        raise ValueError(f"expected {_ROBUST_TERMS} robust terms per feature, got {rc.alpha.shape[1]}")
-    if rc.eps != ROBUST_NORM_EPS:
-        raise ValueError(f"robust eps {rc.eps!r} differs from the {ROBUST_NORM_EPS!r} built in")
-    for i in range(proj.num_features):
+    rcs = _pairwise(lambda st: robust_coefficients(st, f.gamma, f.robust_radius, f.radius_model, f.obstacle_drift),
+                    state)
+    for rc in rcs:
+        if rc.alpha.shape[1] != _ROBUST_TERMS:
+            raise ValueError(f"expected {_ROBUST_TERMS} robust terms per feature, got {rc.alpha.shape[1]}")
+        if rc.eps != ROBUST_NORM_EPS:
+            raise ValueError(f"robust eps {rc.eps!r} differs from the {ROBUST_NORM_EPS!r} built in")
+    M = np.concatenate([rc.M for rc in rcs])
+    n = np.concatenate([rc.n for rc in rcs])
+    for i in range(proj.num_pairs):
         for k in range(_ROBUST_TERMS):
-            proj.M[i][k].value = rc.M[i, k]
-            proj.n[i][k].value = rc.n[i, k]
-    proj.alpha.value = rc.alpha  # cvxpy rejects a negative value (nonneg=True)
-    proj.q.value = rc.q
-    proj.c0.value = rc.c0
+            proj.M[i][k].value = M[i, k]
+            proj.n[i][k].value = n[i, k]
+    proj.alpha.value = np.concatenate([rc.alpha for rc in rcs])  # cvxpy rejects a negative value (nonneg=True)
+    proj.q.value = np.concatenate([rc.q for rc in rcs])
+    proj.c0.value = np.concatenate([rc.c0 for rc in rcs])
 
 
 class _Form(NamedTuple):

@@ -16,14 +16,21 @@ The wrapped env's ``unwrapped`` object must provide
     ``"twist_scale"`` ``(6,)`` (``twist = action * twist_scale``, m/s and rad/s) and
     ``"dt"`` (s, informative);
 
-``obstacle_image_drift() -> (sdot_o (2,), Rn_dot)``
-    only when ``obstacle_drift=True``: the image velocity of the obstacle centre and the
-    rate of ``R_n = R / Z_o`` caused by the obstacle's own motion;
+``obstacle_image_drifts() -> (sdot (M, 2), Rn_dot (M,))``
+    only when ``obstacle_drift=True``: for each obstacle slot the image velocity of its
+    centre and the rate of ``R_n = R / Z_o`` caused by the obstacle's own motion (zeros for
+    a slot that is behind the camera or absent). An env with one obstacle may provide
+    ``obstacle_image_drift() -> (sdot_o (2,), Rn_dot)`` instead; the wrapper uses
+    ``obstacle_image_drifts()`` when both exist;
 
-and its observations must be a ``Dict`` with ``features`` (8,) ``[x1, y1, ..., x4, y4]``
-(measured, normalized), ``feature_depths`` (4,), ``obstacle_center`` (2,) (measured),
-``obstacle_depth`` (1,) and ``obstacle_radius`` (1,) (``R_n``; the metric radius is
-``R_n * Z_o``). ``OcclusionIBVS-v0`` provides all of this; so can a real robot's driver.
+and its observations must be a ``Dict`` with, for ``n`` features and ``M`` obstacle slots
+(both read from the data), ``features`` (2n,) ``[x1, y1, ..., xn, yn]`` (measured,
+normalized), ``feature_depths`` (n,), ``obstacle_center`` (2M,) ``[x_1, y_1, ..., x_M,
+y_M]`` (measured), ``obstacle_depth`` (M,) and ``obstacle_radius`` (M,) (``R_n``; the
+metric radius is ``R_n * Z_o``). A slot with ``obstacle_depth <= 0`` or
+``obstacle_radius <= 0`` (behind the camera, or absent) is skipped. ``OcclusionIBVS-v0``
+(``n = 4``, ``M = 1``) and the other registered scenes provide all of this; so can a real
+robot's driver.
 """
 
 from __future__ import annotations
@@ -59,11 +66,12 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
     real robot has) and the env's camera constants, maps the clipped action to the twist
     ``V_ref = action * twist_scale``, calls :meth:`SafetyFilter.project`, and steps the
     env with ``twist / twist_scale`` (float32, clipped to ``[-1, 1]``). The twist bounds of
-    the filter are ``twist_scale``, i.e. the action box. If the obstacle is not in front
-    of the camera (``obstacle_depth <= 0`` or ``obstacle_radius <= 0``) there is nothing to
-    avoid, but with ``fov=True`` the action is still projected onto the field-of-view
-    certificates (they involve the features only, and must hold whether or not an
-    obstacle is visible); otherwise it passes unchanged.
+    the filter are ``twist_scale``, i.e. the action box. Every obstacle slot in front of the
+    camera (``obstacle_depth > 0`` and ``obstacle_radius > 0``) enters the state, with one
+    certificate per (obstacle, feature) pair; the others are skipped. If no obstacle is in
+    front there is nothing to avoid, but with ``fov=True`` the action is still projected
+    onto the field-of-view certificates (they involve the features only, and must hold
+    whether or not an obstacle is visible); otherwise it passes unchanged.
 
     ## Info
     ``info["safety"]``: the :class:`FilterResult` fields as a dict (``twist``,
@@ -88,7 +96,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       obstacle (docs/RESULTS.md), not the paper's: ``gamma=3``, field-of-view barriers on
       (``fov=True``), the conservative
       ``radius_model="cone"``, and ``obstacle_drift=None``, which uses the obstacle's image
-      drift whenever the env provides ``obstacle_image_drift()``. The paper-exact shield is
+      drift whenever the env provides ``obstacle_image_drifts()`` or
+      ``obstacle_image_drift()``. The paper-exact shield is
       ``fov=False, radius_model="disc", obstacle_drift=False``.
       Why ``gamma=3`` stays the default although it costs liveness: with the obstacle's
       drift in ``dh/dt``, a camera standing still already has ``dh/dt = -2 Ds^T sdot_o``,
@@ -132,10 +141,14 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         missing = [k for k in _CONTEXT_KEYS if k not in ctx]
         if missing:
             raise ConfigError(f"safety_context() lacks keys {missing}; got {sorted(ctx)}")
+        has_drift = hasattr(base, "obstacle_image_drifts") or hasattr(base, "obstacle_image_drift")
         if obstacle_drift is None:
-            obstacle_drift = hasattr(base, "obstacle_image_drift")
-        if obstacle_drift and not hasattr(base, "obstacle_image_drift"):
-            raise ConfigError(f"obstacle_drift=True but {type(base).__name__} has no obstacle_image_drift()")
+            obstacle_drift = has_drift
+        if obstacle_drift and not has_drift:
+            raise ConfigError(
+                f"obstacle_drift=True but {type(base).__name__} has neither obstacle_image_drifts() nor "
+                "obstacle_image_drift()"
+            )
         self.focal_px = float(ctx["focal_px"])
         px, py = (float(v) for v in ctx["principal_point"])
         width, height = (float(v) for v in ctx["image_size"])
@@ -171,28 +184,80 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         self._sum_correction = 0.0
 
     def image_state(self, obs) -> ImageState | None:
-        """The :class:`ImageState` of an observation, or None when no obstacle is in front."""
-        Z_o = float(np.asarray(obs["obstacle_depth"]).reshape(-1)[0])
-        R_n = float(np.asarray(obs["obstacle_radius"]).reshape(-1)[0])
-        if not (np.isfinite(Z_o) and np.isfinite(R_n)):  # NaN must not read as "no obstacle"
+        """The :class:`ImageState` of an observation, or None when no obstacle is in front.
+
+        The obstacle slots with ``obstacle_depth > 0`` and ``obstacle_radius > 0`` enter
+        the state; one slot gives the single-obstacle form (``(2,)`` centre, scalars),
+        several the array form with the slots in front only.
+
+        Raises:
+            InputError: if ``obstacle_center``, ``obstacle_depth`` and ``obstacle_radius``
+                disagree on the number of slots (``2M``, ``M``, ``M``), a depth or radius
+                is not finite, or the env's drifts have the wrong shape.
+        """
+        centers = np.asarray(obs["obstacle_center"], dtype=float).reshape(-1)
+        Z_o = np.asarray(obs["obstacle_depth"], dtype=float).reshape(-1)
+        R_n = np.asarray(obs["obstacle_radius"], dtype=float).reshape(-1)
+        M = Z_o.size
+        if M < 1 or R_n.size != M or centers.size != 2 * M:
+            raise InputError(
+                "observation obstacle fields disagree on the number of obstacle slots M: obstacle_center has "
+                f"{centers.size} entries (expected 2M), obstacle_depth {Z_o.size} (M), obstacle_radius {R_n.size} (M)"
+            )
+        if not (np.isfinite(Z_o).all() and np.isfinite(R_n).all()):  # NaN must not read as "no obstacle"
             raise InputError(f"observation has a non-finite obstacle_depth {Z_o!r} or obstacle_radius {R_n!r}")
-        if not (Z_o > 0.0 and R_n > 0.0):
+        present = (Z_o > 0.0) & (R_n > 0.0)
+        if not present.any():
             return None
         drift_v = drift_r = None
         if self.filter.obstacle_drift:
-            sdot, rdot = self.env.unwrapped.obstacle_image_drift()
-            drift_v, drift_r = np.asarray(sdot, dtype=float), float(rdot)
+            drift_v, drift_r = self._drifts(M)
+        features = np.asarray(obs["features"], dtype=float).reshape(-1, 2)
+        depths = np.asarray(obs["feature_depths"], dtype=float).reshape(-1)
+        if M == 1:  # the single-obstacle form, as for OcclusionIBVS-v0
+            z, r = float(Z_o[0]), float(R_n[0])
+            return ImageState(
+                features=features, depths=depths, obstacle_center=centers, obstacle_depth=z,
+                obstacle_radius=r * z, focal_px=self.focal_px, image_bounds=self.image_bounds,
+                obstacle_image_velocity=None if drift_v is None else drift_v[0],
+                obstacle_radius_rate=None if drift_r is None else float(drift_r[0]),
+            )
+        z = Z_o[present]
         return ImageState(
-            features=np.asarray(obs["features"], dtype=float).reshape(-1, 2),
-            depths=np.asarray(obs["feature_depths"], dtype=float).reshape(-1),
-            obstacle_center=np.asarray(obs["obstacle_center"], dtype=float).reshape(2),
-            obstacle_depth=Z_o,
-            obstacle_radius=R_n * Z_o,
-            focal_px=self.focal_px,
-            image_bounds=self.image_bounds,
-            obstacle_image_velocity=drift_v,
-            obstacle_radius_rate=drift_r,
+            features=features, depths=depths, obstacle_center=centers.reshape(M, 2)[present], obstacle_depth=z,
+            obstacle_radius=R_n[present] * z, focal_px=self.focal_px, image_bounds=self.image_bounds,
+            obstacle_image_velocity=None if drift_v is None else drift_v[present],
+            obstacle_radius_rate=None if drift_r is None else drift_r[present],
         )
+
+    def _drifts(self, M: int) -> tuple[np.ndarray, np.ndarray]:
+        """The env's obstacle drifts for ``M`` slots as ``(sdot (M, 2), rdot (M,))``.
+
+        Raises:
+            InputError: on drifts of the wrong shape, or an env with only the
+                single-obstacle ``obstacle_image_drift()`` and ``M > 1`` slots.
+        """
+        base = self.env.unwrapped
+        if hasattr(base, "obstacle_image_drifts"):
+            sdot, rdot = base.obstacle_image_drifts()
+            sdot = np.asarray(sdot, dtype=float)
+            rdot = np.asarray(rdot, dtype=float).reshape(-1)
+            if sdot.shape != (M, 2) or rdot.shape != (M,):
+                raise InputError(
+                    f"obstacle_image_drifts() must return ((M, 2), (M,)) = (({M}, 2), ({M},)) for the observation's "
+                    f"{M} obstacle slots, got {sdot.shape} and {rdot.shape}"
+                )
+            return sdot, rdot
+        if M != 1:
+            raise InputError(
+                f"the observation has {M} obstacle slots but {type(base).__name__} has only the single-obstacle "
+                "obstacle_image_drift(); provide obstacle_image_drifts()"
+            )
+        sdot, rdot = base.obstacle_image_drift()
+        sdot = np.asarray(sdot, dtype=float)
+        if sdot.shape != (2,):
+            raise InputError(f"obstacle_image_drift() must return a (2,) image velocity, got shape {sdot.shape}")
+        return sdot.reshape(1, 2), np.array([float(rdot)])
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed=None, options=None):
