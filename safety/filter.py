@@ -11,7 +11,7 @@ exactly (:mod:`safety.solver`) and returns a frozen :class:`FilterResult`. The c
 come from :mod:`safety.barriers`:
 
 ========================  ===============================================================
-mode                      occlusion certificate per feature
+mode                      occlusion certificate per (obstacle, feature) pair
 ========================  ===============================================================
 ``"none"``                nothing: ``v_ref`` passes through (baseline behind the same API)
 ``"cbc"``                 exact-measurement CBC row ``G_i V >= g_i`` (paper, eq. for CBC)
@@ -22,6 +22,10 @@ mode                      occlusion certificate per feature
 ``"prcbc_robust"``        SOC constraint robust to both measurements' noise, including the
                           error of ``L``, ``L_r`` evaluated at the noisy measurement
 ========================  ===============================================================
+
+With ``M`` obstacles in the state every occlusion certificate is imposed once per
+(obstacle, feature) pair (``M m`` of them, obstacle-major: row ``k m + i``); the
+field-of-view rows depend on the features only and appear once.
 
 ``fov=True`` adds four linear field-of-view rows per feature (shifted by the noise quantile
 ``noise_std * Phi^-1(sigma)`` in the probabilistic modes); ``radius_model="cone"`` replaces
@@ -198,8 +202,8 @@ class SafetyFilter:
 
     Args:
         mode: one of :data:`FILTER_MODES`.
-        confidence: ``sigma`` in (0, 1), the per-feature, per-step probability of the
-            probabilistic modes (ignored by ``"cbc"`` and ``"none"``); the noise quantiles
+        confidence: ``sigma`` in (0, 1), the per-pair (obstacle, feature), per-step
+            probability of the probabilistic modes (ignored by ``"cbc"`` and ``"none"``); the noise quantiles
             it implies must be finite (``sigma`` too close to 1 is refused).
         gamma: class-K gain (1/s), in ``(0, GAMMA_MAX]``.
         noise_std: standard deviation of one normalized measurement (pixel std / f), the
@@ -394,9 +398,15 @@ class SafetyFilter:
 
 def _state_magnitudes(state: ImageState) -> str:
     """The state's extreme values, for error messages."""
+    if state.num_obstacles == 1 and np.ndim(state.obstacle_center) == 1:
+        obstacles = (f"obstacle_depth = {state.obstacle_depth:.3g}, "
+                     f"obstacle_radius = {state.obstacle_radius:.3g}")
+    else:
+        Z_o, R = np.asarray(state.obstacle_depth), np.asarray(state.obstacle_radius)
+        obstacles = (f"{state.num_obstacles} obstacles, obstacle_depth in [{Z_o.min():.3g}, {Z_o.max():.3g}], "
+                     f"obstacle_radius in [{R.min():.3g}, {R.max():.3g}]")
     return (
         f"max |features| = {np.abs(state.features).max():.3g}, depths in [{state.depths.min():.3g}, "
-        f"{state.depths.max():.3g}], obstacle_depth = {state.obstacle_depth:.3g}, "
-        f"obstacle_radius = {state.obstacle_radius:.3g}, "
+        f"{state.depths.max():.3g}], {obstacles}, "
         f"max |obstacle_center| = {np.abs(state.obstacle_center).max():.3g}"
     )
