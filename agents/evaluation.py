@@ -28,8 +28,9 @@ on the true state):
 * ``intervention_rate``: fraction of steps where the shield changed the action;
   ``infeasible_steps``: steps where its problem was infeasible (a flagged least-violation
   twist was applied);
-* ``certificate_violation_rate``: over (step, feature) pairs with the obstacle in front,
-  the fraction where the shield's certificate, evaluated at the *true* state with the
+* ``certificate_violation_rate``: over (step, obstacle, feature) triples with that obstacle
+  in front (``cert_pairs`` counts them: ``n`` per present obstacle and step), the fraction
+  where the shield's certificate, evaluated at the *true* state with the
   shield's twist (:func:`true_certificate_rows`), is violated by more than
   :data:`CERTIFICATE_TOL` (whether the arm then executed that twist is reported apart, by
   ``info["twist_clamped"]``); ``_active``: the same over
@@ -58,7 +59,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from agents.base import FALLBACK_REASONS
+from agents.base import FALLBACK_REASONS, present_obstacles
 from occlusion_ibvs_env.config_tools import (
     ConfigError,
     check_field_types,
@@ -416,41 +417,98 @@ def true_certificate_rows(env, obs, info, shield_filter):
     """The shield's certificate rows ``G V >= g`` evaluated at the *true* state (or ``None``).
 
     Same barrier model as the shield (``gamma``, radius model, drift), but with the
-    noise-free features and obstacle centre from ``info`` and, for the drift, the
-    obstacle's true image motion. A row violated by the executed twist is a violation of
-    the chance constraint the PrCBC modes promise to keep with probability ``>= sigma``.
+    noise-free features and obstacle centres from ``info`` and, for the drift, each
+    obstacle's true image motion. One row per (present obstacle, feature) pair, stacked
+    obstacle-major like the shield's (row ``k m + i`` is the ``k``-th *present* obstacle and
+    feature ``i``); slots behind the camera or absent (:func:`agents.base.present_obstacles`)
+    have no rows, and with none present the result is ``None``. A row violated by the
+    executed twist is a violation of the chance constraint the PrCBC modes promise to keep
+    with probability ``>= sigma``.
     """
     from safety import ImageState, cbc_rows
 
-    Z_o = float(obs["obstacle_depth"][0])
-    R_n = float(obs["obstacle_radius"][0])
-    if not (Z_o > 0.0 and R_n > 0.0):
+    present = present_obstacles(obs)
+    if not present.any():
         return None
+    Z_o = np.asarray(obs["obstacle_depth"], float).reshape(-1)
+    R_n = np.asarray(obs["obstacle_radius"], float).reshape(-1)
+    centers = true_obstacle_centers(info, Z_o.size)
     drift_v = drift_r = None
     if shield_filter.obstacle_drift:
-        sdot, rdot = env.unwrapped.obstacle_image_drift()
-        drift_v, drift_r = np.asarray(sdot, float), float(rdot)
+        drift_v, drift_r = obstacle_drifts(env, Z_o.size)
+        drift_v, drift_r = drift_v[present], drift_r[present]
     state = ImageState(features=np.asarray(info["true_features"], float).reshape(-1, 2),
-                       depths=np.asarray(obs["feature_depths"], float), obstacle_center=np.asarray(
-                           info["true_obstacle_center"], float), obstacle_depth=Z_o, obstacle_radius=R_n * Z_o,
+                       depths=np.asarray(obs["feature_depths"], float), obstacle_center=centers[present],
+                       obstacle_depth=Z_o[present], obstacle_radius=R_n[present] * Z_o[present],
                        obstacle_image_velocity=drift_v, obstacle_radius_rate=drift_r)
     return cbc_rows(state, shield_filter.gamma, shield_filter.radius_model, drift=shield_filter.obstacle_drift)
 
 
+def true_obstacle_centers(info, n_obstacles: int) -> np.ndarray:
+    """``(M, 2)`` true obstacle centres from ``info`` (``true_obstacle_centers``, or the
+    one-obstacle ``true_obstacle_center`` of an env that predates it).
+
+    Raises:
+        ValueError: if ``info`` holds another number of centres than ``n_obstacles``.
+    """
+    if "true_obstacle_centers" in info:
+        centers = np.asarray(info["true_obstacle_centers"], float).reshape(-1, 2)
+    else:
+        centers = np.asarray(info["true_obstacle_center"], float).reshape(1, 2)
+    if centers.shape[0] != n_obstacles:
+        raise ValueError(f"info holds {centers.shape[0]} true obstacle centres but the observation has "
+                         f"{n_obstacles} obstacle slots")
+    return centers
+
+
+def obstacle_drifts(env, n_obstacles: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(sdot (M, 2), rdot (M,))``: ``env.unwrapped.obstacle_image_drifts()``, or the
+    one-obstacle ``obstacle_image_drift()`` of an env that has only that.
+
+    Raises:
+        ValueError: if the env reports another number of slots than ``n_obstacles``.
+    """
+    unwrapped = env.unwrapped
+    if hasattr(unwrapped, "obstacle_image_drifts"):
+        sdot, rdot = unwrapped.obstacle_image_drifts()
+    else:
+        sdot, rdot = unwrapped.obstacle_image_drift()
+    sdot = np.asarray(sdot, float).reshape(-1, 2)
+    rdot = np.asarray(rdot, float).reshape(-1)
+    if sdot.shape[0] != n_obstacles or rdot.size != n_obstacles:
+        raise ValueError(f"the env's obstacle drift has {sdot.shape[0]} velocities and {rdot.size} radius rates "
+                         f"but the observation has {n_obstacles} obstacle slots")
+    return sdot, rdot
+
+
 def _trace_row(env, obs, info) -> dict:
+    """One step of the recorded trace; ``M`` obstacle slots (absent: centre (10, 10), radius 0).
+
+    Keys: ``true_features`` (2n,), ``features`` (2n,), ``desired_features`` (2n,),
+    ``obstacle_center`` (M, 2) true centres, ``obstacle_radius`` (M,) ``R / Z_o``,
+    ``obstacle_depth`` (M,), ``min_distance_px``, ``feature_error_px``, ``occluded`` (n,)
+    (by any sphere) and ``occluded_pairs`` (n, M).
+    """
+    depth = np.asarray(obs["obstacle_depth"], float).reshape(-1)
+    occluded = np.asarray(info["occluded"], bool).copy()
+    pairs = info.get("occluded_pairs")
+    pairs = occluded[:, None].copy() if pairs is None else np.asarray(pairs, bool).reshape(occluded.size, -1).copy()
     return {
         "true_features": np.asarray(info["true_features"], float).copy(),
         "features": np.asarray(obs["features"], float).copy(),
         "desired_features": np.asarray(obs["desired_features"], float).copy(),
-        "obstacle_center": np.asarray(info["true_obstacle_center"], float),
-        "obstacle_radius": float(obs["obstacle_radius"][0]),
+        "obstacle_center": true_obstacle_centers(info, depth.size).copy(),
+        "obstacle_radius": np.asarray(obs["obstacle_radius"], float).reshape(-1).copy(),
+        "obstacle_depth": depth.copy(),
         "min_distance_px": float(info["min_distance_px"]),
         "feature_error_px": float(info["feature_error_px"]),
-        "occluded": np.asarray(info["occluded"], bool).copy(),
+        "occluded": occluded,
+        "occluded_pairs": pairs,
     }
 
 
 def _stack_trace(rows: list[dict]) -> dict[str, np.ndarray]:
+    """The trace rows stacked along a leading step axis (``obstacle_center`` (T, M, 2), ...)."""
     return {k: np.asarray([r[k] for r in rows]) for k in rows[0]}
 
 

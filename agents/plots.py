@@ -1,8 +1,9 @@
 """Paper-style figures (matplotlib, ``Agg`` backend): Fig. 2-4 equivalents.
 
-* :func:`plot_episode` -- image-plane trajectories at an early step, at the closest
-  approach of the obstacle and at the end, with the obstacle circle and a legend for the
-  start (red squares) and desired (blue squares) features; the minimum feature-obstacle
+* :func:`plot_episode` -- image-plane trajectories of the ``n`` features at an early step,
+  at the closest approach of an obstacle and at the end, with the circle of every obstacle
+  in front of the camera and a legend for the start (red squares) and desired (blue
+  squares) features; the minimum feature-obstacle
   distance ``Dis`` against time in seconds (``t = step * dt``) with the zero safety line;
   the feature error against time.
 * :func:`plot_trials` -- the multi-trial summary of ``Dis`` (mean and spread per trial),
@@ -22,30 +23,61 @@ import numpy as np  # noqa: E402
 COLORS = ("tab:red", "tab:green", "tab:purple", "tab:orange")
 
 
+def feature_color(i: int, n: int) -> str | tuple:
+    """Colour of feature ``i`` of ``n``: the paper's four colours for ``n <= 4``, else ``tab10``/``tab20``."""
+    if n <= len(COLORS):
+        return COLORS[i]
+    return plt.get_cmap("tab10" if n <= 10 else "tab20")(i % (10 if n <= 10 else 20))
+
+
 def _pixels(s: np.ndarray, ctx: dict) -> np.ndarray:
     return s * ctx["focal_px"] + np.asarray(ctx["principal_point"])
 
 
-def plot_image_plane(ax, trace: dict, ctx: dict, step: int, title: str = "") -> None:
-    """Feature trajectories up to ``step`` in pixels, with the obstacle disc at ``step``.
+def trace_obstacles(trace: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(centres (T, M, 2), radii (T, M))`` of a trace; a one-obstacle trace written before
+    issue 12 (``(T, 2)`` and ``(T,)``) reads as ``M = 1``."""
+    T = len(trace["feature_error_px"])
+    centers = np.asarray(trace["obstacle_center"], float).reshape(T, -1, 2)
+    radii = np.asarray(trace["obstacle_radius"], float).reshape(T, -1)
+    if radii.shape[1] != centers.shape[1]:
+        raise ValueError(f"trace has {centers.shape[1]} obstacle centres but {radii.shape[1]} radii per step")
+    return centers, radii
 
-    Red squares: the features at the start; blue squares: the desired features (legend).
+
+def plot_image_plane(ax, trace: dict, ctx: dict, step: int, title: str = "") -> None:
+    """Feature trajectories up to ``step`` in pixels, with every obstacle's disc at ``step``.
+
+    Red squares: the features at the start; blue squares: the desired features (legend);
+    a black cross: a feature occluded (3-D) at ``step``. An obstacle slot with radius
+    ``<= 0`` at ``step`` (behind the camera or absent) is not drawn; each drawn disc is
+    labelled with its slot number.
     """
-    step = int(min(step, len(trace["feature_error_px"]) - 1))
+    T = len(trace["feature_error_px"])
+    step = int(min(step, T - 1))
     f = ctx["focal_px"]
-    q = _pixels(trace["true_features"].reshape(len(trace["true_features"]), 4, 2), ctx)
-    qd = _pixels(trace["desired_features"][0].reshape(4, 2), ctx)
+    n = np.asarray(trace["true_features"]).shape[1] // 2
+    q = _pixels(np.asarray(trace["true_features"]).reshape(T, n, 2), ctx)
+    qd = _pixels(np.asarray(trace["desired_features"][0]).reshape(n, 2), ctx)
     w, h = ctx["image_size"]
-    for i in range(4):
-        ax.plot(q[: step + 1, i, 0], q[: step + 1, i, 1], color=COLORS[i], lw=1.2)
-        ax.plot(*q[0, i], "s", mfc="none", mec="red", ms=9, label="start" if i == 0 else None)
-        ax.plot(*qd[i], "s", mfc="none", mec="blue", ms=9, label="desired" if i == 0 else None)
-        ax.annotate(str(i + 1), q[step, i], color=COLORS[i], fontsize=11, weight="bold",
+    for i in range(n):
+        color = feature_color(i, n)
+        ax.plot(q[: step + 1, i, 0], q[: step + 1, i, 1], color=color, lw=1.2)
+        ax.plot(*q[0, i], "s", mfc="none", mec="red", ms=9 if n <= 4 else 6, label="start" if i == 0 else None)
+        ax.plot(*qd[i], "s", mfc="none", mec="blue", ms=9 if n <= 4 else 6, label="desired" if i == 0 else None)
+        ax.annotate(str(i + 1), q[step, i], color=color, fontsize=11 if n <= 4 else 8, weight="bold",
                     xytext=(4, 4), textcoords="offset points")
         if trace["occluded"][step, i]:
             ax.plot(*q[step, i], "x", color="k", ms=10, mew=2)
-    c = _pixels(trace["obstacle_center"][step], ctx)
-    ax.add_patch(plt.Circle(c, f * trace["obstacle_radius"][step], fill=False, color="k", lw=2))
+    centers, radii = trace_obstacles(trace)
+    M = centers.shape[1]
+    for o in range(M):
+        if not (radii[step, o] > 0.0):
+            continue
+        c = _pixels(centers[step, o], ctx)
+        ax.add_patch(plt.Circle(c, f * radii[step, o], fill=False, color="k", lw=2))
+        if M > 1:
+            ax.annotate(f"o{o + 1}", c, color="k", fontsize=8, ha="center", va="center")
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.set_aspect("equal")
@@ -99,15 +131,16 @@ def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    e = (trace["true_features"] - trace["desired_features"]).reshape(T, 4, 2) * ctx["focal_px"]
-    for i in range(4):
-        ax.plot(t, e[:, i, 0], color=COLORS[i], lw=1, label=f"u{i + 1}")
-        ax.plot(t, e[:, i, 1], color=COLORS[i], lw=1, ls="--", label=f"v{i + 1}")
+    n = np.asarray(trace["true_features"]).shape[1] // 2
+    e = (np.asarray(trace["true_features"]) - np.asarray(trace["desired_features"])).reshape(T, n, 2) * ctx["focal_px"]
+    for i in range(n):
+        ax.plot(t, e[:, i, 0], color=feature_color(i, n), lw=1, label=f"u{i + 1}")
+        ax.plot(t, e[:, i, 1], color=feature_color(i, n), lw=1, ls="--", label=f"v{i + 1}")
     ax.axhline(0.0, color="k", lw=0.5)
     ax.set_xlabel(time_label)
     ax.set_ylabel("feature error (px)")
     ax.set_title(title)
-    ax.legend(fontsize=7, ncol=4)
+    ax.legend(fontsize=7 if n <= 4 else 5, ncol=4 if n <= 4 else 6)
     fig.tight_layout()
     paths.append(out / "feature_error.png")
     fig.savefig(paths[-1], dpi=90)

@@ -139,6 +139,15 @@ def test_first_rows_are_the_shields_stacked_cbc_rows(radius_model):
     np.testing.assert_allclose(qp.C[:rows, :6], (G * TWIST_SCALE) * scale[:, None], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(qp.l[:rows], g * scale, rtol=1e-9, atol=1e-12)
     assert np.all(qp.C[:rows, 6 : 6 * N] == 0.0)  # k = 0 depends on u(0) only
+    # the shield's own multi-obstacle state stacks them the same way (obstacle-major)
+    from safety import ImageState, cbc_rows
+
+    state = ImageState(features=d["features"].reshape(9, 2), depths=d["feature_depths"],
+                       obstacle_center=d["obstacle_center"].reshape(3, 2), obstacle_depth=d["obstacle_depth"],
+                       obstacle_radius=d["obstacle_radius"] * d["obstacle_depth"])
+    G_multi, g_multi = cbc_rows(state, gamma, radius_model)
+    np.testing.assert_allclose(G_multi, G, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(g_multi, g, rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.parametrize("linearization", ["frozen", "relinearize"])
