@@ -248,7 +248,12 @@ def make_env(cfg: EvalConfig, render_mode: str | None = None):
 
 
 def make_controller(cfg: EvalConfig, env):
-    """The controller named by ``cfg.controller``, built for ``env``."""
+    """The controller named by ``cfg.controller``, built for ``env``.
+
+    Raises:
+        agents.policy.ObservationSpaceError: (a :class:`agents.errors.UserError`) for a PPO
+            model trained on another observation layout than ``env``'s.
+    """
     kind, _, path = cfg.controller.partition(":")
     if kind == "ibvs":
         from agents.ibvs import IBVSController
@@ -260,7 +265,9 @@ def make_controller(cfg: EvalConfig, env):
         return MPCController.from_env(env, **cfg.controller_params)
     from agents.policy import load_policy
 
-    return load_policy(path, **cfg.controller_params)
+    policy = load_policy(path, **cfg.controller_params)
+    policy.check_observation_space(env.observation_space)  # another n or M: ObservationSpaceError, a UserError
+    return policy
 
 
 def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, Any]:

@@ -23,6 +23,14 @@ could execute code on ``evaluate.py --controller ppo:PATH``. What loading reads:
 
 The legacy pickled statistics (``<stem>_vecnormalize.pkl``, a pickled ``VecNormalize``) and
 plain ``PPO.load`` are used only with ``trust_pickle=True`` (``evaluate.py --trust-pickle``).
+
+A network is trained for one observation layout (``n`` features, ``M`` obstacle slots). A
+model used on an env or an observation of another layout (the shipped 4-feature,
+1-obstacle model on ``OcclusionIBVS-Multi-v0``'s 9 features and 3 spheres) raises
+:class:`ObservationSpaceError`, a :class:`agents.errors.UserError` that names both layouts,
+at :meth:`PPOPolicy.check_observation_space` (``make_controller`` calls it with the env's
+space) or at the first :meth:`PPOPolicy.predict`, never a broadcasting error deep in the
+normalizer or torch; a benchmark can catch it and mark that cell "n/a".
 """
 
 from __future__ import annotations
@@ -39,7 +47,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from agents.errors import ModelFileError
+from agents.errors import ModelFileError, UserError
 
 NORMALIZER_SUFFIX = "_vecnormalize.npz"
 LEGACY_NORMALIZER_SUFFIX = "_vecnormalize.pkl"
@@ -47,6 +55,52 @@ POLICY_SUFFIX = "_policy.yaml"
 #: Serialized ``data`` entries of a PPO zip that only hold rollout state; loaded as ``None``.
 TRANSIENT_ENTRIES = ("_last_obs", "_last_episode_starts", "_last_original_obs", "ep_info_buffer",
                      "ep_success_buffer", "env")
+
+
+class ObservationSpaceError(UserError):
+    """A PPO model is used on observations of another layout than it was trained on.
+
+    The message names the model's and the env's (or observation's) key -> shape maps and,
+    where they follow the env's layout, the numbers of features and obstacle slots.
+    """
+
+
+def observation_shapes(space_or_obs, batched: bool = False) -> dict[str, tuple[int, ...]]:
+    """Key -> shape of a ``Dict`` space or of an observation dict (``batched``: drop the
+    leading environment axis of every array)."""
+    items = space_or_obs.spaces.items() if hasattr(space_or_obs, "spaces") else space_or_obs.items()
+    out = {}
+    for k, v in items:
+        shape = tuple(int(d) for d in (v.shape if hasattr(v, "shape") and not isinstance(v, (list, tuple))
+                                       else np.shape(v)))
+        out[str(k)] = shape[1:] if batched else shape
+    return out
+
+
+def describe_layout(shapes: dict[str, tuple[int, ...]]) -> str:
+    """``"{features: (8,), ...} (4 features, 1 obstacle slot)"``: shapes, then ``n`` and ``M``
+    when the keys are the env's."""
+    text = "{" + ", ".join(f"{k}: {shapes[k]}" for k in sorted(shapes)) + "}"
+    if "features" in shapes and "obstacle_depth" in shapes:
+        n = int(np.prod(shapes["features"])) // 2
+        m = int(np.prod(shapes["obstacle_depth"]))
+        text += f" ({n} feature{'s' * (n != 1)}, {m} obstacle slot{'s' * (m != 1)})"
+    return text
+
+
+def check_layout(model_shapes: dict, given_shapes: dict, what: str, model_name: str = "the PPO model") -> None:
+    """Raise :class:`ObservationSpaceError` unless ``given_shapes`` equals ``model_shapes``.
+
+    Args:
+        model_shapes, given_shapes: key -> shape maps (:func:`observation_shapes`).
+        what: what ``given_shapes`` describes (``"this env"``, ``"the observation"``).
+        model_name: how the message names the model.
+    """
+    if model_shapes != given_shapes:
+        raise ObservationSpaceError(
+            f"{model_name} was trained on observations {describe_layout(model_shapes)}, but {what} gives "
+            f"{describe_layout(given_shapes)}; a network cannot be used on another number of features or "
+            "obstacles (train one for this scene)")
 
 
 @dataclass(frozen=True)
@@ -241,11 +295,31 @@ class PPOPolicy:
         residual_scale: scale of the network's action in residual mode.
     """
 
-    def __init__(self, model, normalizer=None, residual_base=None, residual_scale: float = 1.0):
+    def __init__(self, model, normalizer=None, residual_base=None, residual_scale: float = 1.0,
+                 name: str = "the PPO model"):
         self.model = model
         self.normalizer = normalizer
         self.residual_base = residual_base
         self.residual_scale = float(residual_scale)
+        self.name = name
+        space = getattr(model, "observation_space", None)
+        self.observation_shapes = observation_shapes(space) if hasattr(space, "spaces") else None
+
+    def check_observation_space(self, observation_space) -> None:
+        """Raise :class:`ObservationSpaceError` if ``observation_space`` (an env's ``Dict``
+        space) has another layout than the model's (module docstring)."""
+        if self.observation_shapes is not None:
+            check_layout(self.observation_shapes, observation_shapes(observation_space), "this env", self.name)
+
+    def _check_observation(self, obs) -> None:
+        if self.observation_shapes is None or not isinstance(obs, dict):
+            return
+        given = observation_shapes(obs)
+        if given == self.observation_shapes:
+            return
+        batched = observation_shapes(obs, batched=True)
+        if batched != self.observation_shapes:
+            check_layout(self.observation_shapes, given, "the observation", self.name)
 
     def reset(self):
         if self.residual_base is not None and hasattr(self.residual_base, "reset"):
@@ -257,6 +331,12 @@ class PPOPolicy:
         return self.normalizer.normalize_obs({k: np.asarray(v, dtype=np.float32) for k, v in obs.items()})
 
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
+        """stable-baselines3's ``predict`` (the residual base added in residual mode).
+
+        Raises:
+            ObservationSpaceError: if ``obs`` has another layout than the model's.
+        """
+        self._check_observation(obs)
         action, state = self.model.predict(self._normalize(obs), state=state, episode_start=episode_start,
                                            deterministic=deterministic)
         if self.residual_base is not None:
@@ -320,7 +400,7 @@ def load_policy(path: str | Path, device: str = "cpu", trust_pickle: bool = Fals
             raise ModelFileError(f"{str(settings)!r} sets residual: true but lacks twist_scale")
         residual_base = IBVSController(twist_scale=meta["twist_scale"], **meta.get("ibvs_params", {}))
         scale = float(meta.get("residual_scale", 1.0))
-    return PPOPolicy(model, normalizer, residual_base, scale)
+    return PPOPolicy(model, normalizer, residual_base, scale, name=f"PPO model {str(path)!r}")
 
 
 def _read_settings(settings: Path) -> dict:
