@@ -184,7 +184,7 @@ def unpack_observation(obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
         arr = np.asarray(obs[key], dtype=float).reshape(-1)
         if arr.size != size:
             raise ObservationError(f"observation {key!r} must have {size} values for {n_coords // 2} features and "
-                                   f"{n_obst} obstacle slots, got shape {np.shape(obs[key])}")
+                                   f"{n_obst} obstacle slot{'s' * (n_obst != 1)}, got shape {np.shape(obs[key])}")
         if not np.all(np.isfinite(arr)):
             raise ObservationError(f"observation {key!r} is not finite: {arr}")
         out[key] = arr
