@@ -131,3 +131,174 @@ def test_mpc_runs_on_nine_features_and_three_obstacle_slots():
     assert run_closed_loop(ctrl, scene, 200, tol=1e-3) is not None
     assert ctrl.n_fallbacks == 0
     assert ctrl.last_solution.max_slack < 1e-12  # spheres off to the side: no certificate needs its slack
+
+
+# ----------------------------------------------------------------------------- evaluation, per step
+def _shield_rows_per_obstacle(features, depths, centers, Z, Rn, gamma, model, drift=None):
+    """One single-obstacle ImageState per obstacle, rows stacked obstacle-major."""
+    from safety import ImageState, cbc_rows
+
+    Gs, gs = [], []
+    for o in range(len(Z)):
+        kw = {} if drift is None else dict(obstacle_image_velocity=drift[0][o], obstacle_radius_rate=float(drift[1][o]))
+        state = ImageState(features=features, depths=depths, obstacle_center=centers[o], obstacle_depth=float(Z[o]),
+                           obstacle_radius=float(Rn[o] * Z[o]), **kw)
+        G, g = cbc_rows(state, gamma, model, drift=drift is not None)
+        Gs.append(G)
+        gs.append(g)
+    return np.vstack(Gs), np.concatenate(gs)
+
+
+@pytest.mark.parametrize("drift", [False, True])
+@pytest.mark.parametrize("model", ["disc", "cone"])
+def test_true_certificate_rows_stack_every_present_pair_at_the_true_state(model, drift):
+    from agents.evaluation import true_certificate_rows
+
+    scene = nine_by_three(front=(True, False, True))
+    obs = scene.obs()
+    noisy = dict(obs, obstacle_center=obs["obstacle_center"] + np.float32(0.01),
+                 features=obs["features"] + np.float32(0.005))
+    true_centers = obs["obstacle_center"].reshape(3, 2).astype(float)
+    info = {"true_features": scene.features(), "true_obstacle_centers": true_centers,
+            "true_obstacle_center": tuple(true_centers[0])}
+    sdot = np.array([[0.1, -0.2], [0.0, 0.0], [-0.05, 0.3]])
+    rdot = np.array([0.01, 0.0, -0.02])
+    env = SimpleNamespace(unwrapped=SimpleNamespace(obstacle_image_drifts=lambda: (sdot, rdot)))
+    filt = SimpleNamespace(gamma=1.4, radius_model=model, obstacle_drift=drift)
+    G, g = true_certificate_rows(env, noisy, info, filt)
+    assert G.shape == (18, 6) and g.shape == (18,)  # 2 present obstacles x 9 features
+    keep = [0, 2]
+    Z, Rn = obs["obstacle_depth"].astype(float), obs["obstacle_radius"].astype(float)
+    G_ref, g_ref = _shield_rows_per_obstacle(scene.features().reshape(9, 2), obs["feature_depths"].astype(float),
+                                             true_centers[keep], Z[keep], Rn[keep], 1.4, model,
+                                             (sdot[keep], rdot[keep]) if drift else None)
+    np.testing.assert_allclose(G, G_ref, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-12, atol=1e-14)
+    # the measured centres would give other rows: the truth is used
+    G_meas, _ = _shield_rows_per_obstacle(scene.features().reshape(9, 2), obs["feature_depths"].astype(float),
+                                          noisy["obstacle_center"].reshape(3, 2)[keep].astype(float), Z[keep],
+                                          Rn[keep], 1.4, model, None)
+    assert np.max(np.abs(G_meas - G)) > 1e-3
+    # nothing in front: no rows
+    none = dict(obs, obstacle_depth=np.zeros(3, np.float32), obstacle_radius=np.zeros(3, np.float32))
+    assert true_certificate_rows(env, none, info, filt) is None
+    with pytest.raises(ValueError, match="2 true obstacle centres but the observation has 3"):
+        true_certificate_rows(env, obs, dict(info, true_obstacle_centers=true_centers[:2]), filt)
+
+
+def test_true_certificate_rows_of_a_one_obstacle_env_are_the_scalar_state_rows():
+    """An env with only the one-obstacle API (obstacle_image_drift, true_obstacle_center) gives
+    exactly the rows of the scalar single-obstacle ImageState (the code before issue 12)."""
+    from safety import ImageState, cbc_rows
+
+    from agents.evaluation import true_certificate_rows
+
+    scene = nine_by_three()
+    obs = scene.obs()
+    one = dict(obs, obstacle_center=obs["obstacle_center"][:2], obstacle_depth=obs["obstacle_depth"][:1],
+               obstacle_radius=obs["obstacle_radius"][:1])
+    info = {"true_features": scene.features(),
+            "true_obstacle_center": tuple(float(v) for v in obs["obstacle_center"][:2])}
+    env = SimpleNamespace(unwrapped=SimpleNamespace(obstacle_image_drift=lambda: (np.array([0.1, 0.2]), 0.03)))
+    filt = SimpleNamespace(gamma=2.0, radius_model="disc", obstacle_drift=True)
+    G, g = true_certificate_rows(env, one, info, filt)
+    Z_o, R_n = float(one["obstacle_depth"][0]), float(one["obstacle_radius"][0])
+    state = ImageState(features=np.asarray(info["true_features"], float).reshape(-1, 2),
+                       depths=np.asarray(one["feature_depths"], float),
+                       obstacle_center=np.asarray(info["true_obstacle_center"], float), obstacle_depth=Z_o,
+                       obstacle_radius=R_n * Z_o, obstacle_image_velocity=np.array([0.1, 0.2]),
+                       obstacle_radius_rate=0.03)
+    G_old, g_old = cbc_rows(state, 2.0, "disc", drift=True)
+    np.testing.assert_array_equal(G, G_old)
+    np.testing.assert_array_equal(g, g_old)
+
+
+def _multi_episode(monkeypatch, controller: str, params: dict, steps: int):
+    """run_episode on OcclusionIBVS-Multi-v0 behind the prcbc shield (make_env patched to the scene)."""
+    import gymnasium as gym
+
+    import agents.evaluation as ev
+    import occlusion_ibvs_env  # noqa: F401
+    from safety import PrCBCSafetyWrapper
+
+    def make_env(cfg, render_mode=None):
+        env = gym.make("OcclusionIBVS-Multi-v0", max_steps=cfg.max_steps)
+        return PrCBCSafetyWrapper(env, mode=cfg.shield, **cfg.shield_params)
+
+    monkeypatch.setattr(ev, "make_env", make_env)
+    cfg = ev.EvalConfig(episodes=1, controller=controller, controller_params=params, shield="prcbc",
+                        env_config=None, max_steps=steps)
+    return ev.run_episode(cfg, 0, record=True)
+
+
+@pytest.mark.parametrize("controller,params", [("ibvs", {}), ("mpc", {"occlusion_constraints": True})],
+                         ids=["ibvs", "mpc-cbf"])
+def test_episode_on_the_multi_scene_counts_every_pair(monkeypatch, controller, params):
+    """End to end: 9 features, 3 spheres, shielded. The trace holds every obstacle; the
+    certificate pairs are 9 per present obstacle and step; occlusion and Dis are the env's."""
+    steps = 12
+    out = _multi_episode(monkeypatch, controller, params, steps)
+    row, tr = out["row"], out["trace"]
+    T = row["steps"]
+    assert T == steps and row["fallbacks"] == 0
+    assert tr["true_features"].shape == (T + 1, 18) and tr["occluded"].shape == (T + 1, 9)
+    assert tr["obstacle_center"].shape == (T + 1, 3, 2) and tr["obstacle_radius"].shape == (T + 1, 3)
+    assert tr["occluded_pairs"].shape == (T + 1, 9, 3)
+    np.testing.assert_array_equal(tr["occluded"], tr["occluded_pairs"].any(axis=2))
+    present = (tr["obstacle_depth"] > 0) & (tr["obstacle_radius"] > 0)
+    assert present[:T].sum() > 0
+    assert row["cert_pairs"] == 9 * int(present[:T].sum())  # the certificate uses the obs before each step
+    assert 0 <= row["cert_violations"] <= row["cert_pairs"]
+    assert row["occluded_steps"] == int(tr["occluded"][1:].any(axis=1).sum())
+    dis = tr["min_distance_px"][1:]
+    assert row["dis_min_px"] == pytest.approx(float(dis[np.isfinite(dis)].min()))
+
+
+# ----------------------------------------------------------------------------- plots
+def _synthetic_trace(T=6, n=9, M=3):
+    rng = np.random.default_rng(0)
+    s = rng.uniform(-0.2, 0.2, (T, 2 * n))
+    centers = rng.uniform(-0.2, 0.2, (T, M, 2))
+    radii = np.full((T, M), 0.03)
+    radii[:, 1] = 0.0  # slot 1 absent
+    centers[:, 1] = 10.0
+    occ = np.zeros((T, n), bool)
+    occ[2, 4] = True
+    return {"true_features": s, "features": s, "desired_features": np.repeat(s[-1:], T, axis=0),
+            "obstacle_center": centers, "obstacle_radius": radii, "obstacle_depth": np.where(radii > 0, 0.5, 0.0),
+            "min_distance_px": np.linspace(50, 5, T), "feature_error_px": np.linspace(30, 1, T), "occluded": occ,
+            "occluded_pairs": np.repeat(occ[:, :, None], M, axis=2)}
+
+
+CTX = {"focal_px": 800.0, "principal_point": (320.0, 240.0), "image_size": (640, 480)}
+
+
+def test_image_plane_draws_nine_features_and_every_present_circle():
+    import matplotlib.pyplot as plt
+
+    from agents.plots import plot_image_plane
+
+    tr = _synthetic_trace()
+    fig, ax = plt.subplots()
+    plot_image_plane(ax, tr, CTX, 3)
+    circles = [p for p in ax.patches if isinstance(p, plt.Circle)]
+    assert len(circles) == 2  # slots 0 and 2; the absent slot 1 is not drawn
+    np.testing.assert_allclose([tuple(map(float, c.center)) for c in circles],
+                               [tuple(tr["obstacle_center"][3, o] * 800.0 + (320.0, 240.0)) for o in (0, 2)])
+    np.testing.assert_allclose([c.radius for c in circles], [24.0, 24.0])
+    assert len(ax.lines) == 9 * 3  # per feature: trajectory, start square, desired square
+    plt.close(fig)
+    # a one-obstacle trace of the old layout ((T, 2) centres, (T,) radii) still reads
+    old = dict(tr, obstacle_center=tr["obstacle_center"][:, 0], obstacle_radius=tr["obstacle_radius"][:, 0])
+    fig, ax = plt.subplots()
+    plot_image_plane(ax, old, CTX, 3)
+    assert len([p for p in ax.patches if isinstance(p, plt.Circle)]) == 1
+    plt.close(fig)
+
+
+def test_plot_episode_writes_the_three_figures_for_nine_features(tmp_path):
+    from agents.plots import plot_episode
+
+    paths = plot_episode(_synthetic_trace(), tmp_path, CTX, early_step=2, title="9x3", dt=0.02)
+    assert [p.name for p in paths] == ["trajectories.png", "min_distance.png", "feature_error.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)
