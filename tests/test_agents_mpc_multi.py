@@ -247,17 +247,18 @@ def test_no_present_obstacle_gives_the_unconstrained_plan():
     np.testing.assert_allclose(cbf.plan, free.plan, atol=1e-5)
 
 
-@pytest.mark.parametrize("linearization", ["frozen", pytest.param("relinearize", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("linearization", ["frozen", "relinearize"])
 def test_mpc_cbf_keeps_nine_features_clear_of_three_spheres(linearization):
     """The unconstrained MPC passes behind all three spheres (3-D line of sight); MPC-CBF keeps
-    every (sphere, feature) barrier positive, never occludes, and still converges."""
+    every (sphere, feature) barrier positive, never occludes, and still converges (horizon 6
+    to keep the test short: 162 occlusion rows per QP)."""
     results = {}
     for occ in (False, True):
         scene = crossing_spheres_scene()
         assert np.min(scene.pair_barriers()) > 0 and not scene.occluded_pairs().any()
-        ctrl = MPCController(TWIST_SCALE, DT, linearization=linearization, occlusion_constraints=occ)
+        ctrl = MPCController(TWIST_SCALE, DT, horizon=6, linearization=linearization, occlusion_constraints=occ)
         h_min, occluded = np.full(3, np.inf), np.zeros(3, bool)
-        for _ in range(150):
+        for _ in range(100):
             scene.step(ctrl.act(scene.obs()) * TWIST_SCALE, DT)
             h_min = np.minimum(h_min, scene.pair_barriers().min(axis=1))
             occluded |= scene.occluded_pairs().any(axis=0)
