@@ -455,63 +455,73 @@ class MPCController(Controller):
         """
         return (obs["obstacle_depth"] > _MIN_OBSTACLE_DEPTH) & (obs["obstacle_radius"] > 0.0)
 
-    def nominal(self, obs: dict[str, np.ndarray], plan: np.ndarray) -> _Nominal:
+    def nominal(self, obs: dict[str, np.ndarray], plan: np.ndarray, with_obstacles: bool = True) -> _Nominal:
         """Predict features, obstacle images and radii under ``plan`` ``(N, 6)`` (normalized).
 
         Every present obstacle (:meth:`present_obstacles`) is predicted as a static sphere;
         an absent slot keeps its observed centre with zero radius and zero rows.
+        ``with_obstacles=False`` (the MPC without occlusion rows) predicts the features only
+        and reads every slot as absent.
         """
         N = self.horizon
         V = plan * self.twist_scale
-        s0 = obs["features"].reshape(-1, 2)
-        n = s0.shape[0]
+        n = obs["features"].size // 2
         M = obs["obstacle_depth"].size
-        present = self.present_obstacles(obs)
+        present = self.present_obstacles(obs) if with_obstacles else np.zeros(M, bool)
         act = np.flatnonzero(present)
-        Z = obs["feature_depths"].copy()
+        P = act.size
         so_all = obs["obstacle_center"].reshape(M, 2)
-        so = so_all[act].copy()  # (P, 2) present obstacles only
-        Zo = obs["obstacle_depth"][act].copy()
-        R_metric = np.abs(obs["obstacle_radius"][act]) * Zo
-        s_traj = np.empty((N + 1, n, 2))
-        so_traj = np.broadcast_to(so_all, (N + 1, M, 2)).copy()
-        rn_traj = np.zeros((N + 1, M))
-        Ls = np.empty((N, 2 * n, 6))
-        Los = np.zeros((N, M, 2, 6))
-        Lrs = np.zeros((N, M, 6))
-        s = s0.copy()
-        rn, Lr = self._radii_and_rows(so, Zo, R_metric)
-        L = interaction_matrix_stack(s, Z)
-        Lo = point_interaction_matrix(so[:, 0], so[:, 1], Zo).reshape(-1, 2, 6)
+        # One state of n + P image points: the features, then the present obstacle centres
+        # (static points too), so that every interaction matrix, depth rate and step below
+        # is one call for all of them.
+        if P:
+            pts = np.concatenate([obs["features"], so_all[act].reshape(-1)]).reshape(n + P, 2)
+            depths = np.concatenate([obs["feature_depths"], obs["obstacle_depth"][act]])
+        else:
+            pts, depths = obs["features"].reshape(n, 2), obs["feature_depths"].copy()
+        R_metric = np.abs(obs["obstacle_radius"][act]) * depths[n:]
+        rn, Lr = self._radii_and_rows(pts[n:], depths[n:], R_metric)
+        Lall = interaction_matrix_stack(pts, depths)  # (2 (n + P), 6)
         if self.linearization == "frozen":
             # Linear prediction with frozen matrices: cumulative sums, no loop over k.
             zero = np.zeros((1, 6))
             cum = self.dt * np.cumsum(np.vstack([zero, V]), axis=0)  # (N+1, 6)
-            s_traj = s0[None] + (cum @ L.T).reshape(N + 1, n, 2)
-            for p, o in enumerate(act):  # one obstacle at a time: the 1-obstacle arithmetic, bit for bit
-                so_traj[:, o] = so[p][None] + cum @ Lo[p].T
-                rn_traj[:, o] = rn[p] + cum @ Lr[p]
-                Los[:, o], Lrs[:, o] = Lo[p], Lr[p]
-            return _Nominal(s_traj, so_traj, rn_traj, np.broadcast_to(L, (N,) + L.shape), Los, Lrs, present)
+            traj = pts[None] + (cum @ Lall.T).reshape(N + 1, n + P, 2)
+            rn_p = np.empty((N + 1, P))
+            for p in range(P):
+                rn_p[:, p] = rn[p] + cum @ Lr[p]
+            L, Lo = Lall[: 2 * n], Lall[2 * n :].reshape(P, 2, 6)
+            return self._scatter(N, M, act, traj[:, :n], so_all, traj[:, n:], rn_p,
+                                 np.broadcast_to(L, (N,) + L.shape), np.broadcast_to(Lo, (N, P, 2, 6)),
+                                 np.broadcast_to(Lr, (N, P, 6)))
+        traj = np.empty((N + 1, n + P, 2))
+        rn_p = np.empty((N + 1, P))
+        Ls, Lr_p = np.empty((N, 2 * (n + P), 6)), np.empty((N, P, 6))
         for k in range(N):
             if k > 0:
-                # Features and obstacle centres in one call: rows 0..2n-1 features, then obstacles.
-                Lall = point_interaction_matrix(
-                    np.concatenate([s[:, 0], so[:, 0]]), np.concatenate([s[:, 1], so[:, 1]]), np.concatenate([Z, Zo])
-                ).reshape(-1, 6)
-                L, Lo = Lall[: 2 * n], Lall[2 * n :].reshape(-1, 2, 6)
-                rn, Lr = self._radii_and_rows(so, Zo, R_metric)
-            s_traj[k], so_traj[k, act], rn_traj[k, act] = s, so, rn
-            Ls[k], Los[k, act], Lrs[k, act] = L, Lo, Lr
+                Lall = point_interaction_matrix(pts[:, 0], pts[:, 1], depths).reshape(-1, 6)
+                rn, Lr = self._radii_and_rows(pts[n:], depths[n:], R_metric)
+            traj[k], rn_p[k], Ls[k], Lr_p[k] = pts, rn, Lall, Lr
             v = V[k]
-            Z_dot = depth_rate(s[:, 0], s[:, 1], Z, v)
-            Zo_dot = depth_rate(so[:, 0], so[:, 1], Zo, v)
-            s = s + self.dt * (L @ v).reshape(n, 2)
-            so = so + self.dt * np.array([Lo[p] @ v for p in range(act.size)]).reshape(-1, 2)
-            Z = np.maximum(Z + self.dt * Z_dot, _MIN_PREDICTED_DEPTH)
-            Zo = np.maximum(Zo + self.dt * Zo_dot, _MIN_PREDICTED_DEPTH)
-        rn, _ = self._radii_and_rows(so, Zo, R_metric)
-        s_traj[N], so_traj[N, act], rn_traj[N, act] = s, so, rn
+            Z_dot = depth_rate(pts[:, 0], pts[:, 1], depths, v)
+            pts = pts + self.dt * (Lall @ v).reshape(n + P, 2)
+            depths = np.maximum(depths + self.dt * Z_dot, _MIN_PREDICTED_DEPTH)
+        rn, _ = self._radii_and_rows(pts[n:], depths[n:], R_metric)
+        traj[N], rn_p[N] = pts, rn
+        return self._scatter(N, M, act, traj[:, :n], so_all, traj[:, n:], rn_p, Ls[:, : 2 * n],
+                             Ls[:, 2 * n :].reshape(N, P, 2, 6), Lr_p)
+
+    @staticmethod
+    def _scatter(N, M, act, s_traj, so_all, so_p, rn_p, Ls, Lo_p, Lr_p) -> _Nominal:
+        """The :class:`_Nominal` over all ``M`` slots from the present slots' predictions."""
+        present = np.zeros(M, bool)
+        present[act] = True
+        if act.size == M:
+            return _Nominal(s_traj, so_p, rn_p, Ls, Lo_p, Lr_p, present)
+        so_traj = np.broadcast_to(so_all, (N + 1, M, 2)).copy()
+        rn_traj, Los, Lrs = np.zeros((N + 1, M)), np.zeros((N, M, 2, 6)), np.zeros((N, M, 6))
+        if act.size:
+            so_traj[:, act], rn_traj[:, act], Los[:, act], Lrs[:, act] = so_p, rn_p, Lo_p, Lr_p
         return _Nominal(s_traj, so_traj, rn_traj, Ls, Los, Lrs, present)
 
     def _radii_and_rows(self, so: np.ndarray, Zo: np.ndarray, R_metric: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -533,7 +543,7 @@ class MPCController(Controller):
         n = m2 // 2
         Qbar = self._qbar(m2)
         plan = np.zeros((N, 6)) if nominal_plan is None else np.asarray(nominal_plan, float)
-        nom = self.nominal(obs, plan)
+        nom = self.nominal(obs, plan, with_obstacles=self.occlusion_constraints)
         e0 = obs["features"] - obs["desired_features"]
         cols = self.dt * nom.L @ self._D  # (N, 2n, 6): effect of u(j) on e(k+1), k >= j
         B = np.where(self._tril[:, :, None, None], cols[None], 0.0).transpose(0, 2, 1, 3).reshape(N * m2, N * 6)
@@ -554,13 +564,17 @@ class MPCController(Controller):
             C_u, lower = np.zeros((n_xi, n_u)), np.full(n_xi, -_SLACK_UPPER)
             return self._with_slack(H, g, C_u, lower, nom.L)
         # Pair-indexed arrays (N, M n, ...): for M = 1 exactly the 1-obstacle arrays.
-        ds = (nom.s[:N, None] - nom.so[:N, :, None, :]).reshape(N, n_pairs, 2)  # nominal Ds_{o,i}(k)
-        rn = np.repeat(nom.rn[:N], n, axis=1)  # (N, M n)
-        h = np.einsum("kia,kia->ki", ds, ds) - rn**2  # (N, M n)
-        DL = (nom.L.reshape(N, 1, n, 2, 6) - nom.Lo[:, :, None]).reshape(N, n_pairs, 2, 6)  # (N_j, M n, 2, 6)
-        Lr = np.repeat(nom.Lr, n, axis=1)  # (N_j, M n, 6)
+        rn = nom.rn[:N]  # (N, M)
+        if M == 1:  # the same numbers, with cheaper broadcasting
+            ds = nom.s[:N] - nom.so[:N, 0, None, :]
+            DL = nom.L.reshape(N, n, 2, 6) - nom.Lo[:, 0, None]
+        else:
+            ds = (nom.s[:N, None] - nom.so[:N, :, None, :]).reshape(N, n_pairs, 2)  # nominal Ds_{o,i}(k)
+            DL = (nom.L.reshape(N, 1, n, 2, 6) - nom.Lo[:, :, None]).reshape(N, n_pairs, 2, 6)  # (N_j, M n, 2, 6)
+        h = np.einsum("kia,kia->ki", ds, ds) - np.repeat(rn**2, n, axis=1)  # (N, M n)
         # G_p(k, j) = 2 Ds_p(k)^T (L_i(j) - L_o(j)) - 2 R_n,o(k) L_r,o(j), shape (k, j, p, 6)
-        G = 2.0 * np.einsum("kia,jiac->kjic", ds, DL) - 2.0 * rn[:, None, :, None] * Lr[None, :, :, :]
+        G = (2.0 * np.einsum("kia,jiac->kjic", ds, DL).reshape(N, N, M, n, 6)
+             - 2.0 * rn[:, None, :, None, None] * nom.Lr[None, :, :, None, :]).reshape(N, N, n_pairs, 6)
         GD = G @ self._D
         # Row (k, p): G(k,k,p) D u(k) + gamma dt sum_{j<k} G(k,j,p) D u(j)
         coef = np.where(self._strict[:, :, None, None], gamma * dt * GD, 0.0)
