@@ -302,3 +302,42 @@ def test_plot_episode_writes_the_three_figures_for_nine_features(tmp_path):
     paths = plot_episode(_synthetic_trace(), tmp_path, CTX, early_step=2, title="9x3", dt=0.02)
     assert [p.name for p in paths] == ["trajectories.png", "min_distance.png", "feature_error.png"]
     assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_mpc_first_rows_match_the_wrappers_state_on_the_multi_scene():
+    """On real OcclusionIBVS-Multi-v0 observations (noisy, float32, three spheres in front),
+    the MPC-CBF's k = 0 rows are the CBC rows of the shield wrapper's own ImageState, pair by
+    pair: both modules read the same slots as present and stack them the same way."""
+    import gymnasium as gym
+
+    import occlusion_ibvs_env  # noqa: F401
+    from safety import PrCBCSafetyWrapper, cbc_rows
+
+    env = PrCBCSafetyWrapper(gym.make("OcclusionIBVS-Multi-v0"), mode="cbc", obstacle_drift=False)
+    try:
+        obs, _ = env.reset(seed=3)
+        ibvs = IBVSController.from_env(env)
+        mpc = MPCController.from_env(env, occlusion_constraints=True, cbf_gamma=env.filter.gamma,
+                                     radius_model=env.filter.radius_model)
+        ts = np.asarray(env.unwrapped.twist_scale, float)
+        checked = 0
+        for _ in range(6):
+            d = unpack_observation(obs)
+            state = env.image_state(obs)
+            qp = mpc.build_qp(d)
+            M, n = d["obstacle_depth"].size, 9
+            C0 = qp.C[: M * n, :6].reshape(M, n, 6)
+            l0 = qp.l[: M * n].reshape(M, n)
+            present = present_obstacles(obs)
+            assert state is not None and state.num_obstacles == present.sum()
+            G, g = cbc_rows(state, env.filter.gamma, env.filter.radius_model)
+            G_s, g_s = G * ts, g
+            scale = 1.0 / np.maximum(np.linalg.norm(G_s, axis=1), 1.0)
+            np.testing.assert_allclose(C0[present].reshape(-1, 6), G_s * scale[:, None], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(l0[present].reshape(-1), g_s * scale, rtol=1e-9, atol=1e-12)
+            assert np.all(C0[~present] == 0.0) and np.all(l0[~present] <= -1e19)
+            checked += int(present.sum())
+            obs, *_ = env.step(ibvs.act(obs))
+        assert checked >= 6
+    finally:
+        env.close()
