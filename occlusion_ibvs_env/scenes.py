@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ibvs_geometry import segment_sphere_occluded
 from occlusion_ibvs_env.config import EnvConfig, ObstacleConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import OcclusionIBVSEnv
@@ -65,21 +66,23 @@ class PassScene(OcclusionIBVSEnv):
 class BlockScene(OcclusionIBVSEnv):
     """``OcclusionIBVS-Block-v0``: a parked sphere on the approach's lines of sight.
 
-    A static sphere (``R = 0.015``, position jittered by ``+-5 mm``) sits on the line of
-    sight of the top-right corner of a camera halfway along the straight approach, about
-    4 cm in front of the goal camera and clear of the goal's own lines of sight (goal
-    pose free of occlusion, so held success is possible). A controller that drives
-    straight to the goal loses that corner on the way; one that avoids occlusion must go
-    around. 10 s (500 steps).
+    A static sphere (``R = 0.015``, position jittered by ``+-3 mm`` per axis) sits between
+    the lines of sight of the top-right target corner seen from the start and from the
+    goal, about 1 cm clear of each (nominal poses), 2.4 cm ahead of the goal camera along
+    its optical axis. Neither the start nor the goal pose is occluded (so held success is
+    possible), but a controller that drives straight to the goal sweeps that corner's
+    line of sight through the sphere on the way (measured with plain IBVS: occluded in
+    20 of 20 seeds, held success in 20 of 20); one that avoids occlusion must go around.
+    10 s (500 steps).
     """
 
     scene_overrides: dict[str, Any] = {
         "obstacle_radius": 0.015,
-        "obstacle_start": (0.70, -0.186, 0.671),
-        "obstacle_end": (0.70, -0.186, 0.671),
+        "obstacle_start": (0.68, -0.18, 0.667),
+        "obstacle_end": (0.68, -0.18, 0.667),
         "obstacle_speed": 0.0,
         "obstacle_motion": "static",
-        "obstacle_start_jitter": 0.005,
+        "obstacle_start_jitter": 0.003,
         "obstacle_speed_jitter": 0.0,
         "max_steps": 500,
     }
@@ -128,10 +131,11 @@ class MultiScene(OcclusionIBVSEnv):
 class RandomScene(OcclusionIBVSEnv):
     """``OcclusionIBVS-Random-v0``: target, start, obstacle count, sizes, speeds and paths drawn per episode.
 
-    **Fixed per instance** (the spaces must be): the feature grid, drawn once at
-    construction from ``scene_seed`` (constructor argument, default 0) among
-    :data:`RANDOM_GRIDS` = 2x2, 2x3, 3x3 (``n`` = 4, 6, 9; a ``target_grid`` or
-    ``target_points`` override wins), and ``M = 3`` obstacle slots.
+    **Fixed per instance** (the spaces must be): the feature grid, chosen at construction
+    by the constructor argument ``scene_seed`` (integer ``>= 0``, default 0):
+    ``RANDOM_GRIDS[scene_seed % 3]`` with ``RANDOM_GRIDS`` = 2x2, 2x3, 3x3 (``n`` = 4, 6,
+    9; so ``gym.make("OcclusionIBVS-Random-v0", scene_seed=2)`` has 9 features; a
+    ``target_grid`` or ``target_points`` override wins), and ``M = 3`` obstacle slots.
 
     **Drawn at every reset from ``self.np_random``** (seeded by ``reset(seed=...)``), in
     this order:
@@ -149,8 +153,9 @@ class RandomScene(OcclusionIBVSEnv):
       line of sight to a random feature point, at ``U(0.35, 0.75)`` of the way from
       the goal camera; a direction uniform on the circle perpendicular to that line of
       sight; it reaches the crossing point after ``U(0.5, 6)`` s, and a pingpong sphere
-      turns ``U(0.05, 0.25)`` m beyond it. Redrawn (at most 100 times) while it would hold
-      the start or goal camera centre (clearance ``R + 5 cm``).
+      turns ``U(0.05, 0.25)`` m beyond it. Redrawn (at most 100 times) while its path
+      comes within ``R + 5 cm`` of the start or goal camera centre, or it occludes a
+      feature from the start pose at ``t = 0``.
 
     The config's single ``obstacle_*`` fields and its ``obstacles`` list are not used for
     the episode's spheres (they are drawn); its ``max_steps`` etc. are.
@@ -169,7 +174,7 @@ class RandomScene(OcclusionIBVSEnv):
             raise ConfigError(f"scene_seed = {scene_seed!r} is invalid: must be an integer >= 0",
                               field="scene_seed")
         self.scene_seed = int(scene_seed)
-        grid = self.RANDOM_GRIDS[int(np.random.default_rng(self.scene_seed).integers(len(self.RANDOM_GRIDS)))]
+        grid = self.RANDOM_GRIDS[self.scene_seed % len(self.RANDOM_GRIDS)]
         if "target_grid" not in overrides and "target_points" not in overrides:
             overrides = {**overrides, "target_grid": grid}
         super().__init__(config, render_mode, render_view, **overrides)
@@ -231,7 +236,8 @@ class RandomScene(OcclusionIBVSEnv):
                 start = cross - direction * speed * t_cross
                 end = cross + direction * beyond
                 clear = radius + 0.05
-                if _segment_clear(start, end, c_goal, clear) and _segment_clear(start, end, c_start, clear):
+                if (_segment_clear(start, end, c_goal, clear) and _segment_clear(start, end, c_start, clear)
+                        and not segment_sphere_occluded(self.target_world - c_start, start - c_start, radius).any()):
                     break
             configs.append(ObstacleConfig(radius=radius, start=tuple(start), end=tuple(end), speed=speed,
                                           motion=motion))

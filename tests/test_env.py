@@ -19,7 +19,7 @@ def make(**kw):
 
 
 def ibvs_action(env, obs, gain=1.0):
-    s = obs["features"].reshape(4, 2)
+    s = obs["features"].reshape(-1, 2)
     L = interaction_matrix_stack(s, obs["feature_depths"])
     V = -gain * np.linalg.pinv(L) @ (obs["features"] - obs["desired_features"])
     a = env.unwrapped.twist_to_action(V)

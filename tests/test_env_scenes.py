@@ -21,7 +21,7 @@ SHAPES = {
     "OcclusionIBVS-Block-v0": (4, 1),
     "OcclusionIBVS-Fast-v0": (4, 1),
     "OcclusionIBVS-Multi-v0": (9, 3),
-    "OcclusionIBVS-Random-v0": (9, 3),  # scene_seed 0 draws the 3x3 grid
+    "OcclusionIBVS-Random-v0": (4, 3),  # scene_seed 0: the 2x2 grid
 }
 YAML = {"OcclusionIBVS-Pass-v0": "pass", "OcclusionIBVS-Block-v0": "block", "OcclusionIBVS-Fast-v0": "fast",
         "OcclusionIBVS-Multi-v0": "multi", "OcclusionIBVS-Random-v0": "random"}
@@ -100,3 +100,83 @@ def test_v0_rollouts_are_bit_identical_to_main_before_issue_12():
             sdot, rdot = env.obstacle_image_drift()
             assert sdot.tolist() + [rdot] == rec["drift"][t]
         env.close()
+
+
+def _goal_pose_occlusion(sid, seed):
+    """Steps at which the goal pose (held still, exact measurements) has an occluded feature."""
+    env = gym.make(sid, noise_std_px=0.0).unwrapped
+    goal = list(env.config.desired_joint_angles_deg)
+    env.reset(seed=seed, options={"initial_joint_angles_deg": goal})
+    steps = []
+    for t in range(env.config.max_steps):
+        _, _, term, _, info = env.step(np.zeros(6, np.float32))
+        assert not term, info["failure"]
+        if info["occluded"].any():
+            steps.append(t)
+    return steps, env.config.max_steps
+
+
+def test_pass_scene_crosses_the_goal_lines_of_sight_once_and_leaves_the_goal_free():
+    """Pass: the goal pose is occluded during the crossing for most seeds (here: all of 12), only
+    inside one window that ends before 7 s, and free over the last 100 steps for every seed."""
+    crossed = 0
+    for seed in range(12):
+        steps, total = _goal_pose_occlusion("OcclusionIBVS-Pass-v0", seed)
+        crossed += bool(steps)
+        assert not steps or max(steps) < 350  # gone after 7 s of 15
+        assert all(t < total - 100 for t in steps)
+    assert crossed >= 10
+
+
+def test_block_scene_goal_and_start_are_free_and_the_sphere_is_static():
+    for seed in range(8):
+        steps, _ = _goal_pose_occlusion("OcclusionIBVS-Block-v0", seed)
+        assert steps == []
+        env = gym.make("OcclusionIBVS-Block-v0").unwrapped
+        _, info = env.reset(seed=seed)
+        assert not info["occluded"].any()
+        p0 = env.obstacle.position.copy()
+        env.step(np.ones(6, np.float32) * 0.2)
+        np.testing.assert_array_equal(env.obstacle.position, p0)
+
+
+def test_fast_and_multi_scenes_are_what_their_docstrings_say():
+    fast = gym.make("OcclusionIBVS-Fast-v0").unwrapped
+    speeds = []
+    for seed in range(20):
+        fast.reset(seed=seed)
+        speeds.append(fast.obstacle.speed)
+    assert 3 * 0.05 <= min(speeds) and max(speeds) <= 5 * 0.05
+    multi = gym.make("OcclusionIBVS-Multi-v0").unwrapped
+    assert multi.n_features == 9 and multi.n_obstacles == 3
+    assert len({o.radius for o in multi.obstacles}) == 3
+
+
+def _plain_ibvs_runs(sid, seeds):
+    from ibvs_geometry import interaction_matrix_stack
+
+    occluded, held = 0, 0
+    for seed in range(seeds):
+        env = gym.make(sid).unwrapped
+        obs, _ = env.reset(seed=seed)
+        hit, errs = False, []
+        for _ in range(env.config.max_steps):
+            s = obs["features"].reshape(-1, 2)
+            L = interaction_matrix_stack(s, obs["feature_depths"])
+            a = env.twist_to_action(-np.linalg.pinv(L) @ (obs["features"] - obs["desired_features"]))
+            obs, _, term, _, info = env.step(a / max(1.0, float(np.abs(a).max())))
+            hit |= bool(info["occluded"].any())
+            errs.append(info["feature_error_px"])
+            assert not term, info["failure"]
+        occluded += hit
+        held += max(errs[-50:]) <= 5.0
+    return occluded, held
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sid", ["OcclusionIBVS-Pass-v0", "OcclusionIBVS-Block-v0"])
+def test_plain_ibvs_is_occluded_on_the_way_and_can_still_hold_the_goal(sid):
+    """Unshielded IBVS: the scene's obstacle occludes its approach (or the goal) in most seeds, and
+    held success stays possible once it has gone (Pass) / around it (Block). Measured: 10/10, 10/10."""
+    occluded, held = _plain_ibvs_runs(sid, 10)
+    assert occluded >= 8 and held >= 8
