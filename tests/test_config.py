@@ -261,3 +261,70 @@ def test_checker_on_mixed_tuples_and_optionals():
         _Typed(maybe=1)
     with pytest.raises(ConfigError, match=r"_Typed.many = 'abc' is invalid: must be a list of numbers, got str"):
         _Typed(many="abc")
+
+
+# ---------------------------------------------------------------------- n features, M obstacles (issue 12)
+def test_obstacles_list_from_a_file_is_typed_and_round_trips(tmp_path):
+    from occlusion_ibvs_env import ObstacleConfig
+
+    p = _write(tmp_path, "target_grid: [2, 3]\nobstacles:\n"
+                         "  - {radius: 0.02, start: [0.9, 0.0, 0.6], end: [0.9, -0.2, 0.6], speed: 1}\n"
+                         "  - {radius: 0.03, start: [1.0, 0.0, 0.6], motion: static, end: [1.0, 0.0, 0.6]}\n")
+    cfg = EnvConfig.from_yaml(p)
+    assert cfg.target_grid == (2, 3)
+    assert cfg.obstacles[0] == ObstacleConfig(radius=0.02, start=(0.9, 0.0, 0.6), end=(0.9, -0.2, 0.6), speed=1.0)
+    assert type(cfg.obstacles[0].speed) is float and cfg.obstacles[1].motion == "static"
+    assert cfg.obstacle_configs == cfg.obstacles
+    assert EnvConfig.from_dict(cfg.to_dict()) == cfg
+    assert EnvConfig().obstacle_configs == (ObstacleConfig(start_jitter=0.03, speed_jitter=0.2),)
+
+
+BAD_OBSTACLE_FILES = {
+    "unknown key": ("  - {radius: 0.02, colour: red}\n", r"unknown key\(s\) \['colour'\]"),
+    "negative radius": ("  - {radius: -0.02}\n", r"item 0 .*ObstacleConfig.radius = -0.02 is invalid: must be a finite"),
+    "start of 2 numbers": ("  - {}\n  - {start: [0.9, 0.1]}\n", r"item 1 .*ObstacleConfig.start .*got 2 items"),
+    "unknown motion": ("  - {motion: zigzag}\n", r"ObstacleConfig.motion = 'zigzag' is invalid: must be one of"),
+    "start equals end": ("  - {start: [1, 0, 0.6], end: [1, 0, 0.6]}\n", r"ObstacleConfig.end .*must differ"),
+    "speed jitter 1": ("  - {speed_jitter: 1.0}\n", r"ObstacleConfig.speed_jitter = 1.0 .*must be < 1"),
+    "not a mapping": ("  - 0.02\n", r"must be a list of mappings of ObstacleConfig fields \(item 0 is 0.02\)"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_OBSTACLE_FILES))
+def test_bad_obstacle_in_a_file_names_the_file_the_line_and_the_value(tmp_path, case):
+    body, pattern = BAD_OBSTACLE_FILES[case]
+    p = _write(tmp_path, "dt: 0.02\nobstacles:\n" + body)
+    with pytest.raises(ConfigError, match=pattern) as excinfo:
+        EnvConfig.from_yaml(p)
+    _one_line_error(excinfo, p, 2)
+    assert excinfo.value.field == "obstacles"
+
+
+BAD_TARGETS = [
+    ({"target_grid": (1, 4)}, "target_grid", "rows >= 2 and cols >= 2"),
+    ({"target_grid": (2, 2.0)}, "target_grid", "a list of 2 integers"),
+    ({"target_grid": (2, 2), "target_points": [[0, 0, 0.5]] * 4}, "target_points", "cannot be set together"),
+    ({"target_points": [[0.0, 0.0, 0.5], [0.1, 0.0, 0.5], [0.0, 0.1, 0.5]]}, "target_points", "at least 4 points"),
+    ({"target_points": [[0.0, 0.0, 0.5], [0.1, 0.0, 0.5], [0.0, 0.1, 0.5], [0.1, 0.1, -0.5]]}, "target_points",
+     "Z > 0"),
+    ({"target_points": [[0.0, 0.0, 0.5], [0.1, 0.0, 0.5], [0.0, 0.1, 0.5], [0.0, 0.1, 0.5]]}, "target_points",
+     "distinct"),
+    ({"target_points": [[0.0, 0.0, 0.5], [0.1, 0.0, 0.5], [0.0, 0.1, 0.5], [0.4, 0.1, 0.5]]}, "target_points",
+     "outside the image bounds"),
+    ({"target_points": [[0.0, 0.0, 0.5, 1.0]] * 4}, "target_points", "a list of 3 numbers"),
+    ({"target_size": 0.5, "target_grid": (3, 3)}, "target_size", "outside the image bounds"),
+]
+
+
+@pytest.mark.parametrize("fields,name,message", BAD_TARGETS, ids=[str(f) for f, _, _ in BAD_TARGETS])
+def test_bad_target_layout_raises_naming_the_field(fields, name, message):
+    with pytest.raises(ConfigError, match=message) as excinfo:
+        EnvConfig(**fields)
+    assert excinfo.value.field == name and f"EnvConfig.{name} = " in str(excinfo.value)
+
+
+def test_scene_yaml_overrides_apply_on_top_of_the_scene_preset(tmp_path):
+    p = _write(tmp_path, "max_steps: 123\n")
+    env = gym.make("OcclusionIBVS-Multi-v0", config=str(p), noise_std_px=0.0).unwrapped
+    assert env.config.max_steps == 123 and env.config.noise_std_px == 0.0
+    assert env.n_features == 9 and env.n_obstacles == 3  # the scene's own overrides kept

@@ -305,3 +305,31 @@ def test_rgb_array_draws_every_present_obstacle(sid):
         env.step(np.full(6, 0.05, np.float32) if t % 2 else np.zeros(6, np.float32))
     env.close()
     assert renders > 0 and drawn == set(np.flatnonzero(env.obstacle_present).tolist())
+
+
+def test_each_obstacle_centre_gets_its_own_noise_of_the_configured_std():
+    """``2n + 2M`` independent draws per step: each slot's centre error has std ``sigma`` and is
+    uncorrelated with the other slots' and with the features' errors."""
+    sigma_px = 3.0
+    env = gym.make("OcclusionIBVS-Multi-v0", noise_std_px=sigma_px).unwrapped
+    for o in env.config.obstacles:
+        assert o.motion == "pingpong"
+    env.reset(seed=0)
+    f = env.config.focal_px
+    errs = []
+    for _ in range(1500):
+        obs, _, term, _, info = env.step(np.zeros(6, np.float32))
+        centres = info["true_obstacle_centers"]
+        if (obs["obstacle_radius"] == 0).any():
+            continue  # a slot behind the camera has no measured centre
+        e_o = (obs["obstacle_center"].reshape(-1, 2) - centres).reshape(-1) * f
+        e_f = (obs["features"] - info["true_features"]) * f
+        errs.append(np.concatenate([e_f, e_o]))
+    E = np.array(errs)
+    assert len(E) > 1000
+    n = env.n_features
+    obstacle_part = E[:, 2 * n:]
+    np.testing.assert_allclose(obstacle_part.std(axis=0), sigma_px, rtol=0.1)
+    corr = np.corrcoef(E.T)
+    off = corr[~np.eye(len(corr), dtype=bool)]
+    assert np.abs(off).max() < 0.12  # 1/sqrt(1000) ~ 0.03; a shared draw would give 1
