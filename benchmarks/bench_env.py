@@ -1,10 +1,13 @@
 """Raw environment throughput: steps per second without rendering.
 
-    python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--out benchmarks/results/env.json]
+    python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--env-id ID ...] [--out benchmarks/results/env.json]
 
 Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
 and times them with ``time.perf_counter``; the JSON holds every repeat and the median.
-The machine is shared and noisy, so quote the median.
+``results`` is ``OcclusionIBVS-v0`` (raw and through ``gym.make``'s checkers, as before);
+``scenes`` holds the raw rate and the mean step time (us) of every ``--env-id`` (default:
+v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``). The machine is shared and
+noisy, so quote the median.
 """
 
 from __future__ import annotations
@@ -37,8 +40,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--env-id", action="append", dest="env_ids", default=None,
+                    help="scene id to time (repeatable; default: OcclusionIBVS-v0 and OcclusionIBVS-Multi-v0)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "env.json"))
     args = ap.parse_args(argv)
+    env_ids = args.env_ids or ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
     results = {}
     for label, wrap in (("raw_unwrapped", False), ("gym_make_with_checkers", True)):
         env = gym.make("OcclusionIBVS-v0")
@@ -46,6 +52,17 @@ def main(argv=None):
         rates = [time_steps(target, args.steps, seed) for seed in range(args.repeats)]
         results[label] = {"steps_per_s_median": float(np.median(rates)), "steps_per_s_all": rates}
         print(f"{label:28s} median {np.median(rates):9.0f} steps/s  (min {min(rates):.0f}, max {max(rates):.0f})")
+        env.close()
+    scenes = {}
+    for env_id in env_ids:
+        env = gym.make(env_id)
+        rates = [time_steps(env.unwrapped, args.steps, seed) for seed in range(args.repeats)]
+        u = env.unwrapped
+        scenes[env_id] = {"n_features": u.n_features, "n_obstacles": u.n_obstacles,
+                          "steps_per_s_median": float(np.median(rates)),
+                          "step_time_us_median": 1e6 / float(np.median(rates)), "steps_per_s_all": rates}
+        print(f"{env_id:28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step  "
+              f"(n={u.n_features}, M={u.n_obstacles})")
         env.close()
     out = {
         "benchmark": "env_steps_per_second",
@@ -55,6 +72,7 @@ def main(argv=None):
         "machine": platform.machine(),
         "processor_count": __import__("os").cpu_count(),
         "results": results,
+        "scenes": scenes,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

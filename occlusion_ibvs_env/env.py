@@ -1,4 +1,8 @@
-"""``OcclusionIBVS-v0``: eye-in-hand IBVS on a PUMA 560 with a moving spherical obstacle."""
+"""``OcclusionIBVS-v0``: eye-in-hand IBVS on a PUMA 560 with moving spherical obstacles.
+
+The scenes of :mod:`occlusion_ibvs_env.scenes` are subclasses of :class:`OcclusionIBVSEnv`
+that change its config defaults (and, for the Random scene, the draws of an episode).
+"""
 
 from __future__ import annotations
 
@@ -36,12 +40,14 @@ _TRACKING_TOL = 1e-3
 
 
 class OcclusionIBVSEnv(gym.Env):
-    """Image-based visual servoing with a moving occluder, kinematic PUMA 560, eye-in-hand camera.
+    """Image-based visual servoing with moving occluders, kinematic PUMA 560, eye-in-hand camera.
 
     The camera, on the PUMA's flange, must bring the ``n`` point features of the target
-    (``n = 4``, the corners of a square) to their desired image positions while a sphere
-    moves across the lines of sight. Every count and shape below follows ``n``, the number
-    of target points (:attr:`n_features`).
+    (default ``n = 4``, the corners of a square; ``EnvConfig.target_grid`` /
+    ``target_points`` for more) to their desired image positions while ``M`` spheres
+    (default 1; ``EnvConfig.obstacles``) move across the lines of sight. Every count and
+    shape below follows ``n`` (:attr:`n_features`) and ``M``, the number of obstacle slots
+    (:attr:`n_obstacles`); both are fixed per instance.
 
     ## Action Space
     ``Box(-1, 1, (6,), float32)``: the camera twist ``V = [vx, vy, vz, wx, wy, wz]`` in the
@@ -61,13 +67,17 @@ class OcclusionIBVSEnv(gym.Env):
     | ``features`` | (2n,) | measured ``[x1, y1, ..., xn, yn]``, true + Gaussian pixel noise | normalized |
     | ``desired_features`` | (2n,) | desired ``[x1*, y1*, ...]`` | normalized |
     | ``feature_depths`` | (n,) | true depths ``Z_i`` (exact, as in the paper) | m |
-    | ``obstacle_center`` | (2,) | measured obstacle centre ``s_o``, with pixel noise | normalized |
-    | ``obstacle_depth`` | (1,) | depth ``Z_o`` of the sphere centre (exact) | m |
-    | ``obstacle_radius`` | (1,) | ``R_n = R / Z_o`` (the paper's image radius) | normalized |
+    | ``obstacle_center`` | (2M,) | measured centres ``[x_1, y_1, ..., x_M, y_M]``, with pixel noise | normalized |
+    | ``obstacle_depth`` | (M,) | depth ``Z_o`` of each sphere centre (exact) | m |
+    | ``obstacle_radius`` | (M,) | ``R_n = R / Z_o`` of each sphere (the paper's image radius) | normalized |
 
     Values are clipped to the space bounds (``|x| <= 2``, ``|s_o| <= 10``, depths in
-    ``[-10, 10]``), so no NaN or inf ever enters an observation. When the obstacle is
-    behind the camera (``Z_o <= 1 mm``) its centre reads ``[10, 10]`` and its radius 0.
+    ``[-10, 10]``), so no NaN or inf ever enters an observation. A slot whose sphere is
+    behind the camera (``Z_o <= 1 mm``) reads centre ``[10, 10]``, radius 0 and its depth
+    (``<= 1 mm``); an absent slot (:attr:`obstacle_present` false; only scenes that pad
+    slots have them) reads centre ``[10, 10]``, depth 0, radius 0. A consumer skips a slot
+    with depth ``<= 0`` or radius ``<= 0``. The noise vector of a step has ``2n + 2M``
+    independent entries (features, then each slot's centre).
 
     ## Rewards
     Returned per term in ``info`` (``reward_error``, ``reward_progress``, ``reward_occlusion``,
@@ -78,28 +88,33 @@ class OcclusionIBVSEnv(gym.Env):
 
     ## Starting State
     Joint angles ``initial_joint_angles_deg`` plus a uniform perturbation of
-    ``+-initial_joint_noise_deg`` (redrawn until all features are in view); the obstacle at
-    ``obstacle_start`` plus a uniform jitter of ``+-obstacle_start_jitter`` m per axis, speed
-    scaled by ``1 +- obstacle_speed_jitter``. ``reset(options=...)`` accepts
-    ``initial_joint_angles_deg``, ``obstacle_start``, ``obstacle_end`` and
-    ``obstacle_speed`` to override them for the episode; they pass the config's own checks
-    (:meth:`EnvConfig.with_reset_options`), so a bad option raises ``ConfigError`` (a
-    ``ValueError``) naming it, and an explicit start pose must see every feature. All
-    randomness comes from ``self.np_random``.
+    ``+-initial_joint_noise_deg`` (redrawn until all features are in view); each obstacle at
+    its start plus a uniform jitter of ``+-start_jitter`` m per axis, speed scaled by
+    ``1 +- speed_jitter`` (for the single obstacle: the ``obstacle_*`` fields), slot by
+    slot. ``reset(options=...)`` accepts ``initial_joint_angles_deg``, ``obstacles`` (one
+    :class:`~occlusion_ibvs_env.config.ObstacleConfig` mapping per slot) and, for a
+    one-obstacle config without an ``obstacles`` list, ``obstacle_start``,
+    ``obstacle_end`` and ``obstacle_speed``, to override them for the episode; they pass
+    the config's own checks (:meth:`EnvConfig.with_reset_options`), so a bad option raises
+    ``ConfigError`` (a ``ValueError``) naming it, and an explicit start pose must see every
+    feature. All randomness comes from ``self.np_random``.
 
     ## Episode End
     *Terminated* on failure, and on success (mean true pixel error
     ``<= success_threshold_px``) only when ``terminate_on_success`` is set (default off:
     the episode runs on, so the obstacle's later passes still test the shield). Failure
     is a true feature leaving the image or passing behind the camera, or the camera centre
-    entering the obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
+    entering any obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
     steps.
 
     ## Info (every step and at reset)
-    ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple; ``(10, 10)`` when behind
-    the camera), ``occluded`` (n bools, 3-D line-of-sight test),
-    ``min_distance_px`` (the paper's ``Dis``: ``min_i ||q_i - q_o|| - f R / Z_o`` on true
-    values; ``inf`` when the obstacle is behind the camera), ``feature_error_px``,
+    ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple of obstacle 0; ``(10, 10)``
+    when behind the camera), ``true_obstacle_centers`` ``(M, 2)`` (``(10, 10)`` for a slot
+    behind the camera or absent), ``occluded`` (n bools: occluded by any sphere, 3-D
+    line-of-sight test), ``occluded_pairs`` ``(n, M)`` bools (feature ``i`` by sphere
+    ``k``; all set when a feature is behind the camera), ``min_distance_px`` (the paper's
+    ``Dis``: ``min_{i,k} ||q_i - q_k|| - f R_k / Z_k`` on true values over the present
+    spheres in front; ``inf`` when there is none), ``feature_error_px``,
     ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
     ``out_of_view``, ``n_occluded``, ``action_clipped``, ``twist_clamped``,
     ``commanded_twist``, ``executed_twist``, ``failure``, and the reward terms.
@@ -117,7 +132,9 @@ class OcclusionIBVSEnv(gym.Env):
     PyBullet's scene is synchronised with it lazily, whenever an image is rendered.
 
     ## Version History
-    * v0: initial version.
+    * v0: initial version. Issue 12 added ``n`` features and ``M`` obstacles; with the
+      defaults (``n = 4``, ``M = 1``) a seeded episode is bit-identical to before
+      (``tests/test_env_scenes.py`` compares it with rollouts recorded on the old code).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 50}

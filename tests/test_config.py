@@ -281,7 +281,8 @@ def test_obstacles_list_from_a_file_is_typed_and_round_trips(tmp_path):
 
 BAD_OBSTACLE_FILES = {
     "unknown key": ("  - {radius: 0.02, colour: red}\n", r"unknown key\(s\) \['colour'\]"),
-    "negative radius": ("  - {radius: -0.02}\n", r"item 0 .*ObstacleConfig.radius = -0.02 is invalid: must be a finite"),
+    "negative radius": ("  - {radius: -0.02}\n",
+                        r"item 0 .*ObstacleConfig.radius = -0.02 is invalid: must be a finite"),
     "start of 2 numbers": ("  - {}\n  - {start: [0.9, 0.1]}\n", r"item 1 .*ObstacleConfig.start .*got 2 items"),
     "unknown motion": ("  - {motion: zigzag}\n", r"ObstacleConfig.motion = 'zigzag' is invalid: must be one of"),
     "start equals end": ("  - {start: [1, 0, 0.6], end: [1, 0, 0.6]}\n", r"ObstacleConfig.end .*must differ"),
