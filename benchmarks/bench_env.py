@@ -1,13 +1,16 @@
 """Raw environment throughput: steps per second without rendering.
 
-    python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--env-id ID ...] [--out benchmarks/results/env.json]
+    python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--env-id ID ...] [--clock wall|cpu]
+                                   [--out benchmarks/results/env.json]
 
 Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
 and times them with ``time.perf_counter``; the JSON holds every repeat and the median.
 ``results`` is ``OcclusionIBVS-v0`` (raw and through ``gym.make``'s checkers, as before);
 ``scenes`` holds the raw rate and the mean step time (us) of every ``--env-id`` (default:
-v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``). The machine is shared and
-noisy, so quote the median.
+v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``). ``--clock cpu`` times with
+``time.process_time`` (this process's CPU time) instead of the wall clock: on a shared,
+loaded machine it is far steadier, and it is what to compare across runs there. Quote the
+median either way.
 """
 
 from __future__ import annotations
@@ -24,16 +27,21 @@ import numpy as np
 import occlusion_ibvs_env  # noqa: F401
 
 
-def time_steps(env, steps: int, seed: int) -> float:
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+
+
+def time_steps(env, steps: int, seed: int, clock: str = "wall") -> float:
+    """Steps per second of ``env`` over ``steps`` seeded random actions, on ``clock``."""
+    now = CLOCKS[clock]
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, (steps, 6)).astype(np.float32)
     env.reset(seed=seed)
-    t0 = time.perf_counter()
+    t0 = now()
     for a in actions:
         _, _, term, trunc, _ = env.step(a)
         if term or trunc:
             env.reset()
-    return steps / (time.perf_counter() - t0)
+    return steps / (now() - t0)
 
 
 def main(argv=None):
@@ -42,6 +50,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--env-id", action="append", dest="env_ids", default=None,
                     help="scene id to time (repeatable; default: OcclusionIBVS-v0 and OcclusionIBVS-Multi-v0)")
+    ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                    help="wall: time.perf_counter; cpu: time.process_time (steadier on a loaded machine)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "env.json"))
     args = ap.parse_args(argv)
     env_ids = args.env_ids or ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
@@ -49,14 +59,14 @@ def main(argv=None):
     for label, wrap in (("raw_unwrapped", False), ("gym_make_with_checkers", True)):
         env = gym.make("OcclusionIBVS-v0")
         target = env if wrap else env.unwrapped
-        rates = [time_steps(target, args.steps, seed) for seed in range(args.repeats)]
+        rates = [time_steps(target, args.steps, seed, args.clock) for seed in range(args.repeats)]
         results[label] = {"steps_per_s_median": float(np.median(rates)), "steps_per_s_all": rates}
         print(f"{label:28s} median {np.median(rates):9.0f} steps/s  (min {min(rates):.0f}, max {max(rates):.0f})")
         env.close()
     scenes = {}
     for env_id in env_ids:
         env = gym.make(env_id)
-        rates = [time_steps(env.unwrapped, args.steps, seed) for seed in range(args.repeats)]
+        rates = [time_steps(env.unwrapped, args.steps, seed, args.clock) for seed in range(args.repeats)]
         u = env.unwrapped
         scenes[env_id] = {"n_features": u.n_features, "n_obstacles": u.n_obstacles,
                           "steps_per_s_median": float(np.median(rates)),
@@ -68,6 +78,7 @@ def main(argv=None):
         "benchmark": "env_steps_per_second",
         "steps_per_repeat": args.steps,
         "repeats": args.repeats,
+        "clock": args.clock,
         "python": platform.python_version(),
         "machine": platform.machine(),
         "processor_count": __import__("os").cpu_count(),

@@ -511,7 +511,9 @@ class OcclusionIBVSEnv(gym.Env):
         """Observation and info of the current state.
 
         Projection, pixels, ``R / Z_o``, ``Dis`` and the occlusion test are
-        :mod:`ibvs_geometry`'s functions, the frames :class:`PinholeCamera`'s. The noise
+        :mod:`ibvs_geometry`'s functions (a sphere centre's ``X/Z, Y/Z`` is written out on
+        scalars: the same division, without an array round trip per sphere), the frames
+        :class:`PinholeCamera`'s. The noise
         vector has ``2 n + 2 M`` entries (features, then each slot's centre, drawn for every
         slot so the stream does not depend on which are present).
         """
@@ -531,37 +533,44 @@ class OcclusionIBVSEnv(gym.Env):
         flat = s_true.reshape(-1)
         features = np.minimum(np.maximum(flat + noise[: 2 * n], -_COORD_BOUND), _COORD_BOUND)
         bo, db = _OBSTACLE_BOUND, _DEPTH_BOUND
-        obstacle_center = np.full(2 * m, bo, dtype=np.float32)
-        obstacle_depth = np.zeros(m, dtype=np.float32)
-        obstacle_radius = np.zeros(m, dtype=np.float32)
-        true_centers = np.full((m, 2), bo)
-        pairs = np.zeros((n, m), dtype=bool)
+        centers, depths, radii, true_centers, pair_columns = [], [], [], [], []
         min_dist_px = math.inf
         inside = False
         for k, sphere in enumerate(self.obstacles):
-            if not self.obstacle_present[k]:
+            if not self.obstacle_present[k]:  # a padded slot: nothing there
+                centers += (bo, bo)
+                depths.append(0.0)
+                radii.append(0.0)
+                true_centers.append((bo, bo))
+                pair_columns.append(None)
                 continue
             C = cam.to_camera(self._T_wc, sphere.position)
             self._obstacle_cams[k] = C
             R_obs = sphere.radius
             cx, cy, cz = float(C[0]), float(C[1]), float(C[2])
-            obstacle_depth[k] = min(max(cz, -db), db)
+            depths.append(min(max(cz, -db), db))
             if cz > MIN_DEPTH:
-                xo, yo = (float(v) for v in project_points(C[None])[0])
-                true_centers[k] = (xo, yo)
+                xo, yo = cx / cz, cy / cz  # project_points on one point, as scalars (same IEEE division)
+                true_centers.append((xo, yo))
                 j = 2 * n + 2 * k
-                obstacle_center[2 * k] = min(max(xo + noise[j], -bo), bo)
-                obstacle_center[2 * k + 1] = min(max(yo + noise[j + 1], -bo), bo)
+                centers += (min(max(xo + noise[j], -bo), bo), min(max(yo + noise[j + 1], -bo), bo))
                 radius_n = sphere_image_radius(xo, yo, cz, R_obs, "disc")
-                obstacle_radius[k] = min(radius_n, bo)
+                radii.append(min(radius_n, bo))
                 min_dist_px = min(min_dist_px, f * min_feature_obstacle_distance(s_true, (xo, yo), radius_n))
-            if not behind:
-                pairs[:, k] = segment_sphere_occluded(P, C, R_obs)
+            else:  # behind the camera: no image
+                true_centers.append((bo, bo))
+                centers += (bo, bo)
+                radii.append(0.0)
+            pair_columns.append(None if behind else segment_sphere_occluded(P, C, R_obs))
             inside = inside or cx * cx + cy * cy + cz * cz <= R_obs * R_obs
         if behind:  # every line of sight counts as lost (the episode ends on this step)
             occluded = np.ones(n, dtype=bool)
-            pairs[:, self.obstacle_present] = True
+            pairs = np.repeat(self.obstacle_present[None, :], n, axis=0)
+        elif m == 1:
+            occluded = pair_columns[0] if pair_columns[0] is not None else np.zeros(n, dtype=bool)
+            pairs = occluded.reshape(n, 1).copy()
         else:
+            pairs = np.column_stack([np.zeros(n, dtype=bool) if c is None else c for c in pair_columns])
             occluded = pairs.any(axis=1)
         e = (flat - self._desired_flat) * f
         ex, ey = e[0::2], e[1::2]
@@ -580,14 +589,14 @@ class OcclusionIBVSEnv(gym.Env):
             "features": features.astype(np.float32),
             "desired_features": self._desired.copy(),
             "feature_depths": np.minimum(np.maximum(Z, 0.0), _DEPTH_BOUND).astype(np.float32),
-            "obstacle_center": obstacle_center,
-            "obstacle_depth": obstacle_depth,
-            "obstacle_radius": obstacle_radius,
+            "obstacle_center": np.array(centers, dtype=np.float32),
+            "obstacle_depth": np.array(depths, dtype=np.float32),
+            "obstacle_radius": np.array(radii, dtype=np.float32),
         }
         info = {
             "true_features": flat,
-            "true_obstacle_center": (float(true_centers[0, 0]), float(true_centers[0, 1])),
-            "true_obstacle_centers": true_centers,
+            "true_obstacle_center": true_centers[0],
+            "true_obstacle_centers": np.array(true_centers, dtype=float),
             "occluded": occluded,
             "occluded_pairs": pairs,
             "n_occluded": n_occ,
