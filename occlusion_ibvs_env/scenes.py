@@ -38,18 +38,19 @@ class PassScene(OcclusionIBVSEnv):
     """``OcclusionIBVS-Pass-v0``: the paper's setting, one crossing and a long hold.
 
     One sphere (``R = 0.025``) moves at constant velocity (``motion="constant"``,
-    ``0.06 m/s +- 10 %``) along the diagonal of the goal image, through the lines of sight
-    of two target corners at the goal pose (at ``x = 0.95``, about 0.3 m in front of the
-    goal camera) and, shortly before, through those of the approach; then it leaves the
-    view for good (below and to the right of the target, it never comes back). It crosses
-    the goal's lines of sight between about 2 and 5 s and is out of the goal's view after
-    about 7 s; the episode lasts 15 s (750 steps), so a controller has about 8 s after it
-    has left to return and hold the goal (held success: error ``<= 5 px`` over the last
-    50 steps). Tests: does the shield keep the features visible during one crossing,
-    and does the policy converge and hold once the obstacle has gone?
-    ``tools``-free check: ``tests/test_env_scenes.py`` verifies by 3-D line of sight that
-    the goal pose is occluded during the crossing for most seeds and free over the last
-    100 steps for every seed.
+    ``0.06 m/s +- 10 %``, start jittered by ``+-1 cm``) along the diagonal of the goal
+    image, through the lines of sight of two target corners at the goal pose (at
+    ``x = 0.95``, about 0.3 m in front of the goal camera) and, shortly before, through
+    those of the approach; then it leaves the view for good (below and to the right of the
+    target; it never comes back). Measured at the goal pose over 12 seeds: the goal's lines
+    of sight are occluded between 1.8 and 5.6 s, and the sphere's image has left the goal
+    image by 7.1 s. The episode lasts 15 s (750 steps), so a controller has about 8 s
+    after it has left to return and hold the goal (held success: error ``<= 5 px`` over
+    the last 50 steps; plain IBVS, unshielded, is occluded on the way and holds, 10 of 10
+    seeds). Tests: does the shield keep the features visible during one crossing, and
+    does the policy converge and hold once the obstacle has gone? Checked by
+    ``tests/test_env_scenes.py`` (3-D line of sight: the goal pose is occluded during
+    the crossing for most seeds and free over the last 100 steps for every seed).
     """
 
     scene_overrides: dict[str, Any] = {
@@ -108,8 +109,9 @@ class MultiScene(OcclusionIBVSEnv):
 
     The target is a 3x3 grid over v0's square (``n = 9``). Sphere 0 (``R = 0.02``) takes
     v0's path (pingpong, 0.05 m/s); sphere 1 (``R = 0.03``) moves vertically through the
-    left column's lines of sight (pingpong, 0.04 m/s); sphere 2 (``R = 0.012``) moves
-    along the approach diagonal close to the camera (pingpong, 0.07 m/s). Each start is
+    left column's lines of sight (pingpong, 0.04 m/s); sphere 2 (``R = 0.012``) crosses
+    the middle of the view diagonally, 0.15 m in front of the goal camera (pingpong,
+    0.07 m/s); with plain IBVS each of the three occludes some feature in 10 of 10 seeds. Each start is
     jittered by ``+-2 cm``, each speed by ``+-20 %``. Tests the stacking of the
     certificates over ``M = 3`` obstacles and ``n = 9`` features, and occlusion by
     any one of several spheres.

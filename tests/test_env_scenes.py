@@ -180,3 +180,20 @@ def test_plain_ibvs_is_occluded_on_the_way_and_can_still_hold_the_goal(sid):
     held success stays possible once it has gone (Pass) / around it (Block). Measured: 10/10, 10/10."""
     occluded, held = _plain_ibvs_runs(sid, 10)
     assert occluded >= 8 and held >= 8
+
+
+@pytest.mark.parametrize("sid", SCENE_IDS)
+def test_rgb_array_works_for_every_scene(sid):
+    env = gym.make(sid, render_mode="rgb_array")
+    env.reset(seed=0)
+    u = env.unwrapped
+    for _ in range(2):
+        img = env.render()
+        assert img.shape == (u.camera.height, u.camera.width, 3) and img.dtype == np.uint8
+        assert img.std() > 0  # not a blank frame
+        env.step(np.zeros(6, np.float32))
+    env.reset(seed=1)  # a new episode (Random: new target, new spheres) renders too
+    assert env.render().shape == img.shape
+    ext = u.render_external()
+    assert ext.shape == (u.config.render_height, u.config.render_width, 3)
+    env.close()
