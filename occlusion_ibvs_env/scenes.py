@@ -145,7 +145,8 @@ class RandomScene(OcclusionIBVSEnv):
     * target pose relative to the (fixed) desired camera: distance ``U(0.45, 0.60)`` m
       along the optical axis, rotation about the axis ``U(-25, 25)`` deg, tilts about the
       camera ``x`` and ``y`` axes ``U(-12, 12)`` deg each; redrawn (at most 100 times)
-      until every desired feature is 20 px inside the image;
+      until every desired feature is 20 px inside the image (with a ``target_points``
+      override the points are kept as given: no pose is drawn);
     * start pose: ``initial_joint_angles_deg + U(-3, 3)`` deg per joint
       (``initial_joint_noise_deg = 3``), redrawn until every feature is in view;
     * obstacle count ``K`` uniform in {1, 2, 3}; slots ``0..K-1`` are present, the others
