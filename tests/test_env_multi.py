@@ -333,3 +333,31 @@ def test_each_obstacle_centre_gets_its_own_noise_of_the_configured_std():
     corr = np.corrcoef(E.T)
     off = corr[~np.eye(len(corr), dtype=bool)]
     assert np.abs(off).max() < 0.12  # 1/sqrt(1000) ~ 0.03; a shared draw would give 1
+
+
+def test_random_target_pose_angles_stay_in_the_documented_ranges():
+    """Recover ``R = Rz(psi) Rx(tx) Ry(ty)`` and the distance from the target points in the
+    desired camera frame (a grid ``X R[:, 0] + Y R[:, 1] + d e_z``) and check their ranges."""
+    from occlusion_ibvs_env.scene import target_layout
+
+    env = gym.make("OcclusionIBVS-Random-v0", scene_seed=1).unwrapped  # 2x3 grid
+    template = target_layout(0.0, env.config.target_size, env.config.target_grid)[:, :2]
+    psis, txs, tys = [], [], []
+    for seed in range(60):
+        env.reset(seed=seed)
+        T = env._T_desired
+        local = (env.target_world - T[:3, 3]) @ T[:3, :3]
+        A = np.column_stack((template, np.ones(len(template))))
+        sol, *_ = np.linalg.lstsq(A, local, rcond=None)
+        r0, r1, origin = sol
+        np.testing.assert_allclose(A @ sol, local, atol=1e-12)  # a rigid planar grid
+        np.testing.assert_allclose([r0 @ r0, r1 @ r1, r0 @ r1], [1.0, 1.0, 0.0], atol=1e-12)
+        np.testing.assert_allclose(origin[:2], 0.0, atol=1e-12)
+        assert 0.45 <= origin[2] <= 0.60
+        R = np.column_stack((r0, r1, np.cross(r0, r1)))
+        txs.append(np.degrees(np.arcsin(R[2, 1])))
+        tys.append(np.degrees(np.arctan2(-R[2, 0], R[2, 2])))
+        psis.append(np.degrees(np.arctan2(-R[0, 1], R[1, 1])))
+    for angles, bound in ((psis, 25.0), (txs, 12.0), (tys, 12.0)):
+        assert max(np.abs(angles)) <= bound + 1e-9
+        assert max(angles) - min(angles) > bound  # really drawn over the range
