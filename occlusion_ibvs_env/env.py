@@ -1,4 +1,8 @@
-"""``OcclusionIBVS-v0``: eye-in-hand IBVS on a PUMA 560 with a moving spherical obstacle."""
+"""``OcclusionIBVS-v0``: eye-in-hand IBVS on a PUMA 560 with moving spherical obstacles.
+
+The scenes of :mod:`occlusion_ibvs_env.scenes` are subclasses of :class:`OcclusionIBVSEnv`
+that change its config defaults (and, for the Random scene, the draws of an episode).
+"""
 
 from __future__ import annotations
 
@@ -36,12 +40,14 @@ _TRACKING_TOL = 1e-3
 
 
 class OcclusionIBVSEnv(gym.Env):
-    """Image-based visual servoing with a moving occluder, kinematic PUMA 560, eye-in-hand camera.
+    """Image-based visual servoing with moving occluders, kinematic PUMA 560, eye-in-hand camera.
 
     The camera, on the PUMA's flange, must bring the ``n`` point features of the target
-    (``n = 4``, the corners of a square) to their desired image positions while a sphere
-    moves across the lines of sight. Every count and shape below follows ``n``, the number
-    of target points (:attr:`n_features`).
+    (default ``n = 4``, the corners of a square; ``EnvConfig.target_grid`` /
+    ``target_points`` for more) to their desired image positions while ``M`` spheres
+    (default 1; ``EnvConfig.obstacles``) move across the lines of sight. Every count and
+    shape below follows ``n`` (:attr:`n_features`) and ``M``, the number of obstacle slots
+    (:attr:`n_obstacles`); both are fixed per instance.
 
     ## Action Space
     ``Box(-1, 1, (6,), float32)``: the camera twist ``V = [vx, vy, vz, wx, wy, wz]`` in the
@@ -61,13 +67,17 @@ class OcclusionIBVSEnv(gym.Env):
     | ``features`` | (2n,) | measured ``[x1, y1, ..., xn, yn]``, true + Gaussian pixel noise | normalized |
     | ``desired_features`` | (2n,) | desired ``[x1*, y1*, ...]`` | normalized |
     | ``feature_depths`` | (n,) | true depths ``Z_i`` (exact, as in the paper) | m |
-    | ``obstacle_center`` | (2,) | measured obstacle centre ``s_o``, with pixel noise | normalized |
-    | ``obstacle_depth`` | (1,) | depth ``Z_o`` of the sphere centre (exact) | m |
-    | ``obstacle_radius`` | (1,) | ``R_n = R / Z_o`` (the paper's image radius) | normalized |
+    | ``obstacle_center`` | (2M,) | measured centres ``[x_1, y_1, ..., x_M, y_M]``, with pixel noise | normalized |
+    | ``obstacle_depth`` | (M,) | depth ``Z_o`` of each sphere centre (exact) | m |
+    | ``obstacle_radius`` | (M,) | ``R_n = R / Z_o`` of each sphere (the paper's image radius) | normalized |
 
     Values are clipped to the space bounds (``|x| <= 2``, ``|s_o| <= 10``, depths in
-    ``[-10, 10]``), so no NaN or inf ever enters an observation. When the obstacle is
-    behind the camera (``Z_o <= 1 mm``) its centre reads ``[10, 10]`` and its radius 0.
+    ``[-10, 10]``), so no NaN or inf ever enters an observation. A slot whose sphere is
+    behind the camera (``Z_o <= 1 mm``) reads centre ``[10, 10]``, radius 0 and its depth
+    (``<= 1 mm``); an absent slot (:attr:`obstacle_present` false; only scenes that pad
+    slots have them) reads centre ``[10, 10]``, depth 0, radius 0. A consumer skips a slot
+    with depth ``<= 0`` or radius ``<= 0``. The noise vector of a step has ``2n + 2M``
+    independent entries (features, then each slot's centre).
 
     ## Rewards
     Returned per term in ``info`` (``reward_error``, ``reward_progress``, ``reward_occlusion``,
@@ -78,28 +88,33 @@ class OcclusionIBVSEnv(gym.Env):
 
     ## Starting State
     Joint angles ``initial_joint_angles_deg`` plus a uniform perturbation of
-    ``+-initial_joint_noise_deg`` (redrawn until all features are in view); the obstacle at
-    ``obstacle_start`` plus a uniform jitter of ``+-obstacle_start_jitter`` m per axis, speed
-    scaled by ``1 +- obstacle_speed_jitter``. ``reset(options=...)`` accepts
-    ``initial_joint_angles_deg``, ``obstacle_start``, ``obstacle_end`` and
-    ``obstacle_speed`` to override them for the episode; they pass the config's own checks
-    (:meth:`EnvConfig.with_reset_options`), so a bad option raises ``ConfigError`` (a
-    ``ValueError``) naming it, and an explicit start pose must see every feature. All
-    randomness comes from ``self.np_random``.
+    ``+-initial_joint_noise_deg`` (redrawn until all features are in view); each obstacle at
+    its start plus a uniform jitter of ``+-start_jitter`` m per axis, speed scaled by
+    ``1 +- speed_jitter`` (for the single obstacle: the ``obstacle_*`` fields), slot by
+    slot. ``reset(options=...)`` accepts ``initial_joint_angles_deg``, ``obstacles`` (one
+    :class:`~occlusion_ibvs_env.config.ObstacleConfig` mapping per slot) and, for a
+    one-obstacle config without an ``obstacles`` list, ``obstacle_start``,
+    ``obstacle_end`` and ``obstacle_speed``, to override them for the episode; they pass
+    the config's own checks (:meth:`EnvConfig.with_reset_options`), so a bad option raises
+    ``ConfigError`` (a ``ValueError``) naming it, and an explicit start pose must see every
+    feature. All randomness comes from ``self.np_random``.
 
     ## Episode End
     *Terminated* on failure, and on success (mean true pixel error
     ``<= success_threshold_px``) only when ``terminate_on_success`` is set (default off:
     the episode runs on, so the obstacle's later passes still test the shield). Failure
     is a true feature leaving the image or passing behind the camera, or the camera centre
-    entering the obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
+    entering any obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
     steps.
 
     ## Info (every step and at reset)
-    ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple; ``(10, 10)`` when behind
-    the camera), ``occluded`` (n bools, 3-D line-of-sight test),
-    ``min_distance_px`` (the paper's ``Dis``: ``min_i ||q_i - q_o|| - f R / Z_o`` on true
-    values; ``inf`` when the obstacle is behind the camera), ``feature_error_px``,
+    ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple of obstacle 0; ``(10, 10)``
+    when behind the camera), ``true_obstacle_centers`` ``(M, 2)`` (``(10, 10)`` for a slot
+    behind the camera or absent), ``occluded`` (n bools: occluded by any sphere, 3-D
+    line-of-sight test), ``occluded_pairs`` ``(n, M)`` bools (feature ``i`` by sphere
+    ``k``; all set when a feature is behind the camera), ``min_distance_px`` (the paper's
+    ``Dis``: ``min_{i,k} ||q_i - q_k|| - f R_k / Z_k`` on true values over the present
+    spheres in front; ``inf`` when there is none), ``feature_error_px``,
     ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
     ``out_of_view``, ``n_occluded``, ``action_clipped``, ``twist_clamped``,
     ``commanded_twist``, ``executed_twist``, ``failure``, and the reward terms.
@@ -117,7 +132,9 @@ class OcclusionIBVSEnv(gym.Env):
     PyBullet's scene is synchronised with it lazily, whenever an image is rendered.
 
     ## Version History
-    * v0: initial version.
+    * v0: initial version. Issue 12 added ``n`` features and ``M`` obstacles; with the
+      defaults (``n = 4``, ``M = 1``) a seeded episode is bit-identical to before
+      (``tests/test_env_scenes.py`` compares it with rollouts recorded on the old code).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 50}
@@ -494,7 +511,9 @@ class OcclusionIBVSEnv(gym.Env):
         """Observation and info of the current state.
 
         Projection, pixels, ``R / Z_o``, ``Dis`` and the occlusion test are
-        :mod:`ibvs_geometry`'s functions, the frames :class:`PinholeCamera`'s. The noise
+        :mod:`ibvs_geometry`'s functions (a sphere centre's ``X/Z, Y/Z`` is written out on
+        scalars: the same division, without an array round trip per sphere), the frames
+        :class:`PinholeCamera`'s. The noise
         vector has ``2 n + 2 M`` entries (features, then each slot's centre, drawn for every
         slot so the stream does not depend on which are present).
         """
@@ -514,37 +533,44 @@ class OcclusionIBVSEnv(gym.Env):
         flat = s_true.reshape(-1)
         features = np.minimum(np.maximum(flat + noise[: 2 * n], -_COORD_BOUND), _COORD_BOUND)
         bo, db = _OBSTACLE_BOUND, _DEPTH_BOUND
-        obstacle_center = np.full(2 * m, bo, dtype=np.float32)
-        obstacle_depth = np.zeros(m, dtype=np.float32)
-        obstacle_radius = np.zeros(m, dtype=np.float32)
-        true_centers = np.full((m, 2), bo)
-        pairs = np.zeros((n, m), dtype=bool)
+        centers, depths, radii, true_centers, pair_columns = [], [], [], [], []
         min_dist_px = math.inf
         inside = False
         for k, sphere in enumerate(self.obstacles):
-            if not self.obstacle_present[k]:
+            if not self.obstacle_present[k]:  # a padded slot: nothing there
+                centers += (bo, bo)
+                depths.append(0.0)
+                radii.append(0.0)
+                true_centers.append((bo, bo))
+                pair_columns.append(None)
                 continue
             C = cam.to_camera(self._T_wc, sphere.position)
             self._obstacle_cams[k] = C
             R_obs = sphere.radius
             cx, cy, cz = float(C[0]), float(C[1]), float(C[2])
-            obstacle_depth[k] = min(max(cz, -db), db)
+            depths.append(min(max(cz, -db), db))
             if cz > MIN_DEPTH:
-                xo, yo = (float(v) for v in project_points(C[None])[0])
-                true_centers[k] = (xo, yo)
+                xo, yo = cx / cz, cy / cz  # project_points on one point, as scalars (same IEEE division)
+                true_centers.append((xo, yo))
                 j = 2 * n + 2 * k
-                obstacle_center[2 * k] = min(max(xo + noise[j], -bo), bo)
-                obstacle_center[2 * k + 1] = min(max(yo + noise[j + 1], -bo), bo)
+                centers += (min(max(xo + noise[j], -bo), bo), min(max(yo + noise[j + 1], -bo), bo))
                 radius_n = sphere_image_radius(xo, yo, cz, R_obs, "disc")
-                obstacle_radius[k] = min(radius_n, bo)
+                radii.append(min(radius_n, bo))
                 min_dist_px = min(min_dist_px, f * min_feature_obstacle_distance(s_true, (xo, yo), radius_n))
-            if not behind:
-                pairs[:, k] = segment_sphere_occluded(P, C, R_obs)
+            else:  # behind the camera: no image
+                true_centers.append((bo, bo))
+                centers += (bo, bo)
+                radii.append(0.0)
+            pair_columns.append(None if behind else segment_sphere_occluded(P, C, R_obs))
             inside = inside or cx * cx + cy * cy + cz * cz <= R_obs * R_obs
         if behind:  # every line of sight counts as lost (the episode ends on this step)
             occluded = np.ones(n, dtype=bool)
-            pairs[:, self.obstacle_present] = True
+            pairs = np.repeat(self.obstacle_present[None, :], n, axis=0)
+        elif m == 1:
+            occluded = pair_columns[0] if pair_columns[0] is not None else np.zeros(n, dtype=bool)
+            pairs = occluded.reshape(n, 1).copy()
         else:
+            pairs = np.column_stack([np.zeros(n, dtype=bool) if c is None else c for c in pair_columns])
             occluded = pairs.any(axis=1)
         e = (flat - self._desired_flat) * f
         ex, ey = e[0::2], e[1::2]
@@ -563,14 +589,14 @@ class OcclusionIBVSEnv(gym.Env):
             "features": features.astype(np.float32),
             "desired_features": self._desired.copy(),
             "feature_depths": np.minimum(np.maximum(Z, 0.0), _DEPTH_BOUND).astype(np.float32),
-            "obstacle_center": obstacle_center,
-            "obstacle_depth": obstacle_depth,
-            "obstacle_radius": obstacle_radius,
+            "obstacle_center": np.array(centers, dtype=np.float32),
+            "obstacle_depth": np.array(depths, dtype=np.float32),
+            "obstacle_radius": np.array(radii, dtype=np.float32),
         }
         info = {
             "true_features": flat,
-            "true_obstacle_center": (float(true_centers[0, 0]), float(true_centers[0, 1])),
-            "true_obstacle_centers": true_centers,
+            "true_obstacle_center": true_centers[0],
+            "true_obstacle_centers": np.array(true_centers, dtype=float),
             "occluded": occluded,
             "occluded_pairs": pairs,
             "n_occluded": n_occ,

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ibvs_geometry import segment_sphere_occluded
 from occlusion_ibvs_env.config import EnvConfig, ObstacleConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import OcclusionIBVSEnv
@@ -37,18 +38,19 @@ class PassScene(OcclusionIBVSEnv):
     """``OcclusionIBVS-Pass-v0``: the paper's setting, one crossing and a long hold.
 
     One sphere (``R = 0.025``) moves at constant velocity (``motion="constant"``,
-    ``0.06 m/s +- 10 %``) along the diagonal of the goal image, through the lines of sight
-    of two target corners at the goal pose (at ``x = 0.95``, about 0.3 m in front of the
-    goal camera) and, shortly before, through those of the approach; then it leaves the
-    view for good (below and to the right of the target, it never comes back). It crosses
-    the goal's lines of sight between about 2 and 5 s and is out of the goal's view after
-    about 7 s; the episode lasts 15 s (750 steps), so a controller has about 8 s after it
-    has left to return and hold the goal (held success: error ``<= 5 px`` over the last
-    50 steps). Tests: does the shield keep the features visible during one crossing,
-    and does the policy converge and hold once the obstacle has gone?
-    ``tools``-free check: ``tests/test_env_scenes.py`` verifies by 3-D line of sight that
-    the goal pose is occluded during the crossing for most seeds and free over the last
-    100 steps for every seed.
+    ``0.06 m/s +- 10 %``, start jittered by ``+-1 cm``) along the diagonal of the goal
+    image, through the lines of sight of two target corners at the goal pose (at
+    ``x = 0.95``, about 0.3 m in front of the goal camera) and, shortly before, through
+    those of the approach; then it leaves the view for good (below and to the right of the
+    target; it never comes back). Measured at the goal pose over 12 seeds: the goal's lines
+    of sight are occluded between 1.8 and 5.6 s, and the sphere's image has left the goal
+    image by 7.1 s. The episode lasts 15 s (750 steps), so a controller has about 8 s
+    after it has left to return and hold the goal (held success: error ``<= 5 px`` over
+    the last 50 steps; plain IBVS, unshielded, is occluded on the way and holds, 10 of 10
+    seeds). Tests: does the shield keep the features visible during one crossing, and
+    does the policy converge and hold once the obstacle has gone? Checked by
+    ``tests/test_env_scenes.py`` (3-D line of sight: the goal pose is occluded during
+    the crossing for most seeds and free over the last 100 steps for every seed).
     """
 
     scene_overrides: dict[str, Any] = {
@@ -65,21 +67,23 @@ class PassScene(OcclusionIBVSEnv):
 class BlockScene(OcclusionIBVSEnv):
     """``OcclusionIBVS-Block-v0``: a parked sphere on the approach's lines of sight.
 
-    A static sphere (``R = 0.015``, position jittered by ``+-5 mm``) sits on the line of
-    sight of the top-right corner of a camera halfway along the straight approach, about
-    4 cm in front of the goal camera and clear of the goal's own lines of sight (goal
-    pose free of occlusion, so held success is possible). A controller that drives
-    straight to the goal loses that corner on the way; one that avoids occlusion must go
-    around. 10 s (500 steps).
+    A static sphere (``R = 0.015``, position jittered by ``+-3 mm`` per axis) sits between
+    the lines of sight of the top-right target corner seen from the start and from the
+    goal, about 1 cm clear of each (nominal poses), 2.4 cm ahead of the goal camera along
+    its optical axis. Neither the start nor the goal pose is occluded (so held success is
+    possible), but a controller that drives straight to the goal sweeps that corner's
+    line of sight through the sphere on the way (measured with plain IBVS: occluded in
+    20 of 20 seeds, held success in 20 of 20); one that avoids occlusion must go around.
+    10 s (500 steps).
     """
 
     scene_overrides: dict[str, Any] = {
         "obstacle_radius": 0.015,
-        "obstacle_start": (0.70, -0.186, 0.671),
-        "obstacle_end": (0.70, -0.186, 0.671),
+        "obstacle_start": (0.68, -0.18, 0.667),
+        "obstacle_end": (0.68, -0.18, 0.667),
         "obstacle_speed": 0.0,
         "obstacle_motion": "static",
-        "obstacle_start_jitter": 0.005,
+        "obstacle_start_jitter": 0.003,
         "obstacle_speed_jitter": 0.0,
         "max_steps": 500,
     }
@@ -105,8 +109,9 @@ class MultiScene(OcclusionIBVSEnv):
 
     The target is a 3x3 grid over v0's square (``n = 9``). Sphere 0 (``R = 0.02``) takes
     v0's path (pingpong, 0.05 m/s); sphere 1 (``R = 0.03``) moves vertically through the
-    left column's lines of sight (pingpong, 0.04 m/s); sphere 2 (``R = 0.012``) moves
-    along the approach diagonal close to the camera (pingpong, 0.07 m/s). Each start is
+    left column's lines of sight (pingpong, 0.04 m/s); sphere 2 (``R = 0.012``) crosses
+    the middle of the view diagonally, 0.15 m in front of the goal camera (pingpong,
+    0.07 m/s); with plain IBVS each of the three occludes some feature in 10 of 10 seeds. Each start is
     jittered by ``+-2 cm``, each speed by ``+-20 %``. Tests the stacking of the
     certificates over ``M = 3`` obstacles and ``n = 9`` features, and occlusion by
     any one of several spheres.
@@ -128,10 +133,11 @@ class MultiScene(OcclusionIBVSEnv):
 class RandomScene(OcclusionIBVSEnv):
     """``OcclusionIBVS-Random-v0``: target, start, obstacle count, sizes, speeds and paths drawn per episode.
 
-    **Fixed per instance** (the spaces must be): the feature grid, drawn once at
-    construction from ``scene_seed`` (constructor argument, default 0) among
-    :data:`RANDOM_GRIDS` = 2x2, 2x3, 3x3 (``n`` = 4, 6, 9; a ``target_grid`` or
-    ``target_points`` override wins), and ``M = 3`` obstacle slots.
+    **Fixed per instance** (the spaces must be): the feature grid, chosen at construction
+    by the constructor argument ``scene_seed`` (integer ``>= 0``, default 0):
+    ``RANDOM_GRIDS[scene_seed % 3]`` with ``RANDOM_GRIDS`` = 2x2, 2x3, 3x3 (``n`` = 4, 6,
+    9; so ``gym.make("OcclusionIBVS-Random-v0", scene_seed=2)`` has 9 features; a
+    ``target_grid`` or ``target_points`` override wins), and ``M = 3`` obstacle slots.
 
     **Drawn at every reset from ``self.np_random``** (seeded by ``reset(seed=...)``), in
     this order:
@@ -139,7 +145,8 @@ class RandomScene(OcclusionIBVSEnv):
     * target pose relative to the (fixed) desired camera: distance ``U(0.45, 0.60)`` m
       along the optical axis, rotation about the axis ``U(-25, 25)`` deg, tilts about the
       camera ``x`` and ``y`` axes ``U(-12, 12)`` deg each; redrawn (at most 100 times)
-      until every desired feature is 20 px inside the image;
+      until every desired feature is 20 px inside the image (with a ``target_points``
+      override the points are kept as given: no pose is drawn);
     * start pose: ``initial_joint_angles_deg + U(-3, 3)`` deg per joint
       (``initial_joint_noise_deg = 3``), redrawn until every feature is in view;
     * obstacle count ``K`` uniform in {1, 2, 3}; slots ``0..K-1`` are present, the others
@@ -149,8 +156,9 @@ class RandomScene(OcclusionIBVSEnv):
       line of sight to a random feature point, at ``U(0.35, 0.75)`` of the way from
       the goal camera; a direction uniform on the circle perpendicular to that line of
       sight; it reaches the crossing point after ``U(0.5, 6)`` s, and a pingpong sphere
-      turns ``U(0.05, 0.25)`` m beyond it. Redrawn (at most 100 times) while it would hold
-      the start or goal camera centre (clearance ``R + 5 cm``).
+      turns ``U(0.05, 0.25)`` m beyond it. Redrawn (at most 100 times) while its path
+      comes within ``R + 5 cm`` of the start or goal camera centre, or it occludes a
+      feature from the start pose at ``t = 0``.
 
     The config's single ``obstacle_*`` fields and its ``obstacles`` list are not used for
     the episode's spheres (they are drawn); its ``max_steps`` etc. are.
@@ -169,7 +177,7 @@ class RandomScene(OcclusionIBVSEnv):
             raise ConfigError(f"scene_seed = {scene_seed!r} is invalid: must be an integer >= 0",
                               field="scene_seed")
         self.scene_seed = int(scene_seed)
-        grid = self.RANDOM_GRIDS[int(np.random.default_rng(self.scene_seed).integers(len(self.RANDOM_GRIDS)))]
+        grid = self.RANDOM_GRIDS[self.scene_seed % len(self.RANDOM_GRIDS)]
         if "target_grid" not in overrides and "target_points" not in overrides:
             overrides = {**overrides, "target_grid": grid}
         super().__init__(config, render_mode, render_view, **overrides)
@@ -231,7 +239,8 @@ class RandomScene(OcclusionIBVSEnv):
                 start = cross - direction * speed * t_cross
                 end = cross + direction * beyond
                 clear = radius + 0.05
-                if _segment_clear(start, end, c_goal, clear) and _segment_clear(start, end, c_start, clear):
+                if (_segment_clear(start, end, c_goal, clear) and _segment_clear(start, end, c_start, clear)
+                        and not segment_sphere_occluded(self.target_world - c_start, start - c_start, radius).any()):
                     break
             configs.append(ObstacleConfig(radius=radius, start=tuple(start), end=tuple(end), speed=speed,
                                           motion=motion))
