@@ -13,7 +13,7 @@ directly from its definition in :mod:`safety.barriers` as a disciplined convex p
 
 Several obstacles: the reference never uses the stacked multi-obstacle code of
 :mod:`safety.barriers`. It splits the state into one single-obstacle state per obstacle
-(:func:`single_obstacle_states`), writes the pair constraints of each from the
+(:func:`safety.testing.single_obstacle_states`), writes the pair constraints of each from the
 single-obstacle definitions, and lists them obstacle by obstacle (the pair (obstacle ``k``,
 feature ``i``) is the ``k m + i``-th constraint, the order the filter's rows claim).
 
@@ -25,7 +25,6 @@ it covers every mode, with or without FoV rows, either radius model and obstacle
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -34,6 +33,7 @@ from scipy.stats import norm
 
 from ibvs_geometry import point_interaction_matrix
 from safety.filter import MODES, SafetyFilter
+from safety.testing import single_obstacle_states
 from safety.barriers import (  # noqa: I001
     ROBUST_NORM_EPS,
     ImageState,
@@ -96,25 +96,6 @@ def reference_fov_rows(filt: SafetyFilter, state: ImageState) -> tuple[np.ndarra
             G.append(row)
             g.append(-filt.gamma * (h - q))
     return np.array(G), np.array(g)
-
-
-def single_obstacle_states(state: ImageState) -> list[ImageState]:
-    """One single-obstacle :class:`ImageState` per obstacle of ``state`` (scalar form),
-    in obstacle order; ``[state]`` itself for a single-obstacle state."""
-    if np.ndim(state.obstacle_center) == 1:
-        return [state]
-    drift = state.has_drift
-    return [
-        replace(
-            state,
-            obstacle_center=np.array(state.obstacle_center[k]),
-            obstacle_depth=float(state.obstacle_depth[k]),
-            obstacle_radius=float(state.obstacle_radius[k]),
-            obstacle_image_velocity=np.array(state.obstacle_image_velocity[k]) if drift else None,
-            obstacle_radius_rate=float(state.obstacle_radius_rate[k]) if drift else None,
-        )
-        for k in range(state.num_obstacles)
-    ]
 
 
 def _pairwise(fn, state: ImageState) -> list:

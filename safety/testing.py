@@ -56,6 +56,58 @@ def random_state(rng: np.random.Generator, near_occlusion: float = 0.6, num_feat
     )
 
 
+def random_multi_state(
+    rng: np.random.Generator, num_features: int = 9, num_obstacles: int = 3, near_occlusion: float = 0.6
+) -> ImageState:
+    """A random state with ``num_obstacles`` spheres in front of one target (array form).
+
+    The features and image bounds are those of :func:`random_state`; each obstacle is drawn
+    as :func:`random_state` draws its one (near one feature with probability
+    ``near_occlusion``, its depth a fraction of the target's).
+    """
+    base = random_state(rng, near_occlusion, num_features)
+    Z = float(base.depths.mean())
+    centres, depths, radii = [], [], []
+    for _ in range(num_obstacles):
+        Z_o = rng.uniform(0.25, 0.8) * Z
+        R_n = rng.uniform(0.03, 0.15)
+        if rng.random() < near_occlusion:
+            i = rng.integers(num_features)
+            d = R_n * rng.uniform(0.5, 1.6)
+            phi = rng.uniform(0, 2 * np.pi)
+            centres.append(base.features[i] + d * np.array([np.cos(phi), np.sin(phi)]))
+        else:
+            centres.append(rng.uniform(-0.35, 0.35, size=2))
+        depths.append(Z_o)
+        radii.append(R_n * Z_o)
+    return dataclasses.replace(base, obstacle_center=np.array(centres), obstacle_depth=np.array(depths),
+                               obstacle_radius=np.array(radii))
+
+
+def single_obstacle_states(state: ImageState) -> list[ImageState]:
+    """One single-obstacle :class:`ImageState` per obstacle of ``state`` (scalar form), in
+    obstacle order; ``[state]`` itself for a state in the single-obstacle form.
+
+    Built with :func:`dataclasses.replace` from the public fields only, so a check that
+    compares the stacked certificates with these states' ones is independent of how
+    :mod:`safety.barriers` stacks its obstacles.
+    """
+    if np.ndim(state.obstacle_center) == 1:
+        return [state]
+    drift = state.has_drift
+    return [
+        dataclasses.replace(
+            state,
+            obstacle_center=np.array(state.obstacle_center[k]),
+            obstacle_depth=float(state.obstacle_depth[k]),
+            obstacle_radius=float(state.obstacle_radius[k]),
+            obstacle_image_velocity=np.array(state.obstacle_image_velocity[k]) if drift else None,
+            obstacle_radius_rate=float(state.obstacle_radius_rate[k]) if drift else None,
+        )
+        for k in range(state.num_obstacles)
+    ]
+
+
 def with_measurement(state: ImageState, features, obstacle_center) -> ImageState:
     """A copy of ``state`` with other feature and obstacle-centre coordinates (validated)."""
     return dataclasses.replace(state, features=features, obstacle_center=obstacle_center)
@@ -82,19 +134,30 @@ def true_cbc_values(
     """The exact CBC ``dh_i/dt + gamma h_i`` at the true states ``s = s_hat - w`` (disc model).
 
     Args:
-        state_hat: the measured state.
+        state_hat: the measured state (one obstacle, or ``M`` in the array form).
         V: ``(6,)`` twist.
         w_features: ``(N, m, 2)`` noise draws of the features.
-        w_obstacle: ``(N, 2)`` noise draws of the obstacle centre.
+        w_obstacle: ``(N, 2)`` noise draws of the obstacle centre; ``(N, M, 2)``, one per
+            obstacle, for a state in the array form.
         gamma: class-K gain.
         interaction_at: ``"true"`` evaluates ``DL`` and ``L_r`` at each true state (the
             physical truth); ``"estimate"`` keeps them at the measurement (the paper's
             assumption; only ``Ds`` and ``h`` use the true state).
 
     Returns:
-        ``(N, m)``; ``>= 0`` where the certificate truly holds.
+        ``(N, m)``, or ``(N, M m)`` obstacle-major (column ``k m + i`` is the pair
+        (obstacle ``k``, feature ``i``)) for the array form; ``>= 0`` where the certificate
+        truly holds.
     """
     from ibvs_geometry import point_interaction_matrix
+
+    if np.ndim(state_hat.obstacle_center) == 2:
+        w_obstacle = np.asarray(w_obstacle)
+        return np.concatenate(
+            [true_cbc_values(single, V, w_features, w_obstacle[:, k], gamma, interaction_at)
+             for k, single in enumerate(single_obstacle_states(state_hat))],
+            axis=1,
+        )
 
     s_i = state_hat.features[None] - w_features
     s_o = state_hat.obstacle_center[None] - w_obstacle
@@ -128,10 +191,15 @@ def monte_carlo_success(
     rng: np.random.Generator,
     interaction_at: str = "true",
 ) -> np.ndarray:
-    """Per-feature fraction of noise draws for which the true CBC holds at ``V``, ``(m,)``."""
+    """Per-pair fraction of noise draws for which the true CBC holds at ``V``: ``(m,)``, or
+    ``(M m,)`` obstacle-major for a state in the array form (each obstacle centre has its own
+    independent noise)."""
     m = state_hat.num_features
     w_i = rng.normal(0.0, noise_std, size=(draws, m, 2))
-    w_o = rng.normal(0.0, noise_std, size=(draws, 2))
+    if np.ndim(state_hat.obstacle_center) == 2:
+        w_o = rng.normal(0.0, noise_std, size=(draws, state_hat.num_obstacles, 2))
+    else:
+        w_o = rng.normal(0.0, noise_std, size=(draws, 2))
     vals = true_cbc_values(state_hat, V, w_i, w_o, gamma, interaction_at)
     return (vals >= 0.0).mean(axis=0)
 
