@@ -315,3 +315,192 @@ def test_random_policy_in_the_loop(mode, kw):
     )
     assert shielded < 0.01, f"shielded occlusion rate {shielded:.4f} (unshielded {unshielded:.4f})"
     assert shielded <= unshielded / 5, f"shielded {shielded:.4f} not far below unshielded {unshielded:.4f}"
+
+
+# ----------------------------------------------------------------------------- M obstacle slots
+
+
+class FakeMultiEnv(gym.Env):
+    """The protocol with ``n = 9`` features and ``M = 3`` obstacle slots (multi.md).
+
+    Slot 0 starts 0.2 below feature 0 (the push moves it in), slot 1 sits left of the
+    target, slot 2 is absent (``depth 0``, radius 0, centre (10, 10)) unless ``all_present``.
+    Each obstacle drifts upwards at its own speed; ``obstacle_image_drifts()`` reports it.
+    Ground truth ``occluded_pairs (n, M)`` uses the disc test.
+    """
+
+    metadata = {"render_modes": []}
+    M = 3
+
+    def __init__(self, max_steps=50, all_present=False, speeds=(0.0, 0.2, 0.0), visible=True):
+        n, M = 9, self.M
+        self.observation_space = spaces.Dict(
+            {
+                "features": spaces.Box(-2, 2, (2 * n,), np.float32),
+                "desired_features": spaces.Box(-2, 2, (2 * n,), np.float32),
+                "feature_depths": spaces.Box(-10, 10, (n,), np.float32),
+                "obstacle_center": spaces.Box(-10, 10, (2 * M,), np.float32),
+                "obstacle_depth": spaces.Box(-10, 10, (M,), np.float32),
+                "obstacle_radius": spaces.Box(0, 10, (M,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1, 1, (6,), np.float32)
+        self.twist_scale = np.array([0.2, 0.2, 0.2, 0.5, 0.5, 0.5])
+        self.dt = 0.02
+        self.max_steps = max_steps
+        self.present = np.array([visible, visible, all_present and visible])
+        self.speeds = np.array(speeds, float)
+        self.Z_o = np.array([0.5, 0.6, 0.7])
+        self.R_n = np.array([0.08, 0.06, 0.05])
+
+    def safety_context(self):
+        return {
+            "focal_px": F, "principal_point": (320.0, 240.0), "image_size": (640, 480),
+            "noise_std_px": 1.0, "twist_scale": self.twist_scale.copy(), "dt": self.dt,
+        }
+
+    def obstacle_image_drifts(self):
+        sdot = np.zeros((self.M, 2))
+        sdot[:, 1] = -self.speeds
+        sdot[~self.present] = 0.0
+        return sdot, np.zeros(self.M)
+
+    def _obs(self):
+        c = np.where(self.present[:, None], self.s_o, 10.0)
+        return {
+            "features": self.s.astype(np.float32).ravel(),
+            "desired_features": np.zeros(18, np.float32),
+            "feature_depths": np.ones(9, np.float32),
+            "obstacle_center": c.astype(np.float32).ravel(),
+            "obstacle_depth": np.where(self.present, self.Z_o, 0.0).astype(np.float32),
+            "obstacle_radius": np.where(self.present, self.R_n, 0.0).astype(np.float32),
+        }
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        g = np.array([-0.1, 0.0, 0.1])
+        self.s = np.array([[x, y] for y in g[::-1] for x in g[::-1]])  # feature 0 at (0.1, 0.1)
+        self.s_o = np.array([[0.1, 0.3], [-0.25, 0.0], [0.0, -0.2]])
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        from ibvs_geometry import point_interaction_matrix
+
+        V = np.asarray(action, float) * self.twist_scale
+        L = point_interaction_matrix(self.s[:, 0], self.s[:, 1], np.ones(9))
+        Lo = point_interaction_matrix(self.s_o[:, 0], self.s_o[:, 1], self.Z_o)
+        self.s = self.s + self.dt * (L @ V)
+        self.s_o = self.s_o + self.dt * (Lo @ V - self.speeds[:, None] * np.array([0.0, 1.0]))
+        self.t += 1
+        d = np.linalg.norm(self.s[:, None, :] - self.s_o[None], axis=2)  # (n, M)
+        pairs = (d < self.R_n[None]) & self.present[None]
+        return self._obs(), -1.0, False, self.t >= self.max_steps, {"occluded_pairs": pairs,
+                                                                   "occluded": pairs.any(1)}
+
+
+def test_multi_slot_observation_gives_the_present_obstacles_in_slot_order():
+    from safety import SafetyFilter
+
+    base = FakeMultiEnv(speeds=(0.1, 0.2, 0.3))
+    env = PrCBCSafetyWrapper(base, mode="cbc", gamma=2.0)
+    obs, _ = env.reset(seed=0)
+    st = env.image_state(obs)
+    assert st.num_obstacles == 2 and st.num_features == 9  # slot 2 is absent
+    np.testing.assert_allclose(st.obstacle_center, obs["obstacle_center"].reshape(3, 2)[:2])
+    np.testing.assert_allclose(st.obstacle_depth, [0.5, 0.6], rtol=1e-6)
+    np.testing.assert_allclose(st.obstacle_radius, [0.08 * 0.5, 0.06 * 0.6], rtol=1e-6)  # metric R = R_n Z_o
+    np.testing.assert_allclose(st.obstacle_image_velocity, [[0.0, -0.1], [0.0, -0.2]])
+    # the wrapper's step is the filter's projection of that state
+    filt = SafetyFilter(mode="cbc", gamma=2.0, noise_std=1.0 / F, v_max=base.twist_scale, fov=True,
+                        radius_model="cone", obstacle_drift=True)
+    _, _, _, _, info = env.step(PUSH)
+    np.testing.assert_array_equal(info["safety"]["twist"], filt.project(st, PUSH * base.twist_scale).twist)
+    # all three present: three obstacles, the third's drift too
+    env3 = PrCBCSafetyWrapper(FakeMultiEnv(all_present=True, speeds=(0.1, 0.2, 0.3)), mode="cbc")
+    st3 = env3.image_state(env3.reset(seed=0)[0])
+    assert st3.num_obstacles == 3
+    np.testing.assert_allclose(st3.obstacle_image_velocity[2], [0.0, -0.3])
+
+
+def test_multi_slot_shield_keeps_every_disc_clear_and_none_does_not():
+    occ = {}
+    for mode in ("none", "cbc", "prcbc_robust"):
+        env = PrCBCSafetyWrapper(FakeMultiEnv(max_steps=150, all_present=True), mode=mode, gamma=2.0)
+        env.reset(seed=0)
+        pairs = np.zeros((9, 3), bool)
+        for _ in range(150):
+            _, _, _, trunc, info = env.step(PUSH)
+            pairs |= info["occluded_pairs"]
+        occ[mode] = pairs
+    assert occ["none"][0, 0], "the push must bring feature 0 into obstacle 0 without a shield"
+    assert not occ["cbc"].any() and not occ["prcbc_robust"].any(), occ
+
+
+def test_no_present_slot_takes_the_fov_only_path():
+    env = PrCBCSafetyWrapper(FakeMultiEnv(visible=False), mode="prcbc", gamma=2.0, fov=True)
+    obs, _ = env.reset(seed=0)
+    assert env.image_state(obs) is None
+    _, _, _, _, info = env.step(np.array([1.0, 0, 0, 0, 0, 0], np.float32))
+    assert info["safety"]["mode"] == "prcbc"
+    env2 = PrCBCSafetyWrapper(FakeMultiEnv(visible=False), mode="prcbc", fov=False)
+    env2.reset(seed=0)
+    a = np.array([0.3, 0.1, 0, 0, 0, 0.2], np.float32)
+    _, _, _, _, info = env2.step(a)
+    assert not info["safety"]["intervened"]
+    np.testing.assert_allclose(info["safety"]["twist"], a * env2.twist_scale)
+
+
+def test_multi_slot_protocol_errors_name_the_sizes():
+    from safety import InputError
+
+    env = PrCBCSafetyWrapper(FakeMultiEnv(), mode="cbc")
+    obs, _ = env.reset(seed=0)
+    bad = dict(obs, obstacle_center=obs["obstacle_center"][:4])
+    with pytest.raises(InputError, match=r"obstacle_center has 4 entries \(expected 2M\), obstacle_depth 3"):
+        env.image_state(bad)
+    bad = dict(obs, obstacle_radius=obs["obstacle_radius"][:2])
+    with pytest.raises(InputError, match="obstacle_radius 2"):
+        env.image_state(bad)
+
+    class WrongDrifts(FakeMultiEnv):
+        def obstacle_image_drifts(self):
+            return np.zeros((2, 2)), np.zeros(2)
+
+    env = PrCBCSafetyWrapper(WrongDrifts(), mode="cbc")
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(InputError, match=r"obstacle_image_drifts\(\) must return"):
+        env.image_state(obs)
+
+    class OnlySingleDrift(FakeMultiEnv):
+        def __getattribute__(self, name):
+            if name == "obstacle_image_drifts":  # hide the M-slot method
+                raise AttributeError(name)
+            return super().__getattribute__(name)
+
+        def obstacle_image_drift(self):
+            return np.zeros(2), 0.0
+
+    env = PrCBCSafetyWrapper(OnlySingleDrift(), mode="cbc")
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(InputError, match="single-obstacle obstacle_image_drift"):
+        env.image_state(obs)
+
+
+def test_single_slot_env_with_the_m_slot_drift_method_is_unchanged():
+    """An M = 1 env that provides obstacle_image_drifts() gives the same state as the old
+    obstacle_image_drift() (the single-obstacle form)."""
+
+    class Both(FakeIBVSEnv):
+        def obstacle_image_drifts(self):
+            sdot, rdot = self.obstacle_image_drift()
+            return sdot[None], np.array([rdot])
+
+    e_old = PrCBCSafetyWrapper(FakeIBVSEnv(obstacle_speed=0.3), mode="cbc")
+    e_new = PrCBCSafetyWrapper(Both(obstacle_speed=0.3), mode="cbc")
+    s_old = e_old.image_state(e_old.reset(seed=0)[0])
+    s_new = e_new.image_state(e_new.reset(seed=0)[0])
+    assert s_new.obstacle_center.shape == (2,) and isinstance(s_new.obstacle_depth, float)
+    for name in ("obstacle_center", "obstacle_depth", "obstacle_radius", "obstacle_image_velocity",
+                 "obstacle_radius_rate"):
+        assert np.array_equal(getattr(s_old, name), getattr(s_new, name)), name
