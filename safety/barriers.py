@@ -503,34 +503,28 @@ def barrier_terms(state: ImageState, radius_model: str = "disc", drift: bool = F
     m = state.num_features
     L_all = point_interaction_matrix(pts[:, 0], pts[:, 1], state._point_depths)
     L, feats = L_all[:m], pts[:m]
-    obstacles = state._obstacles
-    if len(obstacles) == 1:
-        return _terms_one(obstacles[0], feats, L, L_all[m], radius_model, drift)
-    return StackedTerms(tuple(_terms_one(ob, feats, L, L_all[m + k], radius_model, drift)
-                              for k, ob in enumerate(obstacles)))
-
-
-def _terms_one(ob: _Obstacle, feats: np.ndarray, L: np.ndarray, L_o: np.ndarray, radius_model: str,
-               drift: bool) -> BarrierTerms:
-    """The :class:`BarrierTerms` of obstacle ``ob`` for features ``feats`` with ``L``."""
-    R_n, L_r = _radius_terms(ob, radius_model)
-    Ds = feats - ob.center
-    DL = L - L_o
-    capped = radius_model == "cone" and R_n == CONE_RADIUS_CAP and not L_r.any()
-    if drift:
-        if capped:
-            a0, l0 = -ob.velocity, 0.0
-        else:
-            try:
-                a0, l0 = _drift_terms(ob, radius_model)
-            except _CapReached:
+    parts = []
+    for k, ob in enumerate(state._obstacles):  # one BarrierTerms per obstacle, in order
+        L_o = L_all[m + k]
+        R_n, L_r = _radius_terms(ob, radius_model)
+        Ds = feats - ob.center
+        DL = L - L_o
+        capped = radius_model == "cone" and R_n == CONE_RADIUS_CAP and not L_r.any()
+        if drift:
+            if capped:
                 a0, l0 = -ob.velocity, 0.0
-                capped = True
-    else:
-        a0, l0 = _ZERO2, 0.0
-    h = (Ds * Ds).sum(1) - R_n * R_n
-    t = BarrierTerms(Ds=Ds, DL=DL, a0=a0, R_n=R_n, L_r=L_r, l0=l0, L=L, L_o=L_o, h=h)
-    return _capped_terms(t) if capped else t
+            else:
+                try:
+                    a0, l0 = _drift_terms(ob, radius_model)
+                except _CapReached:
+                    a0, l0 = -ob.velocity, 0.0
+                    capped = True
+        else:
+            a0, l0 = _ZERO2, 0.0
+        h = (Ds * Ds).sum(1) - R_n * R_n
+        t = BarrierTerms(Ds=Ds, DL=DL, a0=a0, R_n=R_n, L_r=L_r, l0=l0, L=L, L_o=L_o, h=h)
+        parts.append(_capped_terms(t) if capped else t)
+    return parts[0] if len(parts) == 1 else StackedTerms(tuple(parts))
 
 
 def barrier_values(state: ImageState, radius_model: str = "disc") -> np.ndarray:
@@ -551,13 +545,10 @@ def barrier_values(state: ImageState, radius_model: str = "disc") -> np.ndarray:
 
 
 def _cbc_from_terms(t, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """CBC rows ``(G, g)`` of one obstacle's terms, or stacked for :class:`StackedTerms`."""
     if type(t) is StackedTerms:
-        rows = [_cbc_one(p, gamma) for p in t.parts]
+        rows = [_cbc_from_terms(p, gamma) for p in t.parts]
         return np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows])
-    return _cbc_one(t, gamma)
-
-
-def _cbc_one(t: BarrierTerms, gamma: float) -> tuple[np.ndarray, np.ndarray]:
     # (matmul rather than einsum: this runs at every control step and einsum's dispatch dominates)
     G = 2.0 * (t.Ds[:, None, :] @ t.DL)[:, 0] - (2.0 * t.R_n) * t.L_r
     if t.a0 is _ZERO2 and t.l0 == 0.0:
@@ -797,13 +788,10 @@ def prcbc_coefficients(
 
 
 def _prcbc_from_terms(t, gamma: float, e: float):
+    """PrCBC ``(A, b, c)`` of one obstacle's terms, or stacked for :class:`StackedTerms`."""
     if type(t) is StackedTerms:
-        parts = [_prcbc_one(p, gamma, e) for p in t.parts]
+        parts = [_prcbc_from_terms(p, gamma, e) for p in t.parts]
         return tuple(np.concatenate([q[j] for q in parts]) for j in range(3))
-    return _prcbc_one(t, gamma, e)
-
-
-def _prcbc_one(t: BarrierTerms, gamma: float, e: float):
     DL, Ds, a0 = t.DL, t.Ds, t.a0
     A = (DL.transpose(0, 2, 1) @ DL) * (1.0 / gamma**2)
     b = -(2.0 / gamma) * ((Ds[:, None, :] @ DL)[:, 0] - 2.0 * t.R_n * t.L_r)
@@ -870,13 +858,14 @@ def tight_coefficients(
 
 
 def _tight_from_terms(t, gamma: float, r: float) -> TightCoefficients:
+    """Tight coefficients of one obstacle's terms, or stacked for :class:`StackedTerms`."""
     if type(t) is StackedTerms:
         parts = [_tight_from_terms(p, gamma, r) for p in t.parts]
         return TightCoefficients(
             q=np.concatenate([c.q for c in parts]), c0=np.concatenate([c.c0 for c in parts]),
             P=np.concatenate([c.P for c in parts]), p=np.concatenate([c.p for c in parts]), gamma=gamma, r=r,
         )
-    q, g = _cbc_one(t, gamma)
+    q, g = _cbc_from_terms(t, gamma)
     return TightCoefficients(q=q, c0=-g, P=t.DL, p=gamma * t.Ds + t.a0, gamma=gamma, r=r)
 
 
@@ -988,79 +977,72 @@ def robust_coefficients(
     """
     gamma = _check_gamma(gamma)
     r1 = _nonnegative("r1", r1)
-    t = barrier_terms(state, radius_model, drift)
+    terms = barrier_terms(state, radius_model, drift)
     pts = state._points
     m = state.num_features
     # J(V) = d(L V)/d(x, y) at the features and the obstacle centres: rows 0-1 of a block
     # are d(L V)/dx, rows 2-3 d(L V)/dy (one call for the m + M points).
     dLdx, dLdy = interaction_matrix_gradients(pts[:, 0], pts[:, 1], state._point_depths)  # (m + M, 2, 6)
-    if type(t) is not StackedTerms:
-        return _robust_one(t, state._obstacles[0], dLdx, dLdy, m, gamma, r1, radius_model)
-    parts = [_robust_one(tk, ob, dLdx, dLdy, m + k, gamma, r1, radius_model)
-             for k, (tk, ob) in enumerate(zip(t.parts, state._obstacles, strict=True))]
+    parts = []
+    per_obstacle = terms.parts if type(terms) is StackedTerms else (terms,)
+    for k, (t, ob) in enumerate(zip(per_obstacle, state._obstacles, strict=True)):  # obstacle k's m rows
+        if t.radius_capped:  # the cap is a constant: its derivatives vanish
+            gradR, JLr = np.zeros(2), np.zeros((2, 6))
+        else:
+            try:
+                gradR, JLr = _radius_gradients(ob, radius_model)
+            except _CapReached:  # a difference point is beyond the cap: use the capped terms
+                t = _capped_terms(t)
+                gradR, JLr = np.zeros(2), np.zeros((2, 6))
+        q, g = _cbc_from_terms(t, gamma)
+        Ds = t.Ds
+        M = np.zeros((m, 5, 4, 6))
+        n = np.zeros((m, 5, 4))
+        M[:, 2, :2] = dLdx[:m]
+        M[:, 2, 2:] = dLdy[:m]
+        Jo_x, Jo_y = dLdx[m + k], dLdy[m + k]  # this obstacle's centre
+        M[:, 3, :2] = Jo_x
+        M[:, 3, 2:] = Jo_y
+        # (wx, wy): the Hessians of L V depend on V through these two entries only
+        M[:, 4, 0, 3] = 1.0
+        M[:, 4, 1, 4] = 1.0
+        # K = J(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
+        dsx, dsy = Ds[:, 0, None], Ds[:, 1, None]
+        K_i = np.empty((m, 2, 6))  # (filled in place: np.stack costs more than the arithmetic here)
+        K_i[:, 0] = dsx * dLdx[:m, 0] + dsy * dLdx[:m, 1]
+        K_i[:, 1] = dsx * dLdy[:m, 0] + dsy * dLdy[:m, 1]
+        K_o = np.empty((m, 2, 6))
+        K_o[:, 0] = Ds @ Jo_x
+        K_o[:, 1] = Ds @ Jo_y
+        DL2 = 2.0 * t.DL
+        M[:, 0, :2] = DL2 + 2.0 * K_i
+        gDs2 = 2.0 * gamma * Ds
+        n[:, 0, :2] = 2.0 * t.a0 + gDs2
+        Mo = -DL2 - 2.0 * K_o
+        no = -2.0 * t.a0 - gDs2
+        if radius_model == "disc" or t.radius_capped:
+            # grad R_n = 0: only -2 R_n J_r remains, and the disc's J_r has two entries
+            # (the capped cone radius is a constant: JLr = 0 too)
+            Mo[:, 0, 4] -= 2.0 * t.R_n * JLr[0, 4]
+            Mo[:, 1, 3] -= 2.0 * t.R_n * JLr[1, 3]
+        else:
+            Mo = Mo - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
+            no -= 2.0 * (t.l0 + gamma * t.R_n) * gradR
+        M[:, 1, :2] = Mo
+        n[:, 1, :2] = no
+        ds_norm = np.sqrt(np.einsum("mk,mk->m", Ds, Ds))
+        alpha = np.empty((m, 5))
+        r12 = r1 * r1
+        alpha[:, 0] = r1
+        alpha[:, 1] = r1
+        alpha[:, 2] = 4.0 * r12
+        alpha[:, 3] = 4.0 * r12
+        alpha[:, 4] = np.sqrt(6.0) * (2.0 * r12 * ds_norm + 4.0 * r1**3)
+        parts.append(NormSumCoefficients(q=q, c0=-g, M=M, n=n, alpha=alpha, eps=ROBUST_NORM_EPS))
+    if len(parts) == 1:
+        return parts[0]
     return NormSumCoefficients(
         q=np.concatenate([c.q for c in parts]), c0=np.concatenate([c.c0 for c in parts]),
         M=np.concatenate([c.M for c in parts]), n=np.concatenate([c.n for c in parts]),
         alpha=np.concatenate([c.alpha for c in parts]), eps=ROBUST_NORM_EPS,
     )
-
-
-def _robust_one(t: BarrierTerms, ob: _Obstacle, dLdx: np.ndarray, dLdy: np.ndarray, o: int, gamma: float,
-                r1: float, radius_model: str) -> NormSumCoefficients:
-    """:func:`robust_coefficients` of one obstacle: ``t`` its terms, ``dLdx``/``dLdy`` the
-    gradients of ``L V`` at the features (rows ``:m``) and the obstacle centres (row ``o``
-    is this obstacle's)."""
-    if t.radius_capped:  # the cap is a constant: its derivatives vanish
-        gradR, JLr = np.zeros(2), np.zeros((2, 6))
-    else:
-        try:
-            gradR, JLr = _radius_gradients(ob, radius_model)
-        except _CapReached:  # a difference point is beyond the cap: use the capped terms
-            t = _capped_terms(t)
-            gradR, JLr = np.zeros(2), np.zeros((2, 6))
-    q, g = _cbc_one(t, gamma)
-    Ds = t.Ds
-    m = Ds.shape[0]
-    M = np.zeros((m, 5, 4, 6))
-    n = np.zeros((m, 5, 4))
-    M[:, 2, :2] = dLdx[:m]
-    M[:, 2, 2:] = dLdy[:m]
-    Jo_x, Jo_y = dLdx[o], dLdy[o]
-    M[:, 3, :2] = Jo_x
-    M[:, 3, 2:] = Jo_y
-    # (wx, wy): the Hessians of L V depend on V through these two entries only
-    M[:, 4, 0, 3] = 1.0
-    M[:, 4, 1, 4] = 1.0
-    # K = J(V)^T Ds as a (2, 6) matrix acting on V: rows Ds^T dLdx V, Ds^T dLdy V.
-    dsx, dsy = Ds[:, 0, None], Ds[:, 1, None]
-    K_i = np.empty((m, 2, 6))  # (filled in place: np.stack costs more than the arithmetic here)
-    K_i[:, 0] = dsx * dLdx[:m, 0] + dsy * dLdx[:m, 1]
-    K_i[:, 1] = dsx * dLdy[:m, 0] + dsy * dLdy[:m, 1]
-    K_o = np.empty((m, 2, 6))
-    K_o[:, 0] = Ds @ Jo_x
-    K_o[:, 1] = Ds @ Jo_y
-    DL2 = 2.0 * t.DL
-    M[:, 0, :2] = DL2 + 2.0 * K_i
-    gDs2 = 2.0 * gamma * Ds
-    n[:, 0, :2] = 2.0 * t.a0 + gDs2
-    Mo = -DL2 - 2.0 * K_o
-    no = -2.0 * t.a0 - gDs2
-    if radius_model == "disc" or t.radius_capped:
-        # grad R_n = 0: only -2 R_n J_r remains, and the disc's J_r has two entries
-        # (the capped cone radius is a constant: JLr = 0 too)
-        Mo[:, 0, 4] -= 2.0 * t.R_n * JLr[0, 4]
-        Mo[:, 1, 3] -= 2.0 * t.R_n * JLr[1, 3]
-    else:
-        Mo = Mo - 2.0 * t.R_n * JLr - 2.0 * np.outer(gradR, t.L_r)
-        no -= 2.0 * (t.l0 + gamma * t.R_n) * gradR
-    M[:, 1, :2] = Mo
-    n[:, 1, :2] = no
-    ds_norm = np.sqrt(np.einsum("mk,mk->m", Ds, Ds))
-    alpha = np.empty((m, 5))
-    r12 = r1 * r1
-    alpha[:, 0] = r1
-    alpha[:, 1] = r1
-    alpha[:, 2] = 4.0 * r12
-    alpha[:, 3] = 4.0 * r12
-    alpha[:, 4] = np.sqrt(6.0) * (2.0 * r12 * ds_norm + 4.0 * r1**3)
-    return NormSumCoefficients(q=q, c0=-g, M=M, n=n, alpha=alpha, eps=ROBUST_NORM_EPS)

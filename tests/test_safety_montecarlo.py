@@ -20,7 +20,14 @@ import numpy as np
 import pytest
 
 from safety import SafetyFilter
-from safety.testing import DEFAULT_NOISE_STD, monte_carlo_success, probe_twists, random_state, true_cbc_values
+from safety.testing import (
+    DEFAULT_NOISE_STD,
+    monte_carlo_success,
+    probe_twists,
+    random_multi_state,
+    random_state,
+    true_cbc_values,
+)
 
 SIGMA = 0.9
 VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
@@ -111,3 +118,65 @@ def test_certified_twists_hold_with_probability_sigma_large(mode, at, _, gamma):
     worst, n = _worst(mode, gamma, n_states=1000, draws=10000, seed=3, interaction_at=at)
     print(f"\n[slow] {mode} gamma={gamma} L at {at}: worst {worst:.4f} over {n} twists")
     assert worst >= SIGMA, f"{mode} (gamma={gamma}, L at {at}): worst success {worst:.4f} < {SIGMA}"
+
+
+# ----------------------------------------------------------------------------- M obstacles
+
+
+def _multi(mode, gamma, n_states, draws, seed, interaction_at, confidence=SIGMA, m=4, M=3):
+    """Certified twists of ``M``-obstacle states: ``(worst per-pair success, joint success
+    per twist (n,))``; every obstacle centre has its own independent noise. The joint
+    success is the fraction of draws for which *all* ``M m`` pair certificates hold."""
+    rng = np.random.default_rng(seed)
+    filt = SafetyFilter(mode=mode, confidence=confidence, gamma=gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
+    worst, joint = 1.0, []
+    for _ in range(n_states):
+        st = random_multi_state(rng, num_features=m, num_obstacles=M)
+        for V in probe_twists(filt, st, rng):
+            w_i = rng.normal(0.0, DEFAULT_NOISE_STD, size=(draws, m, 2))
+            w_o = rng.normal(0.0, DEFAULT_NOISE_STD, size=(draws, M, 2))
+            ok = true_cbc_values(st, V, w_i, w_o, gamma, interaction_at) >= 0.0  # (draws, M m)
+            worst = min(worst, float(ok.mean(0).min()))
+            joint.append(ok.all(1).mean())
+    return worst, np.array(joint)
+
+
+@pytest.mark.parametrize("gamma", [0.5, 2.0])
+def test_robust_certificate_holds_per_pair_with_three_obstacles(gamma):
+    """prcbc_robust with M = 3 spheres and m = 4 features (P = 12 pairs), L at the true state:
+    every pair's certificate holds with probability >= sigma. The joint rate (all 12 at
+    once) is only reported: the union bound promises no more than 1 - P (1 - sigma) = -0.2
+    here, i.e. nothing."""
+    worst, joint = _multi("prcbc_robust", gamma, n_states=80, draws=2000, seed=11, interaction_at="true")
+    print(f"\nprcbc_robust M=3 m=4 gamma={gamma}: worst per-pair {worst:.4f}, joint min {joint.min():.4f} "
+          f"median {np.median(joint):.4f} over {joint.size} twists")
+    assert joint.size >= 60, f"only {joint.size} certified twists"
+    assert worst >= SIGMA, f"worst per-pair success {worst:.4f} < {SIGMA}"
+
+
+def test_union_bound_confidence_gives_the_joint_probability():
+    """With the per-pair confidence ``1 - (1 - sigma) / P`` (the union bound, P = 12 pairs)
+    every certified twist keeps all 12 pairs safe together with probability >= sigma."""
+    P = 12
+    worst, joint = _multi("prcbc_robust", 2.0, n_states=60, draws=2000, seed=12, interaction_at="true",
+                          confidence=1.0 - (1.0 - SIGMA) / P)
+    print(f"\nunion-bound confidence {1 - (1 - SIGMA) / P:.4f}: joint min {joint.min():.4f} over {joint.size} twists, "
+          f"worst per-pair {worst:.4f}")
+    assert joint.size >= 40, f"only {joint.size} certified twists"
+    assert joint.min() >= SIGMA, f"joint success {joint.min():.4f} < {SIGMA}"
+
+
+def test_plain_cbc_with_three_obstacles_fails_the_check():
+    """Negative control for the M-obstacle Monte Carlo: the exact-measurement CBC under noise."""
+    worst, joint = _multi("cbc", 2.0, n_states=40, draws=1000, seed=13, interaction_at="estimate")
+    print(f"\nplain CBC M=3: worst per-pair {worst:.4f}, joint min {joint.min():.4f}")
+    assert worst < SIGMA
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("gamma", [0.5, 2.0, 5.0])
+def test_robust_certificate_holds_per_pair_with_three_obstacles_large(gamma):
+    worst, joint = _multi("prcbc_robust", gamma, n_states=400, draws=10000, seed=14, interaction_at="true", m=9)
+    print(f"\n[slow] prcbc_robust M=3 m=9 gamma={gamma}: worst per-pair {worst:.4f}, joint min {joint.min():.4f} "
+          f"median {np.median(joint):.4f} over {joint.size} twists")
+    assert worst >= SIGMA, f"worst per-pair success {worst:.4f} < {SIGMA}"
