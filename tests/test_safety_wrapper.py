@@ -324,7 +324,8 @@ class FakeMultiEnv(gym.Env):
     """The protocol with ``n = 9`` features and ``M = 3`` obstacle slots (multi.md).
 
     Slot 0 starts 0.2 below feature 0 (the push moves it in), slot 1 sits left of the
-    target, slot 2 is absent (``depth 0``, radius 0, centre (10, 10)) unless ``all_present``.
+    target, slot ``absent_slot`` (default 2) is absent (``absent_depth``, radius 0, centre
+    (10, 10)) unless ``all_present``.
     Each obstacle drifts upwards at its own speed; ``obstacle_image_drifts()`` reports it.
     Ground truth ``occluded_pairs (n, M)`` uses the disc test.
     """
@@ -332,7 +333,8 @@ class FakeMultiEnv(gym.Env):
     metadata = {"render_modes": []}
     M = 3
 
-    def __init__(self, max_steps=50, all_present=False, speeds=(0.0, 0.2, 0.0), visible=True):
+    def __init__(self, max_steps=50, all_present=False, speeds=(0.0, 0.2, 0.0), visible=True, absent_slot=2,
+                 absent_depth=0.0):
         n, M = 9, self.M
         self.observation_space = spaces.Dict(
             {
@@ -348,7 +350,9 @@ class FakeMultiEnv(gym.Env):
         self.twist_scale = np.array([0.2, 0.2, 0.2, 0.5, 0.5, 0.5])
         self.dt = 0.02
         self.max_steps = max_steps
-        self.present = np.array([visible, visible, all_present and visible])
+        self.present = np.full(M, visible)
+        self.present[absent_slot] = all_present and visible
+        self.absent_depth = absent_depth  # an absent slot reads radius 0 and this depth
         self.speeds = np.array(speeds, float)
         self.Z_o = np.array([0.5, 0.6, 0.7])
         self.R_n = np.array([0.08, 0.06, 0.05])
@@ -372,7 +376,7 @@ class FakeMultiEnv(gym.Env):
             "desired_features": np.zeros(18, np.float32),
             "feature_depths": np.ones(9, np.float32),
             "obstacle_center": c.astype(np.float32).ravel(),
-            "obstacle_depth": np.where(self.present, self.Z_o, 0.0).astype(np.float32),
+            "obstacle_depth": np.where(self.present, self.Z_o, self.absent_depth).astype(np.float32),
             "obstacle_radius": np.where(self.present, self.R_n, 0.0).astype(np.float32),
         }
 
@@ -421,6 +425,13 @@ def test_multi_slot_observation_gives_the_present_obstacles_in_slot_order():
     st3 = env3.image_state(env3.reset(seed=0)[0])
     assert st3.num_obstacles == 3
     np.testing.assert_allclose(st3.obstacle_image_velocity[2], [0.0, -0.3])
+    # the middle slot absent, with a positive depth but radius 0: skipped, slots 0 and 2 kept
+    env_m = PrCBCSafetyWrapper(FakeMultiEnv(absent_slot=1, absent_depth=0.7, speeds=(0.1, 0.2, 0.3)), mode="cbc")
+    obs_m, _ = env_m.reset(seed=0)
+    st_m = env_m.image_state(obs_m)
+    assert st_m.num_obstacles == 2
+    np.testing.assert_allclose(st_m.obstacle_center, obs_m["obstacle_center"].reshape(3, 2)[[0, 2]])
+    np.testing.assert_allclose(st_m.obstacle_image_velocity, [[0.0, -0.1], [0.0, -0.3]])
 
 
 def test_multi_slot_shield_keeps_every_disc_clear_and_none_does_not():
