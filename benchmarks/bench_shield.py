@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/bench_shield.py [--states 300] [--cvxpy-states 100] [--repeats 3] [--seed 0]
         [--rollout-episodes 2] [--rollout-states 200] [--out benchmarks/results/shield.json]
+        [--multi-states 60] [--multi-cvxpy-states 8] [--multi-repeats 2] [--only-multi]
 
 What is measured (all times are wall-clock ``time.perf_counter`` around one call, in one
 process, one thread; ``project`` includes building the constraints from the state):
@@ -60,6 +61,17 @@ Two state distributions, both in the JSON:
     step where the obstacle is in front, the ``ImageState`` the wrapper builds
     (``wrapper.image_state(obs)``) and the ``v_ref`` it receives, ``--rollout-states`` of
     them evenly spaced. Timed with the wrapper's own filter, against both cvxpy builds.
+``"obstacles"``
+    ``project`` with several obstacles (one certificate per (obstacle, feature) pair):
+    for each size ``"4x1"``, ``"9x3"``, ``"16x5"`` (features x obstacles), seeded states
+    (:func:`safety.testing.random_state` for one obstacle, in its single-obstacle form;
+    :func:`safety.testing.random_multi_state` otherwise, 30% of the obstacles near a
+    feature) with references uniform in 1.2x the box, the paper-exact filter settings,
+    ``--multi-states`` states of which the first ``--multi-cvxpy-states`` also go to both
+    cvxpy builds (the same records as ``"modes"``; the DPP problem has ``M m`` pair
+    constraints), ``--multi-repeats`` repeats. ``--only-multi`` runs this section alone and
+    writes it into the existing JSON, leaving the other sections as they were measured
+    (the section then carries its own ``machine``, ``python`` and ``measured`` stamp).
 """
 
 from __future__ import annotations
@@ -79,7 +91,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from safety import FILTER_MODES, SafetyFilter  # noqa: E402
 from safety.reference import DPPProjector, solve_rebuild  # noqa: E402
-from safety.testing import DEFAULT_NOISE_STD, random_state  # noqa: E402
+from safety.testing import DEFAULT_NOISE_STD, random_multi_state, random_state  # noqa: E402
 
 VMAX = np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6])
 
@@ -197,17 +209,17 @@ def _bench(filt, problems, args, tqdm, label) -> dict:  # noqa: C901 - one inter
     # built and solved once before timing (its canonicalisation is a one-off cost).
     dpps, setup = {}, []
     for st, v in sub:
-        m = st.num_features
-        if m not in dpps:
+        key = (st.num_features, st.num_obstacles)
+        if key not in dpps:
             t0 = time.perf_counter()
-            dpps[m] = DPPProjector(filt, m)
-            dpps[m].solve(st, v)
+            dpps[key] = DPPProjector(filt, key[0], num_obstacles=key[1])
+            dpps[key].solve(st, v)
             setup.append(time.perf_counter() - t0)
     t_sh, t_rb, t_dpp = [], [], []
     err_rb, err_dpp, obj_gap, viol_sh = [], [], [], []
     statuses_rb, statuses_dpp = Counter(), Counter()
     for st, v in tqdm(sub, desc=f"{label:13s} cvxpy", leave=False):
-        dpp = dpps[st.num_features]
+        dpp = dpps[st.num_features, st.num_obstacles]
         b_sh = b_rb = b_dpp = np.inf
         for _ in range(args.repeats):  # interleaved rounds, min of each
             res, dt = _timed(filt.project, st, v)
@@ -241,7 +253,7 @@ def _bench(filt, problems, args, tqdm, label) -> dict:  # noqa: C901 - one inter
         b2b.update(proxsuite_dense=[], proxsuite_qpsolvers=[])
         err_px = []
     for st, v in tqdm(sub, desc=f"{label:13s} cvxpy b2b", leave=False):
-        for name, fn in (*fns.items(), ("dpp", dpps[st.num_features].solve)):
+        for name, fn in (*fns.items(), ("dpp", dpps[st.num_features, st.num_obstacles].solve)):
             best = np.inf
             for _ in range(args.repeats):
                 out, dt = _timed(fn, st, v)
@@ -341,6 +353,44 @@ def _print_table(title, modes):
                 )
 
 
+#: (features, obstacles) of the "obstacles" section.
+OBSTACLE_SIZES = ((4, 1), (9, 3), (16, 5))
+
+
+def _bench_obstacles(args, tqdm) -> dict:
+    """The ``"obstacles"`` section: every mode at each size of :data:`OBSTACLE_SIZES`."""
+    sub_args = argparse.Namespace(repeats=args.multi_repeats, cvxpy_states=args.multi_cvxpy_states)
+    out = {
+        "description": ("project with M obstacles, one certificate per (obstacle, feature) pair; seeded states "
+                        "(random_state for 1 obstacle, random_multi_state with near_occlusion=0.3 otherwise), "
+                        "references uniform in 1.2x the box, paper-exact filter settings"),
+        "states": args.multi_states,
+        "cvxpy_states": args.multi_cvxpy_states,
+        "repeats": args.multi_repeats,
+        "seed": args.seed,
+        "sizes": {},
+    }
+    for m, M in OBSTACLE_SIZES:
+        rng = np.random.default_rng([args.seed, m, M])
+        if M == 1:
+            states = [random_state(rng, num_features=m) for _ in range(args.multi_states)]
+        else:
+            states = [random_multi_state(rng, num_features=m, num_obstacles=M, near_occlusion=0.3)
+                      for _ in range(args.multi_states)]
+        problems = [(st, rng.uniform(-1.2, 1.2, 6) * VMAX) for st in states]
+        size = {"features": m, "obstacles": M, "pairs": m * M, "modes": {}}
+        for mode in [md for md in FILTER_MODES if md != "none"]:
+            filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
+            size["modes"][mode] = _bench(filt, problems, sub_args, tqdm, f"{mode} {m}x{M}")
+        out["sizes"][f"{m}x{M}"] = size
+    return out
+
+
+def _print_obstacles(section: dict) -> None:
+    for key, size in section["sizes"].items():
+        _print_table(f"obstacles {key} ({size['pairs']} pairs)", size["modes"])
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=300)
@@ -354,15 +404,31 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "shield.json")
     ap.add_argument("--rollout-episodes", type=int, default=2, help="closed-loop episodes per mode (0: skip)")
     ap.add_argument("--rollout-states", type=int, default=200, help="closed-loop states kept per mode (evenly spaced)")
+    ap.add_argument("--multi-states", type=int, default=60, help="states per size of the 'obstacles' section (0: skip)")
+    ap.add_argument("--multi-cvxpy-states", type=int, default=8, help="of those, the first ones also solved with cvxpy")
+    ap.add_argument("--multi-repeats", type=int, default=2, help="timing repeats in the 'obstacles' section")
+    ap.add_argument("--only-multi", action="store_true",
+                    help="run only the 'obstacles' section and write it into the existing --out JSON")
     args = ap.parse_args(argv)
-    if args.repeats < 1:
-        ap.error("--repeats must be >= 1")
+    if args.repeats < 1 or args.multi_repeats < 1:
+        ap.error("--repeats and --multi-repeats must be >= 1")
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         def tqdm(x, **_):
             return x
 
+    warnings.simplefilter("ignore")
+    if args.only_multi:
+        results = json.loads(args.out.read_text())
+        results["obstacles"] = _bench_obstacles(args, tqdm)
+        results["obstacles"].update(machine=platform.processor() or platform.machine(),
+                                    python=platform.python_version(),
+                                    measured=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+        args.out.write_text(json.dumps(results, indent=2))
+        _print_obstacles(results["obstacles"])
+        print(f"wrote {args.out}")
+        return results
     rng = np.random.default_rng(args.seed)
     problems = [(random_state(rng), rng.uniform(-1.2, 1.2, 6) * VMAX) for _ in range(args.states)]
     results = {
@@ -381,7 +447,6 @@ def main(argv=None) -> dict:
         "v_max": VMAX.tolist(),
         "modes": {},
     }
-    warnings.simplefilter("ignore")
     for mode in [m for m in FILTER_MODES if m != "none"]:
         filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
         results["modes"][mode] = _bench(filt, problems, args, tqdm, mode)
@@ -399,11 +464,15 @@ def main(argv=None) -> dict:
             rec["filter"] = repr(filt)
             results["closed_loop"]["modes"][mode] = rec
 
+    if args.multi_states > 0:
+        results["obstacles"] = _bench_obstacles(args, tqdm)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     _print_table("random states (paper-exact filter settings)", results["modes"])
     if "closed_loop" in results:
         _print_table("closed-loop MPC states (wrapper defaults)", results["closed_loop"]["modes"])
+    if "obstacles" in results:
+        _print_obstacles(results["obstacles"])
     print(f"wrote {args.out}")
     return results
 
