@@ -1,9 +1,10 @@
-"""Evaluate a controller behind a shield on OcclusionIBVS-v0.
+"""Evaluate a controller behind a shield on a registered scene (OcclusionIBVS-v0 by default).
 
     python evaluate.py [--config configs/eval/default.yaml] [--episodes N] [--seed S]
                        [--controller ibvs|mpc|ppo:PATH] [--trust-pickle] [--shield none|cbc|prcbc|<variant>]
                        [--workers K] [--max-steps N] [--out DIR] [--overwrite] [--no-progress]
-    python evaluate.py --suite paper --out DIR
+    python evaluate.py --suite paper|study|benchmark --out DIR [--backend local|ray [--address ADDR]]
+    python evaluate.py --suite benchmark [--quick] [--resume] --out DIR
 
 Writes DIR/summary.json, DIR/episodes.csv (row by row), the plots of the first episode,
 the resolved config and the command line. Every argument, the config, the model files and
@@ -32,8 +33,17 @@ def build_parser() -> argparse.ArgumentParser:
                                  description="Evaluate a controller behind a safety shield on OcclusionIBVS-v0.")
     ap.add_argument("--config", default=None, help=f"eval YAML, keys of agents.evaluation.EvalConfig "
                     f"(default: {DEFAULT_CONFIG})")
-    ap.add_argument("--suite", default=None, help="run a named suite of configs instead: paper | study "
+    ap.add_argument("--suite", default=None, help="run a named suite of configs instead: paper | study | "
+                    "benchmark (the leaderboard, agents.benchmark) | any suite registered in agents.suite.SUITES "
                     "(default: none, run --config)")
+    ap.add_argument("--quick", action="store_true", help="with --suite benchmark: 2 full-length episodes per cell, "
+                    "for CI-sized checks and the cost estimate (default: 50)")
+    ap.add_argument("--resume", action="store_true", help="with --suite benchmark: keep the cells already "
+                    "finished in --out (a run folder of an earlier, interrupted run) and run the rest (default: off)")
+    ap.add_argument("--backend", default=None, help="with --suite: where the episodes run, local (process pool) "
+                    "| ray (pip install -e '.[cluster]') (default: local)")
+    ap.add_argument("--address", default=None, help="with --backend ray: a running Ray cluster's address, e.g. "
+                    "auto or ray://HEAD:10001 (default: start a local Ray instance)")
     ap.add_argument("--episodes", type=int, help="seeded episodes; with --suite, a cap per run "
                     "(default: " + cfg("episodes") + ")")
     ap.add_argument("--seed", type=int,
@@ -67,21 +77,11 @@ def _run(args, argv) -> int:
 
     command = "python evaluate.py " + " ".join(shlex.quote(a) for a in argv)
     if args.suite is not None:
-        from agents.suite import SUITES, paper_configs, run_suite, study_configs
-
-        if args.suite not in SUITES:
-            raise ConfigError(f"unknown suite {args.suite!r}; available: {list(SUITES)}")
-        with config_errors():  # build every config of the suite once, to validate it
-            if args.suite == "paper":
-                paper_configs(args.episodes, args.workers, args.max_steps)
-            else:
-                study_configs(args.episodes or 50, args.workers, args.max_steps)
-        out = check_out_dir(args.out, args.overwrite)
-        prepare_out_dir(out, args.overwrite)
-        (out / "command.txt").write_text(command + "\n")  # marks the suite folder as a run folder
-        run_suite(args.suite, out, episodes=args.episodes, workers=args.workers, max_steps=args.max_steps,
-                  progress=not args.no_progress, command_line=command)
-        return 0
+        return _run_suite(args, command)
+    for flag, given in (("--quick", args.quick), ("--resume", args.resume), ("--backend", args.backend),
+                        ("--address", args.address)):
+        if given:
+            raise ConfigError(f"{flag} is only used with --suite")
     from agents.evaluation import EvalConfig, run_evaluation
 
     with config_errors():
@@ -103,6 +103,35 @@ def _run(args, argv) -> int:
             "steps_to_success_mean", "final_error_px_mean", "intervention_rate", "filter_time_us_median")
     print(" ".join(f"{k}={summary[k]:.4g}" if isinstance(summary[k], float) else f"{k}={summary[k]}" for k in keys))
     print(f"wrote {out / 'summary.json'}")
+    return 0
+
+
+def _run_suite(args, command: str) -> int:
+    """``--suite``: validate every config of the suite and the folder, then run it."""
+    from agents.cli import check_out_dir, config_errors, prepare_out_dir
+    from agents.errors import ConfigError
+    from agents.suite import get_suite
+
+    suite = get_suite(args.suite)
+    options = {k: v for k, v in (("quick", args.quick), ("resume", args.resume), ("backend", args.backend),
+                                 ("address", args.address)) if v}
+    suite.check_options(options)
+    if args.address is not None and args.backend != "ray":
+        raise ConfigError("--address is only used with --backend ray")
+    if args.resume and args.overwrite:
+        raise ConfigError("--resume keeps the finished cells in --out and --overwrite deletes them: give one")
+    with config_errors():  # build every config of the suite once, to validate it
+        suite.validate(args.episodes, args.workers, args.max_steps, **options)
+    if args.resume:
+        out = check_out_dir(args.out, overwrite=True)  # a non-empty folder must be a run folder of these scripts
+    else:
+        out = check_out_dir(args.out, args.overwrite)
+        prepare_out_dir(out, args.overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "command.txt", "a") as fh:  # marks the suite folder as a run folder; --resume appends
+        fh.write(command + "\n")
+    suite.run(out, episodes=args.episodes, workers=args.workers, max_steps=args.max_steps,
+              progress=not args.no_progress, command_line=command, **options)
     return 0
 
 

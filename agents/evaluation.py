@@ -35,7 +35,8 @@ on the true state):
   ``info["twist_clamped"]``); ``_active``: the same over
   the steps where the shield intervened. This is the measured side of the chance
   constraint ``Pr(certificate holds) >= sigma``; ``filter_time_us_median`` and ``controller_time_us_median``: medians
-  over all steps.
+  over all steps; ``filter_time_us_p99``: the 99th percentile of the shield's solve time over all steps;
+  ``stalled_steps``: the episodes' stalled steps summed.
 * ``controller_fallbacks``: steps where the controller played its fallback action instead of
   its law (:data:`agents.base.FALLBACK_REASONS`; a residual policy's IBVS base counts too),
   summed over episodes; ``controller_fallback_counts``: the same per reason. In
@@ -77,10 +78,11 @@ CERTIFICATE_TOL = 1e-6
 #: about 4-5 px/s (``f v / Z`` or ``f w``, ``f = 800``): under 0.1 px per 20 ms step.
 STALL_TWIST_NORM = 0.01
 SUMMARY_KEYS = (
-    "episodes", "success_rate", "reached_rate", "time_in_goal_mean", "stalled_step_fraction", "occlusion_episodes",
+    "episodes", "success_rate", "reached_rate", "time_in_goal_mean", "stalled_steps", "stalled_step_fraction",
+    "occlusion_episodes",
     "occluded_step_fraction", "out_of_view_episodes",
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
-    "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median",
+    "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median", "filter_time_us_p99",
     "controller_time_us_median", "controller_fallbacks", "controller_fallback_counts",
 )
 #: ``episodes.csv`` columns of the controller's fallback steps: the total, then one per reason.
@@ -107,6 +109,9 @@ class EvalConfig:
     (``0`` = all cores). ``max_steps`` overrides the env's episode length when set.
     ``hold_steps``: the held-success window, the last ``hold_steps`` steps of an episode
     (module docstring; an episode shorter than that must hold the goal at all its steps).
+    ``env_id``: the registered scene (:func:`scene_ids`); ``env_config`` and
+    ``env_overrides`` apply to it as to ``OcclusionIBVS-v0`` (``env_config: null`` keeps
+    the scene's own defaults).
     """
 
     episodes: int = 50
@@ -124,6 +129,7 @@ class EvalConfig:
     plot_episode: int = 0
     early_step: int = 11
     name: str = ""
+    env_id: str = "OcclusionIBVS-v0"
 
     def __post_init__(self):
         def bad(name, why):
@@ -139,6 +145,8 @@ class EvalConfig:
             bad("controller", "must be one of 'ibvs', 'mpc', 'ppo:PATH'")
         if kind == "ppo" and not self.controller.split(":", 1)[1:]:
             bad("controller", "ppo needs a model path, as 'ppo:PATH'")
+        if self.env_id not in scene_ids():
+            bad("env_id", f"must be one of {list(scene_ids())}")
         from safety import FILTER_MODES
 
         if self.shield not in FILTER_MODES:
@@ -170,6 +178,20 @@ class EvalConfig:
     def label(self) -> str:
         """``name``, or ``<controller>+<shield>`` when no name is set."""
         return self.name or f"{self.controller}+{self.shield}"
+
+
+def scene_ids() -> tuple[str, ...]:
+    """The env ids an :class:`EvalConfig` may name: ``occlusion_ibvs_env.SCENE_IDS`` (the
+    registered scenes, in their documented order), or, in a version of the env package
+    without it, every registered Gymnasium id starting with ``OcclusionIBVS``."""
+    import gymnasium as gym
+
+    import occlusion_ibvs_env
+
+    ids = getattr(occlusion_ibvs_env, "SCENE_IDS", None)
+    if ids is not None:
+        return tuple(ids)
+    return tuple(sorted(k for k in gym.registry if k.startswith("OcclusionIBVS")))
 
 
 def check_integer_fields(cfg, positive=(), nonnegative=()) -> None:
@@ -230,7 +252,7 @@ def dataclass_from_dict(cls, data: dict):
 
 # ---------------------------------------------------------------------- building blocks
 def make_env(cfg: EvalConfig, render_mode: str | None = None):
-    """The env of ``cfg``, wrapped in the shield unless ``cfg.shield == "none"``."""
+    """The env ``cfg.env_id`` of ``cfg``, wrapped in the shield unless ``cfg.shield == "none"``."""
     import gymnasium as gym
 
     import occlusion_ibvs_env  # noqa: F401
@@ -238,7 +260,7 @@ def make_env(cfg: EvalConfig, render_mode: str | None = None):
     overrides = dict(cfg.env_overrides)
     if cfg.max_steps is not None:
         overrides["max_steps"] = cfg.max_steps
-    env = gym.make("OcclusionIBVS-v0", config=cfg.env_config, render_mode=render_mode, **overrides)
+    env = gym.make(cfg.env_id, config=cfg.env_config, render_mode=render_mode, **overrides)
     if cfg.shield != "none":
         from safety import PrCBCSafetyWrapper
 
@@ -468,6 +490,7 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "success_rate": sum(r["success"] for r in rows) / n if n else 0.0,
         "reached_rate": sum(_reached(r) for r in rows) / n if n else 0.0,
         "time_in_goal_mean": float(np.mean(tig)) if tig else None,
+        "stalled_steps": int(sum(r.get("stalled_steps", 0) for r in rows)),
         "stalled_step_fraction": sum(r.get("stalled_steps", 0) for r in rows) / steps if steps else 0.0,
         "occlusion_episodes": int(sum(r["any_occlusion"] for r in rows)),
         "occluded_step_fraction": sum(r["occluded_steps"] for r in rows) / steps if steps else 0.0,
@@ -482,6 +505,7 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "certificate_violation_rate": _ratio(rows, "cert_violations", "cert_pairs"),
         "certificate_violation_rate_active": _ratio(rows, "cert_violations_active", "cert_pairs_active"),
         "filter_time_us_median": float(np.median(filt) * 1e6) if filt.size else None,
+        "filter_time_us_p99": float(np.percentile(filt, 99) * 1e6) if filt.size else None,
         "controller_time_us_median": float(np.median(ctrl) * 1e6) if ctrl.size else None,
         "controller_fallbacks": int(sum(r.get("fallbacks", 0) for r in rows)),
         "controller_fallback_counts": {reason: int(sum(r.get(f"fallback_{reason}", 0) for r in rows))
@@ -508,8 +532,12 @@ def _episode_job(args):
 
 
 def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | None = None,
-                   progress: bool = True, plots: bool = True) -> dict[str, Any]:
+                   progress: bool = True, plots: bool = True, backend=None) -> dict[str, Any]:
     """Run all episodes of ``cfg``, write the run folder, return the summary.
+
+    ``backend``: an entered :mod:`agents.backends` backend to run the episodes on (a
+    suite's shared local pool, or Ray); ``None`` runs them on ``cfg.workers`` local
+    processes. The results do not depend on it: episodes are consumed in index order.
 
     On Ctrl-C (``KeyboardInterrupt``) the workers are ended, ``summary.json`` is written
     over the finished episodes with ``"partial": true`` (``episodes_planned`` says how many
@@ -544,7 +572,7 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | 
             bar.set_postfix(occl=sum(r["any_occlusion"] for r in rows), succ=sum(r["success"] for r in rows))
 
         try:
-            _run_jobs(jobs, workers, consume)
+            _run_jobs(jobs, workers, consume, backend)
         except KeyboardInterrupt:
             interrupted = True
         bar.close()
@@ -573,37 +601,21 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path, *, command_line: str | 
     return summary
 
 
-def _run_jobs(jobs: list, workers: int, consume) -> None:
-    """``consume(_episode_job(job))`` for every job, in order, over ``workers`` processes.
+def _run_jobs(jobs: list, workers: int, consume, backend=None) -> None:
+    """``consume(_episode_job(job))`` for every job, in job order.
 
-    Pool workers die with this process, even when it is killed (SIGKILL), and ignore
-    Ctrl-C (:func:`agents.processes.pool_worker_init`); on any exception here, Ctrl-C
-    included, the workers are killed at once instead of finishing their episodes.
+    On ``backend`` (an entered :mod:`agents.backends` backend: a suite's shared process pool
+    or Ray) when given, else on a :class:`agents.backends.LocalPool` of ``workers``
+    processes started for these jobs alone (workers die with this process, even when it is
+    killed, and are killed at once on any exception here, Ctrl-C included).
     """
-    if workers == 1:
-        for job in jobs:
-            consume(_episode_job(job))
+    if backend is not None:
+        backend.run(_episode_job, jobs, consume)
         return
-    import multiprocessing as mp
+    from agents.backends import LocalPool
 
-    from agents.processes import pool_worker_init
-    from safety.solver import warmup
-
-    warmup()  # compile the shield once here; the workers then load it from the cache
-    # multiprocessing.Pool, not ProcessPoolExecutor: it has a public terminate(), and the
-    # executor's manager thread (Python 3.11) raises InvalidStateError when a broken pool
-    # fails futures that map()'s iterator has just cancelled (seen on Ctrl-C)
-    pool = mp.get_context("spawn").Pool(processes=workers, initializer=pool_worker_init,
-                                        initargs=(os.getpid(),))
-    try:
-        for result in pool.imap(_episode_job, jobs):
-            consume(result)
-    except BaseException:
-        pool.terminate()  # on any exception, Ctrl-C included: kill the workers at once
-        pool.join()
-        raise
-    pool.close()
-    pool.join()
+    with LocalPool(workers) as pool:
+        pool.run(_episode_job, jobs, consume)
 
 
 def fmt(v) -> str:

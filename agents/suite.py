@@ -1,4 +1,15 @@
-"""Suites of evaluation configs: the paper's runs, with a results table and figures.
+"""Suites of evaluation configs: the paper's runs, the study, the benchmark leaderboard.
+
+Suites are looked up by name in the registry :data:`SUITES` (``evaluate.py --suite NAME``):
+each :class:`Suite` has a ``validate`` function that builds (and so checks) all its configs
+without running anything, a ``run`` function, and the extra options it accepts beyond the
+common ``episodes``, ``workers``, ``max_steps``, ``progress``, ``command_line``. A module
+adds its own suite with :func:`register_suite` when imported; modules listed in
+:data:`SUITE_MODULES` are imported by :func:`get_suite` / :func:`suite_names`, so their
+suites are available on the command line without ``agents.suite`` importing them up front.
+
+``python evaluate.py --suite benchmark --out DIR`` runs the leaderboard grid
+(:mod:`agents.benchmark`).
 
 ``python evaluate.py --suite study --out DIR`` runs the study beyond the paper
 (:func:`study_configs`: calibration against sigma, conservatism against noise, baselines).
@@ -13,10 +24,12 @@ checks the paper's claims against the numbers (:func:`paper_claims`).
 from __future__ import annotations
 
 import csv
+import importlib
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -25,8 +38,6 @@ from agents.evaluation import EvalConfig, _jsonable, markdown_table, run_evaluat
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_RUNS = ("cbc_no_noise", "cbc_noise", "prcbc_noise", "no_shield_noise", "prcbc_50_trials", "cbc_no_noise_drift",
               "prcbc_noise_drift")
-#: Names accepted by :func:`run_suite` (``evaluate.py --suite NAME``).
-SUITES = ("paper", "study")
 TABLE_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "occluded_step_fraction",
               "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "steps_to_success_mean",
               "intervention_rate", "infeasible_steps", "filter_time_us_median")
@@ -100,31 +111,66 @@ def paper_claims(results: dict[str, dict]) -> list[dict[str, Any]]:
 
 
 def run_suite(name: str, out_dir: str | Path, *, episodes: int | None = None, workers: int | None = None,
-              max_steps: int | None = None, progress: bool = True, command_line: str = "") -> dict[str, Any]:
-    """Run a named suite (``"paper"``) and write its results files; returns the results."""
-    if name == "study":
-        return run_study(out_dir, episodes=episodes or 50, workers=workers, max_steps=max_steps, progress=progress,
-                         command_line=command_line)
-    if name != "paper":
-        from agents.errors import ConfigError
+              max_steps: int | None = None, progress: bool = True, command_line: str = "",
+              **options) -> dict[str, Any]:
+    """Run the registered suite ``name`` into ``out_dir`` and write its results files; returns them.
 
-        raise ConfigError(f"unknown suite {name!r}; available: {list(SUITES)}")
+    ``options`` are the suite's extra options (:attr:`Suite.options`, e.g. ``backend``).
+
+    Raises:
+        ConfigError: for an unknown suite or an option the suite does not take.
+    """
+    suite = get_suite(name)
+    suite.check_options(options)
+    return suite.run(out_dir, episodes=episodes, workers=workers, max_steps=max_steps, progress=progress,
+                     command_line=command_line, **options)
+
+
+def run_paper(out_dir: str | Path, *, episodes: int | None = None, workers: int | None = None,
+              max_steps: int | None = None, progress: bool = True, command_line: str = "",
+              backend: str = "local", address: str | None = None) -> dict[str, Any]:
+    """Run :func:`paper_configs` into ``out_dir``; write ``paper_results.json``/``.md`` and the
+    50-trial figure; returns the results document."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = {}
-    for cfg in paper_configs(episodes, workers, max_steps):
-        summary = run_evaluation(cfg, out / cfg.name, progress=progress, command_line=command_line)
-        results[cfg.name] = {k: summary[k] for k in TABLE_KEYS}
+    cfgs = paper_configs(episodes, workers, max_steps)
+    with _suite_backend(backend, address, cfgs) as runner:
+        for cfg in cfgs:
+            summary = run_evaluation(cfg, out / cfg.name, progress=progress, command_line=command_line,
+                                     backend=runner)
+            results[cfg.name] = {k: summary[k] for k in TABLE_KEYS}
     wall = time.perf_counter() - t0
     claims = paper_claims(results)
-    doc = {"suite": name, "wall_time_s": wall, "command": command_line, "results": results, "claims": claims}
+    doc = {"suite": "paper", "wall_time_s": wall, "command": command_line, "results": results, "claims": claims}
     (out / "paper_results.json").write_text(json.dumps(_jsonable(doc), indent=2))
     (out / "paper_results.md").write_text(results_markdown(results, claims, wall, command_line))
     trials = out / "prcbc_50_trials" / "episodes.csv"
     if trials.is_file():
         plot_trials_csv(trials, out / "trials_50.png")
     return doc
+
+
+class _NoBackend:
+    """Stands for "each run starts its own pool" (``backend=None`` in ``run_evaluation``)."""
+
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return None
+
+
+def _suite_backend(backend: str, address: str | None, cfgs: list[EvalConfig]):
+    """The backend a suite shares over its runs: with ``"local"``, ``None`` (each run keeps
+    its own ``workers`` count, as the paper configs set it per run); else the Ray backend."""
+    from agents.backends import make_backend
+
+    if backend == "local":
+        make_backend(backend, address=address)  # validates: --address needs ray
+        return _NoBackend()
+    return make_backend(backend, address=address)
 
 
 def results_markdown(results: dict, claims: list, wall: float, command: str) -> str:
@@ -195,16 +241,20 @@ def study_configs(episodes: int = 50, workers: int | None = None, max_steps: int
     return cfgs
 
 
-def run_study(out_dir: str | Path, *, episodes: int = 50, workers: int | None = None, max_steps: int | None = None,
-              progress: bool = True, command_line: str = "") -> dict[str, Any]:
+def run_study(out_dir: str | Path, *, episodes: int | None = 50, workers: int | None = None,
+              max_steps: int | None = None, progress: bool = True, command_line: str = "", backend: str = "local",
+              address: str | None = None) -> dict[str, Any]:
     """Run :func:`study_configs`; write ``study_results.json``/``.md`` and the figures."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = {}
-    for cfg in study_configs(episodes, workers, max_steps):
-        summary = run_evaluation(cfg, out / cfg.name, progress=progress, plots=False, command_line=command_line)
-        results[cfg.name] = {k: summary.get(k) for k in STUDY_KEYS}
+    cfgs = study_configs(episodes or 50, workers, max_steps)
+    with _suite_backend(backend, address, cfgs) as runner:
+        for cfg in cfgs:
+            summary = run_evaluation(cfg, out / cfg.name, progress=progress, plots=False, command_line=command_line,
+                                     backend=runner)
+            results[cfg.name] = {k: summary.get(k) for k in STUDY_KEYS}
     wall = time.perf_counter() - t0
     doc = {"suite": "study", "wall_time_s": wall, "command": command_line, "results": results}
     (out / "study_results.json").write_text(json.dumps(_jsonable(doc), indent=2))
@@ -276,3 +326,124 @@ def plot_study(results: dict, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "conservatism.png", dpi=90)
     plt.close(fig)
+
+
+# ---------------------------------------------------------------------- the registry
+@dataclass(frozen=True)
+class Suite:
+    """A named suite of evaluation runs.
+
+    Attributes:
+        name: the ``--suite`` name.
+        run: ``run(out_dir, *, episodes, workers, max_steps, progress, command_line, **options)``;
+            runs the suite, writes its results files, returns its results document.
+        validate: ``validate(episodes, workers, max_steps, **options)``; builds every config
+            of the suite (raising ``ValueError`` / ``ConfigError`` on a bad one) and runs nothing.
+        description: one line for ``--help``.
+        options: the extra keyword options ``run`` and ``validate`` accept (e.g. ``"backend"``).
+    """
+
+    name: str
+    run: Callable[..., dict]
+    validate: Callable[..., Any]
+    description: str = ""
+    options: tuple[str, ...] = ()
+
+    def check_options(self, options: dict) -> None:
+        """Raise :class:`ConfigError` naming an option this suite does not take."""
+        from agents.errors import ConfigError
+
+        bad = sorted(set(options) - set(self.options))
+        if bad:
+            raise ConfigError(f"suite {self.name!r} does not take {bad}; it takes {list(self.options) or 'none'}")
+
+
+#: The registered suites by name (:func:`register_suite`).
+SUITES: dict[str, Suite] = {}
+#: Modules that register further suites when imported (imported on the first lookup; a
+#: module that does not exist in this checkout is skipped).
+SUITE_MODULES: tuple[str, ...] = ("agents.sweeps",)
+_loaded_modules: set[str] = set()
+
+
+def register_suite(suite: Suite) -> Suite:
+    """Add ``suite`` to :data:`SUITES` (``evaluate.py --suite NAME`` finds it); returns it.
+
+    Raises:
+        ValueError: if another suite already has that name.
+    """
+    if suite.name in SUITES and SUITES[suite.name] is not suite:
+        raise ValueError(f"a suite named {suite.name!r} is already registered")
+    SUITES[suite.name] = suite
+    return suite
+
+
+def _load_suite_modules() -> None:
+    for module in SUITE_MODULES:
+        if module in _loaded_modules:
+            continue
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name != module:  # the module exists but something it imports is missing: a real error
+                raise
+        _loaded_modules.add(module)
+
+
+def suite_names() -> list[str]:
+    """Names of every registered suite, :data:`SUITE_MODULES` included."""
+    _load_suite_modules()
+    return list(SUITES)
+
+
+def get_suite(name: str) -> Suite:
+    """The registered suite ``name``.
+
+    Raises:
+        ConfigError: naming the valid suites if there is none of that name.
+    """
+    from agents.errors import ConfigError
+
+    _load_suite_modules()
+    if name not in SUITES:
+        raise ConfigError(f"unknown suite {name!r}; available: {list(SUITES)}")
+    return SUITES[name]
+
+
+def _validate_paper(episodes, workers, max_steps, backend="local", address=None):
+    from agents.backends import make_backend
+
+    make_backend(backend, address=address)
+    return paper_configs(episodes, workers, max_steps)
+
+
+def _validate_study(episodes, workers, max_steps, backend="local", address=None):
+    from agents.backends import make_backend
+
+    make_backend(backend, address=address)
+    return study_configs(episodes or 50, workers, max_steps)
+
+
+def _run_benchmark(out_dir, **kwargs):
+    from agents.benchmark import run_benchmark
+
+    return run_benchmark(out_dir, **kwargs)
+
+
+def _validate_benchmark(episodes, workers, max_steps, quick=False, backend="local", address=None, resume=False):
+    from agents.backends import make_backend
+    from agents.benchmark import BENCHMARK_EPISODES, QUICK_EPISODES, benchmark_cells
+
+    make_backend(backend, address=address)
+    n = episodes if episodes is not None else (QUICK_EPISODES if quick else BENCHMARK_EPISODES)
+    return benchmark_cells(episodes=n, workers=max(1, workers or 1), max_steps=max_steps)
+
+
+_BACKEND_OPTIONS = ("backend", "address")
+register_suite(Suite("paper", run_paper, _validate_paper, "the paper's runs (configs/paper/*.yaml) and its claims",
+                     _BACKEND_OPTIONS))
+register_suite(Suite("study", run_study, _validate_study,
+                     "calibration against sigma, conservatism against noise, baselines", _BACKEND_OPTIONS))
+register_suite(Suite("benchmark", _run_benchmark, _validate_benchmark,
+                     "the leaderboard: controllers x shields x scenes (agents.benchmark)",
+                     ("quick", "resume") + _BACKEND_OPTIONS))
