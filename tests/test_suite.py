@@ -98,3 +98,248 @@ def test_true_certificate_violation_is_counted_on_a_known_case():
     # translating the camera so that the obstacle (closer) sweeps onto feature 1 fast
     V = np.array([-0.5, 0, 0, 0, 0, 0])
     assert (G @ V < g).sum() >= 1
+
+
+# ---------------------------------------------------------------------- the benchmark leaderboard
+def _tiny_benchmark(out, **kw):
+    from agents.benchmark import run_benchmark
+
+    args = dict(episodes=1, max_steps=12, workers=1, progress=False, scenes=("OcclusionIBVS-v0",),
+                controllers=("ibvs",), shields=("none", "prcbc_robust"))
+    return run_benchmark(out, **{**args, **kw})
+
+
+def test_benchmark_grid_is_every_controller_shield_and_scene():
+    from agents.benchmark import BENCHMARK_CONTROLLERS, BENCHMARK_SHIELDS, benchmark_cells
+    from agents.evaluation import load_yaml_overrides, scene_ids
+
+    cells = benchmark_cells()
+    assert len(cells) == len(scene_ids()) * len(BENCHMARK_CONTROLLERS) * len(BENCHMARK_SHIELDS) == len(
+        {c.key for c in cells})
+    assert {(c.scene, c.controller, c.shield) for c in cells} == {
+        (s, c, sh) for s in scene_ids() for c in BENCHMARK_CONTROLLERS for sh in BENCHMARK_SHIELDS}
+    assert set(BENCHMARK_CONTROLLERS) == {"ibvs", "mpc", "mpc_cbf", "ppo"}
+    assert set(BENCHMARK_SHIELDS) == {"none", "cbc", "prcbc", "prcbc_tight", "prcbc_robust", "prcbc_paper"}
+    for c in cells:  # same seeded episodes everywhere, the scene's own defaults, the cell's scene
+        assert (c.config.episodes, c.config.seed, c.config.env_config, c.config.env_id) == (50, 0, None, c.scene)
+    by = {(c.scene, c.controller, c.shield): c.config for c in cells}
+    v0 = "OcclusionIBVS-v0"
+    mpc_cbf = load_yaml_overrides(ROOT / "configs/eval/mpc_cbf_prcbc.yaml", "eval", {})
+    assert by[(v0, "mpc_cbf", "none")].controller_params == mpc_cbf["controller_params"]
+    assert by[(v0, "mpc_cbf", "none")].controller_params["occlusion_constraints"] is True
+    assert by[(v0, "mpc", "none")].controller_params == {}
+    assert by[(v0, "ppo", "none")].controller == "ppo:models/ppo_prcbc.zip"
+    paper = by[(v0, "ibvs", "prcbc_paper")]
+    assert paper.shield == "prcbc" and paper.shield_params == {"confidence": 0.9, "gamma": 3.0, "fov": False,
+                                                              "radius_model": "disc", "obstacle_drift": False}
+    for sh in ("cbc", "prcbc", "prcbc_tight", "prcbc_robust"):  # the library's defaults: no parameter set
+        assert by[(v0, "mpc", sh)].shield == sh and by[(v0, "mpc", sh)].shield_params == {}
+    with pytest.raises(ValueError, match="magic"):
+        benchmark_cells(shields=("magic",))
+
+
+def test_shield_confidence_is_the_wrappers_default_unless_set():
+    import inspect
+
+    from agents.benchmark import shield_confidence
+    from safety import PrCBCSafetyWrapper
+
+    default = inspect.signature(PrCBCSafetyWrapper.__init__).parameters["confidence"].default
+    assert shield_confidence(EvalConfig(shield="prcbc_robust")) == default
+    assert shield_confidence(EvalConfig(shield="prcbc", shield_params={"confidence": 0.8})) == 0.8
+    assert shield_confidence(EvalConfig(shield="cbc")) is None and shield_confidence(EvalConfig(shield="none")) is None
+
+
+def test_ppo_cell_is_na_with_the_shapes_when_the_observation_differs(tmp_path):
+    import shutil
+
+    import yaml
+
+    from agents.benchmark import cell_unavailable
+
+    v0 = EvalConfig(controller="ppo:models/ppo_prcbc.zip", env_config=None, shield="none")
+    assert cell_unavailable(v0) is None  # the shipped policy was trained on this scene's shapes
+    assert cell_unavailable(EvalConfig(controller="mpc", env_config=None)) is None
+    # a policy trained with 9 features: the same scene is now refused, naming the key and both shapes
+    shutil.copy(ROOT / "models/ppo_prcbc.zip", tmp_path / "p.zip")
+    meta = yaml.safe_load((ROOT / "models/ppo_prcbc_policy.yaml").read_text())
+    space = meta["observation_space"]["spaces"]["features"]
+    space.update(shape=[18], low=[-2.0] * 18, high=[2.0] * 18)
+    (tmp_path / "p_policy.yaml").write_text(yaml.safe_dump(meta))
+    reason = cell_unavailable(EvalConfig(controller=f"ppo:{tmp_path / 'p.zip'}", env_config=None, shield="none"))
+    assert reason is not None and "features (8,) here vs (18,) trained" in reason
+    assert "feature_depths" not in reason  # only the keys that differ
+
+
+def test_benchmark_writes_a_leaderboard_of_its_cells(tmp_path, monkeypatch):
+    import agents.benchmark as bm
+
+    real = bm.cell_unavailable
+    monkeypatch.setattr(bm, "cell_unavailable", lambda cfg, cache=None: "not this one" if cfg.shield == "none"
+                        and cfg.controller == "mpc" else real(cfg, cache))
+    doc = _tiny_benchmark(tmp_path, controllers=("ibvs", "mpc"))
+    assert doc["complete"] and [(e["controller"], e["shield"], e["status"]) for e in doc["cells"]] == [
+        ("ibvs", "none", "ok"), ("ibvs", "prcbc_robust", "ok"), ("mpc", "none", "n/a"), ("mpc", "prcbc_robust", "ok")]
+    on_disk = json.loads((tmp_path / "leaderboard.json").read_text())
+    assert on_disk["cells"][2]["reason"] == "not this one"
+    for e in on_disk["cells"]:
+        if e["status"] != "ok":
+            assert e["metrics"] is None and not (tmp_path / e["folder"]).exists()
+            continue
+        summary = json.loads((tmp_path / e["folder"] / "summary.json").read_text())
+        assert summary["total_steps"] == 12 and summary["config"]["env_id"] == "OcclusionIBVS-v0"
+        assert e["metrics"] == {k: summary[k] for k in bm.CELL_KEYS}
+        assert e["episode_wall_s_mean"] > 0
+    assert on_disk["cells"][1]["sigma"] == 0.9 and on_disk["cells"][0]["sigma"] is None
+    md = (tmp_path / "leaderboard.md").read_text()
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in md.splitlines() if line.startswith("| ")]
+    assert rows[0][:4] == ["controller", "shield", "success (held)", "reached"]
+    assert rows[3] == ["mpc", "none"] + ["n/a"] * (len(rows[0]) - 2)
+    m = on_disk["cells"][1]["metrics"]
+    assert rows[2][2] == f"{round(m['success_rate'])}/1" and rows[2][-2] == "0.1"
+    assert "* n/a: mpc + none: not this one" in md
+    assert (tmp_path / "img" / "benchmark_OcclusionIBVS-v0.png").is_file()
+
+
+def test_benchmark_resume_reruns_only_unfinished_cells(tmp_path):
+    first = _tiny_benchmark(tmp_path)
+    done = tmp_path / first["cells"][0]["folder"] / "episodes.csv"
+    stamp = done.stat().st_mtime_ns
+    broken = tmp_path / first["cells"][1]["folder"] / "summary.json"
+    broken.write_text(broken.read_text().replace('"partial": false', '"partial": true'))
+    again = _tiny_benchmark(tmp_path, resume=True)
+    assert [e["resumed"] for e in again["cells"]] == [True, False]
+    assert done.stat().st_mtime_ns == stamp  # read back, not run again
+    untimed = [[{k: v for k, v in e["metrics"].items() if "time_us" not in k} for e in d["cells"]] for d in (first, again)]
+    assert untimed[0] == untimed[1]  # seeded: the rerun cell gives the same numbers
+    # another config (a longer episode) does not count as finished
+    third = _tiny_benchmark(tmp_path, resume=True, max_steps=13)
+    assert [e["resumed"] for e in third["cells"]] == [False, False]
+
+
+def test_benchmark_lists_a_cell_that_raised_and_goes_on(tmp_path, monkeypatch):
+    import agents.benchmark as bm
+
+    real = bm.run_evaluation
+
+    def flaky(cfg, *a, **kw):
+        if cfg.shield == "none":
+            raise RuntimeError("solver exploded")
+        return real(cfg, *a, **kw)
+
+    monkeypatch.setattr(bm, "run_evaluation", flaky)
+    doc = _tiny_benchmark(tmp_path)
+    assert [(e["status"], e["reason"]) for e in doc["cells"]][0] == ("failed", "RuntimeError: solver exploded")
+    assert doc["cells"][1]["status"] == "ok" and doc["complete"]
+    assert "* failed: ibvs + none: RuntimeError: solver exploded" in (tmp_path / "leaderboard.md").read_text()
+
+
+def _ray_and_pool_summaries(tmp_path):
+    """The same tiny run on the local backend (in this process, the default ``workers: 1``)
+    and on a local Ray instance whose two worker processes share the episodes."""
+    import ray
+
+    from agents.backends import LocalPool, RayBackend
+
+    cfg = EvalConfig(episodes=3, seed=5, controller="ibvs", shield="prcbc_robust", env_config=None, max_steps=20,
+                     workers=1, plot_episode=99)
+    with LocalPool(1) as pool:
+        run_evaluation(cfg, tmp_path / "pool", progress=False, plots=False, backend=pool)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        with RayBackend() as backend:  # uses the session started above and leaves it running
+            run_evaluation(cfg, tmp_path / "ray", progress=False, plots=False, backend=backend)
+        assert ray.is_initialized()
+    finally:
+        ray.shutdown()
+    return [(json.loads((tmp_path / k / "summary.json").read_text()),
+             (tmp_path / k / "episodes.csv").read_text().splitlines()) for k in ("pool", "ray")]
+
+
+def test_ray_backend_gives_the_local_pools_results(tmp_path):
+    """Results must not depend on where episodes run: the pool's and Ray's files are equal but
+    for the measured times (episode order included: seeds 5, 6, 7 give different rows)."""
+    import csv
+
+    timing = {"filter_time_us_median", "filter_time_us_p99", "controller_time_us_median", "wall_time_s"}
+    (pool, pool_csv), (ray_, ray_csv) = _ray_and_pool_summaries(tmp_path)
+    assert {k: v for k, v in pool.items() if k not in timing} == {k: v for k, v in ray_.items() if k not in timing}
+    rows = [[{k: v for k, v in r.items() if k not in timing} for r in csv.DictReader(lines)]
+            for lines in (pool_csv, ray_csv)]
+    assert rows[0] == rows[1] and [r["seed"] for r in rows[0]] == ["5", "6", "7"]
+    assert len({r["final_error_px"] for r in rows[0]}) == 3
+
+
+def test_backend_settings_are_checked():
+    from agents.backends import LocalPool, RayBackend, make_backend
+
+    with pytest.raises(ValueError, match="backend 'spark'"):
+        make_backend("spark")
+    with pytest.raises(ValueError, match="--address"):
+        make_backend("local", address="auto")
+    with pytest.raises(ValueError, match="workers = 0"):
+        LocalPool(0)
+    with pytest.raises(ValueError, match="num_cpus = -1"):
+        RayBackend(num_cpus=-1)
+    assert isinstance(make_backend("ray"), RayBackend) and make_backend("local", workers=3).workers == 3
+
+
+def test_suite_registry_runs_a_registered_suite(tmp_path):
+    from agents import suite as s
+
+    seen = {}
+
+    def run(out_dir, **kw):
+        seen.update(kw, out=out_dir)
+        return {"ok": True}
+
+    custom = s.Suite("unit_test_suite", run, lambda *a, **kw: [], "a test", ("backend",))
+    try:
+        s.register_suite(custom)
+        assert "unit_test_suite" in s.suite_names() and s.get_suite("unit_test_suite") is custom
+        with pytest.raises(ValueError, match="already registered"):
+            s.register_suite(s.Suite("unit_test_suite", run, run))
+        assert s.run_suite("unit_test_suite", tmp_path, episodes=3, backend="ray") == {"ok": True}
+        assert seen["episodes"] == 3 and seen["backend"] == "ray" and seen["out"] == tmp_path
+        with pytest.raises(ValueError, match=r"does not take \['quick'\]"):
+            s.run_suite("unit_test_suite", tmp_path, quick=True)
+    finally:
+        s.SUITES.pop("unit_test_suite", None)
+    with pytest.raises(ValueError, match="unknown suite 'nope'.*benchmark"):
+        s.get_suite("nope")
+    assert {"paper", "study", "benchmark"} <= set(s.suite_names())
+
+
+def test_leaderboard_doc_is_written_from_the_json_alone(tmp_path):
+    """A hand-made leaderboard: the page shows exactly its numbers, the n/a reason and the figure."""
+    from agents.leaderboard import estimate_wall_time, main
+
+    metrics = {"episodes": 50, "success_rate": 0.96, "reached_rate": 1.0, "occlusion_episodes": 2,
+               "out_of_view_episodes": 0, "final_error_px_mean": 3.21, "time_in_goal_mean": 0.875,
+               "stalled_steps": 7, "steps_to_success_mean": 123.4, "intervention_rate": 0.25, "infeasible_steps": 3,
+               "certificate_violation_rate": 0.012, "certificate_violation_rate_active": 0.0456,
+               "filter_time_us_median": 210.0, "filter_time_us_p99": 987.0}
+    doc = {"suite": "benchmark", "command": "python evaluate.py --suite benchmark --out X", "backend": "local",
+           "workers": 2, "episodes_per_cell": 50, "max_steps": None, "seed": 0, "complete": True,
+           "wall_time_s": 3000.0, "scenes": ["OcclusionIBVS-v0"], "controllers": ["mpc", "ppo"],
+           "shields": ["prcbc_robust"], "cells": [
+               {"scene": "OcclusionIBVS-v0", "controller": "mpc", "shield": "prcbc_robust", "status": "ok",
+                "sigma": 0.9, "metrics": metrics, "episode_wall_s_mean": 1.5, "reason": None},
+               {"scene": "OcclusionIBVS-v0", "controller": "ppo", "shield": "prcbc_robust", "status": "n/a",
+                "sigma": 0.9, "metrics": None, "episode_wall_s_mean": None, "reason": "shapes differ"}]}
+    src = tmp_path / "leaderboard.json"
+    src.write_text(json.dumps(doc))
+    page = tmp_path / "docs" / "BENCHMARK.md"
+    page.parent.mkdir()
+    assert main([str(src), "--doc", str(page)]) == 0
+    text = page.read_text()
+    assert "| mpc | prcbc_robust | 48/50 | 50/50 | 2/50 | 0/50 | 3.21 | 0.875 | 7 | 123 | 0.25 | 3 | " \
+           "0.012 / 0.0456 | 0.1 | 210 / 987 |" in text
+    assert "| ppo | prcbc_robust | n/a |" in text and "* n/a: ppo + prcbc_robust: shapes differ" in text
+    assert "![held success against occlusion episodes, OcclusionIBVS-v0](img/benchmark_OcclusionIBVS-v0.png)" in text
+    assert (tmp_path / "docs" / "img" / "benchmark_OcclusionIBVS-v0.png").is_file()
+    assert "wall time 3000 s" in text and "Do not edit" not in text and "do not edit by hand" in text
+    est = estimate_wall_time(doc)
+    assert est["seconds"] == 1.5 * 50 / 2 and est["cells_measured"] == 1
+    assert "full grid (50 episodes per cell) on 2 cores: 1 min" in text
+    assert main([str(tmp_path / "missing.json")]) == 2
