@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+from pathlib import Path
 
 DEFAULT_CONFIG = "configs/eval/default.yaml"
 
@@ -108,8 +109,8 @@ def _run(args, argv) -> int:
 
 def _run_suite(args, command: str) -> int:
     """``--suite``: validate every config of the suite and the folder, then run it."""
-    from agents.cli import check_out_dir, config_errors, prepare_out_dir
-    from agents.errors import ConfigError
+    from agents.cli import RUN_MARKER, check_out_dir, config_errors, prepare_out_dir
+    from agents.errors import ConfigError, OutputDirError
     from agents.suite import get_suite
 
     suite = get_suite(args.suite)
@@ -122,8 +123,11 @@ def _run_suite(args, command: str) -> int:
         raise ConfigError("--resume keeps the finished cells in --out and --overwrite deletes them: give one")
     with config_errors():  # build every config of the suite once, to validate it
         suite.validate(args.episodes, args.workers, args.max_steps, **options)
-    if args.resume:
-        out = check_out_dir(args.out, overwrite=True)  # a non-empty folder must be a run folder of these scripts
+    if args.resume:  # a non-empty folder must be a run folder of these scripts; nothing in it is removed
+        path = Path(args.out).expanduser()
+        if path.is_dir() and any(path.iterdir()) and not (path / RUN_MARKER).is_file():
+            raise OutputDirError(f"--resume needs a run folder of evaluate.py: {args.out!r} holds no {RUN_MARKER}")
+        out = check_out_dir(args.out, overwrite=path.is_dir() and any(path.iterdir()))
     else:
         out = check_out_dir(args.out, args.overwrite)
         prepare_out_dir(out, args.overwrite)

@@ -32,6 +32,20 @@ def test_summarize_on_a_hand_made_case():
     assert s["intervention_rate"] == pytest.approx(6 / 40) and s["infeasible_steps"] == 2
     assert s["steps_to_success_mean"] == 8 and s["final_error_px_mean"] == 6.0
     assert s["filter_time_us_median"] == pytest.approx(30.0) and s["controller_time_us_median"] == pytest.approx(200.0)
+    # numpy's linear interpolation between the two pooled solve times: 20 + 0.99 * (40 - 20) us
+    assert s["filter_time_us_p99"] == pytest.approx(39.8)
+
+
+def test_summary_p99_and_stalled_steps_pool_every_step():
+    rows = [{**_row(0, 100, True, 0), "stalled_steps": 4}, {**_row(1, 100, False, 0), "stalled_steps": 6}]
+    times = np.arange(1, 201) * 1e-6  # 1..200 us over the two episodes' 200 steps
+    extras = [{"dis": np.zeros(0), "controller_times": times[:100], "filter_times": times[:100]},
+              {"dis": np.zeros(0), "controller_times": times[100:], "filter_times": times[100:]}]
+    s = summarize(rows, extras)
+    assert s["stalled_steps"] == 10 and s["stalled_step_fraction"] == pytest.approx(10 / 200)
+    assert s["filter_time_us_p99"] == pytest.approx(np.percentile(np.arange(1, 201), 99))
+    assert s["filter_time_us_median"] == pytest.approx(100.5)
+    assert summarize(rows, [{**e, "filter_times": np.zeros(0)} for e in extras])["filter_time_us_p99"] is None
 
 
 def test_eval_config_validation():
@@ -44,6 +58,22 @@ def test_eval_config_validation():
     with pytest.raises(ValueError, match="unknown EvalConfig key"):
         EvalConfig.from_dict({"episode": 3})
     EvalConfig.from_yaml(ROOT / "configs/eval/default.yaml")
+    with pytest.raises(ValueError, match="env_id = 'OcclusionIBVS-v9'.*OcclusionIBVS-v0"):
+        EvalConfig(env_id="OcclusionIBVS-v9")
+
+
+def test_make_env_builds_the_configs_scene(monkeypatch):
+    import gymnasium as gym
+
+    from agents.evaluation import make_env, scene_ids
+
+    made = []
+    real = gym.make
+    monkeypatch.setattr(gym, "make", lambda env_id, **kw: made.append(env_id) or real(env_id, **kw))
+    for env_id in scene_ids():
+        env = make_env(EvalConfig(env_id=env_id, env_config=None, shield="none"))
+        env.close()
+    assert made == list(scene_ids()) and "OcclusionIBVS-v0" in made
 
 
 def _run(*args, cwd=ROOT):
@@ -79,3 +109,32 @@ def test_bad_shield_and_missing_config_exit_nonzero(tmp_path):
     assert r.returncode != 0 and "shield" in r.stderr
     r = _run("--config", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "x"))
     assert r.returncode != 0 and "does not exist" in r.stderr
+
+
+@pytest.mark.parametrize("args, words", [
+    (("--quick",), ("--quick", "--suite")),
+    (("--backend", "ray"), ("--backend", "--suite")),
+    (("--suite", "benchmark", "--address", "auto"), ("--address", "--backend ray")),
+    (("--suite", "paper", "--quick"), ("paper", "quick")),
+    (("--suite", "benchmark", "--resume", "--overwrite"), ("--resume", "--overwrite")),
+    (("--suite", "benchmark", "--backend", "spark"), ("spark", "local", "ray")),
+    (("--suite", "nope"), ("nope", "benchmark")),
+])
+def test_suite_flags_are_checked_before_anything_runs(tmp_path, capsys, args, words):
+    import evaluate
+
+    out = tmp_path / "x"
+    assert evaluate.main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and all(w in err for w in words), err
+    assert not out.exists()
+
+
+def test_resume_refuses_a_folder_that_is_not_a_run_folder(tmp_path, capsys):
+    import evaluate
+
+    (tmp_path / "notes.txt").write_text("mine")
+    assert evaluate.main(["--suite", "benchmark", "--resume", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--resume" in err and "command.txt" in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

@@ -210,7 +210,8 @@ def test_benchmark_resume_reruns_only_unfinished_cells(tmp_path):
     again = _tiny_benchmark(tmp_path, resume=True)
     assert [e["resumed"] for e in again["cells"]] == [True, False]
     assert done.stat().st_mtime_ns == stamp  # read back, not run again
-    untimed = [[{k: v for k, v in e["metrics"].items() if "time_us" not in k} for e in d["cells"]] for d in (first, again)]
+    untimed = [[{k: v for k, v in e["metrics"].items() if "time_us" not in k} for e in d["cells"]]
+               for d in (first, again)]
     assert untimed[0] == untimed[1]  # seeded: the rerun cell gives the same numbers
     # another config (a longer episode) does not count as finished
     third = _tiny_benchmark(tmp_path, resume=True, max_steps=13)
