@@ -41,7 +41,8 @@ class LocalPool:
     A context manager: the pool starts on enter and ends on exit. Pool workers die with
     this process, even when it is killed (SIGKILL), and ignore Ctrl-C
     (:func:`agents.processes.pool_worker_init`); on any exception inside :meth:`run`,
-    Ctrl-C included, the workers are killed at once instead of finishing their episodes.
+    Ctrl-C included, the workers are killed at once instead of finishing their jobs, and
+    (unless it was Ctrl-C) a fresh pool is started for the next :meth:`run`.
 
     Args:
         workers: processes (``1``: run in this process, no pool).
@@ -60,19 +61,23 @@ class LocalPool:
 
     def __enter__(self) -> "LocalPool":
         if self.workers > 1 and self._pool is None:
-            import multiprocessing as mp
-            import os
-
-            from agents.processes import pool_worker_init
             from safety.solver import warmup
 
             warmup()  # compile the shield once here; the workers then load it from the cache
-            # multiprocessing.Pool, not ProcessPoolExecutor: it has a public terminate(), and the
-            # executor's manager thread (Python 3.11) raises InvalidStateError when a broken pool
-            # fails futures that map()'s iterator has just cancelled (seen on Ctrl-C)
-            self._pool = mp.get_context("spawn").Pool(processes=self.workers, initializer=pool_worker_init,
-                                                      initargs=(os.getpid(),))
+            self._start()
         return self
+
+    def _start(self) -> None:
+        import multiprocessing as mp
+        import os
+
+        from agents.processes import pool_worker_init
+
+        # multiprocessing.Pool, not ProcessPoolExecutor: it has a public terminate(), and the
+        # executor's manager thread (Python 3.11) raises InvalidStateError when a broken pool
+        # fails futures that map()'s iterator has just cancelled (seen on Ctrl-C)
+        self._pool = mp.get_context("spawn").Pool(processes=self.workers, initializer=pool_worker_init,
+                                                  initargs=(os.getpid(),))
 
     def __exit__(self, exc_type, *exc) -> None:
         if self._pool is not None:
@@ -94,10 +99,12 @@ class LocalPool:
         try:
             for result in self._pool.imap(fn, jobs):
                 consume(result)
-        except BaseException:
+        except BaseException as e:
             self._pool.terminate()  # on any exception, Ctrl-C included: kill the workers at once
             self._pool.join()
             self._pool = None
+            if not isinstance(e, KeyboardInterrupt):
+                self._start()  # a job that raised ends these jobs, not the pool: later runs still have one
             raise
 
 

@@ -23,6 +23,8 @@ from typing import Any, Callable
 ROOT = Path(__file__).resolve().parents[1]
 #: Cores the wall-time estimate assumes (the project's machines and CI have 2).
 ESTIMATE_CORES = 2
+#: Episodes per cell of the full grid (``agents.benchmark.BENCHMARK_EPISODES``, restated to keep this module light).
+FULL_EPISODES = 50
 
 
 def _fmt(v, digits: int = 3) -> str:
@@ -122,9 +124,21 @@ def _run_line(doc: dict) -> str:
     where = (f"{doc['backend']} backend" + (f", {doc['workers']} workers" if doc.get("workers") else "")
              + (f", address {doc['address']}" if doc.get("address") else ""))
     status = "" if doc.get("complete") else " **(incomplete: interrupted or still running)**"
-    return (f"`{doc.get('command') or 'evaluate.py --suite benchmark'}`: {doc['episodes_per_cell']} seeded episodes "
+    resumed = sum(1 for e in doc["cells"] if e.get("resumed"))
+    if resumed:
+        status += f" ({resumed} cells read back from an earlier run, not in the wall time)"
+    counts = {}
+    for e in doc["cells"]:
+        counts[e["status"]] = counts.get(e["status"], 0) + 1
+    line = (f"`{doc.get('command') or 'evaluate.py --suite benchmark'}`: {doc['episodes_per_cell']} seeded episodes "
             f"per cell (seeds {doc.get('seed', 0)}..{doc.get('seed', 0) + doc['episodes_per_cell'] - 1}), "
-            f"{length}, {where}; wall time {doc.get('wall_time_s', 0.0):.0f} s{status}.")
+            f"{length}, {where}; wall time {doc.get('wall_time_s', 0.0):.0f} s{status}. Cells: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ".")
+    if doc.get("quick") or doc["episodes_per_cell"] < FULL_EPISODES or doc.get("max_steps") is not None:
+        line += (f"\n\n**This is not the full grid** ({FULL_EPISODES} full-length episodes per cell): with "
+                 f"{doc['episodes_per_cell']} episodes per cell the rates are anecdotes, good for a smoke test and "
+                 "for the cost per episode, not for ranking.")
+    return line
 
 
 def leaderboard_markdown(doc: dict, img_prefix: str | None = "img/") -> str:
@@ -144,14 +158,28 @@ def leaderboard_markdown(doc: dict, img_prefix: str | None = "img/") -> str:
     return "\n".join(lines)
 
 
+#: Total width of the display offsets of :func:`plot_scene` (x per controller, y per shield).
+SPREAD = 0.04
+
+
+def _offsets(names: list[str]) -> dict[str, float]:
+    """Evenly spaced offsets in ``[-SPREAD/2, SPREAD/2]``, one per name, in order."""
+    k = len(names)
+    return {n: (SPREAD * (i / (k - 1) - 0.5) if k > 1 else 0.0) for i, n in enumerate(names)}
+
+
 def figure_name(scene: str) -> str:
     return f"benchmark_{scene}.png"
 
 
 def plot_scene(doc: dict, scene: str, path: Path) -> Path:
     """Held success rate against the fraction of episodes with an occlusion on ``scene``:
-    one point per controller (colour) + shield (marker). Points at the same place overlap
-    (the tables hold every number)."""
+    one point per controller (colour) + shield (marker).
+
+    Points that share a value would hide each other, so each is drawn displaced by a fixed
+    offset of its controller (x, within :data:`SPREAD`) and its shield (y, within
+    :data:`SPREAD`); the figure says so, and the tables hold the exact numbers.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -161,17 +189,19 @@ def plot_scene(doc: dict, scene: str, path: Path) -> Path:
     colors = dict(zip(doc["controllers"], ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple",
                                            "tab:brown"), strict=False))
     markers = dict(zip(doc["shields"], ("o", "s", "^", "D", "v", "P", "X", "*"), strict=False))
+    dx, dy = _offsets(doc["controllers"]), _offsets(doc["shields"])
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
     for e in doc["cells"]:
         if e["scene"] != scene or e["status"] != "ok" or not e["metrics"].get("episodes"):
             continue
         m = e["metrics"]
-        ax.plot(m["occlusion_episodes"] / m["episodes"], m["success_rate"], markers.get(e["shield"], "o"),
-                color=colors.get(e["controller"], "k"), ms=9, mfc="none", mew=2)
+        ax.plot(m["occlusion_episodes"] / m["episodes"] + dx.get(e["controller"], 0.0),
+                m["success_rate"] + dy.get(e["shield"], 0.0), markers.get(e["shield"], "o"),
+                color=colors.get(e["controller"], "k"), ms=8, mfc="none", mew=1.8)
     ax.set_xlim(-0.05, 1.05)
     ax.set_ylim(-0.05, 1.05)
-    ax.set_xlabel("fraction of episodes with a 3-D occlusion")
-    ax.set_ylabel("held success rate")
+    ax.set_xlabel(f"fraction of episodes with a 3-D occlusion (controllers offset by up to +-{SPREAD / 2:g})")
+    ax.set_ylabel(f"held success rate (shields offset by up to +-{SPREAD / 2:g})")
     ax.set_title(f"{scene} ({doc['episodes_per_cell']} episodes per point)")
     ax.grid(alpha=0.3)
     handles = [Line2D([], [], color=c, lw=3, label=k) for k, c in colors.items()]

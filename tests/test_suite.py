@@ -344,3 +344,24 @@ def test_leaderboard_doc_is_written_from_the_json_alone(tmp_path):
     assert est["seconds"] == 1.5 * 50 / 2 and est["cells_measured"] == 1
     assert "full grid (50 episodes per cell) on 2 cores: 1 min" in text
     assert main([str(tmp_path / "missing.json")]) == 2
+
+
+def test_leaderboard_episode_count_matches_the_benchmark():
+    from agents.benchmark import BENCHMARK_EPISODES
+    from agents.leaderboard import FULL_EPISODES
+
+    assert FULL_EPISODES == BENCHMARK_EPISODES
+
+
+def test_local_pool_survives_a_job_that_raised():
+    """A suite shares one pool over its runs: a run whose job raised must leave it usable."""
+    import math
+
+    from agents.backends import LocalPool
+
+    got = []
+    with LocalPool(2) as pool:
+        with pytest.raises(ValueError, match="math domain error"):
+            pool.run(math.sqrt, [4.0, -1.0, 9.0], got.append)
+        pool.run(math.sqrt, [16.0, 25.0], got.append)
+    assert got[-2:] == [4.0, 5.0] and got[0] == 2.0

@@ -9,6 +9,7 @@ controller_params: {}
 shield: prcbc
 shield_params:
   confidence: 0.9
+env_id: OcclusionIBVS-v0  # a registered scene, one of occlusion_ibvs_env.SCENE_IDS
 env_config: configs/env/default.yaml
 env_overrides: {}
 workers: 0
