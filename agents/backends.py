@@ -35,14 +35,38 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIP_EXCLUDES = [".git", ".venv", "runs", "**/__pycache__", "*.egg-info", ".pytest_cache", ".ruff_cache"]
 
 
+class _Guarded:
+    """``fn`` as a pool job that returns ``(True, result)`` or ``(False, exception)``: an
+    exception raised in a worker comes back as a value, so the pool never breaks on it."""
+
+    def __init__(self, fn: Callable[[Any], Any]):
+        self.fn = fn
+
+    def __call__(self, job):
+        import pickle
+        import traceback
+
+        try:
+            return True, self.fn(job)
+        except Exception as e:
+            text = traceback.format_exc()
+            try:
+                pickle.dumps(e)
+            except Exception:
+                e = RuntimeError(f"{type(e).__name__}: {e}")
+            e.add_note(f"raised in a pool worker:\n{text}")
+            return False, e
+
+
 class LocalPool:
     """Runs episode jobs in this process (``workers == 1``) or a ``multiprocessing`` pool.
 
     A context manager: the pool starts on enter and ends on exit. Pool workers die with
     this process, even when it is killed (SIGKILL), and ignore Ctrl-C
-    (:func:`agents.processes.pool_worker_init`); on any exception inside :meth:`run`,
-    Ctrl-C included, the workers are killed at once instead of finishing their jobs, and
-    (unless it was Ctrl-C) a fresh pool is started for the next :meth:`run`.
+    (:func:`agents.processes.pool_worker_init`); on Ctrl-C inside :meth:`run` the workers
+    are killed at once instead of finishing their jobs. A job that raised ends its run
+    with that exception (the worker's traceback added as a note) once the run's other
+    jobs have finished: the pool is left whole for the next run, as a suite needs.
 
     Args:
         workers: processes (``1``: run in this process, no pool).
@@ -96,16 +120,22 @@ class LocalPool:
             for job in jobs:
                 consume(fn(job))
             return
+        error = None
         try:
-            for result in self._pool.imap(fn, jobs):
-                consume(result)
-        except BaseException as e:
-            self._pool.terminate()  # on any exception, Ctrl-C included: kill the workers at once
+            for ok, value in self._pool.imap(_Guarded(fn), jobs):
+                if error is not None:
+                    continue  # drain: the pool stays whole for the next run (terminate() can deadlock)
+                if ok:
+                    consume(value)
+                else:
+                    error = value
+        except BaseException:
+            self._pool.terminate()  # Ctrl-C or a broken pool: kill the workers at once
             self._pool.join()
             self._pool = None
-            if not isinstance(e, KeyboardInterrupt):
-                self._start()  # a job that raised ends these jobs, not the pool: later runs still have one
             raise
+        if error is not None:
+            raise error
 
 
 class RayBackend:

@@ -353,15 +353,42 @@ def test_leaderboard_episode_count_matches_the_benchmark():
     assert FULL_EPISODES == BENCHMARK_EPISODES
 
 
-def test_local_pool_survives_a_job_that_raised():
-    """A suite shares one pool over its runs: a run whose job raised must leave it usable."""
+def test_local_pool_survives_jobs_that_raised():
+    """A suite shares one pool over its runs: a run whose job raised must leave it usable
+    (terminating a pool and starting another deadlocked after a few failed cells)."""
     import math
 
     from agents.backends import LocalPool
 
     got = []
     with LocalPool(2) as pool:
-        with pytest.raises(ValueError, match="math domain error"):
-            pool.run(math.sqrt, [4.0, -1.0, 9.0], got.append)
+        workers = sorted(p.pid for p in pool._pool._pool)
+        for _ in range(6):
+            with pytest.raises(ValueError, match="math domain error") as err:
+                pool.run(math.sqrt, [4.0, -1.0, 9.0, -4.0], got.append)
+            assert "raised in a pool worker" in "".join(getattr(err.value, "__notes__", []))
         pool.run(math.sqrt, [16.0, 25.0], got.append)
-    assert got[-2:] == [4.0, 5.0] and got[0] == 2.0
+        assert sorted(p.pid for p in pool._pool._pool) == workers  # the same workers throughout
+    assert got == [2.0] * 6 + [4.0, 5.0]  # results before the failure are consumed, none after it
+
+
+def test_benchmark_ctrl_c_keeps_the_finished_cells_for_resume(tmp_path, monkeypatch):
+    import agents.benchmark as bm
+    from agents.errors import RunInterrupted
+
+    real = bm.run_evaluation
+
+    def interrupted_on_second(cfg, *a, **kw):
+        if cfg.shield != "none":
+            raise RunInterrupted("Ctrl-C")
+        return real(cfg, *a, **kw)
+
+    monkeypatch.setattr(bm, "run_evaluation", interrupted_on_second)
+    with pytest.raises(RunInterrupted, match="1 of 2 cells finished.*--resume"):
+        _tiny_benchmark(tmp_path)
+    doc = json.loads((tmp_path / "leaderboard.json").read_text())
+    assert not doc["complete"] and [e["shield"] for e in doc["cells"]] == ["none"]
+    assert "incomplete" in (tmp_path / "leaderboard.md").read_text()
+    monkeypatch.setattr(bm, "run_evaluation", real)
+    again = _tiny_benchmark(tmp_path, resume=True)
+    assert again["complete"] and [e["resumed"] for e in again["cells"]] == [True, False]
