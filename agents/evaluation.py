@@ -109,9 +109,10 @@ class EvalConfig:
     (``0`` = all cores). ``max_steps`` overrides the env's episode length when set.
     ``hold_steps``: the held-success window, the last ``hold_steps`` steps of an episode
     (module docstring; an episode shorter than that must hold the goal at all its steps).
-    ``env_id``: the registered scene (:func:`scene_ids`); ``env_config`` and
-    ``env_overrides`` apply to it as to ``OcclusionIBVS-v0`` (``env_config: null`` keeps
-    the scene's own defaults).
+    ``env_id``: the registered scene (:func:`scene_ids`). ``env_config`` and then
+    ``env_overrides`` apply on top of that scene's defaults; ``env_config=None`` (the
+    default) runs the scene as registered. ``configs/env/default.yaml`` restates
+    ``OcclusionIBVS-v0``'s defaults, so with another scene it would undo the scene's settings.
     """
 
     episodes: int = 50
@@ -120,7 +121,7 @@ class EvalConfig:
     controller_params: dict = field(default_factory=dict)
     shield: str = "prcbc"
     shield_params: dict = field(default_factory=dict)
-    env_config: str | None = "configs/env/default.yaml"
+    env_config: str | None = None
     env_overrides: dict = field(default_factory=dict)
     reset_options: list = field(default_factory=list)
     workers: int = 1

@@ -96,13 +96,15 @@ def estimate_wall_time(doc: dict, episodes: int = 50, cores: int = ESTIMATE_CORE
     inside it, so other load on the machine during the run is in the figure).
 
     Returns:
-        ``seconds`` (the estimate), ``cells_measured`` and ``cells_without_cost`` (cells
-        that did not run or were read back without an episode time), ``episodes``, ``cores``.
+        ``seconds`` (the estimate), ``cells_measured``, ``cells_without_cost`` (cells that
+        ran but have no episode time), ``cells_not_run`` (``n/a`` and ``failed`` cells: not
+        in the estimate), ``episodes``, ``cores``.
     """
     measured = [e["episode_wall_s_mean"] for e in doc["cells"] if e.get("episode_wall_s_mean") is not None]
     missing = sum(1 for e in doc["cells"] if e["status"] == "ok" and e.get("episode_wall_s_mean") is None)
+    not_run = sum(1 for e in doc["cells"] if e["status"] != "ok")
     return {"seconds": sum(measured) * episodes / cores, "cells_measured": len(measured),
-            "cells_without_cost": missing, "episodes": episodes, "cores": cores}
+            "cells_without_cost": missing, "cells_not_run": not_run, "episodes": episodes, "cores": cores}
 
 
 def cost_table(doc: dict) -> list[str]:
@@ -154,7 +156,10 @@ def leaderboard_markdown(doc: dict, img_prefix: str | None = "img/") -> str:
     lines += ["## Cost per episode (s, mean over shields)", ""] + cost_table(doc) + [""]
     lines += [f"Estimated wall time of the full grid ({est['episodes']} episodes per cell) on {est['cores']} cores: "
               f"{est['seconds'] / 60:.0f} min ({est['cells_measured']} cells measured"
-              + (f", {est['cells_without_cost']} without a cost" if est["cells_without_cost"] else "") + ").", ""]
+              + (f", {est['cells_without_cost']} without a cost" if est["cells_without_cost"] else "")
+              + (f"; the {est['cells_not_run']} cells that did not run are not in it" if est["cells_not_run"] else "")
+              + "). Each episode's time is measured inside its worker, so the load on the machine during "
+              "the run is in it.", ""]
     return "\n".join(lines)
 
 

@@ -341,8 +341,8 @@ def test_leaderboard_doc_is_written_from_the_json_alone(tmp_path):
     assert (tmp_path / "docs" / "img" / "benchmark_OcclusionIBVS-v0.png").is_file()
     assert "wall time 3000 s" in text and "Do not edit" not in text and "do not edit by hand" in text
     est = estimate_wall_time(doc)
-    assert est["seconds"] == 1.5 * 50 / 2 and est["cells_measured"] == 1
-    assert "full grid (50 episodes per cell) on 2 cores: 1 min" in text
+    assert est["seconds"] == 1.5 * 50 / 2 and est["cells_measured"] == 1 and est["cells_not_run"] == 1
+    assert "full grid (50 episodes per cell) on 2 cores: 1 min (1 cells measured; the 1 cells that did not run" in text
     assert main([str(tmp_path / "missing.json")]) == 2
 
 
