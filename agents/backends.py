@@ -142,8 +142,10 @@ class RayBackend:
     """Runs episode jobs as Ray tasks; a context manager that owns the Ray session it starts.
 
     Args:
-        address: ``None`` starts a local Ray instance with ``num_cpus`` CPUs; otherwise
-            the address of a running cluster, passed to ``ray.init(address=...)``.
+        address: ``None`` starts a new local Ray instance with ``num_cpus`` CPUs (Ray's
+            ``address="local"``: it does not join a cluster that ``ray start`` left running
+            on this machine); otherwise the address of a running cluster, passed to
+            ``ray.init(address=...)`` (``"auto"``: the one started here with ``ray start``).
         num_cpus: CPUs of the local instance (``None``: all of this machine's); ignored
             when connecting to a cluster.
         ship_code: ship the repository root as the job's ``working_dir`` (default: when
@@ -178,8 +180,8 @@ class RayBackend:
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
             if self.address is not None:
                 kwargs["address"] = self.address
-            else:
-                kwargs["num_cpus"] = self.num_cpus
+            else:  # "local": a new instance here, even where `ray start` left a cluster to connect to
+                kwargs.update(address="local", num_cpus=self.num_cpus)
             if self.ship_code:
                 kwargs["runtime_env"] = {"working_dir": str(ROOT), "excludes": SHIP_EXCLUDES}
             ray.init(**kwargs)

@@ -246,7 +246,7 @@ def _ray_and_pool_summaries(tmp_path):
                      workers=1, plot_episode=99)
     with LocalPool(1) as pool:
         run_evaluation(cfg, tmp_path / "pool", progress=False, plots=False, backend=pool)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         with RayBackend() as backend:  # uses the session started above and leaves it running
             run_evaluation(cfg, tmp_path / "ray", progress=False, plots=False, backend=backend)
