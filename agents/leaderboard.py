@@ -66,6 +66,7 @@ COLUMNS: tuple[tuple[str, Callable[[dict, dict], str]], ...] = (
     ("1 - sigma", lambda e, m: _one_minus_sigma(e)),
     ("shield p50 / p99 us", lambda e, m: f"{_fmt(m.get('filter_time_us_median'))} / "
                                          f"{_fmt(m.get('filter_time_us_p99'))}"),
+    ("controller fallback steps", lambda e, m: _fmt(m.get("controller_fallbacks"))),
 )
 
 
@@ -269,11 +270,16 @@ episode order, and the leaderboard is the same as the local pool's for the same 
     ray start --address HEAD_IP:6379                                  # on each worker node
     python evaluate.py --suite benchmark --backend ray --address auto --out runs/bench   # on the head
 
-`--backend ray` without `--address` starts a local Ray instance on this machine. With an
+`--backend ray` without `--address` starts a new local Ray instance on this machine (even
+where `ray start` runs one: join that with `--address auto`). With an
 address, the repository root is shipped to the workers as Ray's `working_dir` (without
 `.git`, `.venv`, `runs/`), so every node runs this checkout's code and finds `models/` and
 `configs/`; each node needs the package's dependencies (the `pip install` above). Each
-episode is one Ray task of one CPU; `--workers` applies to the local pool only.
+episode is one Ray task of one CPU; `--workers` applies to the local pool only. Ray costs a
+start-up (workers import the stack and load the compiled shield, the code is shipped): on
+one 2-core machine, 7 one-episode runs of `--suite paper` took 70 s through a `ray start`
+head on loopback against 9 s on the local pool, with the same results; it pays off with
+many cores.
 
 ## What the columns mean
 
@@ -291,7 +297,10 @@ met every certificate (the least-violating one was applied); *cert. violations*:
 state with the shield's twist, that are violated, over all steps with an obstacle in front /
 over the steps where the shield intervened, to compare with *1 - sigma* (the per-step,
 per-feature probability the PrCBC modes promise; `cbc` promises none); *shield p50 / p99 us*:
-median and 99th percentile of the shield's solve time per step.
+median and 99th percentile of the shield's solve time per step; *controller fallback steps*:
+steps where the controller could not apply its law and played its fallback action
+(`agents.base.FALLBACK_REASONS`), summed over episodes: a cell where it is close to the
+step count measures the fallback, not the controller.
 """
 
 

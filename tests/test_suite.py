@@ -196,7 +196,8 @@ def test_benchmark_writes_a_leaderboard_of_its_cells(tmp_path, monkeypatch):
     assert rows[0][:4] == ["controller", "shield", "success (held)", "reached"]
     assert rows[3] == ["mpc", "none"] + ["n/a"] * (len(rows[0]) - 2)
     m = on_disk["cells"][1]["metrics"]
-    assert rows[2][2] == f"{round(m['success_rate'])}/1" and rows[2][-2] == "0.1"
+    assert rows[2][2] == f"{round(m['success_rate'])}/1" and rows[2][-3] == "0.1"
+    assert rows[2][-1] == str(m["controller_fallbacks"])
     assert "* n/a: mpc + none: not this one" in md
     assert (tmp_path / "img" / "benchmark_OcclusionIBVS-v0.png").is_file()
 
@@ -319,7 +320,7 @@ def test_leaderboard_doc_is_written_from_the_json_alone(tmp_path):
                "out_of_view_episodes": 0, "final_error_px_mean": 3.21, "time_in_goal_mean": 0.875,
                "stalled_steps": 7, "steps_to_success_mean": 123.4, "intervention_rate": 0.25, "infeasible_steps": 3,
                "certificate_violation_rate": 0.012, "certificate_violation_rate_active": 0.0456,
-               "filter_time_us_median": 210.0, "filter_time_us_p99": 987.0}
+               "filter_time_us_median": 210.0, "filter_time_us_p99": 987.0, "controller_fallbacks": 4}
     doc = {"suite": "benchmark", "command": "python evaluate.py --suite benchmark --out X", "backend": "local",
            "workers": 2, "episodes_per_cell": 50, "max_steps": None, "seed": 0, "complete": True,
            "wall_time_s": 3000.0, "scenes": ["OcclusionIBVS-v0"], "controllers": ["mpc", "ppo"],
@@ -335,7 +336,7 @@ def test_leaderboard_doc_is_written_from_the_json_alone(tmp_path):
     assert main([str(src), "--doc", str(page)]) == 0
     text = page.read_text()
     assert "| mpc | prcbc_robust | 48/50 | 50/50 | 2/50 | 0/50 | 3.21 | 0.875 | 7 | 123 | 0.25 | 3 | " \
-           "0.012 / 0.0456 | 0.1 | 210 / 987 |" in text
+           "0.012 / 0.0456 | 0.1 | 210 / 987 | 4 |" in text
     assert "| ppo | prcbc_robust | n/a |" in text and "* n/a: ppo + prcbc_robust: shapes differ" in text
     assert "![held success against occlusion episodes, OcclusionIBVS-v0](img/benchmark_OcclusionIBVS-v0.png)" in text
     assert (tmp_path / "docs" / "img" / "benchmark_OcclusionIBVS-v0.png").is_file()
