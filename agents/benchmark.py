@@ -23,7 +23,9 @@ A cell that cannot run is listed with status ``"n/a"`` and the reason (the PPO p
 scene whose observation shapes differ from the ones it was trained on); a cell that raised
 is listed as ``"failed"`` with the error, and the grid goes on. With ``resume`` a cell whose
 folder already holds a complete ``summary.json`` of the same config (the ``workers`` count
-aside) is read back instead of run again, so an interrupted grid continues where it stopped.
+aside) is read back instead of run again, so an interrupted grid continues where it stopped;
+the leaderboard records the git commit it ran at, and resuming a folder of another commit is
+refused (:func:`check_resumable`), since its cells would pass for results of this code.
 """
 
 from __future__ import annotations
@@ -203,6 +205,41 @@ def finished_summary(folder: Path, cfg: EvalConfig) -> dict | None:
     return summary
 
 
+def code_version() -> dict[str, Any]:
+    """``{"commit": HEAD's sha or None, "dirty": uncommitted changes or None}`` of the
+    repository (``None`` where git or the repository is not available)."""
+    import subprocess
+
+    def git(*args):
+        try:
+            r = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=30)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"commit": commit, "dirty": None if status is None else bool(status)}
+
+
+def check_resumable(out: Path, version: dict) -> None:
+    """Refuse to resume into ``out`` when its cells were run by another commit.
+
+    Raises:
+        ConfigError: if ``out/leaderboard.json`` records a commit other than ``version``'s
+            (cells of another code version would be read back as finished).
+    """
+    try:
+        previous = json.loads((out / "leaderboard.json").read_text()).get("code_version") or {}
+    except (OSError, ValueError, AttributeError):
+        return
+    before, now = previous.get("commit"), version.get("commit")
+    if before and now and before != now:
+        raise ConfigError(f"--resume: {str(out)!r} holds cells run at commit {before[:12]}, this checkout is at "
+                          f"{now[:12]}; its finished cells would be read back as results of this code. Start a new "
+                          "--out folder")
+
+
 def _episode_wall_mean(folder: Path) -> float | None:
     import csv
 
@@ -255,12 +292,16 @@ def run_benchmark(out_dir: str | Path, *, quick: bool = False, episodes: int | N
                             controllers=controllers, shields=shields)
     runner = make_backend(backend, workers=n_workers, address=address)
     out = Path(out_dir)
+    version = code_version()
+    if resume:
+        check_resumable(out, version)
     out.mkdir(parents=True, exist_ok=True)
     doc = {"suite": "benchmark", "quick": bool(quick), "command": command_line, "backend": backend,
            "address": address, "workers": n_workers if backend == "local" else None, "episodes_per_cell": n_eps,
            "max_steps": max_steps, "seed": 0, "scenes": sorted({c.scene for c in cells}, key=scene_ids().index),
            "controllers": list(dict.fromkeys(c.controller for c in cells)),
-           "shields": list(dict.fromkeys(c.shield for c in cells)), "cells": [], "complete": False}
+           "shields": list(dict.fromkeys(c.shield for c in cells)), "code_version": version, "cells": [],
+           "complete": False}
     t0 = time.perf_counter()
     cache: dict = {}
     bar = tqdm(total=len(cells), desc="benchmark", unit="cell", disable=not progress)

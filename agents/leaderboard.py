@@ -133,8 +133,11 @@ def _run_line(doc: dict) -> str:
     counts = {}
     for e in doc["cells"]:
         counts[e["status"]] = counts.get(e["status"], 0) + 1
-    line = (f"`{doc.get('command') or 'evaluate.py --suite benchmark'}`: {doc['episodes_per_cell']} seeded episodes "
-            f"per cell (seeds {doc.get('seed', 0)}..{doc.get('seed', 0) + doc['episodes_per_cell'] - 1}), "
+    ver = doc.get("code_version") or {}
+    at = (f" at commit {ver['commit'][:12]}" + (" (with uncommitted changes)" if ver.get("dirty") else "")
+          if ver.get("commit") else "")
+    line = (f"`{doc.get('command') or 'evaluate.py --suite benchmark'}`{at}: {doc['episodes_per_cell']} seeded "
+            f"episodes per cell (seeds {doc.get('seed', 0)}..{doc.get('seed', 0) + doc['episodes_per_cell'] - 1}), "
             f"{length}, {where}; wall time {doc.get('wall_time_s', 0.0):.0f} s{status}. Cells: "
             + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ".")
     if doc.get("quick") or doc["episodes_per_cell"] < FULL_EPISODES or doc.get("max_steps") is not None:
@@ -255,7 +258,8 @@ Measured by {run_line}
 Each cell is an ordinary run folder, `DIR/<scene>/<controller>+<shield>/` (`summary.json`,
 `episodes.csv`); `DIR/leaderboard.json` is rewritten after every cell, and a bar counts the
 cells. `--resume` reads back every cell whose folder holds a complete `summary.json` of the
-same config and runs the rest. A cell that cannot run is listed as `n/a` with the reason (the
+same config and runs the rest; it refuses a folder whose leaderboard was run at another git
+commit (those cells would pass for results of this code). A cell that cannot run is listed as `n/a` with the reason (the
 PPO policy needs the observation shapes of its training scene, 4 features and 1 obstacle);
 one that raised is listed as `failed` with its error.
 

@@ -217,6 +217,13 @@ def test_benchmark_resume_reruns_only_unfinished_cells(tmp_path):
     # another config (a longer episode) does not count as finished
     third = _tiny_benchmark(tmp_path, resume=True, max_steps=13)
     assert [e["resumed"] for e in third["cells"]] == [False, False]
+    # nor does a folder run by another commit: refused before anything runs
+    doc = json.loads((tmp_path / "leaderboard.json").read_text())
+    assert doc["code_version"]["commit"]
+    doc["code_version"]["commit"] = "0123456789abcdef"
+    (tmp_path / "leaderboard.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="commit 0123456789ab"):
+        _tiny_benchmark(tmp_path, resume=True, max_steps=13)
 
 
 def test_benchmark_lists_a_cell_that_raised_and_goes_on(tmp_path, monkeypatch):
