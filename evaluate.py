@@ -31,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
         return f"from --config, {config_default(DEFAULT_CONFIG, key)} in {DEFAULT_CONFIG}"
 
     ap = argparse.ArgumentParser(prog="evaluate.py",
-                                 description="Evaluate a controller behind a safety shield on OcclusionIBVS-v0.")
+                                 description="Evaluate a controller behind a safety shield on a registered scene "
+                                 "(OcclusionIBVS-v0), or run a suite of evaluations (--suite).")
     ap.add_argument("--config", default=None, help=f"eval YAML, keys of agents.evaluation.EvalConfig "
                     f"(default: {DEFAULT_CONFIG})")
     ap.add_argument("--suite", default=None, help="run a named suite of configs instead: paper | study | "
