@@ -328,3 +328,32 @@ def plot_speed_sweep(doc: dict, png_path: str | Path) -> Path:
     fig.savefig(png_path, dpi=90)
     plt.close(fig)
     return Path(png_path)
+
+
+def main(argv=None) -> int:
+    """``python -m agents.sweeps --out DIR [--episodes N] [--workers K] [--refine P]``."""
+    import argparse
+    import shlex
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m agents.sweeps", description="Obstacle-speed sweep (issue 12).")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--episodes", type=int, default=20, help="seeds per cell (default: %(default)s)")
+    ap.add_argument("--workers", type=int, default=2, help="processes per cell (default: %(default)s)")
+    ap.add_argument("--refine", type=int, default=4, help="refinement speeds between the last safe and the first "
+                    "unsafe grid speed (default: %(default)s)")
+    ap.add_argument("--max-steps", type=int, default=None, dest="max_steps", help="episode length (default: 400)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    doc = run_speed_sweep(args.out, episodes=args.episodes, workers=args.workers, refine=args.refine,
+                          max_steps=args.max_steps, progress=not args.no_progress,
+                          command_line="python -m agents.sweeps " + " ".join(shlex.quote(a) for a in argv))
+    for name, e in doc["shields"].items():
+        print(f"{name}: safe up to {_speed_text(e['headline_refined']['safe_speed'])} "
+              f"(first unsafe {_speed_text(e['headline_refined']['first_unsafe_speed'])})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
