@@ -15,6 +15,11 @@ speed of a grid (:data:`SPEED_GRID`: 0 to 0.25 m/s in steps of 0.025), ``episode
 * ``prcbc_drift_cone`` (``prcbc_noise_drift.yaml``): PrCBC sigma 0.8 with drift and cone,
   noise N(0, 10).
 
+Three diagnostic lines run beside them (:data:`DIAGNOSTIC_SHIELDS`): the unshielded MPC
+without noise (the control: at which speeds does the obstacle reach a line of sight at
+all?) and the paper-exact CBC with only one of the two fixes (drift term with the disc
+radius; cone radius without drift), which split its failure between the two causes.
+
 The headline of a shield (:func:`safe_speed`) is the largest speed of the grid at which
 no episode had a 3-D occlusion *and* no episode at any slower grid speed had one (a speed
 that is safe only by luck above a failing one does not count; the largest speed with 0
@@ -43,19 +48,33 @@ from agents.evaluation import EvalConfig, _jsonable, fmt, run_evaluation
 ROOT = Path(__file__).resolve().parents[1]
 #: The obstacle speeds of the sweep (m/s): 0, 0.025, ..., 0.25.
 SPEED_GRID = tuple(round(0.025 * k, 4) for k in range(11))
-#: Shield name -> the paper config (``configs/paper/<stem>.yaml``) it runs as.
+#: The four shields of the headline: name -> the paper config (``configs/paper/<stem>.yaml``) it runs as.
 SPEED_SHIELDS = {
     "cbc_paper": "cbc_no_noise",
     "prcbc_paper": "prcbc_noise",
     "cbc_drift_cone": "cbc_no_noise_drift",
     "prcbc_drift_cone": "prcbc_noise_drift",
 }
+#: Diagnostic lines: name -> (paper config stem, ``shield`` or None to keep it, ``shield_params``
+#: updates, ``env_overrides`` updates). ``none_no_noise`` is the control (does the unshielded
+#: MPC get occluded at that speed at all?); the two single-fix CBCs split the paper-exact
+#: CBC's failure between the missing drift term and the disc radius.
+DIAGNOSTIC_SHIELDS = {
+    "none_no_noise": ("no_shield_noise", None, {}, {"noise_std_px": 0.0}),
+    "cbc_drift_disc": ("cbc_no_noise", None, {"obstacle_drift": True}, {}),
+    "cbc_cone_no_drift": ("cbc_no_noise", None, {"radius_model": "cone"}, {}),
+}
+#: Every shield the sweep can run, headline ones first.
+SWEEP_SHIELDS = {**{k: (v, None, {}, {}) for k, v in SPEED_SHIELDS.items()}, **DIAGNOSTIC_SHIELDS}
 #: What each shield is, for the tables and the figure.
 SHIELD_LABELS = {
     "cbc_paper": "paper-exact CBC, no noise",
     "prcbc_paper": "paper-exact PrCBC (sigma 0.8), noise N(0, 10)",
     "cbc_drift_cone": "CBC + drift + cone, no noise",
     "prcbc_drift_cone": "PrCBC (sigma 0.8) + drift + cone, noise N(0, 10)",
+    "none_no_noise": "control: no shield, no noise",
+    "cbc_drift_disc": "diagnostic: paper CBC + drift only (disc radius), no noise",
+    "cbc_cone_no_drift": "diagnostic: paper CBC + cone only (no drift), no noise",
 }
 #: Per-cell numbers copied from the cell's ``summary.json``.
 CELL_KEYS = ("episodes", "occlusion_episodes", "success_rate", "reached_rate", "min_distance_px_min",
@@ -89,7 +108,7 @@ def speed_config(shield: str, speed: float, episodes: int = 20, workers: int | N
     """The config of one cell: the paper config of ``shield`` at obstacle speed ``speed``.
 
     Args:
-        shield: a key of :data:`SPEED_SHIELDS`.
+        shield: a key of :data:`SWEEP_SHIELDS`.
         speed: obstacle speed (m/s), ``>= 0``.
         episodes: seeds ``0..episodes-1``.
         workers: processes per cell (``None`` keeps 2).
@@ -103,23 +122,26 @@ def speed_config(shield: str, speed: float, episodes: int = 20, workers: int | N
     """
     from agents.errors import ConfigError
 
-    if shield not in SPEED_SHIELDS:
-        raise ConfigError(f"shield = {shield!r} is not a speed-sweep shield; available: {list(SPEED_SHIELDS)}",
+    if shield not in SWEEP_SHIELDS:
+        raise ConfigError(f"shield = {shield!r} is not a speed-sweep shield; available: {list(SWEEP_SHIELDS)}",
                           field="shield")
     (speed,) = _check_speeds([speed])
-    base = EvalConfig.from_yaml(ROOT / "configs" / "paper" / f"{SPEED_SHIELDS[shield]}.yaml")
+    stem, shield_mode, params, env = SWEEP_SHIELDS[shield]
+    base = EvalConfig.from_yaml(ROOT / "configs" / "paper" / f"{stem}.yaml")
     data = base.to_dict()
+    data["shield"] = shield_mode or base.shield
+    data["shield_params"] = {**base.shield_params, **params}
     env_config = data["env_config"]
     if env_config and not Path(env_config).is_absolute() and (ROOT / env_config).is_file():
         data["env_config"] = str(ROOT / env_config)  # the sweep runs from any working directory
     data.update(name=f"{shield}_{cell_name(speed)}", episodes=episodes, seed=0,
                 workers=2 if workers is None else workers, max_steps=max_steps,
-                env_overrides={**base.env_overrides, "obstacle_speed": speed, "obstacle_speed_jitter": 0.0})
+                env_overrides={**base.env_overrides, **env, "obstacle_speed": speed, "obstacle_speed_jitter": 0.0})
     return EvalConfig(**data)
 
 
 def speed_configs(episodes: int = 20, workers: int | None = 2, max_steps: int | None = None,
-                  speeds=SPEED_GRID, shields=tuple(SPEED_SHIELDS)) -> list[EvalConfig]:
+                  speeds=SPEED_GRID, shields=tuple(SWEEP_SHIELDS)) -> list[EvalConfig]:
     """Every grid cell's config, shield-major (all speeds of ``shields[0]`` first).
 
     Building them validates the sweep before anything runs (``evaluate.py --suite speed``).
@@ -185,7 +207,7 @@ def _cell(summary: dict, speed: float, run_dir: Path, root: Path) -> dict[str, A
 
 
 def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | None = 2, speeds=SPEED_GRID,
-                    refine: int = 4, max_steps: int | None = None, shields=tuple(SPEED_SHIELDS),
+                    refine: int = 4, max_steps: int | None = None, shields=tuple(SWEEP_SHIELDS),
                     progress: bool = True, command_line: str = "") -> dict[str, Any]:
     """Run the sweep into ``out_dir`` and write ``speed_sweep.json``, ``.md`` and ``.png``.
 
@@ -197,7 +219,8 @@ def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | N
         refine: speeds added between each shield's last safe and first unsafe grid speed
             (``0``: none).
         max_steps: episode length override (``None``: 400 steps).
-        shields: which of :data:`SPEED_SHIELDS` to run.
+        shields: which of :data:`SWEEP_SHIELDS` to run (default: all, the four headline
+            shields and the diagnostic lines).
         progress: show a progress bar over the cells.
         command_line: recorded in the outputs.
 
@@ -236,8 +259,8 @@ def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | N
     for k, shield in enumerate(shields):
         cells = run_cells(shield, grid, configs[k * len(grid):(k + 1) * len(grid)])
         first = configs[k * len(grid)]
-        doc_shields[shield] = {"label": SHIELD_LABELS[shield],
-                               "paper_config": f"configs/paper/{SPEED_SHIELDS[shield]}.yaml",
+        doc_shields[shield] = {"label": SHIELD_LABELS[shield], "headline": shield in SPEED_SHIELDS,
+                               "paper_config": f"configs/paper/{SWEEP_SHIELDS[shield][0]}.yaml",
                                "shield": first.shield, "shield_params": first.shield_params,
                                "noise_std_px": first.env_overrides.get("noise_std_px"),
                                "grid": cells, "headline_grid": safe_speed(cells), "refined": []}
@@ -283,8 +306,8 @@ def sweep_markdown(doc: dict) -> str:
                      f"| {_speed_text(r['max_speed_without_occlusion'])} |")
     for name, e in doc["shields"].items():
         lines += ["", f"## {name}: {e['label']}", "",
-                  f"`{e['paper_config']}` with `obstacle_speed` varied; shield `{e['shield']}` "
-                  f"{e['shield_params']}.", "",
+                  f"`{e['paper_config']}` at each speed; shield `{e['shield']}` "
+                  f"{e['shield_params']}, pixel noise std {fmt(e['noise_std_px'])} px.", "",
                   f"| speed (m/s) | occlusion episodes /{n} | held success | reached | min Dis (px) | "
                   "occluded step fraction | intervention rate | infeasible steps |",
                   "|---|---|---|---|---|---|---|---|"]
@@ -310,8 +333,9 @@ def plot_speed_sweep(doc: dict, png_path: str | Path) -> Path:
     for k, (name, e) in enumerate(doc["shields"].items()):
         cells = sorted(e["grid"] + e["refined"], key=lambda c: c["speed"])
         color = f"C{k}"
-        offset = (k - 1.5) * 0.12  # keep overlapping lines apart (episode counts are integers)
-        ax.plot([c["speed"] for c in cells], [c["occlusion_episodes"] + offset for c in cells], "-", color=color,
+        offset = (k - 3) * 0.1  # keep overlapping lines apart (episode counts are integers)
+        ax.plot([c["speed"] for c in cells], [c["occlusion_episodes"] + offset for c in cells],
+                "-" if e.get("headline", True) else ":", color=color,
                 label=f"{name}: safe up to {_speed_text(e['headline_refined']['safe_speed'])}")
         ax.plot([c["speed"] for c in e["grid"]], [c["occlusion_episodes"] + offset for c in e["grid"]], "o",
                 color=color)
@@ -322,7 +346,7 @@ def plot_speed_sweep(doc: dict, png_path: str | Path) -> Path:
     ax.set_ylabel(f"occlusion episodes (of {n})")
     ax.set_ylim(-0.8, n + 0.8)
     ax.set_title("3-D occlusion against obstacle speed (MPC expert, paper scene)")
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=7, loc="center right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(png_path, dpi=90)

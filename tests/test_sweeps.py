@@ -13,6 +13,7 @@ from agents.evaluation import EvalConfig, make_env
 from agents.sweeps import (
     SPEED_GRID,
     SPEED_SHIELDS,
+    SWEEP_SHIELDS,
     refinement_speeds,
     run_speed_sweep,
     safe_speed,
@@ -59,6 +60,19 @@ def test_the_four_shields_are_paper_exact_and_drift_cone_with_and_without_noise(
         assert cfgs[s].env_overrides["noise_std_px"] == pytest.approx(math.sqrt(10.0))
 
 
+def test_diagnostic_lines_change_one_thing_each_from_the_paper_exact_cbc():
+    paper = speed_config("cbc_paper", 0.05)
+    control = speed_config("none_no_noise", 0.05)
+    assert control.shield == "none" and control.env_overrides["noise_std_px"] == 0.0
+    assert control.env_overrides == paper.env_overrides
+    drift = speed_config("cbc_drift_disc", 0.05)
+    cone = speed_config("cbc_cone_no_drift", 0.05)
+    assert drift.shield_params == {**paper.shield_params, "obstacle_drift": True}
+    assert cone.shield_params == {**paper.shield_params, "radius_model": "cone"}
+    assert drift.env_overrides == cone.env_overrides == paper.env_overrides
+    assert list(SWEEP_SHIELDS)[:4] == list(SPEED_SHIELDS)
+
+
 @pytest.mark.parametrize("speed", [0.0, 0.1])
 def test_the_obstacle_moves_at_exactly_the_cell_speed(speed):
     cfg = speed_config("cbc_paper", speed)
@@ -100,7 +114,7 @@ def test_unknown_shield_and_bad_sweep_arguments_are_refused(tmp_path):
 def test_configs_are_shield_major_over_sorted_speeds():
     cfgs = speed_configs(episodes=3, speeds=[0.1, 0.0])
     assert [c.name for c in cfgs[:2]] == ["cbc_paper_v0.0000", "cbc_paper_v0.1000"]
-    assert len(cfgs) == 2 * len(SPEED_SHIELDS) and all(c.episodes == 3 for c in cfgs)
+    assert len(cfgs) == 2 * len(SWEEP_SHIELDS) and all(c.episodes == 3 for c in cfgs)
 
 
 # ---------------------------------------------------------------------- headline logic
@@ -176,8 +190,9 @@ def test_tiny_sweep_runs_end_to_end_and_writes_its_three_files(tmp_path):
     saved = json.loads((tmp_path / "speed_sweep.json").read_text())
     assert saved["grid_speeds"] == speeds and saved["episodes_per_cell"] == 2
     assert saved["command"] == "pytest tiny sweep"
-    assert set(saved["shields"]) == set(SPEED_SHIELDS) == set(doc["shields"])
-    for e in saved["shields"].values():
+    assert list(saved["shields"]) == list(SWEEP_SHIELDS) == list(doc["shields"])
+    for name, e in saved["shields"].items():
+        assert e["headline"] is (name in SPEED_SHIELDS)
         assert [c["speed"] for c in e["grid"]] == speeds
         for c in e["grid"] + e["refined"]:
             summary = json.loads((tmp_path / c["run_dir"] / "summary.json").read_text())
@@ -190,7 +205,7 @@ def test_tiny_sweep_runs_end_to_end_and_writes_its_three_files(tmp_path):
         assert e["headline_refined"] == safe_speed(e["grid"] + e["refined"])
     md = (tmp_path / "speed_sweep.md").read_text().splitlines()
     assert md[0].startswith("# Obstacle-speed sweep (pytest tiny sweep")
-    for name in SPEED_SHIELDS:  # one headline row and one section per shield, a row per speed in it
+    for name in SWEEP_SHIELDS:  # one headline row and one section per shield, a row per speed in it
         assert sum(line.startswith(f"| {name} (") for line in md) == 1
         start = md.index(next(line for line in md if line.startswith(f"## {name}:")))
         rows = [line for line in md[start + 4:] if line.startswith("| ")]
