@@ -103,8 +103,31 @@ def _check_speeds(speeds) -> tuple[float, ...]:
     return tuple(sorted(values))
 
 
+def _check_scene_overrides(env_overrides) -> dict:
+    """``env_overrides`` of the sweep: a mapping of ``EnvConfig`` fields other than the speed."""
+    import dataclasses
+
+    from agents.errors import ConfigError
+    from occlusion_ibvs_env.config import EnvConfig
+
+    if env_overrides is None:
+        return {}
+    if not isinstance(env_overrides, dict):
+        raise ConfigError(f"env_overrides = {env_overrides!r} must be a mapping of EnvConfig fields",
+                          field="env_overrides")
+    names = {f.name for f in dataclasses.fields(EnvConfig)}
+    unknown = sorted(str(k) for k in env_overrides if k not in names)
+    if unknown:
+        raise ConfigError(f"env_overrides keys {unknown} are not EnvConfig fields", field="env_overrides")
+    fixed = sorted(k for k in env_overrides if k in ("obstacle_speed", "obstacle_speed_jitter"))
+    if fixed:
+        raise ConfigError(f"env_overrides may not set {fixed}: the sweep sets the speed itself (jitter 0)",
+                          field="env_overrides")
+    return dict(env_overrides)
+
+
 def speed_config(shield: str, speed: float, episodes: int = 20, workers: int | None = 2,
-                 max_steps: int | None = None) -> EvalConfig:
+                 max_steps: int | None = None, env_overrides: dict | None = None) -> EvalConfig:
     """The config of one cell: the paper config of ``shield`` at obstacle speed ``speed``.
 
     Args:
@@ -113,15 +136,20 @@ def speed_config(shield: str, speed: float, episodes: int = 20, workers: int | N
         episodes: seeds ``0..episodes-1``.
         workers: processes per cell (``None`` keeps 2).
         max_steps: episode length override (``None``: the scene's 400 steps).
+        env_overrides: further ``EnvConfig`` fields for every cell, applied after the
+            shield's own (e.g. ``{"obstacle_start_jitter": 0.03}`` to vary the scene over
+            the seeds); not the speed or its jitter.
 
     Returns:
         The :class:`EvalConfig`, named ``<shield>_<cell_name(speed)>``.
 
     Raises:
-        ConfigError: for an unknown shield or an invalid speed, episode count or length.
+        ConfigError: for an unknown shield, an invalid speed, episode count or length, or
+            an ``env_overrides`` key that is not an ``EnvConfig`` field or sets the speed.
     """
     from agents.errors import ConfigError
 
+    scene = _check_scene_overrides(env_overrides)
     if shield not in SWEEP_SHIELDS:
         raise ConfigError(f"shield = {shield!r} is not a speed-sweep shield; available: {list(SWEEP_SHIELDS)}",
                           field="shield")
@@ -136,17 +164,20 @@ def speed_config(shield: str, speed: float, episodes: int = 20, workers: int | N
         data["env_config"] = str(ROOT / env_config)  # the sweep runs from any working directory
     data.update(name=f"{shield}_{cell_name(speed)}", episodes=episodes, seed=0,
                 workers=2 if workers is None else workers, max_steps=max_steps,
-                env_overrides={**base.env_overrides, **env, "obstacle_speed": speed, "obstacle_speed_jitter": 0.0})
+                env_overrides={**base.env_overrides, **env, **scene, "obstacle_speed": speed,
+                               "obstacle_speed_jitter": 0.0})
     return EvalConfig(**data)
 
 
 def speed_configs(episodes: int = 20, workers: int | None = 2, max_steps: int | None = None,
-                  speeds=SPEED_GRID, shields=tuple(SWEEP_SHIELDS)) -> list[EvalConfig]:
+                  speeds=SPEED_GRID, shields=tuple(SWEEP_SHIELDS),
+                  env_overrides: dict | None = None) -> list[EvalConfig]:
     """Every grid cell's config, shield-major (all speeds of ``shields[0]`` first).
 
     Building them validates the sweep before anything runs (``evaluate.py --suite speed``).
     """
-    return [speed_config(s, v, episodes, workers, max_steps) for s in shields for v in _check_speeds(speeds)]
+    return [speed_config(s, v, episodes, workers, max_steps, env_overrides) for s in shields
+            for v in _check_speeds(speeds)]
 
 
 # ---------------------------------------------------------------------- headline logic
@@ -208,7 +239,8 @@ def _cell(summary: dict, speed: float, run_dir: Path, root: Path) -> dict[str, A
 
 def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | None = 2, speeds=SPEED_GRID,
                     refine: int = 4, max_steps: int | None = None, shields=tuple(SWEEP_SHIELDS),
-                    progress: bool = True, command_line: str = "") -> dict[str, Any]:
+                    env_overrides: dict | None = None, progress: bool = True,
+                    command_line: str = "") -> dict[str, Any]:
     """Run the sweep into ``out_dir`` and write ``speed_sweep.json``, ``.md`` and ``.png``.
 
     Args:
@@ -221,6 +253,7 @@ def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | N
         max_steps: episode length override (``None``: 400 steps).
         shields: which of :data:`SWEEP_SHIELDS` to run (default: all, the four headline
             shields and the diagnostic lines).
+        env_overrides: ``EnvConfig`` fields for every cell (:func:`speed_config`).
         progress: show a progress bar over the cells.
         command_line: recorded in the outputs.
 
@@ -239,7 +272,7 @@ def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | N
         raise ConfigError(f"refine = {refine!r} must be an integer >= 0", field="refine")
     grid = _check_speeds(speeds)
     shields = tuple(shields)
-    configs = speed_configs(episodes, workers, max_steps, grid, shields)  # validates everything first
+    configs = speed_configs(episodes, workers, max_steps, grid, shields, env_overrides)  # validates everything first
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -269,13 +302,14 @@ def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | N
         if extra:
             bar.total += len(extra)
             bar.refresh()
-            cfgs = [speed_config(shield, v, episodes, workers, max_steps) for v in extra]
+            cfgs = [speed_config(shield, v, episodes, workers, max_steps, env_overrides) for v in extra]
             entry["refined"] = run_cells(shield, extra, cfgs)
         entry["headline_refined"] = safe_speed(entry["grid"] + entry["refined"])
     bar.close()
     wall = time.perf_counter() - t0
     doc = {"suite": "speed", "command": command_line, "wall_time_s": wall, "episodes_per_cell": episodes,
            "seeds": [0, episodes - 1], "grid_speeds": list(grid), "refine_points": refine, "max_steps": max_steps,
+           "env_overrides": dict(env_overrides or {}),
            "shields": doc_shields}
     (out / "speed_sweep.json").write_text(json.dumps(_jsonable(doc), indent=2))
     (out / "speed_sweep.md").write_text(sweep_markdown(doc))
@@ -355,7 +389,8 @@ def plot_speed_sweep(doc: dict, png_path: str | Path) -> Path:
 
 
 def main(argv=None) -> int:
-    """``python -m agents.sweeps --out DIR [--episodes N] [--workers K] [--refine P]``."""
+    """``python -m agents.sweeps --out DIR [--episodes N] [--workers K] [--speeds V,..] [--refine P]
+    [--shields A,B] [--set FIELD=VALUE ...]``; prints each shield's safe speed."""
     import argparse
     import shlex
     import sys
@@ -367,16 +402,42 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", type=int, default=4, help="refinement speeds between the last safe and the first "
                     "unsafe grid speed (default: %(default)s)")
     ap.add_argument("--max-steps", type=int, default=None, dest="max_steps", help="episode length (default: 400)")
+    ap.add_argument("--speeds", default=",".join(f"{v:g}" for v in SPEED_GRID),
+                    help="comma-separated grid speeds in m/s (default: %(default)s)")
+    ap.add_argument("--shields", default=",".join(SWEEP_SHIELDS),
+                    help="comma-separated shields (default: all: %(default)s)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="an EnvConfig field for every cell (YAML value), repeatable (default: none)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    import yaml
+
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--set {item!r}: expected FIELD=VALUE")
+        overrides[key.strip()] = yaml.safe_load(value)
     argv = sys.argv[1:] if argv is None else argv
-    doc = run_speed_sweep(args.out, episodes=args.episodes, workers=args.workers, refine=args.refine,
-                          max_steps=args.max_steps, progress=not args.no_progress,
-                          command_line="python -m agents.sweeps " + " ".join(shlex.quote(a) for a in argv))
-    for name, e in doc["shields"].items():
-        print(f"{name}: safe up to {_speed_text(e['headline_refined']['safe_speed'])} "
-              f"(first unsafe {_speed_text(e['headline_refined']['first_unsafe_speed'])})")
-    return 0
+    try:
+        speeds = [float(v) for v in args.speeds.split(",") if v.strip()]
+    except ValueError:
+        ap.error(f"--speeds {args.speeds!r}: expected comma-separated numbers")
+
+    def body():
+        doc = run_speed_sweep(args.out, episodes=args.episodes, workers=args.workers, speeds=speeds,
+                              refine=args.refine, max_steps=args.max_steps,
+                              shields=[s for s in args.shields.split(",") if s], env_overrides=overrides,
+                              progress=not args.no_progress,
+                              command_line="python -m agents.sweeps " + " ".join(shlex.quote(a) for a in argv))
+        for name, e in doc["shields"].items():
+            print(f"{name}: safe up to {_speed_text(e['headline_refined']['safe_speed'])} "
+                  f"(first unsafe {_speed_text(e['headline_refined']['first_unsafe_speed'])})")
+        return 0
+
+    from agents.cli import run_main
+
+    return run_main("python -m agents.sweeps", body)
 
 
 if __name__ == "__main__":

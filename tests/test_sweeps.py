@@ -212,3 +212,31 @@ def test_tiny_sweep_runs_end_to_end_and_writes_its_three_files(tmp_path):
         assert [r.split("|")[1].strip() for r in rows[1:1 + len(speeds)]] == ["0", "0.2"]
     png = (tmp_path / "speed_sweep.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+
+
+def test_scene_overrides_apply_to_every_cell_and_may_not_set_the_speed():
+    cfgs = speed_configs(speeds=[0.05, 0.1], shields=["cbc_paper", "none_no_noise"],
+                         env_overrides={"obstacle_start_jitter": 0.03})
+    assert all(c.env_overrides["obstacle_start_jitter"] == 0.03 for c in cfgs)
+    assert [c.env_overrides["obstacle_speed"] for c in cfgs] == [0.05, 0.1, 0.05, 0.1]
+    with pytest.raises(ConfigError, match="obstacle_speed"):
+        speed_config("cbc_paper", 0.05, env_overrides={"obstacle_speed": 0.2})
+    with pytest.raises(ConfigError, match="obstacle_sped"):
+        speed_config("cbc_paper", 0.05, env_overrides={"obstacle_sped": 0.2})
+    with pytest.raises(ConfigError, match="mapping"):
+        speed_config("cbc_paper", 0.05, env_overrides=[("obstacle_start_jitter", 0.03)])
+
+
+def test_command_line_runs_a_sweep_and_reports_errors_in_one_line(tmp_path, capsys):
+    code = sweeps.main(["--out", str(tmp_path / "cli"), "--episodes", "1", "--workers", "1", "--speeds", "0.1,0",
+                        "--max-steps", "5", "--shields", "cbc_paper", "--set", "obstacle_start_jitter=0.01",
+                        "--no-progress"])
+    assert code == 0 and "cbc_paper: safe up to" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "cli" / "speed_sweep.json").read_text())
+    assert doc["grid_speeds"] == [0.0, 0.1] and list(doc["shields"]) == ["cbc_paper"]
+    assert doc["env_overrides"] == {"obstacle_start_jitter": 0.01}
+    assert doc["command"].startswith("python -m agents.sweeps --out ")
+    code = sweeps.main(["--out", str(tmp_path / "bad"), "--speeds", "-0.1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code != 0 and "-0.1" in err and "Traceback" not in err
+    assert not (tmp_path / "bad").exists()
