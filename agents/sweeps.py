@@ -317,6 +317,78 @@ def run_speed_sweep(out_dir: str | Path, *, episodes: int = 20, workers: int | N
     return doc
 
 
+# ---------------------------------------------------------------------- why the paper CBC fails
+def own_motion_penetration(speed: float, shield: str = "cbc_paper", seed: int = 0,
+                           max_steps: int | None = None) -> dict[str, Any]:
+    """Check the explanation of the paper-exact CBC's failure on one noise-free episode.
+
+    The paper's certificate makes the camera's share of ``dh_i/dt`` at least ``-gamma h_i``;
+    the true rate adds the obstacle's own motion, ``d_i = -2 Ds_i^T sdot_d - 2 R_n Rdot_d``
+    (``sdot_d``, ``Rdot_d``: ``obstacle_image_drift()``; DESIGN.md §3.1 with ``a_0 = -sdot_d``,
+    ``l_0 = Rdot_d``). While the certificate is active, ``dh_i/dt = -gamma h_i + d_i``, so
+    where ``h_i`` reaches its minimum (``dh_i/dt = 0``) it sits at ``h_i = d_i / gamma``: the
+    depth of the intrusion is set by the obstacle's own image speed over ``gamma``, and a
+    barrier that drops ``d_i`` cannot stop it. This runs the episode (the cell's config at
+    ``speed``, episode ``seed``) and returns the measured minimum of ``h`` over steps and
+    features beside ``d / gamma`` at the same step and feature.
+
+    Args:
+        speed: obstacle speed (m/s).
+        shield: a noise-free key of :data:`SWEEP_SHIELDS` with a shield (the prediction
+            holds for the drift-free ones).
+        seed: episode seed.
+        max_steps: episode length override.
+
+    Returns:
+        ``{"step", "feature", "h_min", "d_over_gamma", "dis_min_px", "dis_predicted_px"}``,
+        with ``Dis = f (sqrt(R_n^2 + h) - R_n)`` (the paper's eq. 16 for that feature).
+
+    Raises:
+        ConfigError: for an unknown shield, an unshielded one, one with pixel noise or a
+            bad speed.
+    """
+    from agents.errors import ConfigError
+    from agents.evaluation import make_controller, make_env
+
+    cfg = speed_config(shield, speed, episodes=1, workers=1, max_steps=max_steps)
+    if cfg.shield == "none" or cfg.env_overrides.get("noise_std_px", 0.0) != 0.0:
+        raise ConfigError(f"shield = {shield!r}: own_motion_penetration needs a shield and no pixel noise",
+                          field="shield")
+    env = make_env(cfg)
+    try:
+        controller = make_controller(cfg, env)
+        obs, _ = env.reset(seed=seed)
+        if hasattr(controller, "reset"):
+            controller.reset()
+        f, gamma = env.unwrapped.config.focal_px, float(cfg.shield_params["gamma"])
+        best = None
+        done, step = False, 0
+        while not done:
+            s = np.asarray(obs["features"], float).reshape(-1, 2)
+            ds = s - np.asarray(obs["obstacle_center"], float)[:2]
+            rn = float(obs["obstacle_radius"][0])
+            if float(obs["obstacle_depth"][0]) > 0 and rn > 0:
+                sdot, rdot = env.unwrapped.obstacle_image_drift()
+                h = np.sum(ds**2, axis=1) - rn**2
+                d = -2.0 * ds @ np.asarray(sdot, float) - 2.0 * rn * float(rdot)
+                i = int(np.argmin(h))
+                if best is None or h[i] < best[0]:
+                    best = (float(h[i]), float(d[i]) / gamma, rn, step, i)
+            obs, _, terminated, truncated, _ = env.step(controller.act(obs))
+            done, step = terminated or truncated, step + 1
+    finally:
+        env.close()
+    if best is None:
+        raise ConfigError(f"speed = {speed}: the obstacle was never in front of the camera", field="speed")
+    h_min, pred, rn, step, i = best
+
+    def dis(h):
+        return f * (math.sqrt(max(rn**2 + h, 0.0)) - rn)
+
+    return {"step": step, "feature": i, "h_min": h_min, "d_over_gamma": pred, "dis_min_px": dis(h_min),
+            "dis_predicted_px": dis(pred)}
+
+
 # ---------------------------------------------------------------------- reporting
 def _speed_text(v) -> str:
     return "none" if v is None else f"{v:g} m/s"

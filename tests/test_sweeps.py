@@ -240,3 +240,18 @@ def test_command_line_runs_a_sweep_and_reports_errors_in_one_line(tmp_path, caps
     err = capsys.readouterr().err
     assert code != 0 and "-0.1" in err and "Traceback" not in err
     assert not (tmp_path / "bad").exists()
+
+
+def test_paper_cbc_intrusion_depth_is_the_obstacle_own_motion_over_gamma():
+    """At 0.05 m/s (the paper scene's speed) the paper-exact CBC's deepest intrusion sits at
+    ``h = d / gamma`` (d: the own-motion term it drops), within 10%; with the drift term in
+    the barrier the same episode stays outside the disc."""
+    paper = sweeps.own_motion_penetration(0.05, "cbc_paper")
+    assert paper["h_min"] < 0 and paper["dis_min_px"] < -5.0
+    assert paper["d_over_gamma"] == pytest.approx(paper["h_min"], rel=0.1)
+    drift = sweeps.own_motion_penetration(0.05, "cbc_drift_disc")
+    assert drift["h_min"] > 0
+    with pytest.raises(ConfigError, match="noise"):
+        sweeps.own_motion_penetration(0.05, "prcbc_paper")
+    with pytest.raises(ConfigError, match="none_no_noise"):
+        sweeps.own_motion_penetration(0.05, "none_no_noise")
