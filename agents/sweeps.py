@@ -440,9 +440,11 @@ def plot_speed_sweep(doc: dict, png_path: str | Path) -> Path:
         cells = sorted(e["grid"] + e["refined"], key=lambda c: c["speed"])
         color = f"C{k}"
         offset = (k - 3) * 0.1  # keep overlapping lines apart (episode counts are integers)
+        head = e["headline_refined"]
+        label = (f"{name}: occluded from {_speed_text(head['first_unsafe_speed'])}" if e.get("shield") == "none"
+                 else f"{name}: safe up to {_speed_text(head['safe_speed'])}")
         ax.plot([c["speed"] for c in cells], [c["occlusion_episodes"] + offset for c in cells],
-                "-" if e.get("headline", True) else ":", color=color,
-                label=f"{name}: safe up to {_speed_text(e['headline_refined']['safe_speed'])}")
+                "-" if e.get("headline", True) else ":", color=color, label=label)
         ax.plot([c["speed"] for c in e["grid"]], [c["occlusion_episodes"] + offset for c in e["grid"]], "o",
                 color=color)
         if e["refined"]:
