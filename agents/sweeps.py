@@ -394,14 +394,20 @@ def _speed_text(v) -> str:
     return "none" if v is None else f"{v:g} m/s"
 
 
+def _scene_text(doc: dict) -> str:
+    overrides = doc.get("env_overrides") or {}
+    return "".join(f", {k} {v}" for k, v in overrides.items())
+
+
 def sweep_markdown(doc: dict) -> str:
     """``speed_sweep.md``: the headlines, then one table per shield (grid and refinement rows)."""
     n = doc["episodes_per_cell"]
     lines = [f"# Obstacle-speed sweep ({doc['command'] or 'agents.sweeps.run_speed_sweep'}; "
              f"wall time {doc['wall_time_s']:.0f} s)", "",
-             f"{n} seeds per cell (seeds {doc['seeds'][0]}-{doc['seeds'][1]}), MPC expert, paper scene, "
-             "obstacle_speed_jitter 0. Safe speed: the largest speed with 0 occlusion episodes at it and at "
-             "every slower speed of the grid (refined: of the grid plus the refinement speeds).", "",
+             f"{n} seeds per cell (seeds {doc['seeds'][0]}-{doc['seeds'][1]}), MPC expert, paper scene"
+             f"{_scene_text(doc)}, obstacle_speed_jitter 0. Safe speed: the largest speed with 0 occlusion "
+             "episodes at it and at every slower speed of the grid (refined: of the grid plus the "
+             "refinement speeds).", "",
              "| shield | safe speed (grid) | first unsafe (grid) | safe speed (refined) | first unsafe (refined) "
              "| largest speed with 0 occlusions |", "|---|---|---|---|---|---|"]
     for name, e in doc["shields"].items():
@@ -453,7 +459,9 @@ def plot_speed_sweep(doc: dict, png_path: str | Path) -> Path:
     ax.set_xlabel("obstacle speed (m/s)")
     ax.set_ylabel(f"occlusion episodes (of {n})")
     ax.set_ylim(-0.8, n + 0.8)
-    ax.set_title("3-D occlusion against obstacle speed (MPC expert, paper scene)")
+    scene = _scene_text(doc)
+    ax.set_title("3-D occlusion against obstacle speed (MPC expert, paper scene)"
+                 + (f"\nscene overrides: {scene[2:]}" if scene else ""), fontsize=10)
     ax.legend(fontsize=7, loc="center right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
