@@ -522,5 +522,22 @@ def main(argv=None) -> int:
     return run_main("python -m agents.sweeps", body)
 
 
+def _run_suite(out_dir, *, episodes=None, workers=None, max_steps=None, progress=True, command_line=""):
+    """``evaluate.py --suite speed``: :func:`run_speed_sweep` with its defaults (20 seeds)."""
+    return run_speed_sweep(out_dir, episodes=episodes or 20, workers=workers or 2, max_steps=max_steps,
+                           progress=progress, command_line=command_line)
+
+
+def _validate_suite(episodes=None, workers=None, max_steps=None):
+    return speed_configs(episodes or 20, workers or 2, max_steps)
+
+
+if __name__ != "__main__":  # (run as a script, the module is not agents.sweeps: register once, from the import)
+    from agents.suite import Suite, register_suite
+
+    register_suite(Suite("speed", _run_suite, _validate_suite,
+                         "the obstacle-speed sweep of the paper's shields (agents.sweeps)"))
+
+
 if __name__ == "__main__":
     raise SystemExit(main())
