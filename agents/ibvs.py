@@ -17,6 +17,23 @@ interaction-matrix estimate ``L_s_hat`` follows ViSP's three choices
 
 The interaction matrix comes from :func:`ibvs_geometry.interaction_matrix_stack`, the
 single copy shared with the env and the shield.
+
+Default gain
+------------
+The twist is saturated *along its direction* (:func:`agents.base.saturate_twist`), so a
+large ``lambda`` does not make the first motion violent: far from the goal the camera
+moves at the speed limit along the IBVS direction, and the error decays as
+``exp(-lambda t)`` only once the twist is inside the box. The default ``lambda = 4/s``
+(time constant 0.25 s) replaced 0.5/s (2 s), with which the error from the default start
+needed most of an episode, so that behind a shield the task had not finished when the
+obstacle arrived and could not come back in time once it had left (docs/RESULTS.md §4:
+behind ``prcbc_robust`` on ``OcclusionIBVS-v0``, held success 0/50 at 0.5/s). Its noise
+cost is small: with the measured ``s_hat = s + w``, the linearised loop
+``e(k+1) = (1 - lambda dt) e(k) - lambda dt w(k)`` has a stationary error variance of
+``lambda dt / (2 - lambda dt)`` times that of ``w`` in the 6 directions that ``L`` reaches
+(``L L^+`` projects onto them; ``tests/test_liveness.py`` checks this by Monte Carlo):
+0.042 at ``dt = 0.02``, a standard deviation of 0.65 px per coordinate for the env's
+3.2 px noise, against the 5 px success threshold.
 """
 
 from __future__ import annotations
@@ -29,6 +46,8 @@ from agents.base import Controller, saturate_twist, twist_to_action, validate_po
 from ibvs_geometry import interaction_matrix_stack
 
 INTERACTION_CHOICES = ("current", "desired", "mean")
+#: Default ``lambda`` (1/s) of :class:`IBVSController` (module docstring, "Default gain").
+DEFAULT_GAIN = 4.0
 SINGULAR_FALLBACKS = ("damped", "zero")
 
 
@@ -71,7 +90,9 @@ class IBVSController(Controller):
 
     Args:
         twist_scale: ``(6,)`` ``[v_max]*3 + [w_max]*3`` (m/s, rad/s), or one number.
-        gain: ``lambda`` (1/s), a positive number, or an :class:`AdaptiveGain`.
+        gain: ``lambda`` (1/s), a positive number, or an :class:`AdaptiveGain`. The default
+            :data:`DEFAULT_GAIN` (4/s) is chosen for liveness behind a shield (module
+            docstring, "Default gain").
         interaction: ``"current"``, ``"desired"`` or ``"mean"`` (module docstring).
         desired_depths: ``(n,)`` depths ``Z*`` at the goal, metres, one per feature;
             ``None`` uses the current depths in ``L(s*, Z*)``. An observation with another
@@ -92,7 +113,7 @@ class IBVSController(Controller):
     def __init__(
         self,
         twist_scale,
-        gain: float | AdaptiveGain = 0.5,
+        gain: float | AdaptiveGain = DEFAULT_GAIN,
         interaction: str = "current",
         desired_depths=None,
         rcond: float = 1e-6,

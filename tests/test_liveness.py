@@ -17,6 +17,11 @@ from agents.evaluation import (
 )
 from occlusion_ibvs_env.config_tools import ConfigError
 
+try:
+    from test_agents_scene import TWIST_SCALE, KinematicScene, camera_pose, default_scene, run_closed_loop
+except ImportError:  # run from the repository root as a package
+    from tests.test_agents_scene import TWIST_SCALE, KinematicScene, camera_pose, default_scene, run_closed_loop
+
 T, F = True, False
 
 
@@ -112,7 +117,8 @@ def test_run_episode_counts_shield_stalls_with_the_documented_norm(monkeypatch):
     # is a stall, with a zero threshold none is.
     import agents.evaluation as ev
 
-    cfg = EvalConfig(episodes=1, controller="ibvs", shield="prcbc", max_steps=200, hold_steps=10)
+    cfg = EvalConfig(episodes=1, controller="ibvs", controller_params={"gain": 0.5}, shield="prcbc", max_steps=200,
+                     hold_steps=10)
     monkeypatch.setattr(ev, "STALL_TWIST_NORM", 1e9)
     row = ev.run_episode(cfg, 0)["row"]
     assert row["reached"] is False and row["interventions"] > 0
@@ -157,3 +163,37 @@ def test_paper_convergence_claims_are_judged_on_reaching_not_holding():
     assert claims["PrCBC (sigma 0.8) with noise converges by step 400"]["reproduced"] is True
     assert "held success_rate=0.7" in claims["PrCBC (sigma 0.8) with noise converges by step 400"]["measured"]
     assert claims["CBC without noise converges"]["reproduced"] is False
+
+
+@pytest.mark.parametrize("variant", [0, 1])
+def test_default_ibvs_gain_finishes_the_approach_in_two_seconds(variant):
+    # The reason for agents.ibvs.DEFAULT_GAIN (docs/RESULTS.md section 4): at the old 0.5/s the
+    # approach alone takes most of an episode, so behind a shield there is no time to come back.
+    from agents.ibvs import DEFAULT_GAIN, IBVSController
+
+    steps = round(2.0 / 0.05)  # the kinematic scene's dt is 0.05 s
+    assert IBVSController(TWIST_SCALE).gain == DEFAULT_GAIN
+    assert run_closed_loop(IBVSController(TWIST_SCALE), default_scene(variant), steps, tol=5.0 / 800) is not None
+    assert run_closed_loop(IBVSController(TWIST_SCALE, gain=0.5), default_scene(variant), steps, tol=5.0 / 800) is None
+
+
+def test_default_ibvs_gain_noise_gain_matches_the_linearised_loop():
+    # agents.ibvs docstring: at the goal, e(k+1) = (1 - g) e(k) - g P w(k) with g = lambda dt and
+    # P = L L^+ (rank 6 of 8), so E||e||^2 = 6 g / (2 - g) s^2. Seeded Monte Carlo on the kinematic
+    # scene held at the goal, the controller fed noisy features (s = 3.16 px at f = 800).
+    from agents.ibvs import DEFAULT_GAIN, IBVSController
+
+    dt, s = 0.02, np.sqrt(10.0) / 800
+    goal = camera_pose([0.0, 0.0, -0.5], [0.0, 0.0, 0.0])  # default_scene's desired pose
+    scene = KinematicScene(goal, goal)
+    ctrl = IBVSController(TWIST_SCALE)
+    rng = np.random.default_rng(0)
+    sq = []
+    for k in range(3000):
+        obs = scene.obs()
+        obs["features"] = (obs["features"] + rng.normal(0.0, s, 8)).astype(np.float32)
+        scene.step(ctrl.act(obs).astype(float) * TWIST_SCALE, dt)
+        if k >= 200:
+            sq.append(np.sum((scene.features() - scene.desired_features) ** 2))
+    g = DEFAULT_GAIN * dt
+    assert np.mean(sq) == pytest.approx(6 * g / (2 - g) * s**2, rel=0.15)
