@@ -97,8 +97,12 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       (55-110 px at ``gamma=3`` for the default obstacle). ``gamma=10`` cuts that standoff
       to 17-33 px and holds the goal more often, but gives more flagged infeasible steps
       and a higher certificate-violation rate for ``prcbc`` (docs/RESULTS.md, Liveness);
-      every published figure is at ``gamma=3``. Every certificate holds for any
-      ``gamma > 0``; ``gamma * dt`` must stay well below 1 for the sampled loop.
+      every published figure is at ``gamma=3``. It is not the default for
+      ``prcbc_robust`` either: there it costs nothing on ``OcclusionIBVS-v0`` (no
+      infeasible step, no violation), but on ``OcclusionIBVS-Fast-v0`` it lets the fast
+      obstacle come closer than the twist limits can escape from, and the occlusion
+      episodes rise from 5 to 10 of 30 (IBVS) and from 4 to 9 (MPC). Every certificate
+      holds for any ``gamma > 0``; ``gamma * dt`` must stay well below 1 for the sampled loop.
     - ``penalty``: reward penalty ``penalty * ||a_safe - a||_2`` (action units) for
       shield-aware training; 0 disables it.
 
