@@ -1,6 +1,10 @@
 """Environment demo: one episode of classical IBVS, optionally behind the PrCBC shield.
 
-    python demo.py [--shield none|prcbc|...] [--seed 0] [--early-step 60] [--out runs/demo] [--overwrite]
+    python demo.py [--scene OcclusionIBVS-v0|...] [--shield none|prcbc|...] [--seed 0] [--early-step 60]
+                   [--out runs/demo] [--overwrite]
+
+The IBVS law runs with the library's defaults (:class:`agents.IBVSController`: gain 4/s,
+saturated), the shield with the wrapper's.
 
 Writes ``OUT/camera_early.png`` and ``OUT/camera_final.png`` (the eye-in-hand view with the
 overlay), ``OUT/external.png`` (third-person view), ``OUT/command.txt``, and prints a
@@ -17,7 +21,9 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="demo.py",
-                                 description="Roll out OcclusionIBVS-v0 with an IBVS law and save pictures.")
+                                 description="Roll out a scene with an IBVS law and save pictures.")
+    ap.add_argument("--scene", default="OcclusionIBVS-v0",
+                    help="a registered scene, one of occlusion_ibvs_env.SCENE_IDS (default: %(default)s)")
     ap.add_argument("--shield", default="none",
                     help="'none' or a safety.FILTER_MODES name, e.g. prcbc (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="reset seed of the episode (default: %(default)s)")
@@ -47,6 +53,10 @@ def _run(args, argv) -> int:
         raise ConfigError(f"--seed {args.seed} is invalid: must be an integer >= 0")
     if args.early_step < 1:
         raise ConfigError(f"--early-step {args.early_step} is invalid: must be an integer >= 1")
+    from occlusion_ibvs_env import SCENE_IDS
+
+    if args.scene not in SCENE_IDS:
+        raise ConfigError(f"--scene {args.scene!r} is invalid: must be one of {list(SCENE_IDS)}")
     out = check_out_dir(args.out, args.overwrite)
 
     import gymnasium as gym
@@ -58,14 +68,14 @@ def _run(args, argv) -> int:
     import occlusion_ibvs_env  # noqa: F401
     from agents import IBVSController
 
-    env = gym.make("OcclusionIBVS-v0", render_mode="rgb_array")
+    env = gym.make(args.scene, render_mode="rgb_array")
     if args.shield != "none":
         from safety import PrCBCSafetyWrapper
 
         env = PrCBCSafetyWrapper(env, mode=args.shield)
     prepare_out_dir(out, args.overwrite)
     (out / "command.txt").write_text("python demo.py " + " ".join(shlex.quote(a) for a in argv) + "\n")
-    controller = IBVSController.from_env(env, gain=1.0)
+    controller = IBVSController.from_env(env)
     obs, info = env.reset(seed=args.seed)
     occluded_steps = 0
     converged_at = None
@@ -83,7 +93,7 @@ def _run(args, argv) -> int:
     plt.imsave(out / "external.png", env.render())
     env.close()
     print(f"steps={t + 1} converged_at_step={converged_at} final_error_px={info['feature_error_px']:.2f} "
-          f"occluded_steps={occluded_steps} shield={args.shield} -> pictures in {out}/")
+          f"occluded_steps={occluded_steps} scene={args.scene} shield={args.shield} -> pictures in {out}/")
     return 0
 
 

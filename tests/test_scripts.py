@@ -283,6 +283,13 @@ def test_demo_bad_shield_is_one_line_like_evaluate(tmp_path, capsys):
         assert not (tmp_path / script).exists()
 
 
+def test_demo_bad_scene_is_one_line_naming_the_scenes(tmp_path, capsys):
+    rc, err = _main("demo.py", ["--scene", "OcclusionIBVS-Nope-v0", "--out", str(tmp_path / "d")], capsys)
+    line = _one_line(err)
+    assert rc == 2 and "OcclusionIBVS-Nope-v0" in line and "OcclusionIBVS-Pass-v0" in line, err
+    assert not (tmp_path / "d").exists()
+
+
 def test_a_bug_raising_valueerror_keeps_its_traceback(tmp_path, monkeypatch, capsys):
     import agents.evaluation
 
