@@ -182,7 +182,7 @@ class _ProxsuiteLinear:
         return x, x is not None
 
 
-def _bench(filt, problems, args, tqdm, label) -> dict:  # noqa: C901 - one interleaved timing loop
+def _bench(filt, problems, args, tqdm, label, proxsuite: bool = True) -> dict:  # noqa: C901 - one timing loop
     # (the shield and the cvxpy baselines are timed state by state in the same loop, on purpose)
     times, t_int, n_inf = [], [], 0
     for st, v in tqdm(problems, desc=f"{label:13s} shield", leave=False):
@@ -246,7 +246,7 @@ def _bench(filt, problems, args, tqdm, label) -> dict:  # noqa: C901 - one inter
     b2b = {"shield": [], "rebuild": [], "dpp": []}
     fns = {"shield": filt.project, "rebuild": lambda st, v: solve_rebuild(filt, st, v)}
     prox = None
-    if filt.mode == "cbc" and not filt.fov:
+    if proxsuite and filt.mode == "cbc" and not filt.fov:
         # linear rows only: proxsuite is a natural alternative solver, timed the same way
         prox = _ProxsuiteLinear(filt)
         fns.update(proxsuite_dense=prox.dense, proxsuite_qpsolvers=prox.qpsolvers)
@@ -381,7 +381,8 @@ def _bench_obstacles(args, tqdm) -> dict:
         size = {"features": m, "obstacles": M, "pairs": m * M, "modes": {}}
         for mode in [md for md in FILTER_MODES if md != "none"]:
             filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
-            size["modes"][mode] = _bench(filt, problems, sub_args, tqdm, f"{mode} {m}x{M}")
+            # (no proxsuite here: on a 16x5 CBC state its QP ran for 10 minutes)
+            size["modes"][mode] = _bench(filt, problems, sub_args, tqdm, f"{mode} {m}x{M}", proxsuite=False)
         out["sizes"][f"{m}x{M}"] = size
     return out
 

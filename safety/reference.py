@@ -205,7 +205,8 @@ class DPPProjector:
     * ``prcbc_tight``: ``p + q = P_i V + p_i``,
       ``||p||^2 / gamma + 2 r ||q|| <= q_i V + c0_i`` (``gamma``, ``r`` filter constants);
     * ``prcbc_robust``: epigraph variables ``s_ik >= ||(M_ik V + n_ik, eps)||`` and
-      ``q_i V + c0_i >= sum_k alpha_ik s_ik`` with ``alpha >= 0`` a parameter.
+      ``q_i V + c0_i >= sum_k alpha_ik s_ik`` with ``alpha >= 0`` a parameter (all
+      ``M_ik`` stacked in one parameter, the norms one vectorised cone constraint).
       ``alpha_ik * norm(M_ik V + ...)`` with both ``alpha`` and ``M`` parameters is not DPP;
       the epigraph form is (a parameter times a variable) and is equivalent because
       ``alpha >= 0``. The other DPP form, the scaled norm
@@ -337,20 +338,22 @@ def _dpp_set_tight(proj, f, state):
 
 
 def _dpp_build_robust(proj, cp, V, filt, m):
+    # One stacked parameter for all m K norm arguments (rows (i, k, 0..3) of M V + n) and
+    # one vectorised cone constraint: with one small Parameter per (i, k) cvxpy's first DPP
+    # solve took 9 s for 32 pairs, 40 s for 48 and over 7 minutes for 80.
     K = _ROBUST_TERMS
-    eps = np.array([ROBUST_NORM_EPS])
-    proj.M = [[cp.Parameter((4, 6)) for _ in range(K)] for _ in range(m)]
-    proj.n = [[cp.Parameter(4) for _ in range(K)] for _ in range(m)]
+    proj.M = cp.Parameter((m * K * 4, 6))
+    proj.n = cp.Parameter(m * K * 4)
     proj.alpha = cp.Parameter((m, K), nonneg=True)
     proj.q = cp.Parameter((m, 6))
     proj.c0 = cp.Parameter(m)
     s = cp.Variable((m, K))
-    cons = []
-    for i in range(m):
-        for k in range(K):
-            cons.append(cp.norm(cp.hstack([proj.M[i][k] @ V + proj.n[i][k], eps])) <= s[i, k])
-        cons.append(proj.q[i] @ V + proj.c0[i] >= proj.alpha[i] @ s[i])
-    return cons
+    z = cp.reshape(proj.M @ V + proj.n, (m * K, 4), order="C")  # row i K + k is the (i, k) argument
+    eps = np.full((m * K, 1), ROBUST_NORM_EPS)
+    return [
+        cp.norm(cp.hstack([z, eps]), 2, axis=1) <= cp.reshape(s, (m * K,), order="C"),
+        proj.q @ V + proj.c0 >= cp.sum(cp.multiply(proj.alpha, s), axis=1),
+    ]
 
 
 def _dpp_set_robust(proj, f, state):
@@ -361,12 +364,8 @@ def _dpp_set_robust(proj, f, state):
             raise ValueError(f"expected {_ROBUST_TERMS} robust terms per feature, got {rc.alpha.shape[1]}")
         if rc.eps != ROBUST_NORM_EPS:
             raise ValueError(f"robust eps {rc.eps!r} differs from the {ROBUST_NORM_EPS!r} built in")
-    M = np.concatenate([rc.M for rc in rcs])
-    n = np.concatenate([rc.n for rc in rcs])
-    for i in range(proj.num_pairs):
-        for k in range(_ROBUST_TERMS):
-            proj.M[i][k].value = M[i, k]
-            proj.n[i][k].value = n[i, k]
+    proj.M.value = np.concatenate([rc.M for rc in rcs]).reshape(-1, 6)  # (P, K, 4, 6) -> rows (i, k, l)
+    proj.n.value = np.concatenate([rc.n for rc in rcs]).reshape(-1)
     proj.alpha.value = np.concatenate([rc.alpha for rc in rcs])  # cvxpy rejects a negative value (nonneg=True)
     proj.q.value = np.concatenate([rc.q for rc in rcs])
     proj.c0.value = np.concatenate([rc.c0 for rc in rcs])
