@@ -66,7 +66,9 @@ Two state distributions, both in the JSON:
     for each size ``"4x1"``, ``"9x3"``, ``"16x5"`` (features x obstacles), seeded states
     (:func:`safety.testing.random_state` for one obstacle, in its single-obstacle form;
     :func:`safety.testing.random_multi_state` otherwise, 30% of the obstacles near a
-    feature) with references uniform in 1.2x the box, the paper-exact filter settings,
+    feature), kept only when every pair is outside its disc (``h >= 0``: the states a
+    shielded loop visits; with features inside discs most 16 x 5 states are infeasible and
+    nothing is compared), with references uniform in 1.2x the box, the paper-exact filter settings,
     ``--multi-states`` states of which the first ``--multi-cvxpy-states`` also go to both
     cvxpy builds (the same records as ``"modes"``; the DPP problem has ``M m`` pair
     constraints), ``--multi-repeats`` repeats. ``--only-multi`` runs this section alone and
@@ -89,7 +91,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from safety import FILTER_MODES, SafetyFilter  # noqa: E402
+from safety import FILTER_MODES, SafetyFilter, barrier_values  # noqa: E402
 from safety.reference import DPPProjector, solve_rebuild  # noqa: E402
 from safety.testing import DEFAULT_NOISE_STD, random_multi_state, random_state  # noqa: E402
 
@@ -363,7 +365,9 @@ def _bench_obstacles(args, tqdm) -> dict:
     out = {
         "description": ("project with M obstacles, one certificate per (obstacle, feature) pair; seeded states "
                         "(random_state for 1 obstacle, random_multi_state with near_occlusion=0.3 otherwise), "
-                        "references uniform in 1.2x the box, paper-exact filter settings"),
+                        "kept only if every pair is outside its disc (h >= 0, as the shield keeps the closed "
+                        "loop; states_drawn counts the draws), references uniform in 1.2x the box, paper-exact "
+                        "filter settings"),
         "states": args.multi_states,
         "cvxpy_states": args.multi_cvxpy_states,
         "repeats": args.multi_repeats,
@@ -372,13 +376,15 @@ def _bench_obstacles(args, tqdm) -> dict:
     }
     for m, M in OBSTACLE_SIZES:
         rng = np.random.default_rng([args.seed, m, M])
-        if M == 1:
-            states = [random_state(rng, num_features=m) for _ in range(args.multi_states)]
-        else:
-            states = [random_multi_state(rng, num_features=m, num_obstacles=M, near_occlusion=0.3)
-                      for _ in range(args.multi_states)]
+        states, drawn = [], 0
+        while len(states) < args.multi_states:  # safe states only: every pair outside its disc
+            drawn += 1
+            st = (random_state(rng, num_features=m) if M == 1
+                  else random_multi_state(rng, num_features=m, num_obstacles=M, near_occlusion=0.3))
+            if barrier_values(st).min() >= 0.0:
+                states.append(st)
         problems = [(st, rng.uniform(-1.2, 1.2, 6) * VMAX) for st in states]
-        size = {"features": m, "obstacles": M, "pairs": m * M, "modes": {}}
+        size = {"features": m, "obstacles": M, "pairs": m * M, "states_drawn": drawn, "modes": {}}
         for mode in [md for md in FILTER_MODES if md != "none"]:
             filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
             # (no proxsuite here: on a 16x5 CBC state its QP ran for 10 minutes)
