@@ -359,3 +359,60 @@ def test_dpp_projector_checks_the_obstacle_count():
         dpp.solve(random_multi_state(np.random.default_rng(0), num_features=4, num_obstacles=3), np.zeros(6))
     with pytest.raises(ValueError, match="num_obstacles"):
         DPPProjector(filt, 4, num_obstacles=0)
+
+
+# ----------------------------------------------------------------------------- fuzz
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_fuzz_multi_obstacle_never_falsely_feasible():
+    """Random M-obstacle states (M in 2..5, m in 1..9), some with one obstacle's depth,
+    radius or centre scaled by 10^(+-200), one feature on an obstacle's centre, or two
+    obstacles at the same place: every filter configuration returns a finite twist in the
+    box or an InputError (only for the scaled states), and a feasible result satisfies every
+    recomputed pair certificate (tests/test_safety_fuzz.py's check)."""
+    from safety.filter import STATUSES
+    from test_safety_fuzz import recomputed_violation
+
+    rng = np.random.default_rng(20261216)
+    filters = [SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX, fov=fov,
+                            radius_model=rm, obstacle_drift=True)
+               for mode in SOLVED_MODES for fov in (False, True) for rm in ("disc", "cone")]
+    calls = raised = feasible = 0
+    for _ in range(40):
+        M = int(rng.integers(2, 6))
+        st = random_multi_state(rng, num_features=int(rng.integers(1, 10)), num_obstacles=M)
+        st = replace(st, obstacle_image_velocity=rng.normal(size=(M, 2)) * 0.05,
+                     obstacle_radius_rate=rng.normal(size=M) * 0.01)
+        family = rng.choice(["ordinary", "scaled", "at_centre", "coincident"])
+        k = int(rng.integers(M))
+        if family == "scaled":
+            name = str(rng.choice(["obstacle_depth", "obstacle_radius", "obstacle_center"]))
+            arr = np.array(getattr(st, name))
+            arr[k] = arr[k] * 10.0 ** rng.uniform(-200, 200)
+            st = replace(st, **{name: arr})
+        elif family == "at_centre":
+            c = np.array(st.obstacle_center)
+            c[k] = st.features[int(rng.integers(st.num_features))]
+            st = replace(st, obstacle_center=c)
+        elif family == "coincident":
+            c, z, r = (np.array(a) for a in (st.obstacle_center, st.obstacle_depth, st.obstacle_radius))
+            c[k - 1], z[k - 1], r[k - 1] = c[k], z[k], r[k]
+            st = replace(st, obstacle_center=c, obstacle_depth=z, obstacle_radius=r)
+        v_ref = rng.uniform(-1.5, 1.5, 6) * VMAX
+        for filt in filters:
+            try:
+                res = filt.project(st, v_ref)
+            except InputError:
+                assert family == "scaled"
+                raised += 1
+                continue
+            calls += 1
+            ctx = f"{filt!r}, family {family}, state {st}"
+            assert res.twist.shape == (6,) and np.isfinite(res.twist).all() and np.all(np.abs(res.twist) <= VMAX), ctx
+            assert res.status in STATUSES and res.feasible == (res.status == "optimal"), ctx
+            if res.feasible:
+                feasible += 1
+                viol, allowed = recomputed_violation(filt, st, res.twist)
+                assert viol <= allowed, f"feasible=True but violation {viol:.3e}: {ctx}"
+    assert calls + raised == 40 * len(filters) and calls > 400 and feasible > 100, (calls, raised, feasible)
