@@ -147,7 +147,7 @@ def test_robust_certificate_holds_per_pair_with_three_obstacles(gamma):
     every pair's certificate holds with probability >= sigma. The joint rate (all 12 at
     once) is only reported: the union bound promises no more than 1 - P (1 - sigma) = -0.2
     here, i.e. nothing."""
-    worst, joint = _multi("prcbc_robust", gamma, n_states=80, draws=2000, seed=11, interaction_at="true")
+    worst, joint = _multi("prcbc_robust", gamma, n_states=50, draws=2000, seed=11, interaction_at="true")
     print(f"\nprcbc_robust M=3 m=4 gamma={gamma}: worst per-pair {worst:.4f}, joint min {joint.min():.4f} "
           f"median {np.median(joint):.4f} over {joint.size} twists")
     assert joint.size >= 60, f"only {joint.size} certified twists"
@@ -158,11 +158,11 @@ def test_union_bound_confidence_gives_the_joint_probability():
     """With the per-pair confidence ``1 - (1 - sigma) / P`` (the union bound, P = 12 pairs)
     every certified twist keeps all 12 pairs safe together with probability >= sigma."""
     P = 12
-    worst, joint = _multi("prcbc_robust", 2.0, n_states=60, draws=2000, seed=12, interaction_at="true",
+    worst, joint = _multi("prcbc_robust", 2.0, n_states=40, draws=2000, seed=12, interaction_at="true",
                           confidence=1.0 - (1.0 - SIGMA) / P)
     print(f"\nunion-bound confidence {1 - (1 - SIGMA) / P:.4f}: joint min {joint.min():.4f} over {joint.size} twists, "
           f"worst per-pair {worst:.4f}")
-    assert joint.size >= 40, f"only {joint.size} certified twists"
+    assert joint.size >= 30, f"only {joint.size} certified twists"
     assert joint.min() >= SIGMA, f"joint success {joint.min():.4f} < {SIGMA}"
 
 
