@@ -100,7 +100,8 @@ AUTO_TARGETS: dict[str, tuple[str, ...]] = {
 #: Test files run for a mutant of each file (prefix match on the path), fastest and most
 #: targeted first: pytest stops at the first failure (``-x``).
 TESTS_FOR: dict[str, tuple[str, ...]] = {
-    "safety/barriers.py": ("tests/test_safety_barriers.py", "tests/test_safety_reference.py"),
+    "safety/barriers.py": ("tests/test_safety_barriers.py", "tests/test_safety_reference.py",
+                           "tests/test_safety_multi.py"),
     "ibvs_geometry/": ("tests/test_geometry.py", "tests/test_safety_barriers.py"),
     "safety/_kernels.py": ("tests/test_safety_solver.py", "tests/test_safety_reference.py"),
     "safety/": ("tests/test_safety_barriers.py", "tests/test_safety_solver.py", "tests/test_safety_reference.py"),
