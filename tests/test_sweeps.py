@@ -255,3 +255,13 @@ def test_paper_cbc_intrusion_depth_is_the_obstacle_own_motion_over_gamma():
         sweeps.own_motion_penetration(0.05, "prcbc_paper")
     with pytest.raises(ConfigError, match="none_no_noise"):
         sweeps.own_motion_penetration(0.05, "none_no_noise")
+
+
+def test_speed_sweep_is_a_registered_suite_of_evaluate_py():
+    from agents.suite import get_suite, suite_names
+
+    assert "speed" in suite_names()
+    suite = get_suite("speed")
+    cfgs = suite.validate(2, 1, 5)
+    assert len(cfgs) == len(sweeps.SPEED_GRID) * len(sweeps.SWEEP_SHIELDS)
+    assert {c.episodes for c in cfgs} == {2} and {c.max_steps for c in cfgs} == {5}
