@@ -456,6 +456,7 @@ def true_certificate_rows(env, obs, info, shield_filter):
     with probability ``>= sigma``.
     """
     from safety import ImageState, cbc_rows
+    from safety.wrapper import env_obstacle_drifts
 
     present = present_obstacles(obs)
     if not present.any():
@@ -465,7 +466,7 @@ def true_certificate_rows(env, obs, info, shield_filter):
     centers = true_obstacle_centers(info, Z_o.size)
     drift_v = drift_r = None
     if shield_filter.obstacle_drift:
-        drift_v, drift_r = obstacle_drifts(env, Z_o.size)
+        drift_v, drift_r = env_obstacle_drifts(env, Z_o.size)
         drift_v, drift_r = drift_v[present], drift_r[present]
     state = ImageState(features=np.asarray(info["true_features"], float).reshape(-1, 2),
                        depths=np.asarray(obs["feature_depths"], float), obstacle_center=centers[present],
@@ -489,26 +490,6 @@ def true_obstacle_centers(info, n_obstacles: int) -> np.ndarray:
         raise ValueError(f"info holds {centers.shape[0]} true obstacle centres but the observation has "
                          f"{n_obstacles} obstacle slots")
     return centers
-
-
-def obstacle_drifts(env, n_obstacles: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(sdot (M, 2), rdot (M,))``: ``env.unwrapped.obstacle_image_drifts()``, or the
-    one-obstacle ``obstacle_image_drift()`` of an env that has only that.
-
-    Raises:
-        ValueError: if the env reports another number of slots than ``n_obstacles``.
-    """
-    unwrapped = env.unwrapped
-    if hasattr(unwrapped, "obstacle_image_drifts"):
-        sdot, rdot = unwrapped.obstacle_image_drifts()
-    else:
-        sdot, rdot = unwrapped.obstacle_image_drift()
-    sdot = np.asarray(sdot, float).reshape(-1, 2)
-    rdot = np.asarray(rdot, float).reshape(-1)
-    if sdot.shape[0] != n_obstacles or rdot.size != n_obstacles:
-        raise ValueError(f"the env's obstacle drift has {sdot.shape[0]} velocities and {rdot.size} radius rates "
-                         f"but the observation has {n_obstacles} obstacle slots")
-    return sdot, rdot
 
 
 def _trace_row(env, obs, info) -> dict:

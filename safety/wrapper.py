@@ -215,7 +215,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             return None
         drift_v = drift_r = None
         if self.filter.obstacle_drift:
-            drift_v, drift_r = self._drifts(M)
+            drift_v, drift_r = env_obstacle_drifts(self.env, M)
         features = np.asarray(obs["features"], dtype=float).reshape(-1, 2)
         depths = np.asarray(obs["feature_depths"], dtype=float).reshape(-1)
         if M == 1:  # the single-obstacle form, as for OcclusionIBVS-v0
@@ -233,35 +233,6 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             obstacle_image_velocity=None if drift_v is None else drift_v[present],
             obstacle_radius_rate=None if drift_r is None else drift_r[present],
         )
-
-    def _drifts(self, M: int) -> tuple[np.ndarray, np.ndarray]:
-        """The env's obstacle drifts for ``M`` slots as ``(sdot (M, 2), rdot (M,))``.
-
-        Raises:
-            InputError: on drifts of the wrong shape, or an env with only the
-                single-obstacle ``obstacle_image_drift()`` and ``M > 1`` slots.
-        """
-        base = self.env.unwrapped
-        if hasattr(base, "obstacle_image_drifts"):
-            sdot, rdot = base.obstacle_image_drifts()
-            sdot = np.asarray(sdot, dtype=float)
-            rdot = np.asarray(rdot, dtype=float).reshape(-1)
-            if sdot.shape != (M, 2) or rdot.shape != (M,):
-                raise InputError(
-                    f"obstacle_image_drifts() must return ((M, 2), (M,)) = (({M}, 2), ({M},)) for the observation's "
-                    f"{M} obstacle slots, got {sdot.shape} and {rdot.shape}"
-                )
-            return sdot, rdot
-        if M != 1:
-            raise InputError(
-                f"the observation has {M} obstacle slots but {type(base).__name__} has only the single-obstacle "
-                "obstacle_image_drift(); provide obstacle_image_drifts()"
-            )
-        sdot, rdot = base.obstacle_image_drift()
-        sdot = np.asarray(sdot, dtype=float)
-        if sdot.shape != (2,):
-            raise InputError(f"obstacle_image_drift() must return a (2,) image velocity, got shape {sdot.shape}")
-        return sdot.reshape(1, 2), np.array([float(rdot)])
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed=None, options=None):
@@ -349,3 +320,37 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             "safety_infeasible_steps": self._n_infeasible,
             "safety_mean_correction_norm": self._sum_correction / n,
         }
+
+
+def env_obstacle_drifts(env: gym.Env, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """``env``'s obstacle drifts for ``M`` slots as ``(sdot (M, 2), rdot (M,))`` (env protocol above).
+
+    ``env.unwrapped.obstacle_image_drifts()`` when the env has it, else the single-obstacle
+    ``obstacle_image_drift()`` (``M = 1`` only). Shared by the wrapper and by the
+    evaluation's true-state certificate check (:func:`agents.evaluation.true_certificate_rows`).
+
+    Raises:
+        InputError: on drifts of the wrong shape, or an env with only the
+            single-obstacle ``obstacle_image_drift()`` and ``M > 1`` slots.
+    """
+    base = env.unwrapped
+    if hasattr(base, "obstacle_image_drifts"):
+        sdot, rdot = base.obstacle_image_drifts()
+        sdot = np.asarray(sdot, dtype=float)
+        rdot = np.asarray(rdot, dtype=float).reshape(-1)
+        if sdot.shape != (M, 2) or rdot.shape != (M,):
+            raise InputError(
+                f"obstacle_image_drifts() must return ((M, 2), (M,)) = (({M}, 2), ({M},)) for the observation's "
+                f"{M} obstacle slots, got {sdot.shape} and {rdot.shape}"
+            )
+        return sdot, rdot
+    if M != 1:
+        raise InputError(
+            f"the observation has {M} obstacle slots but {type(base).__name__} has only the single-obstacle "
+            "obstacle_image_drift(); provide obstacle_image_drifts()"
+        )
+    sdot, rdot = base.obstacle_image_drift()
+    sdot = np.asarray(sdot, dtype=float)
+    if sdot.shape != (2,):
+        raise InputError(f"obstacle_image_drift() must return a (2,) image velocity, got shape {sdot.shape}")
+    return sdot.reshape(1, 2), np.array([float(rdot)])
