@@ -122,6 +122,25 @@ class QPResult:
     status: str = "optimal"
 
 
+def _interrupt_cause(e: BaseException) -> bool:
+    """Whether a ``SystemError`` from a compiled kernel is Ctrl-C in disguise.
+
+    A SIGINT that arrives while a numba kernel runs is handled by Python's signal handler
+    the next time the kernel's boxing code calls into Python (``_numba_unpickle``): the
+    ``KeyboardInterrupt`` is raised there, and numba reports it as ``SystemError: ...
+    returned a result with an exception set``, with the interrupt in the exception's chain.
+    The kernels' callers turn such an error back into ``KeyboardInterrupt``, so that the
+    scripts' Ctrl-C path (partial results, exit code 130) sees the interrupt it handles.
+    """
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def solve_qp(
     Hinv: np.ndarray, q: np.ndarray, C: np.ndarray, b: np.ndarray, guess: tuple = (), max_iter: int = 100
 ) -> QPResult:
@@ -165,7 +184,13 @@ def solve_qp(
     if any(not 0 <= i < C.shape[0] for i in guess):
         raise ConfigError(f"guess indices must lie in [0, {C.shape[0]}), got {guess!r}")
     guess_arr = np.array(guess, dtype=np.int64) if len(guess) else _NO_GUESS
-    x, lam, act, nact, feasible, iters, status = _kernels.gi_qp(Hinv, q, C, b, guess_arr, len(guess), int(max_iter))
+    try:
+        x, lam, act, nact, feasible, iters, status = _kernels.gi_qp(Hinv, q, C, b, guess_arr, len(guess),
+                                                                    int(max_iter))
+    except SystemError as e:
+        if _interrupt_cause(e):
+            raise KeyboardInterrupt from None
+        raise
     return QPResult(x, lam, tuple(act[:nact].tolist()), bool(feasible), int(iters), QP_STATUS_NAMES[int(status)])
 
 
@@ -293,7 +318,12 @@ def nonfinite_message(G, g, block) -> str:
     """Which constraint array is not finite, for the :class:`InputError` of a bad state."""
     kb = _NO_BLOCK if block is None else block.kernel
     Ga, ga = (_NO_G, _NO_g) if G is None or np.shape(G)[0] == 0 else (np.asarray(G, float), np.asarray(g, float))
-    idx = int(_kernels.data_finite(np.ascontiguousarray(Ga), np.ascontiguousarray(ga), kb))
+    try:
+        idx = int(_kernels.data_finite(np.ascontiguousarray(Ga), np.ascontiguousarray(ga), kb))
+    except SystemError as e:
+        if _interrupt_cause(e):
+            raise KeyboardInterrupt from None
+        raise
     name = DATA_NAMES[idx] if idx >= 0 else "?"
     arrays = (Ga, ga, kb.A, kb.q, kb.c, kb.P, kb.p, kb.alpha, np.array([kb.gamma, kb.radius, kb.eps2]))
     bad = arrays[idx] if idx >= 0 else np.zeros(0)
@@ -335,7 +365,12 @@ def project_raw(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_w
         G = np.ascontiguousarray(G, dtype=np.float64)
         g = np.ascontiguousarray(g, dtype=np.float64)
     kb = _NO_BLOCK if block is None else block.kernel
-    return _kernels.project(v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight))
+    try:
+        return _kernels.project(v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight))
+    except SystemError as e:  # zero cost unless raised (Python >= 3.11)
+        if _interrupt_cause(e):
+            raise KeyboardInterrupt from None
+        raise
 
 
 def warmup() -> None:

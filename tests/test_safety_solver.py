@@ -609,3 +609,67 @@ def test_a_mode_is_added_in_one_place(monkeypatch):
     if status == "optimal" and a.feasible:
         np.testing.assert_allclose(V, a.twist, atol=1e-6)
     assert isinstance(MODES["cbc_copy"], ModeSpec)
+
+
+# --- Ctrl-C inside a compiled kernel ----------------------------------------------------
+
+_SIGINT_ROUNDS = r'''
+import os, signal, sys, threading, time
+import numpy as np
+from safety import solver
+solver.warmup()
+rng = np.random.default_rng(int(sys.argv[1]))
+v = rng.normal(size=6); lb = -np.ones(6); ub = np.ones(6)
+G = rng.normal(size=(8, 6)); g = rng.normal(size=8)
+Hinv = np.eye(6); C = rng.normal(size=(8, 6)); b = rng.normal(size=8) - 2.0
+calls = [lambda: solver.project_raw(v, lb, ub, G, g), lambda: solver.solve_qp(Hinv, v, C, b),
+         lambda: solver.nonfinite_message(G, g, None)]
+for r in range(12):
+    call = calls[r % len(calls)]
+    t = threading.Thread(target=lambda: (time.sleep(0.05 + 0.1 * rng.random()),
+                                         os.kill(os.getpid(), signal.SIGINT)))
+    t.start()
+    try:
+        while True:
+            call()
+    except KeyboardInterrupt:
+        pass
+    except SystemError as e:
+        print("SystemError", r, e)
+        sys.exit(1)
+    t.join()
+print("ok")
+'''
+
+
+def test_ctrl_c_during_a_kernel_call_is_a_keyboard_interrupt():
+    """A SIGINT that lands while a numba kernel runs surfaces as ``KeyboardInterrupt``, not
+    as numba's ``SystemError: ... returned a result with an exception set`` (which broke
+    the scripts' Ctrl-C path: a traceback and exit code 1 instead of 130). Before the fix,
+    about one interrupt in six landed inside a kernel and came out as SystemError, so twelve
+    rounds without one are a real check."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", _SIGINT_ROUNDS, "0"], cwd=root, capture_output=True,
+                          text=True, timeout=300, env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stdout + proc.stderr[-2000:]
+
+
+def test_interrupt_cause_walks_the_exception_chain():
+    from safety.solver import _interrupt_cause
+
+    inner = KeyboardInterrupt()
+    mid = SystemError("a")
+    mid.__context__ = inner
+    outer = SystemError("b")
+    outer.__cause__ = mid
+    assert _interrupt_cause(outer)
+    plain = SystemError("c")
+    plain.__context__ = ValueError("d")
+    assert not _interrupt_cause(plain)
+    loop = SystemError("e")
+    loop.__context__ = loop
+    assert not _interrupt_cause(loop)
