@@ -1,8 +1,9 @@
 """MPCController and MPC-CBF with n features and M obstacle slots (issue 12).
 
-* the 4-feature, 1-obstacle case is bit-identical to the code before the generalisation
-  (plans, actions and the SHA-256 of every QP array, recorded by
-  ``tests/data/make_mpc_4x1_reference.py`` from main d2daa2b);
+* the 4-feature, 1-obstacle case equals the code before the generalisation: every QP array
+  to 1e-12 relative and the plans to 1e-5, recorded by ``tests/data/make_mpc_4x1_reference.py``
+  from main d2daa2b (to 1e-12, not to the bit: the last bits depend on the CPU's SIMD
+  extensions; see that file);
 * with M obstacles, the rows at k = 0 are the shield's stacked CBC rows (obstacle-major),
   every row along the horizon is the gradient of the predicted barrier of its pair
   (central differences), absent slots get rows that cannot bind, and slot order does not
@@ -21,10 +22,10 @@ from agents.base import unpack_observation
 
 try:
     from test_agents_scene import DT, TWIST_SCALE
-    from data.make_mpc_4x1_reference import CASES, QP_FIELDS, STEPS, digest, qp_digests
+    from data.make_mpc_4x1_reference import CASES, QP_FIELDS, QP_RTOL, STEPS, qp_arrays
 except ImportError:  # tests/ imported as a package
     from tests.test_agents_scene import DT, TWIST_SCALE
-    from tests.data.make_mpc_4x1_reference import CASES, QP_FIELDS, STEPS, digest, qp_digests
+    from tests.data.make_mpc_4x1_reference import CASES, QP_FIELDS, QP_RTOL, STEPS, qp_arrays
 
 from pathlib import Path
 
@@ -33,11 +34,11 @@ REFERENCE = Path(__file__).resolve().parent / "data" / "mpc_4x1_reference.npz"
 
 @pytest.mark.parametrize("variant", [0, 1], ids=["obstacle-in-front", "obstacle-behind"])
 @pytest.mark.parametrize("case", list(CASES))
-def test_four_features_one_obstacle_is_bit_identical_to_main(case, variant):
+def test_four_features_one_obstacle_equals_main(case, variant):
     """Every QP array built from the recorded (observation, nominal plan) of each step is the
-    recorded one to the bit; the solved plan, from a cold solver, matches to 1e-5 (the
-    recorded one was warm-started, and the solver is not bitwise reproducible: see
-    tests/data/make_mpc_4x1_reference.py)."""
+    recorded one to 1e-12 relative (of the array's largest entry), with the same shape; the
+    solved plan, from a cold solver, matches to 1e-5 (the recorded one was warm-started, and
+    the solver is not bitwise reproducible: see tests/data/make_mpc_4x1_reference.py)."""
     ref = np.load(REFERENCE)
     pre = f"{case}/{variant}/"
     keys = [k[len(pre) + 4:] for k in ref.files if k.startswith(pre + "obs/")]
@@ -47,8 +48,8 @@ def test_four_features_one_obstacle_is_bit_identical_to_main(case, variant):
         nominal = ref[pre + "nominal"][k]
         nominal = None if np.isnan(nominal).all() else nominal
         ctrl = MPCController(TWIST_SCALE, DT, **CASES[case])
-        for f, got, want in zip(QP_FIELDS, qp_digests(ctrl, obs, nominal), ref[pre + "digests"][k], strict=True):
-            assert got == want, f"step {k}: QP array {f} differs from the recorded one"
+        for f, got in zip(QP_FIELDS, qp_arrays(ctrl, obs, nominal), strict=True):
+            assert_same_array(got, ref[f"{pre}qp/{f}/{k}"], f"step {k}: QP array {f}")
         if nominal is not None:
             # a shifted plan repeats its last input, so this previous plan shifts back to it
             ctrl._plan = np.vstack([nominal[:1], nominal[:-1]])
@@ -58,11 +59,26 @@ def test_four_features_one_obstacle_is_bit_identical_to_main(case, variant):
         np.testing.assert_allclose(sol.plan, ref[pre + "plans"][k], atol=1e-5, rtol=0)
 
 
-def test_digest_sees_one_ulp():
-    a = np.linspace(0.0, 1.0, 7)
+def assert_same_array(got, want, what):
+    """``got`` equals ``want`` in shape, in where it is infinite (the QP's open bounds), and
+    elsewhere to ``QP_RTOL`` times the largest finite magnitude of ``want``."""
+    got, want = np.asarray(got, float), np.asarray(want, float)
+    assert got.shape == want.shape, f"{what}: shape {got.shape} != recorded {want.shape}"
+    fin = np.isfinite(want)
+    np.testing.assert_array_equal(got[~fin], want[~fin], err_msg=what)
+    scale = float(np.abs(want[fin]).max()) if fin.any() else 0.0
+    np.testing.assert_allclose(got[fin], want[fin], rtol=0, atol=QP_RTOL * max(scale, 1e-300), err_msg=what)
+
+
+def test_assert_same_array_sees_a_relative_1e_10_change():
+    a = np.array([0.0, 1.0, -2.5, np.inf, 3.0])
+    assert_same_array(a * (1 + 1e-14), a, "ulps")
     b = a.copy()
-    b[3] = np.nextafter(b[3], 2.0)
-    assert digest(a) != digest(b) and digest(a) == digest(a.copy())
+    b[2] *= 1 + 1e-10
+    with pytest.raises(AssertionError):
+        assert_same_array(b, a, "changed")
+    with pytest.raises(AssertionError):
+        assert_same_array(a[:4], a, "shape")
 
 
 # ----------------------------------------------------------------------------- n features, M obstacles

@@ -79,10 +79,19 @@ def test_scene_yaml_restates_the_scene_overrides(sid):
     assert scene.default_config() != EnvConfig()
 
 
-def test_v0_rollouts_are_bit_identical_to_main_before_issue_12():
-    """Seeded rollouts recorded on main (d2daa2b) before the multi-obstacle change: every observation,
-    reward, Dis, occlusion flag, obstacle centre and drift is equal, bit for bit."""
+def test_v0_rollouts_equal_main_before_issue_12():
+    """Seeded rollouts recorded on main (d2daa2b) before the multi-obstacle change: every
+    observation, reward, Dis, occlusion flag, obstacle centre and drift is equal: the flags
+    exactly, the float64 values to 1e-12 relative, the float32 observation to 2 of its ulps.
+    Not to the bit: the last bits of numpy's trigonometric kernels depend on the CPU's SIMD
+    extensions (the file was recorded on an AVX-512 machine; an AVX2 one differs by an ulp),
+    while any change of a formula moves these values by far more."""
     ref = json.loads((ROOT / "tests" / "data" / "v0_rollouts_main.json").read_text())
+
+    def close(got, want, rtol, what):
+        np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=rtol, atol=1e-14,
+                                   err_msg=str(what))
+
     for seed, rec in ref.items():
         env = gym.make("OcclusionIBVS-v0").unwrapped
         rng = np.random.default_rng(100 + int(seed))
@@ -91,14 +100,19 @@ def test_v0_rollouts_are_bit_identical_to_main_before_issue_12():
         for t in range(len(rec["obs"])):
             if t > 0:
                 obs, r, _, _, info = env.step(rng.uniform(-0.3, 0.3, 6).astype(np.float32))
-            assert {k: v.astype(float).tolist() for k, v in obs.items()} == rec["obs"][t], (seed, t)
-            assert r == rec["reward"][t]
+            assert sorted(obs) == sorted(rec["obs"][t]), (seed, t)
+            for k, v in obs.items():
+                close(v.astype(float), rec["obs"][t][k], 2.0**-22, (seed, t, k))
+            close(r, rec["reward"][t], 1e-12, (seed, t, "reward"))
             dis = info["min_distance_px"]
-            assert (dis if np.isfinite(dis) else None) == rec["min_distance_px"][t]
+            want = rec["min_distance_px"][t]
+            assert np.isfinite(dis) == (want is not None), (seed, t)
+            if want is not None:
+                close(dis, want, 1e-12, (seed, t, "Dis"))
             assert info["occluded"].astype(int).tolist() == rec["occluded"][t]
-            assert list(info["true_obstacle_center"]) == rec["true_obstacle_center"][t]
+            close(info["true_obstacle_center"], rec["true_obstacle_center"][t], 1e-12, (seed, t, "centre"))
             sdot, rdot = env.obstacle_image_drift()
-            assert sdot.tolist() + [rdot] == rec["drift"][t]
+            close(sdot.tolist() + [rdot], rec["drift"][t], 1e-12, (seed, t, "drift"))
         env.close()
 
 

@@ -624,21 +624,37 @@ G = rng.normal(size=(8, 6)); g = rng.normal(size=8)
 Hinv = np.eye(6); C = rng.normal(size=(8, 6)); b = rng.normal(size=8) - 2.0
 calls = [lambda: solver.project_raw(v, lb, ub, G, g), lambda: solver.solve_qp(Hinv, v, C, b),
          lambda: solver.nonfinite_message(G, g, None)]
+inside = 0
 for r in range(12):
     call = calls[r % len(calls)]
-    t = threading.Thread(target=lambda: (time.sleep(0.05 + 0.1 * rng.random()),
-                                         os.kill(os.getpid(), signal.SIGINT)))
+    done = threading.Event()
+    delay = 0.05 + 0.1 * rng.random()
+
+    def fire():  # Ctrl-C after a random delay, again every 0.2 s until the loop has seen one
+        time.sleep(delay)
+        while not done.is_set():
+            os.kill(os.getpid(), signal.SIGINT)
+            done.wait(0.2)
+
+    t = threading.Thread(target=fire, daemon=True)
     t.start()
     try:
         while True:
             call()
-    except KeyboardInterrupt:
-        pass
+    except KeyboardInterrupt as e:
+        inside += e.__traceback__.tb_next is not None  # raised below this frame: in the call
     except SystemError as e:
         print("SystemError", r, e)
         sys.exit(1)
-    t.join()
-print("ok")
+    finally:
+        done.set()
+    while t.is_alive():  # a last interrupt may still land while the thread ends
+        try:
+            t.join()
+            time.sleep(0.05)
+        except KeyboardInterrupt:
+            pass
+print("ok", inside)
 '''
 
 
@@ -647,7 +663,8 @@ def test_ctrl_c_during_a_kernel_call_is_a_keyboard_interrupt():
     as numba's ``SystemError: ... returned a result with an exception set`` (which broke
     the scripts' Ctrl-C path: a traceback and exit code 1 instead of 130). Before the fix,
     about one interrupt in six landed inside a kernel and came out as SystemError, so twelve
-    rounds without one are a real check."""
+    rounds without one are a real check. The SIGINT is repeated every 0.2 s until the loop
+    has seen it (a single one was once lost on a loaded CI machine, and the round hung)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -655,7 +672,8 @@ def test_ctrl_c_during_a_kernel_call_is_a_keyboard_interrupt():
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run([sys.executable, "-c", _SIGINT_ROUNDS, "0"], cwd=root, capture_output=True,
                           text=True, timeout=300, env={**__import__("os").environ, "PYTHONPATH": str(root)})
-    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stdout + proc.stderr[-2000:]
+    assert proc.returncode == 0 and proc.stdout.split()[:1] == ["ok"], proc.stdout + proc.stderr[-2000:]
+    assert int(proc.stdout.split()[1]) >= 6, proc.stdout  # most interrupts landed inside the calls
 
 
 def test_interrupt_cause_walks_the_exception_chain():

@@ -2,22 +2,28 @@
 
 Writes ``mpc_4x1_reference.npz`` beside this file: for each case of :data:`CASES`, along an
 8-step closed loop on the kinematic test scene, the observation and the nominal plan of each
-step, the SHA-256 of the bytes of every QP array (``H, g, C, l, u, lb, ub``) that
-``build_qp(observation, nominal)`` returns, and the solved plan.
+step, every QP array (``H, g, C, l, u, lb, ub``) that ``build_qp(observation, nominal)``
+returns (``qp/<field>/<step>``), and the solved plan.
 ``tests/test_agents_mpc_multi.py`` rebuilds the QPs from the recorded inputs and demands
-equality to the bit. (The QP *solution* is not reproducible to the bit: proxsuite returns
+agreement to 1e-12 relative (:data:`QP_RTOL`). Not to the bit: the last bits of numpy's
+trigonometric and reduction kernels depend on the SIMD extensions of the CPU it runs on
+(AVX-512 or AVX2), so a digest recorded on one machine fails on another although nothing
+changed; any change of a formula moves the arrays by far more than 1e-12. (The QP *solution* is not reproducible to the bit: proxsuite returns
 plans that differ by ~1e-13 between two identical calls, so a closed loop drifts; the test
 compares the plans to 1e-5 instead: a cold and a warm solve of one QP differ by up
 to ~1.5e-6 in a plan entry at eps_abs = 1e-9.)
 
-Run with the *old* code first on the path, e.g. from a checkout of main::
+Run with the *old* code first on the path, from a checkout of the recording commit with
+this file copied into its ``tests/data/`` (so that its ``tests/test_agents_scene.py`` is used)::
 
-    PYTHONPATH=/work/main python tests/data/make_mpc_4x1_reference.py
+    git worktree add /tmp/d2 d2daa2b && cp tests/data/make_mpc_4x1_reference.py /tmp/d2/tests/data/
+    PYTHONPATH=/tmp/d2 python /tmp/d2/tests/data/make_mpc_4x1_reference.py && mv /tmp/d2/tests/data/*.npz tests/data/
+
+The shipped file was recorded so, from main d2daa2b (the code before issue 12).
 """
 
 from __future__ import annotations
 
-import hashlib
 import sys
 from pathlib import Path
 
@@ -40,6 +46,8 @@ CASES = {
 }
 QP_FIELDS = ("H", "g", "C", "l", "u", "lb", "ub")
 STEPS = 8
+#: Relative agreement demanded of every rebuilt QP array (module docstring).
+QP_RTOL = 1e-12
 
 
 def scene_for(step_variant: int):
@@ -58,34 +66,30 @@ def scene_for(step_variant: int):
     return scene
 
 
-def digest(a: np.ndarray) -> str:
-    a = np.ascontiguousarray(a)
-    return hashlib.sha256(a.dtype.str.encode() + str(a.shape).encode() + a.tobytes()).hexdigest()
-
-
-def qp_digests(ctrl, obs: dict, nominal) -> list[str]:
-    """SHA-256 of every array of ``ctrl.build_qp(unpack_observation(obs), nominal)``."""
+def qp_arrays(ctrl, obs: dict, nominal) -> list[np.ndarray]:
+    """Every array of ``ctrl.build_qp(unpack_observation(obs), nominal)``, in :data:`QP_FIELDS` order."""
     qp = ctrl.build_qp(unpack_observation(obs), nominal)
-    return [digest(getattr(qp, f)) for f in QP_FIELDS]
+    return [np.array(getattr(qp, f), dtype=float) for f in QP_FIELDS]
 
 
 def record(kwargs: dict, variant: int) -> dict[str, np.ndarray]:
     """The closed loop's ``obs/<key>`` (STEPS, ...) float32, ``nominal`` (STEPS, N, 6) (NaN
-    where the controller had no previous plan), ``plans`` (STEPS, N, 6) and ``digests``."""
+    where the controller had no previous plan), ``plans`` (STEPS, N, 6) and ``qp/<field>/<step>``."""
     scene = scene_for(variant)
     ctrl = MPCController(TWIST_SCALE, DT, **kwargs)
-    out: dict[str, list] = {"nominal": [], "plans": [], "digests": []}
-    for _ in range(STEPS):
+    out: dict[str, list] = {"nominal": [], "plans": []}
+    for k in range(STEPS):
         obs = scene.obs()
         for key, value in obs.items():
             out.setdefault(f"obs/{key}", []).append(value)
         nominal = ctrl.shifted_plan()
-        out["digests"].append(qp_digests(ctrl, obs, nominal))
+        for f, arr in zip(QP_FIELDS, qp_arrays(ctrl, obs, nominal)):
+            out[f"qp/{f}/{k}"] = arr
         out["nominal"].append(np.full((ctrl.horizon, 6), np.nan) if nominal is None else nominal)
         a = ctrl.act(obs)
         out["plans"].append(ctrl.last_solution.plan.copy())
         scene.step(a.astype(float) * TWIST_SCALE, DT)
-    return {k: np.array(v) for k, v in out.items()}
+    return {k: np.array(v) if isinstance(v, list) else v for k, v in out.items()}
 
 
 def main():

@@ -1,4 +1,4 @@
-"""Record seeded v0 rollouts for ``test_v0_rollouts_are_bit_identical_to_main_before_issue_12``.
+"""Record seeded v0 rollouts for ``tests/test_env_scenes.py::test_v0_rollouts_equal_main_before_issue_12``.
 
 Run on main at d2daa2b (before issue 12) to produce ``v0_rollouts_main.json``:
 
