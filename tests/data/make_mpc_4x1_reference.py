@@ -8,10 +8,11 @@ returns (``qp/<field>/<step>``), and the solved plan.
 agreement to 1e-12 relative (:data:`QP_RTOL`). Not to the bit: the last bits of numpy's
 trigonometric and reduction kernels depend on the SIMD extensions of the CPU it runs on
 (AVX-512 or AVX2), so a digest recorded on one machine fails on another although nothing
-changed; any change of a formula moves the arrays by far more than 1e-12. (The QP *solution* is not reproducible to the bit: proxsuite returns
-plans that differ by ~1e-13 between two identical calls, so a closed loop drifts; the test
-compares the plans to 1e-5 instead: a cold and a warm solve of one QP differ by up
-to ~1.5e-6 in a plan entry at eps_abs = 1e-9.)
+changed; any change of a formula moves the arrays by far more than 1e-12. (The QP
+*solution* is not reproducible to the bit: proxsuite returns plans that differ by ~1e-13
+between two identical calls, so a closed loop drifts; the test compares the plans to 1e-5
+instead: a cold and a warm solve of one QP differ by up to ~1.5e-6 in a plan entry at
+eps_abs = 1e-9.)
 
 Run with the *old* code first on the path, from a checkout of the recording commit with
 this file copied into its ``tests/data/`` (so that its ``tests/test_agents_scene.py`` is used)::
@@ -83,7 +84,7 @@ def record(kwargs: dict, variant: int) -> dict[str, np.ndarray]:
         for key, value in obs.items():
             out.setdefault(f"obs/{key}", []).append(value)
         nominal = ctrl.shifted_plan()
-        for f, arr in zip(QP_FIELDS, qp_arrays(ctrl, obs, nominal)):
+        for f, arr in zip(QP_FIELDS, qp_arrays(ctrl, obs, nominal), strict=True):
             out[f"qp/{f}/{k}"] = arr
         out["nominal"].append(np.full((ctrl.horizon, 6), np.nan) if nominal is None else nominal)
         a = ctrl.act(obs)
