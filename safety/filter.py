@@ -59,6 +59,7 @@ from safety.barriers import (
     fov_rows,
     robust_coefficients,
 )
+from safety.batch import project_batch as _project_batch
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
 from safety._kernels import BAD_DATA
@@ -354,6 +355,16 @@ class SafetyFilter:
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, "none")
         G, g, block = self.constraints(state)
         return self._solve(v, G, g, block, t0, lambda: _state_magnitudes(state))
+
+    def project_batch(self, states, v_refs):
+        """``project(states[j], v_refs[j])`` for ``N`` problems in one compiled call.
+
+        Returns a :class:`safety.batch.BatchResult` (arrays, row ``j`` for problem ``j``,
+        equal to the single :meth:`project`'s answer to rounding), with a per-problem
+        ``bad_data`` flag instead of an exception for a problem with non-finite data; see
+        :mod:`safety.batch` for layouts and what raises for the whole batch.
+        """
+        return _project_batch(self, states, v_refs)
 
     def project_fov_only(self, features, depths, image_bounds, v_ref) -> FilterResult:
         """Project ``v_ref`` onto the field-of-view certificates and the box alone.
