@@ -74,6 +74,23 @@ Two state distributions, both in the JSON:
     constraints), ``--multi-repeats`` repeats. ``--only-multi`` runs this section alone and
     writes it into the existing JSON, leaving the other sections as they were measured
     (the section then carries its own ``machine``, ``python`` and ``measured`` stamp).
+
+Batched shield (``--only-batch``, written to ``--batch-out``, default
+``benchmarks/results/shield_batch.json``)
+    ``SafetyFilter.project_batch`` against the loop of single ``project`` calls, in the
+    same run, on the same ``--batch-problems`` problems (default 256): for each batch size
+    ``N`` in ``--batch-sizes`` (default 1, 16, 64, 256) the problems are cut into
+    ``256 / N`` batches; one round times every batch (``project_batch``) and, interleaved,
+    every single call of the same problems; the per-problem amortised time of a round is
+    its total divided by the number of problems, and the figure is the median over
+    ``--batch-repeats`` rounds (``speedup`` = loop median / batch median). Every mode, two
+    settings: ``"random"`` (the ``"modes"`` section's states and references, paper-exact
+    filter settings: disc radius, no FoV, no drift) and ``"wrapper_defaults"`` (the same
+    states with FoV rows, the cone radius and a random obstacle drift, the wrapper's
+    defaults; the cone model builds each state's data with the single path). The numba
+    thread count (``numba.get_num_threads()``; set it with ``NUMBA_NUM_THREADS``) and the
+    machine's load average are recorded; the first, compiling call is made before timing.
+    ``max_abs_twist_difference`` checks the batch against the single answers.
 """
 
 from __future__ import annotations
@@ -398,6 +415,102 @@ def _print_obstacles(section: dict) -> None:
         _print_table(f"obstacles {key} ({size['pairs']} pairs)", size["modes"])
 
 
+def _batch_problems(args, setting):
+    """The batched section's problems: ``(filter kwargs, states, v_refs)`` of one setting."""
+    import dataclasses
+
+    rng = np.random.default_rng(args.seed)
+    states, refs = [], []
+    for _ in range(args.batch_problems):  # (the "modes" section's draws)
+        states.append(random_state(rng))
+        refs.append(rng.uniform(-1.2, 1.2, 6) * VMAX)
+    if setting == "random":
+        return {}, states, np.array(refs)
+    drng = np.random.default_rng([args.seed, 1])
+    states = [dataclasses.replace(s, obstacle_image_velocity=drng.normal(0.0, 0.1, 2),
+                                  obstacle_radius_rate=float(drng.normal(0.0, 0.02))) for s in states]
+    return {"fov": True, "radius_model": "cone", "obstacle_drift": True}, states, np.array(refs)
+
+
+def _bench_batch(args) -> dict:
+    """The batched-shield section (module docstring)."""
+    import os
+
+    import numba
+
+    sizes = [int(x) for x in args.batch_sizes.split(",")]
+    P = args.batch_problems
+    out = {
+        "description": ("per-problem amortised wall time (median over rounds of round total / problems) of "
+                        "SafetyFilter.project_batch in batches of N vs the loop of single project calls on the "
+                        "same problems, interleaved in each round"),
+        "numba_threads": numba.get_num_threads(),
+        "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS"),
+        "threading_layer": None,
+        "cpu_count": os.cpu_count(),
+        "load_average_before": list(os.getloadavg()),
+        "machine": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "measured": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "problems": P,
+        "repeats": args.batch_repeats,
+        "gamma": args.gamma,
+        "seed": args.seed,
+        "settings": {},
+    }
+    for setting in ("random", "wrapper_defaults"):
+        kw, states, refs = _batch_problems(args, setting)
+        sec = {"filter_settings": kw or {"fov": False, "radius_model": "disc", "obstacle_drift": False}, "modes": {}}
+        for mode in [md for md in FILTER_MODES if md != "none"]:
+            filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+                                **kw)
+            full = filt.project_batch(states, refs)  # (compiles on first use; not timed)
+            if out["threading_layer"] is None:
+                out["threading_layer"] = numba.threading_layer()
+            single = [filt.project(st, v) for st, v in zip(states, refs, strict=True)]
+            diff = max(float(np.abs(r.twist - full.twists[j]).max()) for j, r in enumerate(single))
+            rec = {"infeasible": int((~full.feasible).sum()), "intervened": int(full.intervened.sum()),
+                   "max_abs_twist_difference": diff,
+                   "flags_equal": all(r.feasible == full.feasible[j] and r.status == full.status[j]
+                                      for j, r in enumerate(single)),
+                   "sizes": {}}
+            for N in sizes:
+                cuts = list(range(0, P, N))
+                tb, tl = [], []
+                for _ in range(args.batch_repeats):
+                    t_batch = t_loop = 0.0
+                    for c0 in cuts:
+                        sl = slice(c0, min(c0 + N, P))
+                        t = time.perf_counter()
+                        filt.project_batch(states[sl], refs[sl])
+                        t_batch += time.perf_counter() - t
+                        t = time.perf_counter()
+                        for st, v in zip(states[sl], refs[sl], strict=True):
+                            filt.project(st, v)
+                        t_loop += time.perf_counter() - t
+                    tb.append(t_batch / P)
+                    tl.append(t_loop / P)
+                b, lp = float(np.median(tb)), float(np.median(tl))
+                rec["sizes"][str(N)] = {"batch_us_per_problem": _us(b), "loop_us_per_problem": _us(lp),
+                                        "speedup": lp / b, "batch_rounds_us": [_us(x) for x in tb],
+                                        "loop_rounds_us": [_us(x) for x in tl]}
+            sec["modes"][mode] = rec
+        out["settings"][setting] = sec
+    out["load_average_after"] = list(os.getloadavg())
+    return out
+
+
+def _print_batch(res: dict) -> None:
+    print(f"batched shield: {res['numba_threads']} numba threads ({res['threading_layer']}), "
+          f"{res['problems']} problems, load {res['load_average_before']}")
+    for setting, sec in res["settings"].items():
+        print(f"-- {setting} {sec['filter_settings']}")
+        for mode, rec in sec["modes"].items():
+            cells = "  ".join(f"N={n}: {c['batch_us_per_problem']:.1f} vs {c['loop_us_per_problem']:.1f} us "
+                              f"(x{c['speedup']:.1f})" for n, c in rec["sizes"].items())
+            print(f"{mode:13s} {cells}  [max diff {rec['max_abs_twist_difference']:.1e}]")
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=300)
@@ -414,6 +527,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--multi-states", type=int, default=60, help="states per size of the 'obstacles' section (0: skip)")
     ap.add_argument("--multi-cvxpy-states", type=int, default=8, help="of those, the first ones also solved with cvxpy")
     ap.add_argument("--multi-repeats", type=int, default=2, help="timing repeats in the 'obstacles' section")
+    ap.add_argument("--only-batch", action="store_true",
+                    help="run only the batched-shield section and write it to --batch-out")
+    ap.add_argument("--batch-out", type=Path, default=Path(__file__).parent / "results" / "shield_batch.json")
+    ap.add_argument("--batch-problems", type=int, default=256, help="problems of the batched-shield section")
+    ap.add_argument("--batch-sizes", type=str, default="1,16,64,256", help="batch sizes N (comma-separated)")
+    ap.add_argument("--batch-repeats", type=int, default=5, help="timing rounds of the batched-shield section")
     ap.add_argument("--only-multi", action="store_true",
                     help="run only the 'obstacles' section and write it into the existing --out JSON")
     args = ap.parse_args(argv)
@@ -426,6 +545,13 @@ def main(argv=None) -> dict:
             return x
 
     warnings.simplefilter("ignore")
+    if args.only_batch:
+        results = _bench_batch(args)
+        args.batch_out.parent.mkdir(parents=True, exist_ok=True)
+        args.batch_out.write_text(json.dumps(results, indent=2))
+        _print_batch(results)
+        print(f"wrote {args.batch_out}")
+        return results
     if args.only_multi:
         results = json.loads(args.out.read_text())
         results["obstacles"] = _bench_obstacles(args, tqdm)
