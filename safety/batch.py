@@ -407,42 +407,8 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
     V[bad_ref] = 0.0  # (solved on a placeholder, then replaced by the fallback)
     if filt.spec.certificate is None:
         problems = [None] * N
-    passthrough = np.zeros(N, dtype=bool)
-    groups: dict = {}
-    singles = []
-    for j, st in enumerate(problems):
-        if st is None:
-            passthrough[j] = True
-            continue
-        if type(st) is FovOnly:
-            singles.append(j)
-            continue
-        if type(st) is not ImageState and not isinstance(st, ImageState):
-            raise InputError(f"states[{j}] must be an ImageState, got {type(st).__name__}")
-        if filt.obstacle_drift and not st.has_drift:
-            raise InputError(f"states[{j}]: obstacle_drift=True but the ImageState carries no obstacle drift")
-        if filt.fov and st.image_bounds is None:
-            raise InputError(f"states[{j}]: fov=True but the ImageState carries no image_bounds")
-        if filt.radius_model == "disc":
-            groups.setdefault((st.num_features, st.num_obstacles), []).append(j)
-        else:
-            singles.append(j)
-    order = []
-    data = _Ragged()
-    bad = bad_ref.copy()
-    with np.errstate(all="ignore"):  # overflow becomes inf/NaN data: flagged per problem by the kernel
-        for idx in groups.values():
-            G, g, kind, blk = _group_disc(filt, [problems[j] for j in idx])
-            data.add_group(G, g, kind, blk, len(idx))
-            order.extend(idx)
-    for j in singles:
-        try:
-            G, g, rec = _single_data(filt, problems[j])
-        except InputError:
-            bad[j] = True
-            continue
-        data.add_one(G, g, rec)
-        order.append(j)
+    passthrough, groups, singles = _classify(filt, problems)
+    order, data, bad = _gather(filt, problems, groups, singles, bad_ref.copy())
     twists = V.copy()
     feasible = np.ones(N, dtype=bool)
     slack = np.zeros(N)
@@ -462,6 +428,58 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
             raise
         o = np.asarray(order)
         twists[o], feasible[o], slack[o], iters[o], kkt[o], viol[o], codes[o], qp[o] = out
+    return _results(filt, V, twists, feasible, slack, iters, kkt, viol, codes, qp, bad, passthrough, t0)
+
+
+def _classify(filt, problems):
+    """``(passthrough mask, {layout: indices} for the batched builder, single-path indices)``;
+    raises :class:`InputError` naming the index of an entry the filter cannot take."""
+    passthrough = np.zeros(len(problems), dtype=bool)
+    groups: dict = {}
+    singles = []
+    for j, st in enumerate(problems):
+        if st is None:
+            passthrough[j] = True
+            continue
+        if type(st) is FovOnly:
+            singles.append(j)
+            continue
+        if type(st) is not ImageState and not isinstance(st, ImageState):
+            raise InputError(f"states[{j}] must be an ImageState, got {type(st).__name__}")
+        if filt.obstacle_drift and not st.has_drift:
+            raise InputError(f"states[{j}]: obstacle_drift=True but the ImageState carries no obstacle drift")
+        if filt.fov and st.image_bounds is None:
+            raise InputError(f"states[{j}]: fov=True but the ImageState carries no image_bounds")
+        if filt.radius_model == "disc":
+            groups.setdefault((st.num_features, st.num_obstacles), []).append(j)
+        else:
+            singles.append(j)
+    return passthrough, groups, singles
+
+
+def _gather(filt, problems, groups, singles, bad):
+    """The problems' data in kernel order: ``(order, _Ragged, bad)`` (``bad`` gains the
+    problems whose single-path data raised)."""
+    order = []
+    data = _Ragged()
+    with np.errstate(all="ignore"):  # overflow becomes inf/NaN data: flagged per problem by the kernel
+        for idx in groups.values():
+            G, g, kind, blk = _group_disc(filt, [problems[j] for j in idx])
+            data.add_group(G, g, kind, blk, len(idx))
+            order.extend(idx)
+    for j in singles:
+        try:
+            G, g, rec = _single_data(filt, problems[j])
+        except InputError:
+            bad[j] = True
+            continue
+        data.add_one(G, g, rec)
+        order.append(j)
+    return order, data, bad
+
+
+def _results(filt, V, twists, feasible, slack, iters, kkt, viol, codes, qp, bad, passthrough, t0) -> BatchResult:
+    """The kernel's arrays as a :class:`BatchResult`, with the single path's conventions."""
     bad |= codes == _kernels.BAD_DATA
     # the single path's fast path: the reference itself, untouched
     unchanged = (iters == 0) & feasible & (twists == V).all(axis=1)
@@ -517,3 +535,16 @@ def project_batch(filt, states, v_refs) -> BatchResult:
         if st is None or type(st) is FovOnly:
             raise InputError(f"states[{j}] must be an ImageState, got {type(st).__name__}")
     return project_problems(filt, states, v_refs)
+
+
+def warmup() -> None:
+    """Compile (or load from the on-disk cache) the batched kernel now, as
+    :func:`safety.solver.warmup` does for the single one: call it in a parent process before
+    starting workers that use :func:`project_batch` (the first compile takes a minute or
+    more on a loaded machine; later processes load it in about a second)."""
+    from safety.filter import SafetyFilter
+    from safety.testing import random_state
+
+    rng = np.random.default_rng(0)
+    states = [random_state(rng) for _ in range(2)]
+    SafetyFilter("prcbc").project_batch(states, np.ones((2, 6)))

@@ -84,7 +84,8 @@ class PrCBCVectorWrapper(VectorWrapper):
         try:
             contexts = env.call("safety_context")
         except AttributeError as e:
-            raise ConfigError(f"the sub-envs have no safety_context(); see safety.wrapper for the protocol ({e})") from e
+            raise ConfigError(
+                f"the sub-envs have no safety_context(); see safety.wrapper for the protocol ({e})") from e
         ctx = contexts[0]
         missing = [k for k in _CONTEXT_KEYS if k not in ctx]
         if missing:
@@ -150,7 +151,8 @@ class PrCBCVectorWrapper(VectorWrapper):
                                      "single-obstacle obstacle_image_drift(); provide obstacle_image_drifts()")
                 v = v.reshape(1, 2) if v.shape == (2,) else v
             if v.shape != (M, 2) or r.shape != (M,):
-                raise InputError(f"sub-env {i}: obstacle drifts must be (({M}, 2), ({M},)), got {v.shape} and {r.shape}")
+                raise InputError(
+                    f"sub-env {i}: obstacle drifts must be (({M}, 2), ({M},)), got {v.shape} and {r.shape}")
             sdot[i], rdot[i] = v, r
         return sdot, rdot
 
