@@ -48,6 +48,17 @@ SAFETY_INFO_KEYS = ("twist", "feasible", "intervened", "slack", "max_violation",
                     "mode", "kkt_residual", "status", "qp_iterations", "correction_norm", "action_clipped")
 
 
+def _forwarded(env, name: str):
+    """``env``'s (or its unwrapped env's) vector method ``name`` (``call``, ``get_attr``,
+    ``set_attr``: Gymnasium's ``VectorEnv`` base and ``VectorWrapper`` do not define them,
+    ``SyncVectorEnv`` and ``AsyncVectorEnv`` do)."""
+    for target in (env, env.unwrapped):
+        method = getattr(target, name, None)
+        if method is not None:
+            return method
+    raise AttributeError(f"{type(env).__name__} has no {name}() (nor has its unwrapped vector env)")
+
+
 def _autoreset_mode(env) -> str:
     """``"next_step"``, ``"same_step"`` or ``"disabled"`` (Gymnasium's ``AutoresetMode``,
     whose values are ``"NextStep"``, ...; a missing entry is Gymnasium's default)."""
@@ -82,7 +93,7 @@ class PrCBCVectorWrapper(VectorWrapper):
         if self._reset_mode not in ("next_step", "same_step", "disabled"):
             raise ConfigError(f"unknown autoreset mode {self._reset_mode!r}")
         try:
-            contexts = env.call("safety_context")
+            contexts = _forwarded(env, "call")("safety_context")
         except AttributeError as e:
             raise ConfigError(
                 f"the sub-envs have no safety_context(); see safety.wrapper for the protocol ({e})") from e
@@ -129,7 +140,7 @@ class PrCBCVectorWrapper(VectorWrapper):
     def _find_drift_method(env):
         for name in ("obstacle_image_drifts", "obstacle_image_drift"):
             try:
-                env.call(name)  # (probe: every sub-env must have it)
+                _forwarded(env, "call")(name)  # (probe: every sub-env must have it)
             except AttributeError:
                 continue
             return name
@@ -139,7 +150,7 @@ class PrCBCVectorWrapper(VectorWrapper):
     def _drifts(self, M: int):
         """``(sdot (N, M, 2), rdot (N, M))`` from the sub-envs (see ``env_obstacle_drifts``)."""
         n = self.num_envs
-        out = self.env.call(self._drift_method)
+        out = _forwarded(self.env, "call")(self._drift_method)
         sdot = np.empty((n, M, 2))
         rdot = np.empty((n, M))
         for i, (v, r) in enumerate(out):
@@ -213,6 +224,18 @@ class PrCBCVectorWrapper(VectorWrapper):
             raise InputError(f"action of sub-env {i} must be finite, got {a[i]!r}")
         clipped = (a < -1.0).any(axis=1) | (a > 1.0).any(axis=1)
         return np.clip(a, -1.0, 1.0), clipped
+
+    def call(self, name: str, *args, **kwargs) -> tuple:
+        """The wrapped vector env's ``call`` (a method of every sub-env, results in order)."""
+        return tuple(_forwarded(self.env, "call")(name, *args, **kwargs))
+
+    def get_attr(self, name: str) -> tuple:
+        """The wrapped vector env's ``get_attr``."""
+        return tuple(_forwarded(self.env, "get_attr")(name))
+
+    def set_attr(self, name: str, values) -> None:
+        """The wrapped vector env's ``set_attr``."""
+        _forwarded(self.env, "set_attr")(name, values)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed=None, options=None):
