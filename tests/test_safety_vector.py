@@ -21,6 +21,19 @@ from safety.wrapper import EPISODE_INFO_KEYS
 TOL = 1e-12
 
 
+def _assert_same_safety(vsafety: dict, i: int, single: dict, t: int) -> None:
+    for k in SAFETY_INFO_KEYS:
+        if k == "solve_time_s":
+            continue
+        a, b = vsafety[k][i], single[k]
+        if k == "twist":
+            assert np.abs(a - b).max() <= TOL, (t, i)
+        elif isinstance(b, float) and np.isnan(b):
+            assert np.isnan(a), (t, i, k)
+        else:
+            assert a == b or abs(a - b) <= TOL, (t, i, k, a, b)
+
+
 def _run_pair(env_id, n_envs, steps, seed, wrapper_kw, env_kw, autoreset=AutoresetMode.NEXT_STEP, scale=1.3):
     """Step a vector wrapper and ``n_envs`` single wrappers with the same actions; compare.
 
@@ -53,16 +66,7 @@ def _run_pair(env_id, n_envs, steps, seed, wrapper_kw, env_kw, autoreset=Autores
                 o, r, te, tr, info = s.step(actions[i])
                 sobs[i] = o
                 single = info["safety"]
-                for k in SAFETY_INFO_KEYS:
-                    a, b = vinfo["safety"][k][i], single[k]
-                    if k == "solve_time_s":
-                        continue
-                    if k == "twist":
-                        assert np.abs(a - b).max() <= TOL, (t, i)
-                    elif isinstance(b, float) and np.isnan(b):
-                        assert np.isnan(a), (t, i, k)
-                    else:
-                        assert a == b or abs(a - b) <= TOL, (t, i, k, a, b)
+                _assert_same_safety(vinfo["safety"], i, single, t)
                 assert vrew[i] == r and vterm[i] == te and vtrunc[i] == tr, (t, i)
                 assert vinfo["action_clipped"][i] == info["action_clipped"]
                 intervened += int(single["intervened"])
