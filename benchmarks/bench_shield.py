@@ -495,6 +495,8 @@ def _bench_batch(args) -> dict:
                                         "speedup": lp / b, "batch_rounds_us": [_us(x) for x in tb],
                                         "loop_rounds_us": [_us(x) for x in tl]}
             sec["modes"][mode] = rec
+            print(f"{setting} {mode}: " + ", ".join(f"N={n} x{c['speedup']:.1f}" for n, c in rec["sizes"].items()),
+                  flush=True)
         out["settings"][setting] = sec
     out["load_average_after"] = list(os.getloadavg())
     return out

@@ -11,14 +11,29 @@ and the solver settings are shared (one filter). Each iteration allocates its ow
 arrays and writes only row ``j`` of the outputs, so the loop has no shared state and its
 result does not depend on the number of threads (``NUMBA_NUM_THREADS``,
 ``numba.set_num_threads``).
+
+Threading layer: unless ``NUMBA_THREADING_LAYER`` is set, this module selects numba's
+``workqueue`` layer (before any parallel launch in the process; no other code of the
+project runs parallel numba). Measured on the shared 2-core machine at a load average of
+10: with the OpenMP layer, one call with 2 threads took about 20 times longer than with
+1 thread (threads spin-waiting at the region's barrier while the other is descheduled);
+with ``workqueue``, 2 threads cost no more than 1. ``workqueue`` does not support calls
+from several Python threads at once (numba aborts with a message); a program that needs
+that sets ``NUMBA_THREADING_LAYER=omp`` or ``tbb``.
 """
 
 from __future__ import annotations
 
+import os
+
+import numba
 import numpy as np
 from numba import njit, prange
 
 from safety._kernels import MAX_QP_TOTAL, MAX_SQP_TOTAL, KernelBlock, project_block
+
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
