@@ -17,6 +17,10 @@ as the rows of one :class:`BatchResult`. Two stages:
    projection's compiled kernel on every problem in a ``numba.prange`` loop (parallel over
    problems, ``NUMBA_NUM_THREADS`` threads; the answers do not depend on the thread count).
 
+A batch of fewer than :data:`SMALL_BATCH` problems skips both stages: each problem's data
+come from the single path and are solved by the single kernel, one call each (the answers
+are then the single path's by construction; batching only pays from a few problems on).
+
 **Layouts.** A batch may mix layouts: states with different numbers of features or
 obstacles (or the single- and array-forms of one obstacle, whose certificates are
 identical) are grouped, built per group and solved in one kernel call on ragged data
@@ -45,6 +49,7 @@ from ibvs_geometry import interaction_matrix_gradients, point_interaction_matrix
 from safety import _kernels
 from safety._batch_kernels import project_many
 from safety.barriers import ROBUST_NORM_EPS, ImageState
+from safety.constraints import NO_BLOCK
 from safety.exceptions import InputError
 from safety.solver import STATUS_NAMES, _interrupt_cause
 
@@ -54,6 +59,14 @@ BAD_DATA_STATUS = "bad_data"
 _STATUS_BY_CODE = dict(STATUS_NAMES)
 _STATUS_BY_CODE[_kernels.BAD_DATA] = BAD_DATA_STATUS
 
+#: Batches smaller than this are solved problem by problem with the single path's data and
+#: kernel (bit-identical to ``project``): below it, the batched numpy code's fixed cost and
+#: the parallel launch (measured ~180 us per call on the loaded 2-core machine, about twice
+#: a whole single ``project``) outweigh what batching saves.
+SMALL_BATCH = 8
+
+_NO_G = np.zeros((0, 6))
+_NO_g = np.zeros(0)
 _NO_A = np.zeros((0, 6, 6))
 _NO_q = np.zeros((0, 6))
 _NO_c = np.zeros(0)
@@ -332,6 +345,7 @@ class _Ragged:
     def __init__(self):
         self.G, self.g, self.kind, self.blk = [], [], [], [[] for _ in range(6)]
         self.rows, self.cons = [], []
+        self.items = []  # (G, g, kernel record) of the problems added one by one
 
     def add_group(self, G, g, kind, blk, n):
         if G is not None and G.shape[1]:
@@ -349,6 +363,9 @@ class _Ragged:
                     self.blk[i].append(a.reshape((-1,) + a.shape[2:]))
 
     def add_one(self, G, g, rec):
+        self.items.append((_NO_G if G is None or not G.shape[0] else np.ascontiguousarray(G, dtype=np.float64),
+                           _NO_g if G is None or not G.shape[0] else np.ascontiguousarray(g, dtype=np.float64),
+                           NO_BLOCK if rec is None else rec))
         if G is not None and G.shape[0]:
             self.G.append(np.asarray(G, dtype=float))
             self.g.append(np.asarray(g, dtype=float))
@@ -408,6 +425,9 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
     if filt.spec.certificate is None:
         problems = [None] * N
     passthrough, groups, singles = _classify(filt, problems)
+    if N < SMALL_BATCH:  # the single path's data and kernel, problem by problem (module docstring)
+        singles = sorted(singles + [j for idx in groups.values() for j in idx])
+        groups = {}
     order, data, bad = _gather(filt, problems, groups, singles, bad_ref.copy())
     twists = V.copy()
     feasible = np.ones(N, dtype=bool)
@@ -417,7 +437,17 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
     viol = np.zeros(N)
     codes = np.full(N, _kernels.OPTIMAL, dtype=np.int64)
     qp = np.zeros(N, dtype=np.int64)
-    if order:
+    if order and N < SMALL_BATCH:
+        for j, (G, g, rec) in zip(order, data.items, strict=True):
+            try:
+                res = _kernels.project(V[j], filt._lb, filt._ub, G, g, *rec, filt.tol, 50, 1e8)
+            except SystemError as e:
+                if _interrupt_cause(e):
+                    raise KeyboardInterrupt from None
+                raise
+            twists[j], feasible[j], slack[j], iters[j], kkt[j], viol[j] = res[:6]
+            codes[j], qp[j] = res[8], res[9]
+    elif order:
         G, g, row_off, kind, blk, blk_off = data.arrays()
         try:
             out = project_many(np.ascontiguousarray(V[order]), filt._lb, filt._ub, G, g, row_off, kind, *blk,

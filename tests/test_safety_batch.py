@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from safety import InputError, SafetyFilter
-from safety.batch import BAD_DATA_STATUS, BatchResult, FovOnly, project_problems
+from safety.batch import BAD_DATA_STATUS, SMALL_BATCH, BatchResult, FovOnly, project_problems
 from safety.testing import DEFAULT_NOISE_STD, random_multi_state, random_state
 
 VMAX = np.array([0.1, 0.1, 0.1, 0.5, 0.5, 0.5])
@@ -96,6 +96,17 @@ def test_batch_of_many_random_states_paper_settings():
     for mode in MODES:
         filt = SafetyFilter(mode, 0.9, 2.0, DEFAULT_NOISE_STD, VMAX)
         _assert_same(filt, states, refs, filt.project_batch(states, refs))
+
+
+@pytest.mark.parametrize("n", [1, 5, SMALL_BATCH, SMALL_BATCH + 3])
+def test_small_and_threshold_batches_equal_single_project(n):
+    """Below SMALL_BATCH the batch solves problem by problem, from it on in the parallel
+    kernel: both sides of the threshold give the single answers."""
+    states, refs = _mixed_states(9, 10, 3)
+    for mode in MODES:
+        for rm in ("disc", "cone"):
+            filt = SafetyFilter(mode, 0.9, 2.0, DEFAULT_NOISE_STD, VMAX, fov=True, radius_model=rm, obstacle_drift=True)
+            _assert_same(filt, states[:n], refs[:n], filt.project_batch(states[:n], refs[:n]))
 
 
 def test_mode_none_and_safe_references_pass_unchanged():
