@@ -7,12 +7,12 @@ as the rows of one :class:`BatchResult`. Two stages:
 
 1. **Certificate data, batched.** The states are grouped by layout (``m`` features, ``M``
    obstacles); each group's certificate rows and nonlinear block are built for the whole
-   group at once, in numpy, by the formulas of :mod:`safety.barriers` with a leading batch
-   axis (:func:`_group_disc`: every mode, FoV rows, drift; the disc radius model). The cone
-   radius model (its radius, rate row and their central differences are scalar code in
-   :mod:`ibvs_geometry`) builds each state's data with the single path,
-   :meth:`SafetyFilter.constraints`: exact, but it keeps the single path's ~15 us of Python
-   per state (measured in ``benchmarks/bench_shield.py --only-batch``).
+   group at once, in numpy, by the formulas of :mod:`safety.barriers` and
+   :mod:`ibvs_geometry.sphere` with a leading batch axis (:func:`_group_data`: every mode,
+   FoV rows, drift, both radius models with the cone model's cap and central differences).
+   Every operation is the single path's, in its order, so the data agree to the last bit
+   (``x ** 2`` of a Python float is C ``pow``, which numpy's ``a ** 2`` is not:
+   :func:`_pow2`); the tests compare the answers to 1e-12.
 2. **One kernel.** :func:`safety._batch_kernels.project_many` runs the single
    projection's compiled kernel on every problem in a ``numba.prange`` loop (parallel over
    problems, ``NUMBA_NUM_THREADS`` threads; the answers do not depend on the thread count).
@@ -48,7 +48,9 @@ import numpy as np
 from ibvs_geometry import interaction_matrix_gradients, point_interaction_matrix
 from safety import _kernels
 from safety._batch_kernels import project_many
-from safety.barriers import ROBUST_NORM_EPS, ImageState
+from ibvs_geometry import CONE_RADIUS_CAP
+from ibvs_geometry.sphere import CONE_RHO_EPS
+from safety.barriers import _CONE_FD_STEP, ROBUST_NORM_EPS, ImageState
 from safety.constraints import NO_BLOCK
 from safety.exceptions import InputError
 from safety.solver import STATUS_NAMES, _interrupt_cause
@@ -193,12 +195,123 @@ def _fov_batch(F, L, B, gamma, shift):
     return G.reshape(n, 4 * m, 6), (-gamma * h).reshape(n, 4 * m)
 
 
-def _group_disc(filt, states):
-    """Certificate data of a group of one layout, disc radius model, in batched numpy.
+# ---------------------------------------------------------------------------------------
+# the cone radius model, batched (ibvs_geometry.sphere with arrays)
+# ---------------------------------------------------------------------------------------
+def _pow2(a):
+    """``a ** 2`` as the single path computes it on Python floats (C ``pow``), elementwise:
+    numpy's ``a ** 2`` is ``a * a``, which differs from ``pow(a, 2)`` in the last bit for
+    about 1 value in 1000, and the cone model's central differences (step 1e-6) would turn
+    that into a 1e-10 difference of a derivative."""
+    return np.asarray(_POW2(a, 2.0), dtype=float)
+
+
+_POW2 = np.frompyfunc(math.pow, 2, 1)
+
+
+def _cone_radius(x, y, Z, R):
+    """:func:`ibvs_geometry.sphere_image_radius` (``"cone"``) elementwise: ``inf`` where the
+    camera is inside the sphere or the cone reaches the horizon."""
+    rho2 = x * x + y * y
+    t = np.sqrt(rho2 + CONE_RHO_EPS**2)
+    d2 = Z * Z * (1.0 + rho2)
+    gap = d2 - R * R
+    ok = gap > 0.0
+    tau = np.where(ok, R / np.sqrt(np.where(ok, gap, 1.0)), np.inf)
+    denom = np.where(ok, 1.0 - t * tau, 0.0)
+    good = np.isfinite(tau) & (denom > 0.0)
+    return np.where(good, tau * (1.0 + t * t) / np.where(good, denom, 1.0), np.inf)
+
+
+def _cone_row(x, y, Z, R):
+    """:func:`ibvs_geometry.cone_radius_interaction_row` elementwise: ``S + (6,)``, zeros
+    where the radius is infinite."""
+    rho2 = x * x + y * y
+    t = np.sqrt(rho2 + CONE_RHO_EPS**2)
+    d2 = Z * Z * (1.0 + rho2)
+    gap = d2 - R * R
+    ok = gap > 0.0
+    tau = np.where(ok, R / np.sqrt(np.where(ok, gap, 1.0)), 1.0)
+    denom = 1.0 - t * tau
+    good = ok & (denom > 0.0)
+    denom = np.where(good, denom, 1.0)
+    L_o = point_interaction_matrix(x, y, Z)
+    den2 = _pow2(denom)
+    dR_dt = tau * (2.0 * t * denom + tau * (1.0 + t * t)) / den2
+    dR_dtau = (1.0 + t * t) / den2
+    dtau_dd2 = -(tau**3) / (2.0 * R * R)
+    t_row = (x[..., None] * L_o[..., 0, :] + y[..., None] * L_o[..., 1, :]) / t[..., None]
+    z2 = -2.0 * Z
+    d2_row = np.zeros(x.shape + (6,))
+    d2_row[..., 0] = z2 * x
+    d2_row[..., 1] = z2 * y
+    d2_row[..., 2] = z2 * 1.0
+    row = dR_dt[..., None] * t_row + (dR_dtau * dtau_dd2)[..., None] * d2_row
+    return np.where(good[..., None], row, 0.0)
+
+
+def _capped_rc(x, y, Z, R):
+    """``(R_c, beyond)``: the cone radius and where it is beyond :data:`CONE_RADIUS_CAP`
+    (``_cone_rc`` of :mod:`safety.barriers` raises there)."""
+    rc = _cone_radius(x, y, Z, R)
+    return rc, ~(rc <= CONE_RADIUS_CAP)
+
+
+def _cone_terms_batch(x_o, y_o, Zo, R, Vd, Rd, drift: bool, gradients: bool):
+    """The cone model's per-obstacle quantities, as :func:`safety.barriers.barrier_terms`
+    (and ``_drift_terms``, ``_radius_gradients``) compute them, for ``(n, M)`` obstacles:
+    ``(R_n, L_r (n, M, 6), l0 (n, M), capped (n, M), gradR (n, M, 2), JLr (n, M, 2, 6))``.
+    A capped obstacle has ``R_n = CONE_RADIUS_CAP`` and zero rows, rate and derivatives."""
+    h = _CONE_FD_STEP
+    R_c = _cone_radius(x_o, y_o, Zo, R)
+    capped = ~(np.isfinite(R_c) & (R_c <= CONE_RADIUS_CAP))
+    L_c = _cone_row(x_o, y_o, Zo, R)
+    l0 = np.zeros(x_o.shape)
+    if drift:
+        z_dot = -_pow2(Zo) * Rd / R
+        hz = _CONE_FD_STEP * Zo
+        rxp, bxp = _capped_rc(x_o + h, y_o, Zo, R)
+        rxm, bxm = _capped_rc(x_o - h, y_o, Zo, R)
+        ryp, byp = _capped_rc(x_o, y_o + h, Zo, R)
+        rym, bym = _capped_rc(x_o, y_o - h, Zo, R)
+        rzp, bzp = _capped_rc(x_o, y_o, Zo + hz, R)
+        rzm, bzm = _capped_rc(x_o, y_o, Zo - hz, R)
+        dx = (rxp - rxm) / (2 * h)
+        dy = (ryp - rym) / (2 * h)
+        dz = (rzp - rzm) / (2 * hz)
+        l0 = dx * Vd[..., 0] + dy * Vd[..., 1] + dz * z_dot
+        capped = capped | bxp | bxm | byp | bym | bzp | bzm
+    gradR = JLr = None
+    if gradients:
+        beyond = np.zeros(x_o.shape, dtype=bool)
+        JLr = np.empty(x_o.shape + (2, 6))
+        gradR = np.empty(x_o.shape + (2,))
+        for k, (ddx, ddy) in enumerate(((h, 0.0), (0.0, h))):
+            rp, bp = _capped_rc(x_o + ddx, y_o + ddy, Zo, R)
+            rm, bm = _capped_rc(x_o - ddx, y_o - ddy, Zo, R)
+            beyond |= bp | bm
+            gradR[..., k] = (rp - rm) / (2 * h)
+            JLr[..., k, :] = (_cone_row(x_o + ddx, y_o + ddy, Zo, R) - _cone_row(x_o - ddx, y_o - ddy, Zo, R)) / (2 * h)
+        capped_g = capped | beyond
+    else:
+        capped_g = capped
+    R_n = np.where(capped_g, CONE_RADIUS_CAP, R_c)
+    L_r = np.where(capped_g[..., None], 0.0, L_c)
+    l0 = np.where(capped_g, 0.0, l0)
+    if gradients:
+        gradR = np.where(capped_g[..., None], 0.0, gradR)
+        JLr = np.where(capped_g[..., None, None], 0.0, JLr)
+    return R_n, L_r, l0, capped_g, gradR, JLr
+
+
+def _group_data(filt, states):
+    """Certificate data of a group of one layout, in batched numpy.
 
     The formulas are those of :mod:`safety.barriers` (``barrier_terms``,
     ``_cbc_from_terms``, ``_prcbc_from_terms``, ``_tight_from_terms``,
-    ``robust_coefficients``, ``_fov_arrays``; docs/DESIGN.md §3) with a leading batch axis
+    ``robust_coefficients``, ``_fov_arrays``; docs/DESIGN.md §3) and, for the cone model,
+    of :mod:`ibvs_geometry.sphere` and the central differences of ``_drift_terms`` and
+    ``_radius_gradients`` (:func:`_cone_terms_batch`), with a leading batch axis
     and the obstacle axis kept apart from the feature axis (pair ``(k, i)`` flattens to row
     ``k m + i``, obstacle-major, as the single path stacks them). Returns
     ``(G (n, kl, 6) | None, g (n, kl) | None, kind, block arrays with leading (n, P))``.
@@ -214,21 +327,25 @@ def _group_disc(filt, states):
     L_all = point_interaction_matrix(pts[..., 0], pts[..., 1], zs)  # (n, m + M, 2, 6)
     L, L_o = L_all[:, :m], L_all[:, m:]
     x_o, y_o = C[..., 0], C[..., 1]
-    # disc radius and its rate row (ibvs_geometry.radius_interaction_row), per obstacle
-    R_n = R / Zo  # (n, M)
-    L_r = np.zeros((n, M, 6))
-    L_r[..., 2] = R / Zo**2
-    L_r[..., 3] = R * y_o / Zo
-    L_r[..., 4] = -R * x_o / Zo
+    mode = filt.mode
+    cone = filt.radius_model == "cone"
+    if cone:  # (capped obstacles: R_n = CONE_RADIUS_CAP, zero rows, rates and derivatives)
+        R_n, L_r, l0_cone, _, gradR, JLr = _cone_terms_batch(x_o, y_o, Zo, R, Vd, Rd, drift, mode == "prcbc_robust")
+    else:  # disc radius and its rate row (ibvs_geometry.radius_interaction_row), per obstacle
+        R_n = R / Zo  # (n, M)
+        L_r = np.zeros((n, M, 6))
+        L_r[..., 2] = R / _pow2(Zo)
+        L_r[..., 3] = R * y_o / Zo
+        L_r[..., 4] = -R * x_o / Zo
     Ds = F[:, None] - C[:, :, None]  # (n, M, m, 2)
     DL = L[:, None] - L_o[:, :, None]  # (n, M, m, 2, 6)
     h = (Ds * Ds).sum(-1) - (R_n * R_n)[..., None]  # (n, M, m)
-    R_n3 = R_n[..., None]
     if drift:
         a0 = -Vd  # (n, M, 2)
-        l0 = Rd  # (n, M)
+        l0 = l0_cone if cone else Rd  # (n, M)
         Dsa0 = (Ds @ a0[..., None])[..., 0]  # (n, M, m)
-    mode = filt.mode
+    else:
+        l0 = np.zeros((n, M))
 
     def cbc():
         G = 2.0 * (Ds[..., None, :] @ DL)[..., 0, :] - (2.0 * R_n)[..., None, None] * L_r[:, :, None, :]
@@ -249,7 +366,7 @@ def _group_disc(filt, states):
         b = -(2.0 / gamma) * ((Ds[..., None, :] @ DL)[..., 0, :] - (2.0 * R_n)[..., None, None] * L_r[:, :, None, :])
         if drift:
             b += (2.0 / gamma**2) * (a0[:, :, None, None, :] @ DL)[..., 0, :]
-        cc = (2.0 * R_n**2)[..., None] + 4.0 * e * e - (Ds * Ds).sum(-1)
+        cc = (2.0 * _pow2(R_n))[..., None] + 4.0 * e * e - (Ds * Ds).sum(-1)
         if drift:
             cc += ((a0 * a0).sum(-1) / gamma**2 + (4.0 / gamma) * R_n * l0)[..., None] - (2.0 / gamma) * Dsa0
         kind = _kernels.QUADRATIC
@@ -266,53 +383,9 @@ def _group_disc(filt, states):
             pp = pp + a0[:, :, None, :]
         pm = pp.reshape(n, P_, 1, 2)
     elif mode == "prcbc_robust":
-        qq, gg = cbc()
-        r1 = filt.robust_radius
-        dLdx, dLdy = interaction_matrix_gradients(pts[..., 0], pts[..., 1], zs)  # (n, m + M, 2, 6)
-        Mm = np.zeros((n, M, m, 5, 4, 6))
-        nn = np.zeros((n, M, m, 5, 4))
-        Mm[..., 2, :2, :] = dLdx[:, None, :m]
-        Mm[..., 2, 2:, :] = dLdy[:, None, :m]
-        Jo_x, Jo_y = dLdx[:, m:], dLdy[:, m:]  # (n, M, 2, 6)
-        Mm[..., 3, :2, :] = Jo_x[:, :, None]
-        Mm[..., 3, 2:, :] = Jo_y[:, :, None]
-        Mm[..., 4, 0, 3] = 1.0
-        Mm[..., 4, 1, 4] = 1.0
-        dsx, dsy = Ds[..., 0, None], Ds[..., 1, None]  # (n, M, m, 1)
-        K_i = np.empty((n, M, m, 2, 6))
-        K_i[..., 0, :] = dsx * dLdx[:, None, :m, 0] + dsy * dLdx[:, None, :m, 1]
-        K_i[..., 1, :] = dsx * dLdy[:, None, :m, 0] + dsy * dLdy[:, None, :m, 1]
-        K_o = np.empty((n, M, m, 2, 6))
-        K_o[..., 0, :] = Ds @ Jo_x
-        K_o[..., 1, :] = Ds @ Jo_y
-        DL2 = 2.0 * DL
-        Mm[..., 0, :2, :] = DL2 + 2.0 * K_i
-        gDs2 = 2.0 * gamma * Ds
-        if drift:
-            nn[..., 0, :2] = 2.0 * a0[:, :, None, :] + gDs2
-            no = -2.0 * a0[:, :, None, :] - gDs2
-        else:
-            nn[..., 0, :2] = 2.0 * np.zeros(2) + gDs2
-            no = -2.0 * np.zeros(2) - gDs2
-        Mo = -DL2 - 2.0 * K_o
-        # disc: grad R_n = 0 and J_r = [[0, 0, 0, 0, -R/Z_o, 0], [0, 0, 0, R/Z_o, 0, 0]]
-        Mo[..., 0, 4] -= (2.0 * R_n3) * (-R / Zo)[..., None]
-        Mo[..., 1, 3] -= (2.0 * R_n3) * (R / Zo)[..., None]
-        Mm[..., 1, :2, :] = Mo
-        nn[..., 1, :2] = no
-        ds_norm = np.sqrt((Ds * Ds).sum(-1))
-        aa = np.empty((n, M, m, 5))
-        r12 = r1 * r1
-        aa[..., 0] = r1
-        aa[..., 1] = r1
-        aa[..., 2] = 4.0 * r12
-        aa[..., 3] = 4.0 * r12
-        aa[..., 4] = np.sqrt(6.0) * (2.0 * r12 * ds_norm + 4.0 * r1**3)
         kind = _kernels.NORM_SUM
-        q, c = qq, -gg
-        Pm = Mm.reshape(n, P_, 5, 4, 6)
-        pm = nn.reshape(n, P_, 5, 4)
-        alpha = aa.reshape(n, P_, 5)
+        q, c, Pm, pm, alpha = _robust_batch(filt, cbc(), pts, zs, Ds, DL, R_n, R, Zo, l0, a0 if drift else None,
+                                            gradR if cone else None, JLr if cone else None, L_r)
     if filt.fov:
         Gf, gf = _fov_batch(F, L, B, gamma, filt.fov_shift)
         if G is None:
@@ -322,8 +395,67 @@ def _group_disc(filt, states):
     return G, g, kind, (A, q, c, Pm, pm, alpha)
 
 
+def _robust_batch(filt, cbc_rows, pts, zs, Ds, DL, R_n, R, Zo, l0, a0, gradR, JLr, L_r):
+    """``(q, c0, P, p, alpha)`` of the robust block for a group (``robust_coefficients``
+    with a leading batch axis; ``a0`` None without drift, ``gradR``/``JLr`` None for the
+    disc model)."""
+    gamma = filt.gamma
+    n, M, m = Ds.shape[:3]
+    P_ = M * m
+    drift = a0 is not None
+    cone = gradR is not None
+    R_n3 = R_n[..., None]
+    qq, gg = cbc_rows
+    r1 = filt.robust_radius
+    dLdx, dLdy = interaction_matrix_gradients(pts[..., 0], pts[..., 1], zs)  # (n, m + M, 2, 6)
+    Mm = np.zeros((n, M, m, 5, 4, 6))
+    nn = np.zeros((n, M, m, 5, 4))
+    Mm[..., 2, :2, :] = dLdx[:, None, :m]
+    Mm[..., 2, 2:, :] = dLdy[:, None, :m]
+    Jo_x, Jo_y = dLdx[:, m:], dLdy[:, m:]  # (n, M, 2, 6)
+    Mm[..., 3, :2, :] = Jo_x[:, :, None]
+    Mm[..., 3, 2:, :] = Jo_y[:, :, None]
+    Mm[..., 4, 0, 3] = 1.0
+    Mm[..., 4, 1, 4] = 1.0
+    dsx, dsy = Ds[..., 0, None], Ds[..., 1, None]  # (n, M, m, 1)
+    K_i = np.empty((n, M, m, 2, 6))
+    K_i[..., 0, :] = dsx * dLdx[:, None, :m, 0] + dsy * dLdx[:, None, :m, 1]
+    K_i[..., 1, :] = dsx * dLdy[:, None, :m, 0] + dsy * dLdy[:, None, :m, 1]
+    K_o = np.empty((n, M, m, 2, 6))
+    K_o[..., 0, :] = Ds @ Jo_x
+    K_o[..., 1, :] = Ds @ Jo_y
+    DL2 = 2.0 * DL
+    Mm[..., 0, :2, :] = DL2 + 2.0 * K_i
+    gDs2 = 2.0 * gamma * Ds
+    if drift:
+        nn[..., 0, :2] = 2.0 * a0[:, :, None, :] + gDs2
+        no = -2.0 * a0[:, :, None, :] - gDs2
+    else:
+        nn[..., 0, :2] = 2.0 * np.zeros(2) + gDs2
+        no = -2.0 * np.zeros(2) - gDs2
+    Mo = -DL2 - 2.0 * K_o
+    if cone:  # -2 R_n J_r - 2 grad R_n L_r^T, and -2 (l0 + gamma R_n) grad R_n in the offset
+        Mo = (Mo - (2.0 * R_n)[..., None, None, None] * JLr[:, :, None]
+              - (2.0 * (gradR[..., :, None] * L_r[..., None, :]))[:, :, None])
+        no = no - (2.0 * (l0 + gamma * R_n))[..., None, None] * gradR[:, :, None, :]
+    else:  # disc: grad R_n = 0 and J_r = [[0, 0, 0, 0, -R/Z_o, 0], [0, 0, 0, R/Z_o, 0, 0]]
+        Mo[..., 0, 4] -= (2.0 * R_n3) * (-R / Zo)[..., None]
+        Mo[..., 1, 3] -= (2.0 * R_n3) * (R / Zo)[..., None]
+    Mm[..., 1, :2, :] = Mo
+    nn[..., 1, :2] = no
+    ds_norm = np.sqrt((Ds * Ds).sum(-1))
+    aa = np.empty((n, M, m, 5))
+    r12 = r1 * r1
+    aa[..., 0] = r1
+    aa[..., 1] = r1
+    aa[..., 2] = 4.0 * r12
+    aa[..., 3] = 4.0 * r12
+    aa[..., 4] = np.sqrt(6.0) * (2.0 * r12 * ds_norm + 4.0 * r1**3)
+    return qq, -gg, Mm.reshape(n, P_, 5, 4, 6), nn.reshape(n, P_, 5, 4), aa.reshape(n, P_, 5)
+
+
 def _single_data(filt, problem):
-    """``(G, g, kernel record)`` of one problem by the single path (cone model, FoV-only
+    """``(G, g, kernel record)`` of one problem by the single path (small batches, FoV-only
     problems); raises :class:`InputError` where the single path does."""
     if type(problem) is FovOnly:
         from safety.barriers import fov_rows_of_features
@@ -480,10 +612,7 @@ def _classify(filt, problems):
             raise InputError(f"states[{j}]: obstacle_drift=True but the ImageState carries no obstacle drift")
         if filt.fov and st.image_bounds is None:
             raise InputError(f"states[{j}]: fov=True but the ImageState carries no image_bounds")
-        if filt.radius_model == "disc":
-            groups.setdefault((st.num_features, st.num_obstacles), []).append(j)
-        else:
-            singles.append(j)
+        groups.setdefault((st.num_features, st.num_obstacles), []).append(j)
     return passthrough, groups, singles
 
 
@@ -494,7 +623,7 @@ def _gather(filt, problems, groups, singles, bad):
     data = _Ragged()
     with np.errstate(all="ignore"):  # overflow becomes inf/NaN data: flagged per problem by the kernel
         for idx in groups.values():
-            G, g, kind, blk = _group_disc(filt, [problems[j] for j in idx])
+            G, g, kind, blk = _group_data(filt, [problems[j] for j in idx])
             data.add_group(G, g, kind, blk, len(idx))
             order.extend(idx)
     for j in singles:

@@ -88,6 +88,33 @@ def test_batch_equals_single_project_for_every_mode_and_setting(mode, radius_mod
     assert n_intervened > n_infeasible
 
 
+def test_cone_radius_at_and_beyond_its_cap():
+    """Obstacles whose cone radius is capped (camera inside the sphere, cone past the
+    horizon) or near the cap, where a central-difference point lies beyond it (drift and
+    robust gradients): the batched cone code must flag and cap exactly where the single
+    path does."""
+    from safety.barriers import barrier_terms
+
+    rng = np.random.default_rng(11)
+    states = []
+    for _ in range(40):
+        st = random_state(rng)
+        x_o = rng.uniform(-3.0, 3.0)
+        Z_o = float(st.obstacle_depth)
+        R = Z_o * rng.uniform(0.05, 1.3)  # up to inside the sphere (R > ||C|| when x_o ~ 0)
+        states.append(dataclasses.replace(st, obstacle_center=np.array([x_o, rng.uniform(-0.5, 0.5)]),
+                                          obstacle_radius=R))
+    states = [_with_drift(st, rng) for st in states]
+    capped = [bool(barrier_terms(st, "cone", True).radius_capped) for st in states]
+    assert 5 <= sum(capped) <= 35  # both kinds in the batch
+    refs = rng.uniform(-1.2, 1.2, (len(states), 6)) * VMAX
+    for mode in MODES:
+        for drift in (False, True):
+            filt = SafetyFilter(mode, 0.9, 2.0, DEFAULT_NOISE_STD, VMAX, fov=True, radius_model="cone",
+                                obstacle_drift=drift)
+            _assert_same(filt, states, refs, filt.project_batch(states, refs))
+
+
 def test_batch_of_many_random_states_paper_settings():
     """150 single-obstacle states per mode at the paper-exact settings (the benchmark's)."""
     rng = np.random.default_rng(7)
