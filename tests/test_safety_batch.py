@@ -115,6 +115,71 @@ def test_cone_radius_at_and_beyond_its_cap():
             _assert_same(filt, states, refs, filt.project_batch(states, refs))
 
 
+def _near_cap_state(rng):
+    """A state whose cone radius is just below CONE_RADIUS_CAP (by < 1e-9 relative), found
+    by bisection on x_o with ibvs_geometry's scalar radius: not capped itself, but a
+    central-difference point (step 1e-6) of the drift rate or of the robust gradients lies
+    beyond the cap, so the single path caps it there."""
+    from ibvs_geometry import CONE_RADIUS_CAP, sphere_image_radius
+
+    st = random_state(rng)
+    Z_o, y_o = float(st.obstacle_depth), float(rng.uniform(-0.2, 0.2))
+    R = Z_o * rng.uniform(0.1, 0.4)
+    lo, hi = 0.0, 1e3  # R_c(lo) < cap <= R_c(hi) (R_c grows like x_o R / (Z_o - R), inf past the horizon)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if sphere_image_radius(mid, y_o, Z_o, R, "cone") < CONE_RADIUS_CAP:
+            lo = mid
+        else:
+            hi = mid
+    return dataclasses.replace(st, obstacle_center=np.array([lo, y_o]), obstacle_radius=R)
+
+
+def test_batched_certificate_data_equal_the_single_path():
+    """The batched data themselves (before any solve), against SafetyFilter.constraints on
+    each state: the cone model's central differences amplify a last-bit difference of
+    the radius terms by 1/step = 1e6, so this catches arithmetic that differs in the last
+    bit (e.g. numpy's a ** 2 for the single path's C pow)."""
+    from safety.batch import _group_data
+
+    rng = np.random.default_rng(12)
+    states = [random_state(rng) for _ in range(150)] + [_near_cap_state(rng) for _ in range(10)]
+    states = [_with_drift(st, rng) for st in states]
+    names = ("A", "q", "c", "P", "p", "alpha")
+    for mode in MODES:
+        for rm in ("disc", "cone"):
+            filt = SafetyFilter(mode, 0.9, 2.0, DEFAULT_NOISE_STD, VMAX, fov=True, radius_model=rm, obstacle_drift=True)
+            G, g, kind, blk = _group_data(filt, states)
+            for j, st in enumerate(states):
+                Gs, gs, block = filt.constraints(st)
+                np.testing.assert_allclose(G[j], Gs, rtol=1e-13, atol=1e-13)
+                np.testing.assert_allclose(g[j], gs, rtol=1e-13, atol=1e-13)
+                if block is None:
+                    continue
+                rec = block.kernel
+                assert rec.kind == kind
+                for name, arr in zip(names, blk, strict=True):
+                    if arr is None:
+                        continue
+                    ref = np.asarray(getattr(rec, name)).reshape(arr[j].shape)
+                    np.testing.assert_allclose(arr[j], ref, rtol=1e-13, atol=1e-13, err_msg=f"{mode} {rm} {name} {j}")
+
+
+def test_near_cap_states_flag_like_the_single_path():
+    from safety.barriers import barrier_terms
+
+    rng = np.random.default_rng(13)
+    states = [_with_drift(_near_cap_state(rng), rng) for _ in range(12)]
+    # the test's premise: not capped at the state, capped through a difference point
+    assert not any(barrier_terms(st, "cone", False).radius_capped for st in states)
+    assert all(barrier_terms(st, "cone", True).radius_capped for st in states)
+    refs = rng.uniform(-1.2, 1.2, (len(states), 6)) * VMAX
+    for mode in MODES:
+        for drift in (False, True):
+            filt = SafetyFilter(mode, 0.9, 2.0, DEFAULT_NOISE_STD, VMAX, radius_model="cone", obstacle_drift=drift)
+            _assert_same(filt, states, refs, filt.project_batch(states, refs))
+
+
 def test_batch_of_many_random_states_paper_settings():
     """150 single-obstacle states per mode at the paper-exact settings (the benchmark's)."""
     rng = np.random.default_rng(7)
