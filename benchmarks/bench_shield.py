@@ -90,7 +90,10 @@ Batched shield (``--only-batch``, written to ``--batch-out``, default
     defaults; the cone model builds each state's data with the single path). The numba
     thread count (``numba.get_num_threads()``; set it with ``NUMBA_NUM_THREADS``) and the
     machine's load average are recorded; the first, compiling call is made before timing.
-    ``max_abs_twist_difference`` checks the batch against the single answers.
+    ``max_abs_twist_difference`` and ``flags_equal`` check the batch against the single
+    answers; ``kernel_floor_us_per_problem`` is the solver kernel's own time on each
+    problem's prebuilt data (the floor of the batch's time times the thread count) and
+    ``kernel_share_on_infeasible`` the part of it spent on the infeasible problems.
 """
 
 from __future__ import annotations
@@ -494,12 +497,33 @@ def _bench_batch(args) -> dict:
                 rec["sizes"][str(N)] = {"batch_us_per_problem": _us(b), "loop_us_per_problem": _us(lp),
                                         "speedup": lp / b, "batch_rounds_us": [_us(x) for x in tb],
                                         "loop_rounds_us": [_us(x) for x in tl]}
+            rec.update(_kernel_floor(filt, states, refs, full, args.batch_repeats))
             sec["modes"][mode] = rec
             print(f"{setting} {mode}: " + ", ".join(f"N={n} x{c['speedup']:.1f}" for n, c in rec["sizes"].items()),
                   flush=True)
         out["settings"][setting] = sec
     out["load_average_after"] = list(os.getloadavg())
     return out
+
+
+def _kernel_floor(filt, states, refs, full, repeats) -> dict:
+    """The solver's own time: the single kernel on each problem's prebuilt data (no Python
+    around it), per problem, median over rounds; and the share of it spent on the
+    infeasible problems. The batch cannot go below this divided by the thread count."""
+    from safety.solver import project_raw
+
+    data = [filt.constraints(st) for st in states]
+    rounds, shares = [], []
+    for _ in range(repeats):
+        times = np.empty(len(states))
+        for j, ((G, g, block), v) in enumerate(zip(data, refs, strict=True)):
+            t = time.perf_counter()
+            project_raw(v, filt._lb, filt._ub, G, g, block, filt.tol)
+            times[j] = time.perf_counter() - t
+        rounds.append(times.mean())
+        shares.append(times[~full.feasible].sum() / times.sum())
+    return {"kernel_floor_us_per_problem": _us(np.median(rounds)),
+            "kernel_share_on_infeasible": float(np.median(shares))}
 
 
 def _print_batch(res: dict) -> None:
@@ -510,7 +534,9 @@ def _print_batch(res: dict) -> None:
         for mode, rec in sec["modes"].items():
             cells = "  ".join(f"N={n}: {c['batch_us_per_problem']:.1f} vs {c['loop_us_per_problem']:.1f} us "
                               f"(x{c['speedup']:.1f})" for n, c in rec["sizes"].items())
-            print(f"{mode:13s} {cells}  [max diff {rec['max_abs_twist_difference']:.1e}]")
+            print(f"{mode:13s} {cells}  [kernel floor {rec['kernel_floor_us_per_problem']:.1f} us, "
+                  f"{100 * rec['kernel_share_on_infeasible']:.0f}% on infeasible; "
+                  f"max diff {rec['max_abs_twist_difference']:.1e}]")
 
 
 def main(argv=None) -> dict:
