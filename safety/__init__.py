@@ -9,7 +9,10 @@ Layers (docs/DESIGN.md §6), each in its own module:
   numba in :mod:`safety._kernels`);
 * :mod:`safety.filter` -- :class:`SafetyFilter`, :class:`FilterResult`, :data:`FILTER_MODES`;
 * :mod:`safety.wrapper` -- :class:`PrCBCSafetyWrapper`, the Gymnasium adapter (imported
-  lazily, so the filter can guard a real robot without Gymnasium).
+  lazily, so the filter can guard a real robot without Gymnasium);
+* :mod:`safety.batch` -- :meth:`SafetyFilter.project_batch`, N projections in one compiled
+  call; :mod:`safety.vector` -- :class:`PrCBCVectorWrapper`, its Gymnasium ``VectorEnv``
+  adapter (lazy); :mod:`safety.sb3` -- a vector env as a stable-baselines3 ``VecEnv``.
 
 The image geometry (:func:`point_interaction_matrix` and friends) lives in
 :mod:`ibvs_geometry`, shared with the environment, and is re-exported here.
@@ -37,6 +40,7 @@ __all__ = [
     "ImageState",
     "InputError",
     "PrCBCSafetyWrapper",
+    "PrCBCVectorWrapper",
     "SafetyFilter",
     "ShieldError",
     "barrier_values",
@@ -57,4 +61,8 @@ def __getattr__(name):
         from safety.wrapper import PrCBCSafetyWrapper
 
         return PrCBCSafetyWrapper
+    if name == "PrCBCVectorWrapper":
+        from safety.vector import PrCBCVectorWrapper
+
+        return PrCBCVectorWrapper
     raise AttributeError(f"module 'safety' has no attribute {name!r}")

@@ -116,6 +116,9 @@ def test_vector_wrapper_mode_none_passes_actions():
 
 
 def test_vector_wrapper_rejects_bad_actions_and_configs():
+    import safety
+
+    assert safety.PrCBCVectorWrapper is PrCBCVectorWrapper
     venv = PrCBCVectorWrapper(SyncVectorEnv([lambda: gym.make("OcclusionIBVS-v0", max_steps=5)] * 2))
     with pytest.raises(gym.error.ResetNeeded):
         venv.step(np.zeros((2, 6)))
