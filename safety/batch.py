@@ -10,9 +10,10 @@ as the rows of one :class:`BatchResult`. Two stages:
    group at once, in numpy, by the formulas of :mod:`safety.barriers` and
    :mod:`ibvs_geometry.sphere` with a leading batch axis (:func:`_group_data`: every mode,
    FoV rows, drift, both radius models with the cone model's cap and central differences).
-   Every operation is the single path's, in its order, so the data agree to the last bit
-   (``x ** 2`` of a Python float is C ``pow``, which numpy's ``a ** 2`` is not:
-   :func:`_pow2`); the tests compare the answers to 1e-12.
+   Every operation is the single path's, in its order (``x ** 2`` of a Python float is C
+   ``pow``, which numpy's ``a ** 2`` is not: :func:`_pow2`), so the data agree to rounding
+   (tested to 1e-13; on the benchmark's problems the twists come out bit-identical); the
+   tests compare the answers to 1e-12.
 2. **One kernel.** :func:`safety._batch_kernels.project_many` runs the single
    projection's compiled kernel on every problem in a ``numba.prange`` loop (parallel over
    problems, ``NUMBA_NUM_THREADS`` threads; the answers do not depend on the thread count).
