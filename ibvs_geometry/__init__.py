@@ -18,6 +18,11 @@ from ibvs_geometry.camera import (
     pixels_to_normalized,
     project_points,
 )
+from ibvs_geometry.capsule import (
+    capsule_sphere_distance,
+    capsule_sphere_distance_rate,
+    segment_point_closest,
+)
 from ibvs_geometry.interaction import (
     depth_rate,
     interaction_matrix_gradients,
@@ -39,6 +44,8 @@ from ibvs_geometry.sphere import (
 __all__ = [
     "CONE_RADIUS_CAP",
     "SPHERE_RADIUS_MODELS",
+    "capsule_sphere_distance",
+    "capsule_sphere_distance_rate",
     "cone_radius_interaction_row",
     "depth_rate",
     "interaction_matrix_gradients",
@@ -50,6 +57,7 @@ __all__ = [
     "point_velocity_camera",
     "project_points",
     "radius_interaction_row",
+    "segment_point_closest",
     "segment_sphere_occluded",
     "sphere_image_radius",
     "sphere_radius_terms",
