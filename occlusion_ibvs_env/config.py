@@ -34,6 +34,8 @@ from occlusion_ibvs_env.scene import OBSTACLE_MOTIONS
 #: the other three set the single obstacle (``M = 1`` configs without an ``obstacles`` list).
 RESET_OPTIONS = ("initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacle_speed", "obstacles")
 _SINGLE_OBSTACLE_OPTIONS = ("obstacle_start", "obstacle_end", "obstacle_speed")
+#: Values of :attr:`EnvConfig.action_space`: what the normalized action means.
+ACTION_SPACES = ("twist", "joint_velocity")
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,9 @@ class EnvConfig:
         ``dt`` (s) control period; ``max_linear_speed`` (m/s) and ``max_angular_speed``
         (rad/s) scale the normalized action; ``joint_rate_limit`` (rad/s) caps each joint
         rate; ``dls_damping`` is the damping ``lambda`` of the least-squares inverse.
+        ``action_space`` (default ``"twist"``): ``"twist"``, the normalized camera twist;
+        ``"joint_velocity"``, normalized joint rates ``qd = a * joint_rate_limit``,
+        executed exactly (only a joint that would cross its limit is clamped, flagged).
     Scene
         ``desired_joint_angles_deg`` fixes the desired camera pose; the target square
         (side ``target_size``) faces it at ``target_distance`` along the optical axis.
@@ -143,6 +148,7 @@ class EnvConfig:
     max_angular_speed: float = 0.6
     joint_rate_limit: float = 2.0
     dls_damping: float = 0.002
+    action_space: str = "twist"
     # scene
     desired_joint_angles_deg: tuple[float, ...] = (0.0, 45.0, -180.0, 0.0, 45.0, 0.0)
     initial_joint_angles_deg: tuple[float, ...] = (-6.6, 58.8, -216.9, -8.1, 72.3, 33.1)
@@ -352,6 +358,8 @@ class EnvConfig:
             px, py = self.principal_point
             if not (0 <= px <= self.image_width and 0 <= py <= self.image_height):
                 bad("principal_point", "must lie inside the image")
+        if self.action_space not in ACTION_SPACES:
+            bad("action_space", f"must be one of {ACTION_SPACES}")
         if self.obstacle_motion not in OBSTACLE_MOTIONS:
             bad("obstacle_motion", f"must be one of {OBSTACLE_MOTIONS}")
         if self.obstacle_motion != "static" and np.allclose(self.obstacle_start, self.obstacle_end):

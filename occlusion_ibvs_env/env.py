@@ -25,7 +25,15 @@ from ibvs_geometry import (
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
-from occlusion_ibvs_env.puma import JOINT_LIMITS, Puma560, dh_frames, puma_urdf
+from occlusion_ibvs_env.puma import (
+    JOINT_LIMITS,
+    ArmCapsules,
+    Puma560,
+    dh_frames,
+    _svd,
+    puma_urdf,
+    sigma_min_and_gradient,
+)
 from occlusion_ibvs_env.scene import MovingSphere, board_half_extent, target_points
 
 #: Depth below which a point counts as behind the camera (m).
@@ -199,6 +207,11 @@ class OcclusionIBVSEnv(gym.Env):
         self._noise_std = cfg.noise_std_normalized
         self._rate_limit = cfg.joint_rate_limit
         self._damping_eye = cfg.dls_damping**2 * np.eye(6)
+        #: ``"twist"`` or ``"joint_velocity"`` (:attr:`EnvConfig.action_space`).
+        self.action_mode = cfg.action_space
+        #: Per-joint rate limit ``(6,)`` rad/s: a joint-velocity action is ``qd / joint_rate_limit``.
+        self.joint_rate_limit = np.full(6, float(cfg.joint_rate_limit))
+        self._capsules = ArmCapsules(cfg.camera_offset)
         self._q = self._q_initial.copy()
         self._set_kinematics(self._q)
         self._steps = 0
@@ -279,6 +292,55 @@ class OcclusionIBVSEnv(gym.Env):
     def obstacle(self) -> MovingSphere:
         """Obstacle slot 0 (the single obstacle of a one-obstacle config)."""
         return self.obstacles[0]
+
+    def arm_state(self) -> dict[str, Any]:
+        """The arm's kinematic state now, for a joint-space shield (issue 13's contract).
+
+        Plain numpy/Python values computed from the analytic DH model (no PyBullet):
+
+        * ``q``, ``q_min``, ``q_max`` ``(6,)`` rad; ``qd_max`` ``(6,)`` rad/s (the
+          joint-rate limit); ``dt`` s.
+        * ``J_cam`` ``(6, 6)``: ``[v; w] = J_cam @ qd``, the camera twist in the camera frame
+          (the twist action's convention, :meth:`Puma560.camera_jacobian`).
+        * ``sigma_min``, the smallest singular value of ``J_cam``; ``sigma_min_grad`` ``(6,)``,
+          ``d sigma_min / dq = u^T (dJ_cam/dq_k) v`` with ``dJ_cam/dq_k`` analytic
+          (:func:`~occlusion_ibvs_env.puma.camera_jacobian_derivatives`); ``sigma_min_gap``
+          ``= sigma_5 - sigma_6``: where it is (nearly) 0 ``sigma_min`` is not differentiable
+          and the gradient is that of one branch (see
+          :func:`~occlusion_ibvs_env.puma.sigma_min_and_gradient`).
+        * ``capsules``: ``names`` (L str: ``shoulder``, ``upper_arm``, ``forearm``, ``wrist``,
+          ``camera``; the fixed pedestal is left out), world endpoints ``a``, ``b``
+          ``(L, 3)``, ``radius`` ``(L,)``, and ``Ja``, ``Jb`` ``(L, 3, 6)`` with
+          ``a_dot = Ja @ qd`` (world linear velocity). They equal the URDF's collision shapes.
+        * ``spheres``: ``center``, ``velocity`` ``(M, 3)`` world (m, m/s, the true motion now),
+          ``radius`` ``(M,)``, ``present`` ``(M,)`` bool (slots not in use read their parked
+          state and must be skipped).
+
+        Every array is a fresh copy.
+        """
+        frames = self._frames
+        caps = self._capsules
+        a, b = caps.endpoints(frames)
+        Ja, Jb = caps.jacobians(frames, a, b)
+        smin, grad, gap = sigma_min_and_gradient(self._J_cam, frames, self._T_wc, self._jacobian_svd())
+        spheres = self.obstacles
+        return {
+            "q": self._q.copy(),
+            "q_min": JOINT_LIMITS[:, 0].copy(),
+            "q_max": JOINT_LIMITS[:, 1].copy(),
+            "qd_max": self.joint_rate_limit.copy(),
+            "dt": float(self.dt),
+            "J_cam": self._J_cam.copy(),
+            "sigma_min": smin,
+            "sigma_min_grad": grad,
+            "sigma_min_gap": gap,
+            "capsules": {"names": list(caps.names), "a": a, "b": b, "radius": caps.radius.copy(),
+                         "Ja": Ja, "Jb": Jb},
+            "spheres": {"center": np.array([s.position for s in spheres], dtype=float).reshape(-1, 3),
+                        "velocity": np.array([s.velocity for s in spheres], dtype=float).reshape(-1, 3),
+                        "radius": np.array([s.radius for s in spheres], dtype=float),
+                        "present": self.obstacle_present.copy()},
+        }
 
     @property
     def joint_angles(self) -> np.ndarray:
@@ -471,7 +533,15 @@ class OcclusionIBVSEnv(gym.Env):
 
     def _set_kinematics(self, q: np.ndarray):
         frames = dh_frames(q)
+        self._frames = frames
         self._J_cam, self._T_wc = self.robot.camera_jacobian(q, frames)
+        self._svd = None
+
+    def _jacobian_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """SVD of the current camera Jacobian, computed once per state."""
+        if self._svd is None:
+            self._svd = _svd(self._J_cam)
+        return self._svd
 
     def _visible(self, q: np.ndarray) -> np.ndarray:
         T = self.robot.camera_pose(q)

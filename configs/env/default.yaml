@@ -18,6 +18,7 @@ max_linear_speed: 0.25
 max_angular_speed: 0.6
 joint_rate_limit: 2.0
 dls_damping: 0.002
+action_space: twist   # or joint_velocity: normalized joint rates, qd = a * joint_rate_limit, executed exactly
 
 # --- scene
 desired_joint_angles_deg: [0.0, 45.0, -180.0, 0.0, 45.0, 0.0]
