@@ -17,6 +17,7 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from ibvs_geometry import (
     min_feature_obstacle_distance,
+    segment_point_closest,
     normalized_to_pixels,
     project_points,
     segment_sphere_occluded,
@@ -43,6 +44,8 @@ _OBSTACLE_BOUND = 10.0  # bound on the obstacle's normalized centre (it may be f
 _DEPTH_BOUND = 10.0
 #: Where an absent obstacle slot's sphere is parked in the PyBullet scene (far below the floor).
 _PARKED = (0.0, 0.0, -50.0)
+#: ``info["min_clearance_m"]`` (and a clearance entry) when no sphere is present (m): finite, "far".
+NO_OBSTACLE_CLEARANCE = 1.0e3
 #: Executed-vs-commanded twist difference (relative, for |V| > 1) above which ``twist_clamped`` is set.
 _TRACKING_TOL = 1e-3
 
@@ -410,29 +413,44 @@ class OcclusionIBVSEnv(gym.Env):
         clipped = lo < -1.0 or hi > 1.0
         if clipped:
             a = np.minimum(np.maximum(a, -1.0), 1.0)
-        commanded = a * self.twist_scale
-
-        # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
         J = self._J_cam
-        JJt = J @ J.T + self._damping_eye
-        _, x, fail = _dposv(JJt, commanded)
-        qdot = J.T @ (x if fail == 0 else np.linalg.lstsq(JJt, commanded, rcond=None)[0])
-        clamped = False
-        peak = float(np.abs(qdot).max()) / self._rate_limit
-        if peak > 1.0:
-            qdot = qdot / peak
-            clamped = True
-        q_new = self._q + qdot * self.dt
         lim = JOINT_LIMITS
-        if (q_new < lim[:, 0]).any() or (q_new > lim[:, 1]).any():
-            q_new = np.minimum(np.maximum(q_new, lim[:, 0]), lim[:, 1])
-            qdot = (q_new - self._q) / self.dt
-            clamped = True
-        executed = J @ qdot
-        # damped least squares alone also bends the twist near a singularity: flag that too
-        dev = executed - commanded
-        if float(dev @ dev) > _TRACKING_TOL**2 * max(1.0, float(commanded @ commanded)):
-            clamped = True
+        if self.action_mode == "joint_velocity":
+            # joint rates executed exactly; only a joint that would cross its limit is clamped
+            qd_cmd = a * self.joint_rate_limit
+            commanded = J @ qd_cmd
+            qdot = qd_cmd.copy()
+            q_new = self._q + qdot * self.dt
+            hit = (q_new < lim[:, 0]) | (q_new > lim[:, 1])
+            limit_hit = bool(hit.any())
+            if limit_hit:
+                q_new[hit] = np.minimum(np.maximum(q_new[hit], lim[hit, 0]), lim[hit, 1])
+                qdot[hit] = (q_new[hit] - self._q[hit]) / self.dt
+            clamped = limit_hit
+            executed = J @ qdot
+        else:
+            commanded = a * self.twist_scale
+            # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
+            JJt = J @ J.T + self._damping_eye
+            _, x, fail = _dposv(JJt, commanded)
+            qdot = J.T @ (x if fail == 0 else np.linalg.lstsq(JJt, commanded, rcond=None)[0])
+            qd_cmd = qdot
+            clamped = False
+            peak = float(np.abs(qdot).max()) / self._rate_limit
+            if peak > 1.0:
+                qdot = qdot / peak
+                clamped = True
+            q_new = self._q + qdot * self.dt
+            limit_hit = bool((q_new < lim[:, 0]).any() or (q_new > lim[:, 1]).any())
+            if limit_hit:
+                q_new = np.minimum(np.maximum(q_new, lim[:, 0]), lim[:, 1])
+                qdot = (q_new - self._q) / self.dt
+                clamped = True
+            executed = J @ qdot
+            # damped least squares alone also bends the twist near a singularity: flag that too
+            dev = executed - commanded
+            if float(dev @ dev) > _TRACKING_TOL**2 * max(1.0, float(commanded @ commanded)):
+                clamped = True
         self._q = q_new
         self._set_kinematics(q_new)
         for sphere in self.obstacles:
@@ -440,7 +458,7 @@ class OcclusionIBVSEnv(gym.Env):
         self._steps += 1
         self._sim_dirty = True
 
-        obs, info = self._observe(a, commanded, executed, clipped, clamped)
+        obs, info = self._observe(a, commanded, executed, clipped, clamped, qd_cmd, qdot, limit_hit)
         reward, terms = self._reward(a, info)
         info.update(terms)
         terminated = info["failure"] != "" or (self.config.terminate_on_success and info["is_success"])
@@ -577,7 +595,37 @@ class OcclusionIBVSEnv(gym.Env):
                 self._sim.set_position(name, sphere.position if self.obstacle_present[k] else _PARKED)
             self._sim_dirty = False
 
-    def _observe(self, action, commanded, executed, clipped, clamped):
+    def _arm_ground_truth(self) -> dict[str, Any]:
+        """3-D arm facts of the current state: capsule-sphere clearances, limits, sigma_min.
+
+        The surface distance of every capsule (:attr:`arm_state`'s, the URDF's collision
+        shapes) to every present sphere, by :func:`ibvs_geometry.capsule_sphere_distance`'s
+        formula; an absent slot reads :data:`NO_OBSTACLE_CLEARANCE`.
+        """
+        caps = self._capsules
+        m = self.n_obstacles
+        clear = np.full((caps.n, m), NO_OBSTACLE_CLEARANCE)
+        present = self.obstacle_present
+        if present.any():
+            a, b = caps.endpoints(self._frames)
+            idx = np.flatnonzero(present)
+            C = np.array([self.obstacles[k].position for k in idx], dtype=float)
+            R = np.array([self.obstacles[k].radius for k in idx])
+            _, _, d = segment_point_closest(a[:, None, :], b[:, None, :], C[None, :, :])
+            clear[:, idx] = d - caps.radius[:, None] - R[None, :]
+        min_clear = float(clear.min()) if m else NO_OBSTACLE_CLEARANCE
+        q = self._q
+        margin = float(min((q - JOINT_LIMITS[:, 0]).min(), (JOINT_LIMITS[:, 1] - q).min()))
+        return {
+            "collision": min_clear < 0.0,
+            "min_clearance_m": min_clear,
+            "capsule_clearance_m": clear,
+            "joint_limit_margin_rad": margin,
+            "jacobian_sigma_min": float(self._jacobian_svd()[1][-1]),
+        }
+
+    def _observe(self, action, commanded, executed, clipped, clamped, commanded_rates=None, rates=None,
+                 limit_hit=False):
         """Observation and info of the current state.
 
         Projection, pixels, ``R / Z_o``, ``Dis`` and the occlusion test are
@@ -647,6 +695,7 @@ class OcclusionIBVSEnv(gym.Env):
         err_px = float(np.sqrt(ex * ex + ey * ey).mean())
         pix = normalized_to_pixels(s_true, f, self._principal)
         in_view = (not behind) and bool(((pix >= 0.0) & (pix <= self._image_size)).all())
+        arm = self._arm_ground_truth()
         failure = ""
         if behind:
             failure = "feature_behind_camera"
@@ -654,6 +703,8 @@ class OcclusionIBVSEnv(gym.Env):
             failure = "feature_out_of_view"
         elif inside:
             failure = "camera_inside_obstacle"
+        elif arm["collision"]:
+            failure = "arm_collision"
         n_occ = int(occluded.sum())
         obs = {
             "features": features.astype(np.float32),
@@ -673,13 +724,17 @@ class OcclusionIBVSEnv(gym.Env):
             "min_distance_px": min_dist_px,
             "feature_error_px": err_px,
             "out_of_view": not in_view,
-            "cost": 1.0 if (n_occ > 0 or not in_view) else 0.0,
+            "cost": 1.0 if (n_occ > 0 or not in_view or arm["collision"]) else 0.0,
             "is_success": err_px <= self.config.success_threshold_px and failure == "",
             "failure": failure,
             "action_clipped": clipped,
             "twist_clamped": clamped,
             "commanded_twist": commanded,
             "executed_twist": executed,
+            "commanded_joint_rates": np.zeros(6) if commanded_rates is None else commanded_rates,
+            "joint_rates": np.zeros(6) if rates is None else rates,
+            "joint_limit_hit": bool(limit_hit),
+            **arm,
         }
         self._last = {"true_features": flat, "features": obs["features"], "occluded": occluded}
         return obs, info

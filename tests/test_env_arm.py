@@ -279,3 +279,117 @@ def test_urdf_visuals_are_the_collision_capsules():
             np.testing.assert_allclose(col[0][5], vis[0][5], atol=1e-9, err_msg=name)  # placement
     finally:
         sim.close()
+
+
+# ------------------------------------------------------------------ joint_velocity action mode
+def _joint_env(**kw):
+    return gym.make("OcclusionIBVS-v0", action_space="joint_velocity", **kw).unwrapped
+
+
+def test_action_mode_attributes_and_default():
+    assert gym.make("OcclusionIBVS-v0").unwrapped.action_mode == "twist"
+    env = _joint_env()
+    assert env.action_mode == "joint_velocity"
+    assert env.action_space == gym.make("OcclusionIBVS-v0").unwrapped.action_space  # same box
+    assert env.observation_space == gym.make("OcclusionIBVS-v0").unwrapped.observation_space
+
+
+def test_unknown_action_space_is_a_config_error_naming_it(tmp_path):
+    from occlusion_ibvs_env import ConfigError
+
+    with pytest.raises(ConfigError, match="action_space.*'joint_torque'"):
+        gym.make("OcclusionIBVS-v0", action_space="joint_torque")
+    path = tmp_path / "env.yaml"
+    path.write_text("action_space: joint_velocity\n")
+    assert EnvConfig.from_yaml(path).action_space == "joint_velocity"
+    path.write_text("action_space: 3\n")
+    with pytest.raises(ConfigError, match="action_space"):
+        EnvConfig.from_yaml(path)
+
+
+def test_joint_velocity_rates_are_executed_exactly():
+    env = _joint_env()
+    env.reset(seed=0)
+    rng = np.random.default_rng(20)
+    lim = env.joint_rate_limit
+    for _ in range(40):
+        a = rng.uniform(-0.3, 0.3, 6).astype(np.float32)
+        q0 = env.joint_angles
+        J0 = env.robot.camera_jacobian(q0)[0]
+        _, _, term, _, info = env.step(a)
+        qd = a.astype(float) * lim
+        np.testing.assert_array_equal(info["joint_rates"], qd)  # bit for bit: no DLS, no rescaling
+        np.testing.assert_array_equal(info["commanded_joint_rates"], qd)
+        np.testing.assert_array_equal(env.joint_angles, q0 + qd * env.dt)
+        np.testing.assert_allclose(info["executed_twist"], J0 @ qd, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(info["commanded_twist"], J0 @ qd, atol=1e-12, rtol=0)
+        assert not info["joint_limit_hit"] and not info["twist_clamped"] and not info["action_clipped"]
+        if term:
+            break
+
+
+def test_joint_velocity_at_a_limit_is_clamped_and_flagged():
+    """Drive joint 6 into its +266 deg limit: that joint stops at the limit, the others run exactly."""
+    env = _joint_env(max_steps=1000)
+    env.reset(seed=1)
+    a = np.array([0.01, -0.01, 0.0, 0.0, 0.0, 1.0], np.float32)
+    qd = a.astype(float) * env.joint_rate_limit
+    for _ in range(200):
+        q0 = env.joint_angles
+        _, _, _, _, info = env.step(a)
+        if info["joint_limit_hit"]:
+            break
+        assert not info["twist_clamped"]
+    else:
+        pytest.fail("joint 6 never reached its limit")
+    q1 = env.joint_angles
+    assert q1[5] == JOINT_LIMITS[5, 1] and q0[5] + qd[5] * env.dt > JOINT_LIMITS[5, 1]
+    assert info["twist_clamped"] and info["joint_limit_hit"]
+    np.testing.assert_array_equal(info["joint_rates"][:5], qd[:5])  # the other joints untouched
+    np.testing.assert_array_equal(q1[:5], q0[:5] + qd[:5] * env.dt)
+    assert info["joint_rates"][5] == pytest.approx((JOINT_LIMITS[5, 1] - q0[5]) / env.dt, rel=1e-12)
+    assert info["joint_limit_margin_rad"] == 0.0
+    J0 = env.robot.camera_jacobian(q0)[0]
+    np.testing.assert_allclose(info["executed_twist"], J0 @ info["joint_rates"], atol=1e-12, rtol=0)
+    _, _, _, _, info = env.step(a)  # pressing on: stays at the limit, rate 0
+    assert env.joint_angles[5] == JOINT_LIMITS[5, 1] and info["joint_rates"][5] == 0.0 and info["joint_limit_hit"]
+
+
+@pytest.mark.parametrize("mode", ["twist", "joint_velocity"])
+def test_bad_actions_get_the_same_errors_in_both_modes(mode):
+    env = gym.make("OcclusionIBVS-v0", action_space=mode).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(5, np.float32))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0, 0, np.nan, 0, 0, 0], np.float32))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0, 0, 0, np.inf, 0, 0], np.float32))
+    _, _, _, _, info = env.step(np.array([2.0, 0, 0, 0, 0, 0], np.float32))
+    assert info["action_clipped"]
+    if mode == "joint_velocity":
+        assert info["joint_rates"][0] == env.joint_rate_limit[0]
+
+
+def test_twist_mode_reports_its_joint_rates():
+    env = gym.make("OcclusionIBVS-v0").unwrapped
+    env.reset(seed=2)
+    q0 = env.joint_angles
+    J0 = env.robot.camera_jacobian(q0)[0]
+    _, _, _, _, info = env.step(np.full(6, 0.2, np.float32))
+    np.testing.assert_allclose(env.joint_angles, q0 + info["joint_rates"] * env.dt, atol=1e-15)
+    np.testing.assert_allclose(info["executed_twist"], J0 @ info["joint_rates"], atol=1e-12)
+    assert not info["joint_limit_hit"]
+
+
+@pytest.mark.parametrize("mode", ["twist", "joint_velocity"])
+def test_gymnasium_and_sb3_check_env_pass(mode):
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # as tests/test_env.py: no warning either
+        check_env(gym.make("OcclusionIBVS-v0", action_space=mode).unwrapped, skip_render_check=True)
+        sb3_check_env(gym.make("OcclusionIBVS-v0", action_space=mode).unwrapped, warn=True)
