@@ -393,3 +393,136 @@ def test_gymnasium_and_sb3_check_env_pass(mode):
         warnings.simplefilter("error")  # as tests/test_env.py: no warning either
         check_env(gym.make("OcclusionIBVS-v0", action_space=mode).unwrapped, skip_render_check=True)
         sb3_check_env(gym.make("OcclusionIBVS-v0", action_space=mode).unwrapped, warn=True)
+
+
+# ------------------------------------------------------------------ ground truth in info
+def _spheres_near_arm(env, rng, m):
+    """``m`` static obstacle mappings near the arm's capsules at the env's current pose."""
+    st = env.arm_state()["capsules"]
+    out = []
+    for _ in range(m):
+        ell = rng.integers(len(st["names"]))
+        c = st["a"][ell] + rng.uniform(0.0, 1.0) * (st["b"][ell] - st["a"][ell])
+        c = c + rng.normal(size=3) * rng.choice([0.04, 0.1, 0.3])
+        out.append({"radius": float(rng.uniform(0.01, 0.05)), "start": tuple(c), "end": tuple(c),
+                    "speed": 0.0, "motion": "static"})
+    return out
+
+
+def test_info_ground_truth_matches_pybullet_closest_points():
+    """Every capsule x sphere clearance in info vs PyBullet on the URDF's collision shapes."""
+    import pybullet
+
+    from occlusion_ibvs_env.puma import puma_urdf
+    from occlusion_ibvs_env.sim import BulletSim
+
+    env = gym.make("OcclusionIBVS-Multi-v0").unwrapped
+    sim = BulletSim(puma_urdf(env.config.camera_offset, np.radians(env.config.camera_rpy_deg)))
+    try:
+        cl, robot = sim.client, sim.bodies["robot"]
+        rng = np.random.default_rng(30)
+        names = env.arm_state()["capsules"]["names"]
+        collisions = 0
+        for seed in range(30):
+            env.reset(seed=seed)
+            obstacles = _spheres_near_arm(env, rng, env.n_obstacles)
+            _, info = env.reset(seed=seed, options={"obstacles": obstacles})
+            sim.set_joint_angles(env.joint_angles)
+            probes = []
+            for o in obstacles:
+                shape = cl.createCollisionShape(pybullet.GEOM_SPHERE, radius=o["radius"])
+                probes.append(cl.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                                                 basePosition=list(o["start"])))
+            ref = np.empty((len(names), len(probes)))
+            for k, probe in enumerate(probes):
+                for ell, name in enumerate(names):
+                    pts = cl.getClosestPoints(robot, probe, 20.0, linkIndexA=sim.link_index[_URDF_LINK[name]])
+                    ref[ell, k] = min(p[8] for p in pts)
+            for probe in probes:
+                cl.removeBody(probe)
+            np.testing.assert_allclose(info["capsule_clearance_m"], ref, atol=PYBULLET_TOL, rtol=0)
+            assert info["min_clearance_m"] == pytest.approx(ref.min(), abs=PYBULLET_TOL)
+            assert info["collision"] == bool(ref.min() < 0)
+            if info["collision"]:
+                collisions += 1
+                assert info["cost"] == 1.0
+                assert info["failure"] in ("arm_collision", "camera_inside_obstacle", "feature_out_of_view",
+                                           "feature_behind_camera")
+        assert 3 <= collisions <= 27  # both outcomes exercised
+    finally:
+        sim.close()
+
+
+def _forearm_sphere(env, radius=0.04, depth=0.01):
+    """A static sphere penetrating the forearm's middle by ``depth`` (far from the camera)."""
+    st = env.arm_state()["capsules"]
+    ell = st["names"].index("forearm")
+    a, b = st["a"][ell], st["b"][ell]
+    mid = 0.5 * (a + b)
+    perp = np.cross(b - a, [0.0, 0.0, 1.0])
+    perp /= np.linalg.norm(perp)
+    c = mid + perp * (st["radius"][ell] + radius - depth)
+    return {"radius": radius, "start": tuple(c), "end": tuple(c), "speed": 0.0, "motion": "static"}
+
+
+def test_arm_collision_terminates_and_counts_as_cost():
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped  # the sphere exactly where put
+    env.reset(seed=0)
+    o = _forearm_sphere(env, radius=env.obstacle.radius)
+    _, info = env.reset(seed=0, options={"obstacle_start": o["start"], "obstacle_end": (9.0, 9.0, 9.0),
+                                         "obstacle_speed": 0.0})
+    assert info["collision"] and info["failure"] == "arm_collision" and info["cost"] == 1.0
+    assert info["min_clearance_m"] == pytest.approx(-0.01, abs=1e-12)
+    assert info["capsule_clearance_m"].shape == (5, 1)
+    _, r, terminated, truncated, info = env.step(np.zeros(6, np.float32))
+    assert terminated and not truncated and info["failure"] == "arm_collision"
+    assert info["reward_failure"] == -env.config.reward_failure_penalty
+    assert info["n_occluded"] == 0  # the cost is the collision's, not an occlusion's
+
+
+def test_clear_arm_has_no_collision_and_positive_clearance():
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped  # the sphere exactly where put
+    env.reset(seed=0)
+    o = _forearm_sphere(env, radius=env.obstacle.radius, depth=-0.02)  # 2 cm clear
+    _, info = env.reset(seed=0, options={"obstacle_start": o["start"], "obstacle_end": (9.0, 9.0, 9.0),
+                                         "obstacle_speed": 0.0})
+    assert not info["collision"] and info["failure"] == "" and info["cost"] == 0.0
+    assert info["min_clearance_m"] == pytest.approx(0.02, abs=1e-9)
+
+
+def test_camera_inside_obstacle_comes_before_arm_collision():
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped  # the sphere exactly where put
+    env.reset(seed=0)
+    c = tuple(env.camera_pose[:3, 3])
+    _, info = env.reset(seed=0, options={"obstacle_start": c, "obstacle_end": (9.0, 9.0, 9.0), "obstacle_speed": 0.0})
+    assert info["collision"] and info["failure"] == "camera_inside_obstacle"
+
+
+def test_absent_slots_read_the_far_clearance():
+    from occlusion_ibvs_env.env import NO_OBSTACLE_CLEARANCE
+
+    env = gym.make("OcclusionIBVS-Random-v0").unwrapped
+    for seed in range(20):
+        _, info = env.reset(seed=seed)
+        absent = ~env.obstacle_present
+        if absent.any():
+            assert np.all(info["capsule_clearance_m"][:, absent] == NO_OBSTACLE_CLEARANCE)
+            assert np.all(info["capsule_clearance_m"][:, ~absent] < NO_OBSTACLE_CLEARANCE)
+            assert info["min_clearance_m"] == info["capsule_clearance_m"][:, ~absent].min()
+            assert np.isfinite(info["min_clearance_m"])
+            return
+    pytest.fail("no absent slot in 20 seeds")
+
+
+def test_joint_limit_margin_and_sigma_min_in_info():
+    env = gym.make("OcclusionIBVS-v0").unwrapped
+    env.reset(seed=4)
+    rng = np.random.default_rng(31)
+    for _ in range(10):
+        _, _, _, _, info = env.step(rng.uniform(-0.5, 0.5, 6).astype(np.float32))
+        q = env.joint_angles
+        ref = min(min(q[i] - JOINT_LIMITS[i, 0], JOINT_LIMITS[i, 1] - q[i]) for i in range(6))
+        assert info["joint_limit_margin_rad"] == pytest.approx(ref, abs=1e-15)
+        S = np.linalg.svd(env.robot.camera_jacobian(q)[0], compute_uv=False)
+        assert info["jacobian_sigma_min"] == pytest.approx(S[-1], rel=1e-12)
+        assert info["jacobian_sigma_min"] == env.arm_state()["sigma_min"]  # one number, two readers
