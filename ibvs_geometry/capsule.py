@@ -57,16 +57,21 @@ def segment_point_closest(a, b, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ValueError: for an input that is not ``(..., 3)`` or not finite (named).
     """
     a, b, c = _as_points(a, "a"), _as_points(b, "b"), _as_points(c, "c")
+    return closest_unchecked(a, b, c)
+
+
+def closest_unchecked(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`segment_point_closest` without the input checks (float arrays ``(..., 3)``, finite)."""
     u = b - a
     w = c - a
-    uu = np.einsum("...i,...i->...", u, u)
-    wu = np.einsum("...i,...i->...", w, u)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(uu > 0.0, wu / np.where(uu > 0.0, uu, 1.0), 0.0)
+    uu = (u * u).sum(axis=-1)
+    wu = (w * u).sum(axis=-1)
+    pos = uu > 0.0
+    t = np.where(pos, wu / np.where(pos, uu, 1.0), 0.0)
     t = np.minimum(np.maximum(t, 0.0), 1.0)
     p = a + t[..., None] * u
     diff = c - p
-    d = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+    d = np.sqrt((diff * diff).sum(axis=-1))
     return t, p, d
 
 

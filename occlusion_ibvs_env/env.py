@@ -13,16 +13,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from scipy.linalg.lapack import dgesdd as _dgesdd
 from scipy.linalg.lapack import dposv as _dposv
 
 from ibvs_geometry import (
     min_feature_obstacle_distance,
-    segment_point_closest,
     normalized_to_pixels,
     project_points,
     segment_sphere_occluded,
     sphere_image_radius,
 )
+from occlusion_ibvs_env._arm_kernels import capsule_clearances
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
@@ -323,9 +324,10 @@ class OcclusionIBVSEnv(gym.Env):
         """
         frames = self._frames
         caps = self._capsules
-        a, b = caps.endpoints(frames)
+        a, b = (x.copy() for x in self._capsule_endpoints())
         Ja, Jb = caps.jacobians(frames, a, b)
-        smin, grad, gap = sigma_min_and_gradient(self._J_cam, frames, self._T_wc, self._jacobian_svd())
+        U, _, Vt = _svd(self._J_cam)  # the vectors; the values are the per-step ones
+        smin, grad, gap = sigma_min_and_gradient(self._J_cam, frames, self._T_wc, (U, self._singular_values(), Vt))
         spheres = self.obstacles
         return {
             "q": self._q.copy(),
@@ -554,11 +556,24 @@ class OcclusionIBVSEnv(gym.Env):
         self._frames = frames
         self._J_cam, self._T_wc = self.robot.camera_jacobian(q, frames)
         self._svd = None
+        self._cap_ab = None
 
-    def _jacobian_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """SVD of the current camera Jacobian, computed once per state."""
+    def _capsule_endpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """World capsule endpoints ``(a, b)`` of the current state (those of the last ground truth)."""
+        if self._cap_ab is None:
+            self._arm_ground_truth()
+        return self._cap_ab
+
+    def _singular_values(self) -> np.ndarray:
+        """Singular values of the current camera Jacobian (descending), computed once per state.
+
+        Every step needs ``sigma_min`` (``info["jacobian_sigma_min"]``); only :meth:`arm_state`
+        needs the singular vectors, so the per-step call skips them (``dgesdd`` without
+        ``U, V``, 30 % cheaper) and :meth:`arm_state` reports these same values.
+        """
         if self._svd is None:
-            self._svd = _svd(self._J_cam)
+            _, S, _, info = _dgesdd(self._J_cam, compute_uv=0)
+            self._svd = S if info == 0 else np.linalg.svd(self._J_cam, compute_uv=False)
         return self._svd
 
     def _visible(self, q: np.ndarray) -> np.ndarray:
@@ -603,17 +618,15 @@ class OcclusionIBVSEnv(gym.Env):
         formula; an absent slot reads :data:`NO_OBSTACLE_CLEARANCE`.
         """
         caps = self._capsules
-        m = self.n_obstacles
-        clear = np.full((caps.n, m), NO_OBSTACLE_CLEARANCE)
-        present = self.obstacle_present
-        if present.any():
-            a, b = caps.endpoints(self._frames)
-            idx = np.flatnonzero(present)
-            C = np.array([self.obstacles[k].position for k in idx], dtype=float)
-            R = np.array([self.obstacles[k].radius for k in idx])
-            _, _, d = segment_point_closest(a[:, None, :], b[:, None, :], C[None, :, :])
-            clear[:, idx] = d - caps.radius[:, None] - R[None, :]
-        min_clear = float(clear.min()) if m else NO_OBSTACLE_CLEARANCE
+        obstacles = self.obstacles
+        centers = np.array([o.position for o in obstacles], dtype=float).reshape(-1, 3)
+        radii = np.array([o.radius for o in obstacles], dtype=float)
+        a, b = np.empty((caps.n, 3)), np.empty((caps.n, 3))
+        clear = np.empty((caps.n, len(obstacles)))
+        min_clear = float(capsule_clearances(self._frames, caps.frame_index, caps.local_a, caps.local_b, caps.radius,
+                                             centers, radii, self.obstacle_present, NO_OBSTACLE_CLEARANCE,
+                                             a, b, clear))
+        self._cap_ab = (a, b)
         q = self._q
         margin = float(min((q - JOINT_LIMITS[:, 0]).min(), (JOINT_LIMITS[:, 1] - q).min()))
         return {
@@ -621,7 +634,7 @@ class OcclusionIBVSEnv(gym.Env):
             "min_clearance_m": min_clear,
             "capsule_clearance_m": clear,
             "joint_limit_margin_rad": margin,
-            "jacobian_sigma_min": float(self._jacobian_svd()[1][-1]),
+            "jacobian_sigma_min": float(self._singular_values()[-1]),
         }
 
     def _observe(self, action, commanded, executed, clipped, clamped, commanded_rates=None, rates=None,

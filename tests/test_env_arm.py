@@ -526,3 +526,30 @@ def test_joint_limit_margin_and_sigma_min_in_info():
         S = np.linalg.svd(env.robot.camera_jacobian(q)[0], compute_uv=False)
         assert info["jacobian_sigma_min"] == pytest.approx(S[-1], rel=1e-12)
         assert info["jacobian_sigma_min"] == env.arm_state()["sigma_min"]  # one number, two readers
+
+
+def test_compiled_clearance_kernel_equals_the_numpy_formulas():
+    """The per-step kernel vs ArmCapsules.endpoints and capsule_sphere_distance, incl. a point capsule."""
+    from ibvs_geometry import capsule_sphere_distance
+    from occlusion_ibvs_env._arm_kernels import capsule_clearances
+
+    rng = np.random.default_rng(32)
+    for offset in [(0.0, 0.0, 0.06), (0.0, 0.0, 0.0)]:  # the second: the camera capsule is a point
+        caps = ArmCapsules(offset)
+        for _ in range(50):
+            q = _random_q(rng)
+            F = dh_frames(q)
+            m = int(rng.integers(1, 5))
+            C = rng.normal(size=(m, 3)) * 0.6 + [0.3, 0.0, 0.7]
+            R = rng.uniform(0.005, 0.1, m)
+            present = rng.uniform(size=m) < 0.7
+            a, b, clear = np.empty((caps.n, 3)), np.empty((caps.n, 3)), np.empty((caps.n, m))
+            best = capsule_clearances(F, caps.frame_index, caps.local_a, caps.local_b, caps.radius, C, R, present,
+                                      1e3, a, b, clear)
+            a_ref, b_ref = caps.endpoints(F)
+            np.testing.assert_allclose(a, a_ref, atol=1e-14, rtol=0)
+            np.testing.assert_allclose(b, b_ref, atol=1e-14, rtol=0)
+            ref = capsule_sphere_distance(a_ref[:, None], b_ref[:, None], caps.radius[:, None], C[None], R[None])
+            ref = np.where(present[None], ref, 1e3)
+            np.testing.assert_allclose(clear, ref, atol=1e-14, rtol=0)
+            assert best == (ref.min() if present.any() else 1e3) or abs(best - ref.min()) < 1e-14
