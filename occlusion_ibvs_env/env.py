@@ -71,6 +71,13 @@ class OcclusionIBVSEnv(gym.Env):
     that, or the damping near a singularity, changed the executed twist by more than
     ``1e-3 max(1, |V|)`` (``info["executed_twist"]`` is what was executed).
 
+    With ``action_space="joint_velocity"`` (:attr:`EnvConfig.action_space`,
+    :attr:`action_mode`) the same box holds normalized joint rates: ``qd = a *
+    joint_rate_limit`` rad/s is executed exactly (no least squares, no rescaling), except that
+    a joint which would cross its limit within the step stops at it (its rate becomes
+    ``(limit - q) / dt``; ``info["joint_limit_hit"]``, ``info["twist_clamped"]``), and
+    ``info["executed_twist"] = J_cam(q) qd``. Clipping and errors are those of twist mode.
+
     ## Observation Space
     ``Dict`` of ``float32`` arrays (camera frame, normalized image coordinates ``x = X/Z``):
 
@@ -115,9 +122,11 @@ class OcclusionIBVSEnv(gym.Env):
     *Terminated* on failure, and on success (mean true pixel error
     ``<= success_threshold_px``) only when ``terminate_on_success`` is set (default off:
     the episode runs on, so the obstacle's later passes still test the shield). Failure
-    is a true feature leaving the image or passing behind the camera, or the camera centre
-    entering any obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
-    steps.
+    is a true feature passing behind the camera (``"feature_behind_camera"``) or leaving the
+    image (``"feature_out_of_view"``), the camera centre entering any obstacle
+    (``"camera_inside_obstacle"``), or any arm capsule touching a present sphere
+    (``"arm_collision"``), checked in that order (``info["failure"]`` names the first that
+    holds). *Truncated* after ``max_steps`` steps.
 
     ## Info (every step and at reset)
     ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple of obstacle 0; ``(10, 10)``
@@ -130,6 +139,13 @@ class OcclusionIBVSEnv(gym.Env):
     ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
     ``out_of_view``, ``n_occluded``, ``action_clipped``, ``twist_clamped``,
     ``commanded_twist``, ``executed_twist``, ``failure``, and the reward terms.
+    The arm's 3-D ground truth (issue 13; capsules of :meth:`arm_state`, equal to the URDF's
+    collision shapes): ``capsule_clearance_m`` ``(L, M)`` (surface distance of each capsule
+    to each sphere, :data:`NO_OBSTACLE_CLEARANCE` for an absent slot), ``min_clearance_m``
+    (its minimum), ``collision`` (``min_clearance_m < 0``; ``cost`` is then 1 too),
+    ``joint_limit_margin_rad`` (smallest distance of ``q`` to a limit), ``jacobian_sigma_min``
+    (smallest singular value of ``J_cam``), ``joint_limit_hit``, ``joint_rates`` (executed,
+    rad/s) and ``commanded_joint_rates``.
 
     ## Arguments
     ``gym.make("OcclusionIBVS-v0", config=None, render_mode=None, render_view="camera", **fields)``:
@@ -147,6 +163,9 @@ class OcclusionIBVSEnv(gym.Env):
     * v0: initial version. Issue 12 added ``n`` features and ``M`` obstacles; with the
       defaults (``n = 4``, ``M = 1``) a seeded episode is bit-identical to before
       (``tests/test_env_scenes.py`` compares it with rollouts recorded on the old code).
+      Issue 13 added the joint-velocity action mode, :meth:`arm_state`, the arm ground
+      truth in ``info`` and the ``"arm_collision"`` failure; in twist mode an episode in
+      which no capsule touches a sphere is bit-identical to before.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 50}
