@@ -7,7 +7,10 @@ Each repeat runs ``--steps`` steps with seeded random actions (resetting on epis
 and times them with ``time.perf_counter``; the JSON holds every repeat and the median.
 ``results`` is ``OcclusionIBVS-v0`` (raw and through ``gym.make``'s checkers, as before);
 ``scenes`` holds the raw rate and the mean step time (us) of every ``--env-id`` (default:
-v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``). ``--clock cpu`` times with
+v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``); ``arm`` holds the raw rate of v0
+in the ``joint_velocity`` action mode and the median time (us) of one ``arm_state()`` call
+on v0 and Multi-v0 (the joint-space shield's per-step read of the arm; issue 13), each
+beside the twist-mode step of the same run. ``--clock cpu`` times with
 ``time.process_time`` (this process's CPU time) instead of the wall clock: on a shared,
 loaded machine it is far steadier, and it is what to compare across runs there. Quote the
 median either way.
@@ -44,6 +47,26 @@ def time_steps(env, steps: int, seed: int, clock: str = "wall") -> float:
     return steps / (now() - t0)
 
 
+def time_arm_state(env, calls: int, repeats: int, clock: str = "wall") -> list[float]:
+    """Microseconds per ``env.arm_state()`` call, one value per repeat, each at a new state.
+
+    Each repeat steps the env once (a fresh state: nothing cached from the last repeat), then
+    times ``calls`` calls; the first call of a state computes the singular vectors, the rest
+    the same work again (``arm_state`` caches only the per-step singular values).
+    """
+    now = CLOCKS[clock]
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(repeats):
+        env.step(rng.uniform(-0.2, 0.2, 6).astype(np.float32))
+        t0 = now()
+        for _ in range(calls):
+            env.arm_state()
+        out.append((now() - t0) / calls * 1e6)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000)
@@ -74,6 +97,18 @@ def main(argv=None):
         print(f"{env_id:28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step  "
               f"(n={u.n_features}, M={u.n_obstacles})")
         env.close()
+    arm = {}
+    env = gym.make("OcclusionIBVS-v0", action_space="joint_velocity")
+    rates = [time_steps(env.unwrapped, args.steps, seed, args.clock) for seed in range(args.repeats)]
+    arm["OcclusionIBVS-v0 joint_velocity"] = {"steps_per_s_median": float(np.median(rates)),
+                                              "step_time_us_median": 1e6 / float(np.median(rates)),
+                                              "steps_per_s_all": rates}
+    print(f"{'v0 joint_velocity':28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step")
+    env.close()
+    for env_id in ("OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"):
+        times = time_arm_state(gym.make(env_id).unwrapped, args.steps, args.repeats, args.clock)
+        arm[f"{env_id} arm_state"] = {"arm_state_us_median": float(np.median(times)), "arm_state_us_all": times}
+        print(f"{env_id + ' arm_state()':28s} median {np.median(times):6.1f} us/call")
     out = {
         "benchmark": "env_steps_per_second",
         "steps_per_repeat": args.steps,
@@ -84,6 +119,7 @@ def main(argv=None):
         "processor_count": __import__("os").cpu_count(),
         "results": results,
         "scenes": scenes,
+        "arm": arm,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

@@ -23,7 +23,7 @@ from ibvs_geometry import (
     segment_sphere_occluded,
     sphere_image_radius,
 )
-from occlusion_ibvs_env._arm_kernels import capsule_clearances
+from occlusion_ibvs_env._arm_kernels import capsule_clearances, capsule_jacobians, sigma_min_gradient
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
@@ -34,7 +34,6 @@ from occlusion_ibvs_env.puma import (
     dh_frames,
     _svd,
     puma_urdf,
-    sigma_min_and_gradient,
 )
 from occlusion_ibvs_env.scene import MovingSphere, board_half_extent, target_points
 
@@ -344,9 +343,14 @@ class OcclusionIBVSEnv(gym.Env):
         frames = self._frames
         caps = self._capsules
         a, b = (x.copy() for x in self._capsule_endpoints())
-        Ja, Jb = caps.jacobians(frames, a, b)
-        U, _, Vt = _svd(self._J_cam)  # the vectors; the values are the per-step ones
-        smin, grad, gap = sigma_min_and_gradient(self._J_cam, frames, self._T_wc, (U, self._singular_values(), Vt))
+        Ja, Jb = np.empty((caps.n, 3, 6)), np.empty((caps.n, 3, 6))
+        capsule_jacobians(frames, caps.frame_index, a, b, Ja, Jb)
+        # sigma_min_and_gradient's formula as a compiled loop; the values are the per-step ones
+        U, _, Vt = _svd(self._J_cam)
+        S = self._singular_values()
+        grad = np.empty(6)
+        sigma_min_gradient(frames, self._T_wc, U[:, -1], Vt[-1], grad)
+        smin, gap = float(S[-1]), float(S[-2] - S[-1])
         spheres = self.obstacles
         return {
             "q": self._q.copy(),

@@ -553,3 +553,57 @@ def test_compiled_clearance_kernel_equals_the_numpy_formulas():
             ref = np.where(present[None], ref, 1e3)
             np.testing.assert_allclose(clear, ref, atol=1e-14, rtol=0)
             assert best == (ref.min() if present.any() else 1e3) or abs(best - ref.min()) < 1e-14
+
+
+def test_compiled_jacobian_and_gradient_kernels_equal_the_numpy_formulas():
+    from occlusion_ibvs_env._arm_kernels import capsule_jacobians, sigma_min_gradient
+
+    robot = _robot()
+    caps = ArmCapsules(CAM_OFFSET)
+    rng = np.random.default_rng(33)
+    for _ in range(50):
+        q = _random_q(rng)
+        F = dh_frames(q)
+        a, b = caps.endpoints(F)
+        Ja, Jb = np.empty((caps.n, 3, 6)), np.empty((caps.n, 3, 6))
+        capsule_jacobians(F, caps.frame_index, a, b, Ja, Jb)
+        Ja_ref, Jb_ref = caps.jacobians(F, a, b)
+        np.testing.assert_allclose(Ja, Ja_ref, atol=1e-14, rtol=0)
+        np.testing.assert_allclose(Jb, Jb_ref, atol=1e-14, rtol=0)
+        J, T = robot.camera_jacobian(q, F)
+        U, S, Vt = np.linalg.svd(J)
+        grad = np.empty(6)
+        sigma_min_gradient(F, T, U[:, -1], Vt[-1], grad)
+        _, ref, _ = sigma_min_and_gradient(J, F, T, (U, S, Vt))
+        np.testing.assert_allclose(grad, ref, atol=1e-13, rtol=0)
+
+
+def test_arm_state_end_to_end_against_central_differences():
+    """arm_state() at q +- h e_k (set through reset options) vs its own Ja, Jb, sigma_min_grad."""
+    env = gym.make("OcclusionIBVS-v0").unwrapped
+    rng = np.random.default_rng(34)
+    base = np.array(env.config.initial_joint_angles_deg)
+    h_deg = 1e-4
+    checked = 0
+    for _ in range(6):
+        q_deg = base + rng.uniform(-1.5, 1.5, 6)  # the features stay in view (the option demands it)
+        env.reset(seed=0, options={"initial_joint_angles_deg": tuple(float(x) for x in q_deg)})
+        st = env.arm_state()
+        if st["sigma_min_gap"] < 1e-3:
+            continue
+        for k in range(6):
+            out = []
+            for sgn in (1, -1):
+                qq = q_deg.copy()
+                qq[k] += sgn * h_deg
+                env.reset(seed=0, options={"initial_joint_angles_deg": tuple(float(x) for x in qq)})
+                out.append((env.joint_angles[k], env.arm_state()))
+            (qp, sp), (qm, sm) = out
+            dq = qp - qm
+            np.testing.assert_allclose(st["capsules"]["Ja"][:, :, k],
+                                       (sp["capsules"]["a"] - sm["capsules"]["a"]) / dq, atol=1e-7)
+            np.testing.assert_allclose(st["capsules"]["Jb"][:, :, k],
+                                       (sp["capsules"]["b"] - sm["capsules"]["b"]) / dq, atol=1e-7)
+            assert st["sigma_min_grad"][k] == pytest.approx((sp["sigma_min"] - sm["sigma_min"]) / dq, abs=1e-6)
+        checked += 1
+    assert checked >= 3
