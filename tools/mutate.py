@@ -82,6 +82,8 @@ AUTO_TARGETS: dict[str, tuple[str, ...]] = {
         "robust_coefficients",
     ),
     "ibvs_geometry/camera.py": ("project_points", "normalized_to_pixels", "pixels_to_normalized"),
+    "ibvs_geometry/capsule.py": ("closest_unchecked", "capsule_sphere_distance", "capsule_sphere_distance_rate"),
+    "occlusion_ibvs_env/puma.py": ("camera_jacobian_derivatives", "sigma_min_and_gradient", "camera_capsule_local"),
     "ibvs_geometry/interaction.py": (
         "point_velocity_camera",
         "point_interaction_matrix",
@@ -103,6 +105,8 @@ TESTS_FOR: dict[str, tuple[str, ...]] = {
     "safety/barriers.py": ("tests/test_safety_barriers.py", "tests/test_safety_reference.py",
                            "tests/test_safety_multi.py"),
     "ibvs_geometry/": ("tests/test_geometry.py", "tests/test_safety_barriers.py"),
+    "ibvs_geometry/capsule.py": ("tests/test_capsule.py", "tests/test_env_arm.py"),
+    "occlusion_ibvs_env/puma.py": ("tests/test_env_arm.py", "tests/test_env_kinematics.py"),
     "safety/_kernels.py": ("tests/test_safety_solver.py", "tests/test_safety_reference.py"),
     "safety/": ("tests/test_safety_barriers.py", "tests/test_safety_solver.py", "tests/test_safety_reference.py"),
 }
