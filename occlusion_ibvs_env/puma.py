@@ -165,6 +165,9 @@ class ArmCapsules:
     frame ``i``; joint ``i + 1`` turns about ``z_i``): column ``i`` of ``Ja`` is
     ``z_i x (a - p_i)`` for ``i < k_l`` and zero beyond.
 
+    These numpy methods are the reference; the env runs the same formulas as compiled loops
+    (:mod:`occlusion_ibvs_env._arm_kernels`, tested equal to them).
+
     Args:
         camera_offset: ``(3,)`` camera position in the flange frame (m).
     """

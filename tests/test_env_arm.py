@@ -328,6 +328,18 @@ def test_joint_velocity_rates_are_executed_exactly():
             break
 
 
+def test_joint_velocity_float64_actions_are_not_rounded():
+    """A shield's float64 command (qd / joint_rate_limit) reaches the arm unrounded."""
+    env = _joint_env()
+    env.reset(seed=0)
+    qd = np.array([0.1234567890123, -0.2, 0.05, 0.3, -0.1, 0.07])
+    q0 = env.joint_angles
+    _, _, _, _, info = env.step(qd / env.joint_rate_limit)
+    np.testing.assert_array_equal(info["joint_rates"], (qd / env.joint_rate_limit) * env.joint_rate_limit)
+    np.testing.assert_allclose(info["joint_rates"], qd, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(env.joint_angles, q0 + qd * env.dt, rtol=0, atol=1e-15)
+
+
 def test_joint_velocity_at_a_limit_is_clamped_and_flagged():
     """Drive joint 6 into its +266 deg limit: that joint stops at the limit, the others run exactly."""
     env = _joint_env(max_steps=1000)
