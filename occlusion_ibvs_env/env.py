@@ -13,6 +13,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from scipy.linalg.lapack import dgesdd as _dgesdd
 from scipy.linalg.lapack import dposv as _dposv
 
 from ibvs_geometry import (
@@ -22,10 +23,18 @@ from ibvs_geometry import (
     segment_sphere_occluded,
     sphere_image_radius,
 )
+from occlusion_ibvs_env._arm_kernels import capsule_clearances, capsule_jacobians, sigma_min_gradient
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
-from occlusion_ibvs_env.puma import JOINT_LIMITS, Puma560, dh_frames, puma_urdf
+from occlusion_ibvs_env.puma import (
+    JOINT_LIMITS,
+    ArmCapsules,
+    Puma560,
+    dh_frames,
+    _svd,
+    puma_urdf,
+)
 from occlusion_ibvs_env.scene import MovingSphere, board_half_extent, target_points
 
 #: Depth below which a point counts as behind the camera (m).
@@ -35,6 +44,8 @@ _OBSTACLE_BOUND = 10.0  # bound on the obstacle's normalized centre (it may be f
 _DEPTH_BOUND = 10.0
 #: Where an absent obstacle slot's sphere is parked in the PyBullet scene (far below the floor).
 _PARKED = (0.0, 0.0, -50.0)
+#: ``info["min_clearance_m"]`` (and a clearance entry) when no sphere is present (m): finite, "far".
+NO_OBSTACLE_CLEARANCE = 1.0e3
 #: Executed-vs-commanded twist difference (relative, for |V| > 1) above which ``twist_clamped`` is set.
 _TRACKING_TOL = 1e-3
 
@@ -58,6 +69,13 @@ class OcclusionIBVSEnv(gym.Env):
     ``joint_rate_limit`` and clipped at the joint limits; ``info["twist_clamped"]`` says when
     that, or the damping near a singularity, changed the executed twist by more than
     ``1e-3 max(1, |V|)`` (``info["executed_twist"]`` is what was executed).
+
+    With ``action_space="joint_velocity"`` (:attr:`EnvConfig.action_space`,
+    :attr:`action_mode`) the same box holds normalized joint rates: ``qd = a *
+    joint_rate_limit`` rad/s is executed exactly (no least squares, no rescaling), except that
+    a joint which would cross its limit within the step stops at it (its rate becomes
+    ``(limit - q) / dt``; ``info["joint_limit_hit"]``, ``info["twist_clamped"]``), and
+    ``info["executed_twist"] = J_cam(q) qd``. Clipping and errors are those of twist mode.
 
     ## Observation Space
     ``Dict`` of ``float32`` arrays (camera frame, normalized image coordinates ``x = X/Z``):
@@ -103,9 +121,11 @@ class OcclusionIBVSEnv(gym.Env):
     *Terminated* on failure, and on success (mean true pixel error
     ``<= success_threshold_px``) only when ``terminate_on_success`` is set (default off:
     the episode runs on, so the obstacle's later passes still test the shield). Failure
-    is a true feature leaving the image or passing behind the camera, or the camera centre
-    entering any obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
-    steps.
+    is a true feature passing behind the camera (``"feature_behind_camera"``) or leaving the
+    image (``"feature_out_of_view"``), the camera centre entering any obstacle
+    (``"camera_inside_obstacle"``), or any arm capsule touching a present sphere
+    (``"arm_collision"``), checked in that order (``info["failure"]`` names the first that
+    holds). *Truncated* after ``max_steps`` steps.
 
     ## Info (every step and at reset)
     ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple of obstacle 0; ``(10, 10)``
@@ -118,6 +138,13 @@ class OcclusionIBVSEnv(gym.Env):
     ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
     ``out_of_view``, ``n_occluded``, ``action_clipped``, ``twist_clamped``,
     ``commanded_twist``, ``executed_twist``, ``failure``, and the reward terms.
+    The arm's 3-D ground truth (issue 13; capsules of :meth:`arm_state`, equal to the URDF's
+    collision shapes): ``capsule_clearance_m`` ``(L, M)`` (surface distance of each capsule
+    to each sphere, :data:`NO_OBSTACLE_CLEARANCE` for an absent slot), ``min_clearance_m``
+    (its minimum), ``collision`` (``min_clearance_m < 0``; ``cost`` is then 1 too),
+    ``joint_limit_margin_rad`` (smallest distance of ``q`` to a limit), ``jacobian_sigma_min``
+    (smallest singular value of ``J_cam``), ``joint_limit_hit``, ``joint_rates`` (executed,
+    rad/s) and ``commanded_joint_rates``.
 
     ## Arguments
     ``gym.make("OcclusionIBVS-v0", config=None, render_mode=None, render_view="camera", **fields)``:
@@ -135,6 +162,9 @@ class OcclusionIBVSEnv(gym.Env):
     * v0: initial version. Issue 12 added ``n`` features and ``M`` obstacles; with the
       defaults (``n = 4``, ``M = 1``) a seeded episode is bit-identical to before
       (``tests/test_env_scenes.py`` compares it with rollouts recorded on the old code).
+      Issue 13 added the joint-velocity action mode, :meth:`arm_state`, the arm ground
+      truth in ``info`` and the ``"arm_collision"`` failure; in twist mode an episode in
+      which no capsule touches a sphere is bit-identical to before.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 50}
@@ -199,6 +229,11 @@ class OcclusionIBVSEnv(gym.Env):
         self._noise_std = cfg.noise_std_normalized
         self._rate_limit = cfg.joint_rate_limit
         self._damping_eye = cfg.dls_damping**2 * np.eye(6)
+        #: ``"twist"`` or ``"joint_velocity"`` (:attr:`EnvConfig.action_space`).
+        self.action_mode = cfg.action_space
+        #: Per-joint rate limit ``(6,)`` rad/s: a joint-velocity action is ``qd / joint_rate_limit``.
+        self.joint_rate_limit = np.full(6, float(cfg.joint_rate_limit))
+        self._capsules = ArmCapsules(cfg.camera_offset)
         self._q = self._q_initial.copy()
         self._set_kinematics(self._q)
         self._steps = 0
@@ -280,6 +315,61 @@ class OcclusionIBVSEnv(gym.Env):
         """Obstacle slot 0 (the single obstacle of a one-obstacle config)."""
         return self.obstacles[0]
 
+    def arm_state(self) -> dict[str, Any]:
+        """The arm's kinematic state now, for a joint-space shield (issue 13's contract).
+
+        Plain numpy/Python values computed from the analytic DH model (no PyBullet):
+
+        * ``q``, ``q_min``, ``q_max`` ``(6,)`` rad; ``qd_max`` ``(6,)`` rad/s (the
+          joint-rate limit); ``dt`` s.
+        * ``J_cam`` ``(6, 6)``: ``[v; w] = J_cam @ qd``, the camera twist in the camera frame
+          (the twist action's convention, :meth:`Puma560.camera_jacobian`).
+        * ``sigma_min``, the smallest singular value of ``J_cam``; ``sigma_min_grad`` ``(6,)``,
+          ``d sigma_min / dq = u^T (dJ_cam/dq_k) v`` with ``dJ_cam/dq_k`` analytic
+          (:func:`~occlusion_ibvs_env.puma.camera_jacobian_derivatives`); ``sigma_min_gap``
+          ``= sigma_5 - sigma_6``: where it is (nearly) 0 ``sigma_min`` is not differentiable
+          and the gradient is that of one branch (see
+          :func:`~occlusion_ibvs_env.puma.sigma_min_and_gradient`).
+        * ``capsules``: ``names`` (L str: ``shoulder``, ``upper_arm``, ``forearm``, ``wrist``,
+          ``camera``; the fixed pedestal is left out), world endpoints ``a``, ``b``
+          ``(L, 3)``, ``radius`` ``(L,)``, and ``Ja``, ``Jb`` ``(L, 3, 6)`` with
+          ``a_dot = Ja @ qd`` (world linear velocity). They equal the URDF's collision shapes.
+        * ``spheres``: ``center``, ``velocity`` ``(M, 3)`` world (m, m/s, the true motion now),
+          ``radius`` ``(M,)``, ``present`` ``(M,)`` bool (slots not in use read their parked
+          state and must be skipped).
+
+        Every array is a fresh copy.
+        """
+        frames = self._frames
+        caps = self._capsules
+        a, b = (x.copy() for x in self._capsule_endpoints())
+        Ja, Jb = np.empty((caps.n, 3, 6)), np.empty((caps.n, 3, 6))
+        capsule_jacobians(frames, caps.frame_index, a, b, Ja, Jb)
+        # sigma_min_and_gradient's formula as a compiled loop; the values are the per-step ones
+        U, _, Vt = _svd(self._J_cam)
+        S = self._singular_values()
+        grad = np.empty(6)
+        sigma_min_gradient(frames, self._T_wc, U[:, -1], Vt[-1], grad)
+        smin, gap = float(S[-1]), float(S[-2] - S[-1])
+        spheres = self.obstacles
+        return {
+            "q": self._q.copy(),
+            "q_min": JOINT_LIMITS[:, 0].copy(),
+            "q_max": JOINT_LIMITS[:, 1].copy(),
+            "qd_max": self.joint_rate_limit.copy(),
+            "dt": float(self.dt),
+            "J_cam": self._J_cam.copy(),
+            "sigma_min": smin,
+            "sigma_min_grad": grad,
+            "sigma_min_gap": gap,
+            "capsules": {"names": list(caps.names), "a": a, "b": b, "radius": caps.radius.copy(),
+                         "Ja": Ja, "Jb": Jb},
+            "spheres": {"center": np.array([s.position for s in spheres], dtype=float).reshape(-1, 3),
+                        "velocity": np.array([s.velocity for s in spheres], dtype=float).reshape(-1, 3),
+                        "radius": np.array([s.radius for s in spheres], dtype=float),
+                        "present": self.obstacle_present.copy()},
+        }
+
     @property
     def joint_angles(self) -> np.ndarray:
         return self._q.copy()
@@ -348,29 +438,44 @@ class OcclusionIBVSEnv(gym.Env):
         clipped = lo < -1.0 or hi > 1.0
         if clipped:
             a = np.minimum(np.maximum(a, -1.0), 1.0)
-        commanded = a * self.twist_scale
-
-        # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
         J = self._J_cam
-        JJt = J @ J.T + self._damping_eye
-        _, x, fail = _dposv(JJt, commanded)
-        qdot = J.T @ (x if fail == 0 else np.linalg.lstsq(JJt, commanded, rcond=None)[0])
-        clamped = False
-        peak = float(np.abs(qdot).max()) / self._rate_limit
-        if peak > 1.0:
-            qdot = qdot / peak
-            clamped = True
-        q_new = self._q + qdot * self.dt
         lim = JOINT_LIMITS
-        if (q_new < lim[:, 0]).any() or (q_new > lim[:, 1]).any():
-            q_new = np.minimum(np.maximum(q_new, lim[:, 0]), lim[:, 1])
-            qdot = (q_new - self._q) / self.dt
-            clamped = True
-        executed = J @ qdot
-        # damped least squares alone also bends the twist near a singularity: flag that too
-        dev = executed - commanded
-        if float(dev @ dev) > _TRACKING_TOL**2 * max(1.0, float(commanded @ commanded)):
-            clamped = True
+        if self.action_mode == "joint_velocity":
+            # joint rates executed exactly; only a joint that would cross its limit is clamped
+            qd_cmd = a * self.joint_rate_limit
+            commanded = J @ qd_cmd
+            qdot = qd_cmd.copy()
+            q_new = self._q + qdot * self.dt
+            hit = (q_new < lim[:, 0]) | (q_new > lim[:, 1])
+            limit_hit = bool(hit.any())
+            if limit_hit:
+                q_new[hit] = np.minimum(np.maximum(q_new[hit], lim[hit, 0]), lim[hit, 1])
+                qdot[hit] = (q_new[hit] - self._q[hit]) / self.dt
+            clamped = limit_hit
+            executed = J @ qdot
+        else:
+            commanded = a * self.twist_scale
+            # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
+            JJt = J @ J.T + self._damping_eye
+            _, x, fail = _dposv(JJt, commanded)
+            qdot = J.T @ (x if fail == 0 else np.linalg.lstsq(JJt, commanded, rcond=None)[0])
+            qd_cmd = qdot
+            clamped = False
+            peak = float(np.abs(qdot).max()) / self._rate_limit
+            if peak > 1.0:
+                qdot = qdot / peak
+                clamped = True
+            q_new = self._q + qdot * self.dt
+            limit_hit = bool((q_new < lim[:, 0]).any() or (q_new > lim[:, 1]).any())
+            if limit_hit:
+                q_new = np.minimum(np.maximum(q_new, lim[:, 0]), lim[:, 1])
+                qdot = (q_new - self._q) / self.dt
+                clamped = True
+            executed = J @ qdot
+            # damped least squares alone also bends the twist near a singularity: flag that too
+            dev = executed - commanded
+            if float(dev @ dev) > _TRACKING_TOL**2 * max(1.0, float(commanded @ commanded)):
+                clamped = True
         self._q = q_new
         self._set_kinematics(q_new)
         for sphere in self.obstacles:
@@ -378,7 +483,7 @@ class OcclusionIBVSEnv(gym.Env):
         self._steps += 1
         self._sim_dirty = True
 
-        obs, info = self._observe(a, commanded, executed, clipped, clamped)
+        obs, info = self._observe(a, commanded, executed, clipped, clamped, qd_cmd, qdot, limit_hit)
         reward, terms = self._reward(a, info)
         info.update(terms)
         terminated = info["failure"] != "" or (self.config.terminate_on_success and info["is_success"])
@@ -471,7 +576,28 @@ class OcclusionIBVSEnv(gym.Env):
 
     def _set_kinematics(self, q: np.ndarray):
         frames = dh_frames(q)
+        self._frames = frames
         self._J_cam, self._T_wc = self.robot.camera_jacobian(q, frames)
+        self._svd = None
+        self._cap_ab = None
+
+    def _capsule_endpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """World capsule endpoints ``(a, b)`` of the current state (those of the last ground truth)."""
+        if self._cap_ab is None:
+            self._arm_ground_truth()
+        return self._cap_ab
+
+    def _singular_values(self) -> np.ndarray:
+        """Singular values of the current camera Jacobian (descending), computed once per state.
+
+        Every step needs ``sigma_min`` (``info["jacobian_sigma_min"]``); only :meth:`arm_state`
+        needs the singular vectors, so the per-step call skips them (``dgesdd`` without
+        ``U, V``, 30 % cheaper) and :meth:`arm_state` reports these same values.
+        """
+        if self._svd is None:
+            _, S, _, info = _dgesdd(self._J_cam, compute_uv=0)
+            self._svd = S if info == 0 else np.linalg.svd(self._J_cam, compute_uv=False)
+        return self._svd
 
     def _visible(self, q: np.ndarray) -> np.ndarray:
         T = self.robot.camera_pose(q)
@@ -507,7 +633,35 @@ class OcclusionIBVSEnv(gym.Env):
                 self._sim.set_position(name, sphere.position if self.obstacle_present[k] else _PARKED)
             self._sim_dirty = False
 
-    def _observe(self, action, commanded, executed, clipped, clamped):
+    def _arm_ground_truth(self) -> dict[str, Any]:
+        """3-D arm facts of the current state: capsule-sphere clearances, limits, sigma_min.
+
+        The surface distance of every capsule (:attr:`arm_state`'s, the URDF's collision
+        shapes) to every present sphere, by :func:`ibvs_geometry.capsule_sphere_distance`'s
+        formula; an absent slot reads :data:`NO_OBSTACLE_CLEARANCE`.
+        """
+        caps = self._capsules
+        obstacles = self.obstacles
+        centers = np.array([o.position for o in obstacles], dtype=float).reshape(-1, 3)
+        radii = np.array([o.radius for o in obstacles], dtype=float)
+        a, b = np.empty((caps.n, 3)), np.empty((caps.n, 3))
+        clear = np.empty((caps.n, len(obstacles)))
+        min_clear = float(capsule_clearances(self._frames, caps.frame_index, caps.local_a, caps.local_b, caps.radius,
+                                             centers, radii, self.obstacle_present, NO_OBSTACLE_CLEARANCE,
+                                             a, b, clear))
+        self._cap_ab = (a, b)
+        q = self._q
+        margin = float(min((q - JOINT_LIMITS[:, 0]).min(), (JOINT_LIMITS[:, 1] - q).min()))
+        return {
+            "collision": min_clear < 0.0,
+            "min_clearance_m": min_clear,
+            "capsule_clearance_m": clear,
+            "joint_limit_margin_rad": margin,
+            "jacobian_sigma_min": float(self._singular_values()[-1]),
+        }
+
+    def _observe(self, action, commanded, executed, clipped, clamped, commanded_rates=None, rates=None,
+                 limit_hit=False):
         """Observation and info of the current state.
 
         Projection, pixels, ``R / Z_o``, ``Dis`` and the occlusion test are
@@ -577,6 +731,7 @@ class OcclusionIBVSEnv(gym.Env):
         err_px = float(np.sqrt(ex * ex + ey * ey).mean())
         pix = normalized_to_pixels(s_true, f, self._principal)
         in_view = (not behind) and bool(((pix >= 0.0) & (pix <= self._image_size)).all())
+        arm = self._arm_ground_truth()
         failure = ""
         if behind:
             failure = "feature_behind_camera"
@@ -584,6 +739,8 @@ class OcclusionIBVSEnv(gym.Env):
             failure = "feature_out_of_view"
         elif inside:
             failure = "camera_inside_obstacle"
+        elif arm["collision"]:
+            failure = "arm_collision"
         n_occ = int(occluded.sum())
         obs = {
             "features": features.astype(np.float32),
@@ -603,13 +760,17 @@ class OcclusionIBVSEnv(gym.Env):
             "min_distance_px": min_dist_px,
             "feature_error_px": err_px,
             "out_of_view": not in_view,
-            "cost": 1.0 if (n_occ > 0 or not in_view) else 0.0,
+            "cost": 1.0 if (n_occ > 0 or not in_view or arm["collision"]) else 0.0,
             "is_success": err_px <= self.config.success_threshold_px and failure == "",
             "failure": failure,
             "action_clipped": clipped,
             "twist_clamped": clamped,
             "commanded_twist": commanded,
             "executed_twist": executed,
+            "commanded_joint_rates": np.zeros(6) if commanded_rates is None else commanded_rates,
+            "joint_rates": np.zeros(6) if rates is None else rates,
+            "joint_limit_hit": bool(limit_hit),
+            **arm,
         }
         self._last = {"true_features": flat, "features": obs["features"], "occluded": occluded}
         return obs, info
