@@ -28,16 +28,19 @@ from safety.barriers import (
     tight_coefficients,
 )
 from safety.exceptions import ConfigError, InputError, ShieldError
-from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
+from safety.filter import FILTER_MODES, SPACES, FilterResult, SafetyFilter
+from safety.joint import ArmState
 
 __all__ = [
     "FILTER_MODES",
+    "ArmState",
     "ConfigError",
     "FilterResult",
     "ImageState",
     "InputError",
     "PrCBCSafetyWrapper",
     "SafetyFilter",
+    "SPACES",
     "ShieldError",
     "barrier_values",
     "cbc_rows",

@@ -696,15 +696,16 @@ def _violation(V, G, g, blk):
 
 
 @njit(cache=True, error_model="numpy")
-def _rows(kl, m, slack, G):
-    """Constraint matrix of the (slack) subproblem with the linear and box rows filled in."""
+def _rows(kl, m, slack, G, ks):
+    """Constraint matrix of the (slack) subproblem with the linear and box rows filled in
+    (the slack variable enters the first ``ks`` linear rows only: the others are hard)."""
     n = 7 if slack else 6
     nrow = kl + m + (13 if slack else 12)
     C = np.zeros((nrow, n))
     for i in range(kl):
         for a in range(6):
             C[i, a] = G[i, a]
-        if slack:
+        if slack and i < ks:
             C[i, 6] = 1.0
     if slack:
         for i in range(m):
@@ -751,14 +752,15 @@ def _account_qp(wk, iters, qstatus):
 
 
 @njit(cache=True, error_model="numpy")
-def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp, wk):
-    """The linear-rows-only projection (one QP; with the slack variable when ``slack``).
+def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp, wk, ks):
+    """The linear-rows-only projection (one QP; with the slack variable when ``slack``,
+    entering the first ``ks`` rows).
 
     Returns ``(feasible, z, lam, kkt, iterations)``.
     """
     kl = G.shape[0]
     n = 7 if slack else 6
-    C = _rows(kl, 0, slack, G)
+    C = _rows(kl, 0, slack, G, ks)
     nrow = C.shape[0]
     b = np.zeros(nrow)
     for i in range(kl):
@@ -804,7 +806,7 @@ def linear_qp(v_ref, lb, ub, G, g, V0, slack, weight, max_qp, wk):
 
 
 @njit(cache=True, error_model="numpy")
-def _aug_violation_sum(z, f, G, g, slack):
+def _aug_violation_sum(z, f, G, g, slack, ks):
     t = z[6] if slack else 0.0
     total = 0.0
     for i in range(f.shape[0]):
@@ -812,7 +814,7 @@ def _aug_violation_sum(z, f, G, g, slack):
         if v > 0.0:
             total += v
     for i in range(G.shape[0]):
-        acc = g[i] - t
+        acc = g[i] - t if i < ks else g[i]
         for a in range(6):
             acc -= G[i, a] * z[a]
         if acc > 0.0:
@@ -822,11 +824,13 @@ def _aug_violation_sum(z, f, G, g, slack):
 
 @njit(cache=True, error_model="numpy")
 def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, guess_start, n_guess_start, max_qp,
-        shift, wk):
+        shift, wk, ks):
     """SQP with the exact Lagrangian Hessian and an l1 merit line search (see solver.py).
 
     ``weight > 0`` solves the slack problem (7 variables). ``shift >= 0`` relaxes every
-    certificate to ``f_j(V) + shift >= 0`` (the second phase of the infeasible path).
+    certificate to ``f_j(V) + shift >= 0`` (the second phase of the infeasible path). Only
+    the block and the first ``ks`` linear rows are certificates (relaxed by the slack and the
+    shift); the remaining linear rows are hard (joint-rate rows in joint space).
     ``z_start[:6]`` is the starting twist; ``lam_start`` the starting nonlinear multipliers;
     ``guess_start[:n_guess_start]`` a predicted active set (when ``n_guess_start < 0``: the
     violated rows plus the clipped box coordinates, or none for the slack problem). Stops
@@ -842,8 +846,8 @@ def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, gue
     n = 7 if slack else 6
     kl = G.shape[0]
     m = block_count(blk)
-    g = g - shift
-    C = _rows(kl, m, slack, G)
+    g = _shift_soft(g, shift, ks)
+    C = _rows(kl, m, slack, G, ks)
     nrow = C.shape[0]
     b = np.empty(nrow)
     hdiag = np.full(n, 2.0)
@@ -878,7 +882,7 @@ def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, gue
         for i in range(m):
             if -f[i] > t0:
                 t0 = -f[i]
-        for i in range(kl):
+        for i in range(ks):
             acc = g[i]
             for a in range(6):
                 acc -= G[i, a] * z[a]
@@ -904,7 +908,7 @@ def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, gue
             for a in range(6):
                 C[kl + i, a] = J[i, a]
         for i in range(kl):
-            acc = g[i] - t
+            acc = g[i] - t if i < ks else g[i]
             for a in range(6):
                 acc -= G[i, a] * z[a]
             b[i] = acc
@@ -981,7 +985,7 @@ def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, gue
             merit = obj + rho * viol
             slope = min(slope - rho * viol, 0.0)
             while step > 1e-3:
-                cv = _aug_violation_sum(z_new, f_new, G, g, slack)
+                cv = _aug_violation_sum(z_new, f_new, G, g, slack, ks)
                 obj_new = 0.0
                 for a in range(n):
                     obj_new += 0.5 * hdiag[a] * (z_new[a] - ref[a]) ** 2
@@ -1014,7 +1018,7 @@ def sqp(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z_start, lam_start, gue
             elif v > viol:
                 viol = v
         for i in range(kl):
-            acc = g[i] - t
+            acc = g[i] - t if i < ks else g[i]
             for a in range(6):
                 acc -= G[i, a] * z[a]
             if not np.isfinite(acc):
@@ -1050,15 +1054,38 @@ def _fallback(lb, ub):
 
 
 @njit(cache=True, error_model="numpy")
-def _start_candidate(V0, lb, ub, G, g, blk):
+def _start_candidate(V0, lb, ub, G, g, blk, ks, tol):
     """The less violating of the clipped reference ``V0`` and the fallback twist, with its
-    violation: where the infeasible path starts (so it is never worse than either)."""
+    violation: where the infeasible path starts (so it is never worse than either). A
+    ``V0`` that breaks a hard row (index ``>= ks``) is never a candidate (the fallback
+    satisfies the hard rows of joint space: they are the rate box, which holds at 0)."""
     viol0 = _violation(V0, G, g, blk)
     Vf = _fallback(lb, ub)
     violf = _violation(Vf, G, g, blk)
-    if violf < viol0:
+    if violf < viol0 or not _hard_ok(V0, G, g, ks, tol):
         return Vf, violf
     return V0.copy(), viol0
+
+
+@njit(cache=True, error_model="numpy")
+def _hard_ok(V, G, g, ks, tol):
+    """Whether ``V`` satisfies the hard rows ``G[ks:] V >= g[ks:]`` to ``tol`` (NaN fails)."""
+    for i in range(ks, G.shape[0]):
+        acc = -g[i]
+        for a in range(6):
+            acc += G[i, a] * V[a]
+        if not acc >= -tol:
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _shift_soft(g, shift, ks):
+    """``g`` with its first ``ks`` entries (the soft rows) lowered by ``shift`` (a copy)."""
+    out = g.copy()
+    for i in range(ks):
+        out[i] -= shift
+    return out
 
 
 @njit(cache=True, error_model="numpy")
@@ -1071,18 +1098,25 @@ def _final_status(wk):
 
 
 @njit(cache=True, error_model="numpy")
-def project(v_ref, lb, ub, G, g, kind, A, q, c, P, p, alpha, gamma, radius, eps2, tol, max_iter, weight):
+def project(v_ref, lb, ub, G, g, kind, A, q, c, P, p, alpha, gamma, radius, eps2, tol, max_iter, weight, nhard):
     """:func:`project_block` with the :class:`KernelBlock` given field by field, in the
     record's order (``*record``; arrays and scalars cross the Python/numba boundary through
     the dispatcher's fast path, a tuple through its slow generic one, ~5 us), and the
-    budget :data:`MAX_SQP_TOTAL` / :data:`MAX_QP_TOTAL`."""
+    budget :data:`MAX_SQP_TOTAL` / :data:`MAX_QP_TOTAL`. The last ``nhard`` rows of ``G`` are
+    hard (see :func:`project_block`)."""
     blk = KernelBlock(kind, A, q, c, P, p, alpha, gamma, radius, eps2)
-    return project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, MAX_SQP_TOTAL, MAX_QP_TOTAL)
+    return project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, MAX_SQP_TOTAL, MAX_QP_TOTAL, nhard)
 
 
 @njit(cache=True, error_model="numpy")
-def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total, max_qp_total):
+def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total, max_qp_total, nhard=0):
     """``min ||V - v_ref||^2`` under the linear rows, the block and the box.
+
+    The last ``nhard`` linear rows are *hard*: like the box, the infeasible path never
+    relaxes them (no slack, no shift), and no candidate that breaks them is returned. They
+    must be satisfiable together with the box at ``V = 0`` (the fallback); the joint-space
+    filter's rate rows are (:mod:`safety.joint`). ``nhard = 0`` is the camera-space problem,
+    computed exactly as before.
 
     Returns ``(V, feasible, slack, iterations, kkt, max_violation, multipliers (kl+m),
     box_multipliers (12), status, qp_iterations)``; see :func:`safety.solver.project` for
@@ -1091,6 +1125,7 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
     budget of ``max_sqp_total`` SQP and ``max_qp_total`` active-set iterations.
     """
     kl = G.shape[0]
+    ks = kl - nhard
     m = block_count(blk)
     max_qp = 100
     wk = np.zeros(5, dtype=np.int64)
@@ -1134,31 +1169,31 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
         return V0, True, 0.0, 0, 0.0, 0.0, np.zeros(kl + m), box, OPTIMAL, 0
     no_guess = np.zeros(1, dtype=np.int64)
     if m == 0:
-        feas, z, lam, kkt, total = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp, wk)
+        feas, z, lam, kkt, total = linear_qp(v_ref, lb, ub, G, g, V0, False, weight, max_qp, wk, ks)
         if feas:
             V = _clip(z, lb, ub)
             viol = _violation(V, G, g, blk)
             if viol <= tol:
                 return (V, True, 0.0, total, kkt, viol, lam[:kl].copy(), lam[kl:kl + 12].copy(), OPTIMAL,
                         wk[WK_QP])
-        V1, viol1 = _start_candidate(V0, lb, ub, G, g, blk)
+        V1, viol1 = _start_candidate(V0, lb, ub, G, g, blk, ks, tol)
         # phase 1: the slack QP (its x is used even if the final check rejects it: that
         # problem is always feasible, a rejection is rounding in its ill-conditioned rows)
-        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp, wk)
+        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g, V0, True, weight, max_qp, wk, ks)
         total += iters
         t1 = viol1
         if _finite(z):
             Vs = _clip(z, lb, ub)
             vs = _violation(Vs, G, g, blk)
-            if vs < viol1:
+            if vs < viol1 and _hard_ok(Vs, G, g, ks, tol):
                 V1, viol1 = Vs, vs
             t1 = max(z[6], 0.0)
         lam_out = lam[:kl].copy()
         box_out = lam[kl:kl + 12].copy()
         return _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, total, lam_out,
-                       box_out, wk)
+                       box_out, wk, ks)
     status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-        v_ref, lb, ub, G, g, blk, tol, max_iter, 0.0, V0, np.zeros(m), no_guess, -1, max_qp, 0.0, wk)
+        v_ref, lb, ub, G, g, blk, tol, max_iter, 0.0, V0, np.zeros(m), no_guess, -1, max_qp, 0.0, wk, ks)
     total = iters
     if status == CONVERGED:
         V = _clip(z, lb, ub)
@@ -1169,7 +1204,7 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
         status = NUMERICAL  # converged to tol but not after clipping: treat as a failed solve
     # phase 1: the slack problem; V1 is the least violating of the twists it visits, the
     # clipped reference and the fallback, t1 its estimate of the least achievable violation
-    V1, viol1 = _start_candidate(V0, lb, ub, G, g, blk)
+    V1, viol1 = _start_candidate(V0, lb, ub, G, g, blk, ks, tol)
     t1 = viol1
     lam_out = np.zeros(kl + m)
     box_out = np.zeros(12)
@@ -1180,15 +1215,16 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
             # the slack SQP would retrace the failed solve's iterates (t stays at its lower
             # bound while the linearisations are feasible): start it where that one stopped
             status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-                v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z, lam_nl, guess, ng, max_qp, 0.0, wk)
+                v_ref, lb, ub, G, g, blk, tol, max_iter, weight, z, lam_nl, guess, ng, max_qp, 0.0, wk, ks)
         else:
             status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
-                v_ref, lb, ub, G, g, blk, tol, max_iter, weight, V0, np.zeros(m), no_guess, -1, max_qp, 0.0, wk)
+                v_ref, lb, ub, G, g, blk, tol, max_iter, weight, V0, np.zeros(m), no_guess, -1, max_qp, 0.0, wk,
+                ks)
         total += iters
         if _finite(z):
             Vs = _clip(z, lb, ub)
             vs = _violation(Vs, G, g, blk)
-            if vs < viol1:
+            if vs < viol1 and _hard_ok(Vs, G, g, ks, tol):
                 V1, viol1 = Vs, vs
                 lam_out = lam[:kl + m].copy()
                 box_out = lam[kl + m:kl + m + 12].copy()
@@ -1197,11 +1233,12 @@ def project_block(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_sqp_total
                 break
             t1 = min(t1, max(z[6], 0.0))
     return _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, total, lam_out, box_out,
-                   wk)
+                   wk, ks)
 
 
 @njit(cache=True, error_model="numpy")
-def _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, total, lam_out, box_out, wk):
+def _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, total, lam_out, box_out, wk,
+            ks):
     """Phase 2 and the flagged result of the infeasible path (see :func:`project`)."""
     if not viol1 < _BIG:  # no candidate could be evaluated: the documented fallback
         wk[WK_FLAGS] |= FLAG_NUMERICAL
@@ -1211,7 +1248,7 @@ def _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
     # taken for an infeasible level, so the answer is then not certified least-violating.
     wk[WK_FLAGS] = 0
     ok, V, lam, box, kkt, iters, shift = _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1,
-                                               viol1, wk)
+                                               viol1, wk, ks)
     total += iters
     if ok:
         viol = _violation(V, G, g, blk)
@@ -1228,23 +1265,24 @@ def _finish(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
 
 
 @njit(cache=True, error_model="numpy")
-def _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, shift, wk):
+def _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, shift, wk, ks):
     """The problem with every certificate relaxed to ``f_j + shift >= 0``, from ``V1``.
 
     Returns ``(converged, V, multipliers, box_multipliers, kkt, iterations)``."""
     kl = G.shape[0]
     m = block_count(blk)
     if m == 0:
-        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, g - shift, V1, False, weight, max_qp, wk)
+        feas, z, lam, kkt, iters = linear_qp(v_ref, lb, ub, G, _shift_soft(g, shift, ks), V1, False, weight, max_qp,
+                                             wk, ks)
         return feas, _clip(z, lb, ub), lam[:kl].copy(), lam[kl:kl + 12].copy(), kkt, iters
     status, z, lam, iters, kkt, guess, ng, lam_nl = sqp(
         v_ref, lb, ub, G, g, blk, tol, max_iter, 0.0,
-        V1, np.zeros(m), np.zeros(1, dtype=np.int64), -1, max_qp, shift, wk)
+        V1, np.zeros(m), np.zeros(1, dtype=np.int64), -1, max_qp, shift, wk, ks)
     return status == CONVERGED, _clip(z, lb, ub), lam[:kl + m].copy(), lam[kl + m:kl + m + 12].copy(), kkt, iters
 
 
 @njit(cache=True, error_model="numpy")
-def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, wk):
+def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, wk, ks):
     """Second phase of the infeasible path: the closest twist to ``v_ref`` whose violation is
     the least achievable one, ``t*``, to ``1e-6`` relative plus ``2 tol``.
 
@@ -1270,7 +1308,7 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
     bkkt = _BIG
     if t1 < viol1:
         s = t1 * (1.0 + 1e-9) + tol
-        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s, wk)
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s, wk, ks)
         total += iters
         if ok:
             found = True
@@ -1288,7 +1326,7 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             if not s > 0.0:
                 s = 0.0
             ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s,
-                                                   wk)
+                                                   wk, ks)
             total += iters
             if not ok:
                 lo = s
@@ -1299,7 +1337,7 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             lo = s
     if not found:
         s = viol1 * (1.0 + 1e-9) + tol
-        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s, wk)
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, s, wk, ks)
         total += iters
         if not ok:
             return False, V1, blam, bbox, _BIG, total, s
@@ -1312,7 +1350,7 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             wk[WK_FLAGS] |= FLAG_CAP
             break
         mid = 0.5 * (lo + hi)
-        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, mid, wk)
+        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, mid, wk, ks)
         total += iters
         if ok:
             hi = mid

@@ -61,6 +61,14 @@ from safety.barriers import (
 )
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
+from safety.joint import (
+    ArmState,
+    JointMap,
+    collision_rows,
+    joint_limit_rows,
+    never_binding,
+    singularity_row,
+)
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
 from safety.solver import project_raw as _project
@@ -73,6 +81,8 @@ GAMMA_MAX = 1e4
 NOISE_STD_MAX = 1.0
 #: Largest entry of ``v_max`` accepted (m/s, rad/s).
 V_MAX_MAX = 1e3
+#: The spaces :class:`SafetyFilter` projects in: the camera twist, or the joint rates.
+SPACES = ("camera", "joint")
 
 
 @dataclass(frozen=True)
@@ -165,6 +175,13 @@ class FilterResult:
             (least-violation twist), ``"iteration_limit"``, ``"numerical"`` or
             ``"fallback"`` (see :class:`safety.solver.ProjectionResult`).
         qp_iterations: active-set steps over every QP of the projection.
+        joint_rates: ``(6,)`` the certified joint rates ``qd`` (rad/s) in joint space
+            (:meth:`SafetyFilter.project_joint`; then ``twist == J_cam @ joint_rates``);
+            None in camera space.
+        active: in joint space, the families (of :data:`safety.joint.FAMILIES`:
+            ``"occlusion"``, ``"fov"``, ``"joint_limit"``, ``"singularity"``,
+            ``"collision"``, ``"rate"``) with a row that is active (positive multiplier)
+            or violated at the returned point; empty in camera space.
     """
 
     twist: np.ndarray
@@ -178,10 +195,13 @@ class FilterResult:
     kkt_residual: float = 0.0
     status: str = "optimal"
     qp_iterations: int = 0
+    joint_rates: np.ndarray | None = None
+    active: tuple = ()
 
     def as_info(self) -> dict:
-        """Plain-Python dict for ``info["safety"]``."""
-        return {
+        """Plain-Python dict for ``info["safety"]`` (in joint space with ``joint_rates`` and
+        ``active`` too; the camera-space dict is unchanged)."""
+        info = {
             "twist": self.twist.copy(),
             "feasible": bool(self.feasible),
             "intervened": bool(self.intervened),
@@ -195,6 +215,10 @@ class FilterResult:
             "status": self.status,
             "qp_iterations": int(self.qp_iterations),
         }
+        if self.joint_rates is not None:
+            info["joint_rates"] = self.joint_rates.copy()
+            info["active"] = tuple(self.active)
+        return info
 
 
 class SafetyFilter:
@@ -216,6 +240,22 @@ class SafetyFilter:
             ``[safety.solver.TOL_MIN, safety.solver.TOL_MAX]`` = ``[1e-14, 1e-6]``:
             a ``feasible`` result violates no certificate by more than ``tol``.
 
+        space: ``"camera"`` (:meth:`project`: the twist is the variable) or ``"joint"``
+            (:meth:`project_joint`: joint rates ``qd``, ``V = J_cam qd``; see
+            :mod:`safety.joint` for the problem, its change of variables and the barriers).
+            The joint-space arguments below are used in joint space only:
+        mu: ``> 0``, the joint-rate regularisation of ``||J qd - V_ref||^2 + mu ||qd||^2``
+            (default ``4e-6``, the env's damped-least-squares ``lambda^2``; see
+            :mod:`safety.joint`, "Choice of mu").
+        joint_gamma: class-K gain (1/s) of the joint-position barriers; ``joint_gamma * dt
+            <= 1`` (checked per step against the arm's ``dt``) keeps them in the sampled loop.
+        joint_margin: rad kept from each joint limit, ``>= 0``.
+        sigma_floor: the singularity barrier keeps ``sigma_min(J_cam) >= sigma_floor``
+            (``>= 0``); None disables it.
+        singularity_gamma: its class-K gain (1/s).
+        collision_margin: m kept between every capsule and every sphere, ``>= 0``.
+        collision_gamma: class-K gain (1/s) of the collision barriers.
+
     Raises:
         ConfigError: (a ``ValueError``) naming the first argument out of range.
 
@@ -235,6 +275,14 @@ class SafetyFilter:
         radius_model: str = "disc",
         obstacle_drift: bool = False,
         tol: float = 1e-10,
+        space: str = "camera",
+        mu: float = 4e-6,
+        joint_gamma: float = 5.0,
+        joint_margin: float = 0.01,
+        sigma_floor: float | None = 0.05,
+        singularity_gamma: float = 2.0,
+        collision_margin: float = 0.02,
+        collision_gamma: float = 3.0,
     ):
         if not isinstance(mode, str) or mode not in MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
@@ -255,6 +303,16 @@ class SafetyFilter:
             raise ConfigError(f"v_max must be 6 finite values in (0, {V_MAX_MAX}], got {v_max!r}")
         if radius_model not in RADIUS_MODELS:
             raise ConfigError(f"unknown radius_model {radius_model!r}; expected one of {RADIUS_MODELS}")
+        mu, sigma_floor = _check_joint_settings(space, mu, joint_gamma, singularity_gamma, collision_gamma,
+                                                joint_margin, collision_margin, sigma_floor)
+        self.space = space
+        self.mu = float(mu)
+        self.joint_gamma = float(joint_gamma)
+        self.joint_margin = float(joint_margin)
+        self.sigma_floor = sigma_floor
+        self.singularity_gamma = float(singularity_gamma)
+        self.collision_margin = float(collision_margin)
+        self.collision_gamma = float(collision_gamma)
         self.mode = mode
         self.spec = MODES[mode]
         self.confidence = confidence
@@ -286,7 +344,11 @@ class SafetyFilter:
         return (
             f"SafetyFilter(mode={self.mode!r}, confidence={self.confidence}, gamma={self.gamma}, "
             f"noise_std={self.noise_std}, v_max={tuple(self.v_max)}, fov={self.fov}, "
-            f"radius_model={self.radius_model!r}, obstacle_drift={self.obstacle_drift}, tol={self.tol})"
+            f"radius_model={self.radius_model!r}, obstacle_drift={self.obstacle_drift}, tol={self.tol}"
+            + (")" if self.space == "camera" else
+               f", space='joint', mu={self.mu}, joint_gamma={self.joint_gamma}, joint_margin={self.joint_margin}, "
+               f"sigma_floor={self.sigma_floor}, singularity_gamma={self.singularity_gamma}, "
+               f"collision_margin={self.collision_margin}, collision_gamma={self.collision_gamma})")
         )
 
     def constraints(self, state: ImageState):
@@ -394,6 +456,151 @@ class SafetyFilter:
         # (the kernel's scalars are already Python bool, float and int)
         return FilterResult(twist, feasible, True, slack, viol, perf_counter() - t0, iters, self.mode, kkt, status,
                             qp_iters)
+
+
+    # ------------------------------------------------------------------ joint space
+    def joint_constraints(self, state: ImageState | None, arm: ArmState, fov_features=None):
+        """Every constraint of the joint-space problem at ``(state, arm)``, on ``qd``.
+
+        Returns ``(G_v, g_v, block, G_q, g_q, families)``: the image certificates of the
+        mode on the twist (``G_v V >= g_v`` and the nonlinear ``block``, both of
+        :meth:`constraints`; FoV rows only from ``fov_features = (features, depths,
+        image_bounds)`` when ``state`` is None), the arm barriers ``G_q qd >= g_q`` (joint
+        limits, singularity, collision; rows that cannot bind in the rate box dropped, see
+        :func:`safety.joint.never_binding`), and the family name of every row of
+        ``G_v`` then ``G_q``. Mode ``"none"`` has none of them (the rate box only).
+        """
+        G_v = g_v = block = None
+        fam_v: list = []
+        if self.spec.certificate is not None:
+            if state is not None:
+                G_v, g_v, block = self.constraints(state)
+                n_fov = 4 * state.num_features if self.fov else 0
+                n_lin = 0 if G_v is None else G_v.shape[0]
+                fam_v = ["occlusion"] * (n_lin - n_fov) + ["fov"] * n_fov
+            elif self.fov and fov_features is not None:
+                features, depths, bounds = fov_features
+                G_v, g_v = fov_rows_of_features(features, depths, bounds, self.gamma, self.fov_shift)
+                fam_v = ["fov"] * G_v.shape[0]
+        if self.spec.certificate is None:
+            return G_v, g_v, block, np.zeros((0, 6)), np.zeros(0), fam_v
+        parts = [joint_limit_rows(arm, self.joint_gamma, self.joint_margin) + ("joint_limit",)]
+        if self.sigma_floor is not None:
+            parts.append(singularity_row(arm, self.singularity_gamma, self.sigma_floor) + ("singularity",))
+        parts.append(collision_rows(arm, self.collision_gamma, self.collision_margin) + ("collision",))
+        Gs, gs, fam_q = [], [], []
+        for G, g, name in parts:
+            keep = ~never_binding(G, g, arm.qd_max)
+            Gs.append(G[keep])
+            gs.append(g[keep])
+            fam_q += [name] * int(keep.sum())
+        return G_v, g_v, block, np.vstack(Gs), np.concatenate(gs), fam_v + fam_q
+
+    def project_joint(self, state: ImageState | None, arm: ArmState, v_ref, fov_features=None) -> FilterResult:
+        """Certified joint rates for the reference twist ``v_ref`` (see :mod:`safety.joint`).
+
+        Solves ``min ||J qd - v_ref||^2 + mu ||qd||^2`` (``J = arm.J_cam``) subject to every
+        image certificate of the mode on ``V = J qd`` (from ``state``; None when no
+        obstacle is in front, then only the FoV rows of ``fov_features = (features,
+        depths, image_bounds)`` if ``fov``), the joint-limit, singularity and collision
+        barriers, and the hard rate box ``|qd| <= arm.qd_max``. Mode ``"none"``: the rate
+        box only. The result's ``joint_rates`` are inside the rate box on every return,
+        ``twist = J @ joint_rates``; an infeasible problem is a flagged result
+        (``feasible=False``, the least-violation rates inside the box), never an error;
+        ``active`` names the families that bind.
+
+        Raises:
+            InputError: on a ``v_ref`` that is not 6 finite numbers, an ``arm`` that is not
+                an :class:`~safety.joint.ArmState`, a ``state`` that is neither None nor an
+                :class:`ImageState`, a state lacking the drift or bounds the filter needs,
+                or non-finite certificate data (as :meth:`project`).
+            ConfigError: if ``joint_gamma * arm.dt > 1`` (the joint-limit barrier would not
+                hold in the sampled loop).
+        """
+        t0 = perf_counter()
+        v = np.array(v_ref, dtype=float)
+        if v.shape != (6,):
+            raise InputError(f"v_ref must have 6 entries, got shape {np.shape(v_ref)}: {v_ref!r}")
+        if not np.isfinite(v).all():
+            raise InputError(f"v_ref must be finite, got {v_ref!r}")
+        if not isinstance(arm, ArmState):
+            raise InputError(f"arm must be a safety.ArmState, got {type(arm).__name__}")
+        if state is not None:
+            if not isinstance(state, ImageState):
+                raise InputError(f"state must be an ImageState or None, got {type(state).__name__}")
+            if self.spec.certificate is not None:
+                if self.obstacle_drift and not state.has_drift:
+                    raise InputError("obstacle_drift=True but the ImageState carries no obstacle drift")
+                if self.fov and state.image_bounds is None:
+                    raise InputError("fov=True but the ImageState carries no image_bounds")
+        if self.joint_gamma * arm.dt > 1.0:
+            raise ConfigError(
+                f"joint_gamma * dt = {self.joint_gamma} * {arm.dt} > 1: the joint-limit barrier would not hold "
+                f"between samples; use joint_gamma <= {1.0 / arm.dt:g}"
+            )
+        G_v, g_v, block, G_q, g_q, families = self.joint_constraints(state, arm, fov_features)
+        jm = JointMap(arm.J_cam, self.mu, arm.qd_max)
+        G_rate, g_rate = jm.rate_rows()
+        G_parts = [G_q @ jm.Rinv, G_rate]
+        g_parts = [g_q, g_rate]
+        if G_v is not None:
+            G_parts.insert(0, G_v @ jm.T)
+            g_parts.insert(0, g_v)
+        Gy = np.ascontiguousarray(np.vstack(G_parts))
+        gy = np.ascontiguousarray(np.concatenate(g_parts))
+        block_y = jm.block(block)
+        y_ref = jm.y_ref(v)
+        ub = jm.y_bound
+        y, feasible, slack, iters, kkt, viol, mult, _, code, qp_iters = _project(
+            y_ref, -ub, ub, Gy, gy, block_y, self.tol, nhard=G_rate.shape[0])
+        if code == BAD_DATA:
+            raise InputError(f"{nonfinite_message(Gy, gy, block_y)} (mode {self.mode!r}, joint space; "
+                             f"{'no image state' if state is None else _state_magnitudes(state)})")
+        status = STATUS_NAMES[code]
+        if not np.isfinite(y).all():  # defensive: never hand NaN to a robot, and say so
+            y = np.zeros(6)
+            feasible = False
+            status = "numerical"
+        qd = np.clip(jm.Rinv @ y, -arm.qd_max, arm.qd_max)  # (rounding only: the rate rows hold)
+        # families with an active (positive multiplier) or violated row at the answer
+        n_lin = Gy.shape[0]
+        resid = Gy @ y - gy
+        if block_y is not None:
+            resid = np.concatenate((resid, block_y.values(y)))
+        m_blk = 0 if block_y is None else block_y.count
+        labels = families + ["rate"] * G_rate.shape[0] + ["occlusion"] * m_blk
+        mult_all = mult[:n_lin + m_blk]
+        hit = (mult_all > 0.0) | (resid < -self.tol)
+        active = tuple(f for f in ("occlusion", "fov", "joint_limit", "singularity", "collision", "rate")
+                       if any(h and lab == f for h, lab in zip(hit, labels, strict=True)))
+        intervened = bool(iters > 0 or not np.array_equal(y, y_ref))
+        return FilterResult(arm.J_cam @ qd, bool(feasible), intervened, float(slack), float(viol),
+                            perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),
+                            joint_rates=qd, active=active)
+
+
+def _check_joint_settings(space, mu, joint_gamma, singularity_gamma, collision_gamma, joint_margin,
+                          collision_margin, sigma_floor):
+    """The joint-space settings checked (ConfigError naming the first bad one): ``(mu, sigma_floor)``."""
+    if space not in SPACES:
+        raise ConfigError(f"unknown space {space!r}; expected one of {SPACES}")
+    mu = finite_float("mu", mu)
+    if not 0.0 < mu <= 1e2:
+        raise ConfigError(f"mu must be finite and in (0, 100], got {mu!r}")
+    for name, val in (("joint_gamma", joint_gamma), ("singularity_gamma", singularity_gamma),
+                      ("collision_gamma", collision_gamma)):
+        val = finite_float(name, val)
+        if not 0.0 < val <= GAMMA_MAX:
+            raise ConfigError(f"{name} must be finite and in (0, {GAMMA_MAX}], got {val!r}")
+    for name, val in (("joint_margin", joint_margin), ("collision_margin", collision_margin)):
+        val = finite_float(name, val)
+        if not 0.0 <= val <= 1.0:
+            raise ConfigError(f"{name} must be finite and in [0, 1], got {val!r}")
+    if sigma_floor is not None:
+        sigma_floor = finite_float("sigma_floor", sigma_floor)
+        if not 0.0 <= sigma_floor <= 1e2:
+            raise ConfigError(f"sigma_floor must be finite and in [0, 100] (or None), got {sigma_floor!r}")
+    return mu, sigma_floor
 
 
 def _state_magnitudes(state: ImageState) -> str:

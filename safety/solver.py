@@ -354,11 +354,15 @@ def project_unchecked(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, s
     )
 
 
-def project_raw(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_weight=1e8) -> tuple:
+def project_raw(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_weight=1e8, nhard=0) -> tuple:
     """The kernel's tuple ``(V, feasible, slack, iterations, kkt, max_violation,
     multipliers, box_multipliers, status code, qp_iterations)`` for
     :func:`project_unchecked`'s inputs: the filter's per-step path, which builds its own
-    result and saves the intermediate frozen record (~2 us of a ~30 us projection)."""
+    result and saves the intermediate frozen record (~2 us of a ~30 us projection).
+
+    ``nhard``: the last ``nhard`` rows of ``G`` are hard constraints, never relaxed by the
+    infeasible path (the joint-rate rows of :mod:`safety.joint`; they must hold at
+    ``V = 0``); 0 (camera space) leaves every row a certificate."""
     if G is None or G.shape[0] == 0:
         G, g = _NO_G, _NO_g
     else:  # (a no-op for the filter's arrays; another layout would compile a second version)
@@ -366,7 +370,8 @@ def project_raw(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_w
         g = np.ascontiguousarray(g, dtype=np.float64)
     kb = _NO_BLOCK if block is None else block.kernel
     try:
-        return _kernels.project(v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight))
+        return _kernels.project(v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight),
+                                int(nhard))
     except SystemError as e:  # zero cost unless raised (Python >= 3.11)
         if _interrupt_cause(e):
             raise KeyboardInterrupt from None
