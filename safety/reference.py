@@ -386,3 +386,100 @@ _FORMS = {
     "prcbc_tight": _Form(_rebuild_tight, _dpp_build_tight, _dpp_set_tight),
     "prcbc_robust": _Form(_rebuild_robust, _dpp_build_robust, _dpp_set_robust),
 }
+
+
+# ----------------------------------------------------------------------------- joint space
+
+
+def reference_closest(a, b, c) -> tuple[float, np.ndarray]:
+    """Closest point of the segment ``[a, b]`` to ``c`` by bounded scalar minimisation of
+    ``||a + t (b - a) - c||^2`` over ``t in [0, 1]`` (scipy; independent of the closed form
+    in :mod:`ibvs_geometry.capsule`): ``(t, p)``."""
+    from scipy.optimize import minimize_scalar
+
+    a, b, c = (np.asarray(x, float) for x in (a, b, c))
+    u = b - a
+    if not u @ u > 0.0:
+        return 0.0, a.copy()
+    res = minimize_scalar(lambda t: float(np.sum((a + t * u - c) ** 2)), bounds=(0.0, 1.0), method="bounded",
+                          options={"xatol": 1e-13})
+    t = float(res.x)
+    # the bounded method stops inside (0, 1); snap to an end that is at least as close
+    for end in (0.0, 1.0):
+        if np.sum((a + end * u - c) ** 2) <= np.sum((a + t * u - c) ** 2):
+            t = end
+    return t, a + t * u
+
+
+def reference_arm_rows(filt: SafetyFilter, arm) -> tuple[np.ndarray, np.ndarray]:
+    """Every arm barrier ``G qd >= g`` of the joint-space problem, from the definitions
+    (docs/SHIELD.md, "Joint space"), with no row dropped: per joint ``qd_i >= -gamma_q (q_i
+    - q_min_i - margin)`` and ``-qd_i >= -gamma_q (q_max_i - margin - q_i)``; the singularity
+    row ``grad sigma_min . qd >= -gamma_s (sigma_min - floor)``; per capsule ``l`` and
+    present sphere ``k``, with the closest point ``p = a + t (b - a)`` found by
+    :func:`reference_closest`, ``n = (c - p)/||c - p||``, ``h = ||c - p|| - r_l - R_k -
+    margin``: ``-n^T ((1 - t) Ja + t Jb) qd >= -gamma_c h - n . c_dot``."""
+    G, g = [], []
+    for i in range(6):
+        e = np.zeros(6)
+        e[i] = 1.0
+        G += [e, -e]
+        g += [-filt.joint_gamma * (arm.q[i] - arm.q_min[i] - filt.joint_margin),
+              -filt.joint_gamma * (arm.q_max[i] - filt.joint_margin - arm.q[i])]
+    if filt.sigma_floor is not None:
+        G.append(np.asarray(arm.sigma_min_grad, float))
+        g.append(-filt.singularity_gamma * (arm.sigma_min - filt.sigma_floor))
+    for li in range(arm.capsule_a.shape[0]):
+        for k in range(arm.sphere_center.shape[0]):
+            if not arm.sphere_present[k]:
+                continue
+            c = arm.sphere_center[k]
+            t, p = reference_closest(arm.capsule_a[li], arm.capsule_b[li], c)
+            d = float(np.linalg.norm(c - p))
+            n = (c - p) / d
+            Jp = (1.0 - t) * arm.capsule_Ja[li] + t * arm.capsule_Jb[li]
+            h = d - arm.capsule_radius[li] - arm.sphere_radius[k] - filt.collision_margin
+            G.append(-(n @ Jp))
+            g.append(-filt.collision_gamma * h - n @ arm.sphere_velocity[k])
+    return np.array(G), np.array(g)
+
+
+def solve_joint_rebuild(filt: SafetyFilter, state: ImageState | None, arm, v_ref, fov_features=None,
+                        solver_opts: dict | None = None):
+    """The joint-space problem solved directly in ``qd`` with clarabel (no change of variables):
+    ``min ||J qd - v_ref||^2 + mu ||qd||^2`` s.t. the mode's image certificates written on the
+    expression ``V = J qd`` (the same per-mode forms as :func:`solve_rebuild`), the FoV rows
+    of :func:`reference_fov_rows`, :func:`reference_arm_rows` and ``|qd| <= qd_max``. Mode
+    ``"none"``: the rate box only. Returns ``(qd, status)`` (``qd`` None without a solution).
+    """
+    cp = _cp()
+    qd = cp.Variable(6)
+    J = np.asarray(arm.J_cam, float)
+    V = J @ qd
+    cons = [qd <= arm.qd_max, qd >= -arm.qd_max]
+    key = MODES[filt.mode].cvxpy_form
+    if key is not None:
+        if state is not None:
+            cons += _FORMS[key].rebuild(cp, V, filt, state)
+            if filt.fov:
+                G, g = reference_fov_rows(filt, state)
+                cons.append(G @ V >= g)
+        elif filt.fov and fov_features is not None:
+            features, depths, bounds = fov_features
+            fake = ImageState(features=np.asarray(features, float), depths=np.asarray(depths, float),
+                              obstacle_center=np.zeros(2), obstacle_depth=1.0, obstacle_radius=0.01,
+                              image_bounds=tuple(bounds))
+            G, g = reference_fov_rows(filt, fake)
+            cons.append(G @ V >= g)
+        Ga, ga = reference_arm_rows(filt, arm)
+        cons.append(Ga @ qd >= ga)
+    v_ref = np.asarray(v_ref, float)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(V - v_ref) + filt.mu * cp.sum_squares(qd)), cons)
+    opts = CLARABEL_TIGHT if solver_opts is None else solver_opts
+    try:
+        prob.solve(solver=cp.CLARABEL, **opts)
+    except cp.error.SolverError:
+        return None, "solver_error"
+    if qd.value is None:
+        return None, prob.status
+    return np.array(qd.value), prob.status
