@@ -23,6 +23,11 @@ The wrapped env's ``unwrapped`` object must provide
     ``obstacle_image_drift() -> (sdot_o (2,), Rn_dot)`` instead; the wrapper uses
     ``obstacle_image_drifts()`` when both exist;
 
+in joint space (``space="joint"``) also ``action_mode == "joint_velocity"``,
+``joint_rate_limit`` ``(6,)`` (rad/s; the env executes ``qd = action * joint_rate_limit``)
+and ``arm_state() -> dict`` (read by :meth:`safety.ArmState.from_context`: joint angles,
+limits, camera Jacobian, ``sigma_min`` and its gradient, link capsules, spheres' states);
+
 and its observations must be a ``Dict`` with, for ``n`` features and ``M`` obstacle slots
 (both read from the data), ``features`` (2n,) ``[x1, y1, ..., xn, yn]`` (measured,
 normalized), ``feature_depths`` (n,), ``obstacle_center`` (2M,) ``[x_1, y_1, ..., x_M,
@@ -40,7 +45,8 @@ import numpy as np
 
 from safety.barriers import ImageState
 from safety.exceptions import ConfigError, InputError
-from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
+from safety.filter import FILTER_MODES, SPACES, FilterResult, SafetyFilter
+from safety.joint import ArmState
 
 _CONTEXT_KEYS = ("focal_px", "principal_point", "image_size", "noise_std_px", "twist_scale")
 
@@ -114,6 +120,19 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       holds for any ``gamma > 0``; ``gamma * dt`` must stay well below 1 for the sampled loop.
     - ``penalty``: reward penalty ``penalty * ||a_safe - a||_2`` (action units) for
       shield-aware training; 0 disables it.
+    - ``space``: ``"camera"`` (default: the shield's variable is the twist) or ``"joint"``:
+      the env must be in ``action_mode == "joint_velocity"`` (``gym.make(...,
+      action_space="joint_velocity")``); the policy still outputs a twist in ``[-1, 1]^6``,
+      the shield finds joint rates ``qd`` (:meth:`SafetyFilter.project_joint`: every image
+      certificate on ``V = J_cam qd`` plus joint-limit, singularity and collision barriers
+      and the rate box) and steps the env with ``qd / joint_rate_limit`` (float64, so the
+      env executes ``qd`` to rounding and its twist is ``J_cam qd``). ``info["safety"]``
+      then also has ``joint_rates`` and ``active`` (the binding families); ``twist`` is
+      ``J_cam qd``. With ``mode="none"`` the twist is mapped to joint rates by the same
+      least-squares problem with the rate box only. ``joint_options``: keyword arguments of
+      :class:`SafetyFilter`'s joint-space settings (``mu``, ``joint_gamma``,
+      ``joint_margin``, ``sigma_floor``, ``singularity_gamma``, ``collision_margin``,
+      ``collision_gamma``).
 
     The wrapper pickles (for ``SubprocVecEnv``) whenever the wrapped env does.
     """
@@ -129,8 +148,12 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         obstacle_drift: bool | None = None,
         noise_std: float | None = None,
         penalty: float = 0.0,
+        space: str = "camera",
+        joint_options: dict | None = None,
     ):
         super().__init__(env)
+        if space not in SPACES:
+            raise ConfigError(f"unknown space {space!r}; expected one of {SPACES}")
         if mode not in FILTER_MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
         penalty = float(penalty)
@@ -165,6 +188,12 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             noise_std = float(ctx["noise_std_px"]) / self.focal_px
         self.mode = mode
         self.penalty = penalty
+        self.space = space
+        joint_options = dict(joint_options or {})
+        if space == "joint":
+            self.joint_rate_limit = self._check_joint_env(base, ctx, joint_options)
+        elif joint_options:
+            raise ConfigError(f"joint_options={joint_options!r} need space='joint'")
         self.filter = SafetyFilter(
             mode=mode,
             confidence=confidence,
@@ -174,6 +203,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             fov=fov,
             radius_model=radius_model,
             obstacle_drift=obstacle_drift,
+            space=space,
+            **joint_options,
         )
         self._last_obs = None
         self._last_result: FilterResult | None = None
@@ -181,6 +212,26 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         self._reset_stats()
 
     # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _check_joint_env(base, ctx, joint_options) -> np.ndarray:
+        """The env's ``joint_rate_limit`` after checking that it can be shielded in joint space."""
+        mode = getattr(base, "action_mode", None)
+        if mode != "joint_velocity":
+            raise ConfigError(
+                f"space='joint' needs the env in action_mode 'joint_velocity', but {type(base).__name__} has "
+                f"action_mode={mode!r}; make it with gym.make(..., action_space='joint_velocity')"
+            )
+        if not hasattr(base, "arm_state"):
+            raise ConfigError(f"space='joint' needs {type(base).__name__}.arm_state(); see the wrapper docstring")
+        limit = np.array(getattr(base, "joint_rate_limit", np.nan), dtype=float).reshape(-1)
+        if limit.shape != (6,) or not (np.isfinite(limit).all() and (limit > 0).all()):
+            raise ConfigError(f"the env's joint_rate_limit must be 6 positive values, got {limit!r}")
+        gamma_q = float(joint_options.get("joint_gamma", 5.0))
+        dt = float(ctx.get("dt", 0.0))
+        if dt > 0 and gamma_q * dt > 1.0:
+            raise ConfigError(f"joint_gamma * dt = {gamma_q} * {dt} > 1; use joint_gamma <= {1.0 / dt:g}")
+        return limit
+
     def _reset_stats(self):
         self._n_steps = 0
         self._n_interventions = 0
@@ -272,6 +323,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         if self._last_obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         v_ref = a * self.twist_scale
+        if self.space == "joint":
+            return self._shield_joint(a, clipped, v_ref)
         if self.mode == "none":
             res = FilterResult(v_ref, True, False, 0.0, 0.0, 0.0, 0, self.mode)
         else:
@@ -289,12 +342,35 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         self._last_clipped = clipped
         return np.clip(res.twist / self.twist_scale, -1.0, 1.0).astype(np.float32), a
 
+    def _shield_joint(self, a, clipped, v_ref) -> tuple[np.ndarray, np.ndarray]:
+        """Joint space: ``(qd / joint_rate_limit float64, checked action)``; stores the result."""
+        arm = ArmState.from_context(self.env.unwrapped.arm_state())
+        state = fov = None
+        if self.mode != "none":
+            obs = self._last_obs
+            state = self.image_state(obs)
+            if state is None and self.filter.fov:
+                fov = (np.asarray(obs["features"], dtype=float).reshape(-1, 2),
+                       np.asarray(obs["feature_depths"], dtype=float).reshape(-1), self.image_bounds)
+        res = self.filter.project_joint(state, arm, v_ref, fov_features=fov)
+        action = np.clip(res.joint_rates / self.joint_rate_limit, -1.0, 1.0)
+        # the rates the env will execute (action * limit, to rounding) and their twist
+        qd = action * self.joint_rate_limit
+        self._last_result = FilterResult(arm.J_cam @ qd, res.feasible, res.intervened, res.slack, res.max_violation,
+                                         res.solve_time_s, res.iterations, res.mode, res.kkt_residual, res.status,
+                                         res.qp_iterations, joint_rates=qd, active=res.active)
+        self._last_clipped = clipped
+        return action, a
+
     def step(self, action):
         safe_action, a = self._shield(*self._checked_action(action))
         obs, reward, terminated, truncated, info = self.env.step(safe_action)
         self._last_obs = obs
         res = self._last_result
-        correction = float(np.linalg.norm(safe_action - a))
+        if self.space == "joint":  # the correction of the twist, in action units
+            correction = float(np.linalg.norm(res.twist / self.twist_scale - a))
+        else:
+            correction = float(np.linalg.norm(safe_action - a))
         if self.penalty > 0.0:
             reward = float(reward) - self.penalty * correction
         safety = res.as_info()  # (kkt_residual: finite or NaN, never inf)
