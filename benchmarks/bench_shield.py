@@ -5,6 +5,21 @@ Usage::
     python benchmarks/bench_shield.py [--states 300] [--cvxpy-states 100] [--repeats 3] [--seed 0]
         [--rollout-episodes 2] [--rollout-states 200] [--out benchmarks/results/shield.json]
         [--multi-states 60] [--multi-cvxpy-states 8] [--multi-repeats 2] [--only-multi]
+        [--joint-states 200] [--joint-cvxpy-states 30] [--only-joint] [--joint-out benchmarks/results/shield_joint.json]
+
+Joint space (``--only-joint`` runs this section alone; written to ``--joint-out``)
+    ``SafetyFilter(space="joint").project_joint(state, arm, v_ref)`` per mode (``"none"``
+    included: the rate box only) on ``--joint-states`` problems: a random image state of
+    :func:`safety.testing.random_state` (4 features, 1 obstacle), the env's
+    ``arm_state()`` at a random pose near the working pose (PUMA kinematics, 5 capsules)
+    with 2 spheres placed 0.02-0.10 m from random links and moving at 0.3 m/s (so collision
+    rows are kept), and ``v_ref`` uniform in ``1.2`` times the twist box. Per-problem time
+    = min over ``--repeats`` calls (building the ArmState from the dict is not included; it
+    is measured separately as ``arm_state_from_context_us``). The same problem, written
+    directly in ``qd``, is solved by cvxpy + clarabel
+    (:func:`safety.reference.solve_joint_rebuild`, rebuilt per call) on the first
+    ``--joint-cvxpy-states`` problems, timed once each, in the same run. ``median_us``,
+    ``p99_us`` and ``rows`` (median number of kept arm rows) per mode.
 
 What is measured (all times are wall-clock ``time.perf_counter`` around one call, in one
 process, one thread; ``project`` includes building the constraints from the state):
@@ -398,6 +413,108 @@ def _print_obstacles(section: dict) -> None:
         _print_table(f"obstacles {key} ({size['pairs']} pairs)", size["modes"])
 
 
+def _joint_problems(args):
+    """``[(ImageState, ArmState, v_ref), ...]`` for the joint-space section (see the docstring)."""
+    import gymnasium as gym
+
+    import occlusion_ibvs_env  # noqa: F401
+    from safety import ArmState
+
+    env = gym.make("OcclusionIBVS-v0", action_space="joint_velocity")
+    env.reset(seed=args.seed)
+    u = env.unwrapped
+    rng = np.random.default_rng(args.seed + 7)
+    q0 = np.radians([0.0, 45.0, -180.0, 0.0, 45.0, 0.0])
+    out = []
+    for _ in range(args.joint_states):
+        q = q0 + rng.uniform(-0.3, 0.3, 6)
+        u._q = q
+        u._set_kinematics(q)
+        d = u.arm_state()
+        a, b, r = d["capsules"]["a"], d["capsules"]["b"], d["capsules"]["radius"]
+        centres, vels = [], []
+        for _k in range(2):
+            i = int(rng.integers(len(r)))
+            axis = b[i] - a[i]
+            p = a[i] + rng.uniform(0.1, 0.9) * axis
+            n = rng.normal(size=3)
+            if axis @ axis > 0:
+                n -= axis * (n @ axis) / (axis @ axis)
+            n /= np.linalg.norm(n)
+            centres.append(p + (r[i] + 0.05 + rng.uniform(0.02, 0.10)) * n)
+            v = rng.normal(size=3)
+            vels.append(0.3 * v / np.linalg.norm(v))
+        d["spheres"] = {"center": np.array(centres), "velocity": np.array(vels), "radius": np.full(2, 0.05),
+                        "present": np.ones(2, dtype=bool)}
+        out.append((random_state(rng), ArmState.from_context(d), rng.uniform(-1.2, 1.2, 6) * VMAX, d))
+    env.close()
+    return out
+
+
+def _bench_joint(args, tqdm) -> dict:
+    from safety import ArmState
+    from safety.reference import solve_joint_rebuild
+
+    problems = _joint_problems(args)
+    t_ctx = []
+    for _, _, _, d in problems[:50]:
+        best = np.inf
+        for _r in range(args.repeats):
+            _, t = _timed(ArmState.from_context, d)
+            best = min(best, t)
+        t_ctx.append(best)
+    section = {
+        "description": ("project_joint on random image states x env arm_state() at random poses with 2 spheres "
+                        "0.02-0.10 m from the links (0.3 m/s); cvxpy+clarabel solve_joint_rebuild in qd, same run"),
+        "states": len(problems), "cvxpy_states": min(args.joint_cvxpy_states, len(problems)),
+        "repeats": args.repeats, "arm_state_from_context_us": _us(np.median(t_ctx)), "modes": {},
+    }
+    for mode in FILTER_MODES:
+        filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+                            fov=True, space="joint")
+        times, statuses, rows, active = [], Counter(), [], Counter()
+        for st, arm, v, _ in problems[:3]:  # warm-up (kernel load, first-call dispatch)
+            filt.project_joint(st, arm, v)
+        for st, arm, v, _ in tqdm(problems, desc=f"joint {mode}", leave=False):
+            best = np.inf
+            for _r in range(args.repeats):
+                res, t = _timed(filt.project_joint, st, arm, v)
+                best = min(best, t)
+            times.append(best)
+            statuses[res.status] += 1
+            active.update(res.active)
+            rows.append(filt.joint_constraints(st, arm)[3].shape[0])
+        cv_times, cv_dev = [], []
+        for st, arm, v, _ in problems[: section["cvxpy_states"]]:
+            (qd, status), t = _timed(solve_joint_rebuild, filt, st, arm, v)
+            cv_times.append(t)
+            res = filt.project_joint(st, arm, v)
+            if qd is not None and res.feasible:
+                cv_dev.append(float(np.abs(qd - res.joint_rates).max()))
+        times = np.array(times)
+        section["modes"][mode] = {
+            "median_us": _us(np.median(times)), "p99_us": _us(np.percentile(times, 99)),
+            "max_us": _us(times.max()), "statuses": dict(statuses), "active_counts": dict(active),
+            "median_arm_rows": float(np.median(rows)),
+            "cvxpy_median_us": _us(np.median(cv_times)) if cv_times else None,
+            "cvxpy_p99_us": _us(np.percentile(cv_times, 99)) if cv_times else None,
+            "ratio_cvxpy_median": float(np.median(cv_times) / np.median(times)) if cv_times else None,
+            "max_abs_qd_diff_vs_cvxpy": max(cv_dev) if cv_dev else None,
+            "compared_with_cvxpy": len(cv_dev),
+        }
+    return section
+
+
+def _print_joint(section: dict) -> None:
+    print(f"\njoint space ({section['states']} problems, cvxpy on {section['cvxpy_states']}; "
+          f"ArmState.from_context {section['arm_state_from_context_us']:.1f} us)")
+    print(f"{'mode':14s} {'median us':>10s} {'p99 us':>9s} {'cvxpy med':>10s} {'ratio':>7s} {'rows':>5s}  statuses")
+    for mode, r in section["modes"].items():
+        cv = r["cvxpy_median_us"]
+        print(f"{mode:14s} {r['median_us']:10.1f} {r['p99_us']:9.1f} {cv if cv else float('nan'):10.1f} "
+              f"{r['ratio_cvxpy_median'] or float('nan'):7.1f} {r['median_arm_rows']:5.0f}  {r['statuses']}")
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=300)
@@ -414,6 +531,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--multi-states", type=int, default=60, help="states per size of the 'obstacles' section (0: skip)")
     ap.add_argument("--multi-cvxpy-states", type=int, default=8, help="of those, the first ones also solved with cvxpy")
     ap.add_argument("--multi-repeats", type=int, default=2, help="timing repeats in the 'obstacles' section")
+    ap.add_argument("--joint-states", type=int, default=200, help="problems of the joint-space section (0: skip)")
+    ap.add_argument("--joint-cvxpy-states", type=int, default=30,
+                    help="of those, the first ones also solved with cvxpy")
+    ap.add_argument("--joint-out", type=Path, default=Path(__file__).parent / "results" / "shield_joint.json")
+    ap.add_argument("--only-joint", action="store_true",
+                    help="run only the joint-space section and write it to --joint-out")
     ap.add_argument("--only-multi", action="store_true",
                     help="run only the 'obstacles' section and write it into the existing --out JSON")
     args = ap.parse_args(argv)
@@ -426,6 +549,16 @@ def main(argv=None) -> dict:
             return x
 
     warnings.simplefilter("ignore")
+    if args.only_joint:
+        section = _bench_joint(args, tqdm)
+        section.update(machine=platform.processor() or platform.machine(), python=platform.python_version(),
+                       measured=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), gamma=args.gamma,
+                       v_max=VMAX.tolist())
+        args.joint_out.parent.mkdir(parents=True, exist_ok=True)
+        args.joint_out.write_text(json.dumps(section, indent=2))
+        _print_joint(section)
+        print(f"wrote {args.joint_out}")
+        return section
     if args.only_multi:
         results = json.loads(args.out.read_text())
         results["obstacles"] = _bench_obstacles(args, tqdm)
