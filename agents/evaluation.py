@@ -85,6 +85,7 @@ SUMMARY_KEYS = (
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
     "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median", "filter_time_us_p99",
     "controller_time_us_median", "controller_fallbacks", "controller_fallback_counts",
+    "arm_collision_episodes", "joint_limit_hit_steps", "twist_clamped_steps",
 )
 #: ``episodes.csv`` columns of the controller's fallback steps: the total, then one per reason.
 FALLBACK_FIELDS = ("fallbacks",) + tuple(f"fallback_{r}" for r in FALLBACK_REASONS)
@@ -94,6 +95,7 @@ EPISODE_FIELDS = (
     "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
     "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return",
     "filter_time_us_median", "controller_time_us_median", "wall_time_s",
+    "arm_collision", "joint_limit_hit_steps", "twist_clamped_steps",
 ) + FALLBACK_FIELDS
 
 
@@ -132,6 +134,7 @@ class EvalConfig:
     early_step: int = 11
     name: str = ""
     env_id: str = "OcclusionIBVS-v0"
+    space: str = "camera"
 
     def __post_init__(self):
         def bad(name, why):
@@ -153,6 +156,9 @@ class EvalConfig:
 
         if self.shield not in FILTER_MODES:
             bad("shield", f"must be one of {list(FILTER_MODES)}")
+        if self.space not in ("camera", "joint"):
+            bad("space", "must be 'camera' or 'joint' (joint: the env in action_space='joint_velocity' behind "
+                         "PrCBCSafetyWrapper(space='joint'))")
         for name in ("controller_params", "shield_params", "env_overrides"):
             if not isinstance(getattr(self, name), dict):
                 bad(name, "must be a mapping")
@@ -262,11 +268,16 @@ def make_env(cfg: EvalConfig, render_mode: str | None = None):
     overrides = dict(cfg.env_overrides)
     if cfg.max_steps is not None:
         overrides["max_steps"] = cfg.max_steps
+    if cfg.space == "joint":
+        overrides["action_space"] = "joint_velocity"
     env = gym.make(cfg.env_id, config=cfg.env_config, render_mode=render_mode, **overrides)
-    if cfg.shield != "none":
+    if cfg.shield != "none" or cfg.space == "joint":
         from safety import PrCBCSafetyWrapper
 
-        env = PrCBCSafetyWrapper(env, mode=cfg.shield, **cfg.shield_params)
+        params = dict(cfg.shield_params)
+        if cfg.space == "joint":  # (shield "none": the twist mapped to joint rates by least squares, rate box only)
+            params["space"] = "joint"
+        env = PrCBCSafetyWrapper(env, mode=cfg.shield, **params)
     return env
 
 
@@ -307,6 +318,8 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     dis, ctrl_t, filt_t, trace, in_goal, stall = [], [], [], [], [], []
     twist_scale = np.asarray(env.unwrapped.twist_scale, dtype=float)
     occluded_steps = interventions = infeasible = 0
+    arm_collision = False
+    limit_hits = clamped_steps = 0
     total_reward = 0.0
     out_of_view = False
     if record:
@@ -331,6 +344,9 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         step += 1
         total_reward += float(reward)
         occluded_steps += int(np.any(info["occluded"]))
+        arm_collision |= bool(info.get("collision", False))
+        limit_hits += int(bool(info.get("joint_limit_hit", False)))
+        clamped_steps += int(bool(info.get("twist_clamped", False)))
         out_of_view |= bool(info["out_of_view"])
         if math.isfinite(info["min_distance_px"]):
             dis.append(info["min_distance_px"])
@@ -375,6 +391,9 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         "cert_violations": cert_viol,
         "cert_pairs_active": cert_pairs_active,
         "cert_violations_active": cert_viol_active,
+        "arm_collision": arm_collision,
+        "joint_limit_hit_steps": limit_hits,
+        "twist_clamped_steps": clamped_steps,
         "return": total_reward,
         "filter_time_us_median": float(np.median(filt_t) * 1e6) if filt_t else "",
         "controller_time_us_median": float(np.median(ctrl_t) * 1e6),
@@ -557,6 +576,9 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "controller_fallbacks": int(sum(r.get("fallbacks", 0) for r in rows)),
         "controller_fallback_counts": {reason: int(sum(r.get(f"fallback_{reason}", 0) for r in rows))
                                        for reason in FALLBACK_REASONS},
+        "arm_collision_episodes": int(sum(bool(r.get("arm_collision", False)) for r in rows)),
+        "joint_limit_hit_steps": int(sum(int(r.get("joint_limit_hit_steps", 0) or 0) for r in rows)),
+        "twist_clamped_steps": int(sum(int(r.get("twist_clamped_steps", 0) or 0) for r in rows)),
         "total_steps": int(steps),
     }
 

@@ -362,7 +362,7 @@ class Suite:
 SUITES: dict[str, Suite] = {}
 #: Modules that register further suites when imported (imported on the first lookup; a
 #: module that does not exist in this checkout is skipped).
-SUITE_MODULES: tuple[str, ...] = ("agents.sweeps",)
+SUITE_MODULES: tuple[str, ...] = ("agents.sweeps", "agents.arm_suite")
 _loaded_modules: set[str] = set()
 
 
