@@ -61,14 +61,8 @@ from safety.barriers import (
 )
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
-from safety.joint import (
-    ArmState,
-    JointMap,
-    collision_rows,
-    joint_limit_rows,
-    never_binding,
-    singularity_row,
-)
+from safety._arm_kernels import ARM_FAMILIES
+from safety.joint import ArmState, JointMap, arm_rows
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
 from safety.solver import project_raw as _project
@@ -484,17 +478,9 @@ class SafetyFilter:
                 fam_v = ["fov"] * G_v.shape[0]
         if self.spec.certificate is None:
             return G_v, g_v, block, np.zeros((0, 6)), np.zeros(0), fam_v
-        parts = [joint_limit_rows(arm, self.joint_gamma, self.joint_margin) + ("joint_limit",)]
-        if self.sigma_floor is not None:
-            parts.append(singularity_row(arm, self.singularity_gamma, self.sigma_floor) + ("singularity",))
-        parts.append(collision_rows(arm, self.collision_gamma, self.collision_margin) + ("collision",))
-        Gs, gs, fam_q = [], [], []
-        for G, g, name in parts:
-            keep = ~never_binding(G, g, arm.qd_max)
-            Gs.append(G[keep])
-            gs.append(g[keep])
-            fam_q += [name] * int(keep.sum())
-        return G_v, g_v, block, np.vstack(Gs), np.concatenate(gs), fam_v + fam_q
+        G_q, g_q, codes = arm_rows(arm, self.joint_gamma, self.joint_margin, self.sigma_floor,
+                                   self.singularity_gamma, self.collision_gamma, self.collision_margin)
+        return G_v, g_v, block, G_q, g_q, fam_v + [ARM_FAMILIES[c] for c in codes.tolist()]
 
     def project_joint(self, state: ImageState | None, arm: ArmState, v_ref, fov_features=None) -> FilterResult:
         """Certified joint rates for the reference twist ``v_ref`` (see :mod:`safety.joint`).

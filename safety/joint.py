@@ -95,6 +95,7 @@ import numpy as np
 from ibvs_geometry.capsule import segment_point_closest
 from safety.barriers import NormSumCoefficients, TightCoefficients
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
+from safety import _arm_kernels
 from safety.exceptions import InputError
 
 #: Families of constraint rows, as reported in ``FilterResult.active``.
@@ -303,6 +304,22 @@ def collision_rows(arm: ArmState, gamma: float, margin: float = 0.0) -> tuple[np
     return Jh, -gamma * h - drift
 
 
+def arm_rows(arm: ArmState, joint_gamma: float, joint_margin: float, sigma_floor: float | None,
+             singularity_gamma: float, collision_gamma: float, collision_margin: float):
+    """Every arm row that can bind in the rate box: ``(G (k, 6), g (k,), families (k,) codes into
+    ("joint_limit", "singularity", "collision"))``, joint limits (6 lower, 6 upper), then the
+    singularity row (if ``sigma_floor`` is not None), then the collision pairs capsule-major.
+    The compiled per-step path (:func:`safety._arm_kernels.arm_rows`) of
+    :func:`joint_limit_rows`, :func:`singularity_row`, :func:`collision_rows` and
+    :func:`never_binding` (the tests check they agree)."""
+    return _arm_kernels.arm_rows(
+        arm.q, arm.q_min, arm.q_max, arm.qd_max, arm.sigma_min, arm.sigma_min_grad, sigma_floor is not None,
+        arm.capsule_a, arm.capsule_b, arm.capsule_radius, arm.capsule_Ja, arm.capsule_Jb, arm.sphere_center,
+        arm.sphere_velocity, arm.sphere_radius, arm.sphere_present, float(joint_gamma), float(joint_margin),
+        float(singularity_gamma), 0.0 if sigma_floor is None else float(sigma_floor), float(collision_gamma),
+        float(collision_margin))
+
+
 def never_binding(G: np.ndarray, g: np.ndarray, qd_max: np.ndarray) -> np.ndarray:
     """Rows of ``G qd >= g`` that hold for every ``|qd| <= qd_max``: ``g <= -|G| qd_max``."""
     return g <= -(np.abs(G) @ qd_max) - 1e-12 * (1.0 + np.abs(g))
@@ -320,20 +337,17 @@ class JointMap:
     """
 
     def __init__(self, J: np.ndarray, mu: float, qd_max: np.ndarray):
-        H = J.T @ J
-        H[np.diag_indices(6)] += mu
-        try:
-            Lc = np.linalg.cholesky(H)
-        except np.linalg.LinAlgError as e:  # cannot happen for mu > 0 and finite J
-            raise InputError(f"J^T J + mu I is not positive definite (mu={mu!r}, J={J!r})") from e
+        R, Rinv, T, y_bound, ok = _arm_kernels.joint_map(np.ascontiguousarray(J, dtype=np.float64), float(mu),
+                                                        np.ascontiguousarray(qd_max, dtype=np.float64))
+        if not ok:  # cannot happen for mu > 0 and finite J
+            raise InputError(f"J^T J + mu I is not positive definite (mu={mu!r}, J={J!r})")
         self.J = J
         self.mu = mu
-        self.R = Lc.T
-        # R^-1 by triangular back substitution (numpy has no triangular solve; 6x6)
-        self.Rinv = np.linalg.solve(self.R, np.eye(6))
-        self.T = J @ self.Rinv
+        self.R = R
+        self.Rinv = Rinv
+        self.T = T
         self.qd_max = qd_max
-        self.y_bound = (np.abs(self.R) @ qd_max) * (1.0 + 1e-9) + 1e-12
+        self.y_bound = y_bound
 
     def y_ref(self, v_ref: np.ndarray) -> np.ndarray:
         """``R^-T J^T v_ref``."""
@@ -349,7 +363,7 @@ class JointMap:
             return None
         T = self.T
         if isinstance(block, QuadraticBlock):
-            A = np.einsum("ai,mab,bj->mij", T, block.A, T)
+            A = T.T @ block.A @ T  # (T^T A_i T for every i, broadcast)
             return QuadraticBlock(A, block.b @ T, block.c)
         if isinstance(block, HuberBlock):
             return HuberBlock(TightCoefficients(q=block.q @ T, c0=block.c0, P=block.P @ T, p=block.p,

@@ -19,7 +19,15 @@ from _arm_fixtures import (
     spheres_near_arm,
 )
 from safety import ArmState, ConfigError, InputError, SafetyFilter
-from safety.joint import JointMap, collision_rows, collision_terms, joint_limit_rows, singularity_row
+from safety.joint import (
+    JointMap,
+    arm_rows,
+    collision_rows,
+    collision_terms,
+    joint_limit_rows,
+    never_binding,
+    singularity_row,
+)
 from safety.reference import reference_arm_rows, solve_joint_rebuild
 from safety.testing import DEFAULT_NOISE_STD, random_multi_state, random_state
 from ibvs_geometry.capsule import segment_point_closest
@@ -166,6 +174,35 @@ def test_reference_arm_rows_agree_with_the_filter_rows():
     G = np.vstack((Gj[np.r_[0:12].reshape(2, 6).T.reshape(-1)], Gs, Gc))
     g = np.concatenate((gj[np.r_[0:12].reshape(2, 6).T.reshape(-1)], gs, gc))
     assert np.allclose(Gr, G, atol=1e-7) and np.allclose(gr, g, atol=1e-7)
+
+
+def test_compiled_arm_rows_and_joint_map_equal_the_numpy_definitions():
+    rng = np.random.default_rng(6)
+    for trial in range(8):
+        q = random_q(rng, margin=0.6)
+        c, v = spheres_near_arm(rng, q, 3, clearance=(0.0, 0.6))
+        q_max = np.full(6, 4.0)
+        q_max[trial % 6] = q[trial % 6] + 0.05  # one joint near its limit: its row is kept
+        arm = make_arm(q, c, v, present=np.array([True, trial % 2 == 0, True]), q_max=q_max)
+        Gj, gj = joint_limit_rows(arm, 5.0, 0.01)
+        Gs, gs = singularity_row(arm, 2.0, 0.05)
+        Gc, gc = collision_rows(arm, 3.0, 0.02)
+        G = np.vstack((Gj, Gs, Gc))
+        g = np.concatenate((gj, gs, gc))
+        fam = np.array([0] * 12 + [1] + [2] * len(gc))
+        keep = ~never_binding(G, g, arm.qd_max)
+        assert keep.sum() < len(g)  # some rows are dropped ...
+        Gk, gk, fk = arm_rows(arm, 5.0, 0.01, 0.05, 2.0, 3.0, 0.02)
+        assert np.allclose(Gk, G[keep], atol=1e-14) and np.allclose(gk, g[keep], atol=1e-14)
+        assert np.array_equal(fk, fam[keep])
+        # ... and exactly those that hold at every corner of the rate box
+        corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * 6)).reshape(6, -1).T * arm.qd_max
+        assert ((corners @ G[~keep].T) >= g[~keep]).all()
+        assert ((corners @ G[keep].T) < g[keep]).any(axis=0).all()
+        jm = JointMap(arm.J_cam, 4e-6, arm.qd_max)
+        H = arm.J_cam.T @ arm.J_cam + 4e-6 * np.eye(6)
+        assert np.allclose(jm.R, np.linalg.cholesky(H).T, atol=1e-12) and np.allclose(jm.Rinv @ jm.R, np.eye(6))
+    assert arm_rows(arm, 5.0, 0.01, None, 2.0, 3.0, 0.02)[2].tolist().count(1) == 0
 
 
 # ----------------------------------------------------------------------------- solver vs cvxpy
