@@ -61,8 +61,7 @@ from safety.barriers import (
 )
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
-from safety._arm_kernels import ARM_FAMILIES
-from safety.joint import ArmState, JointMap, arm_rows
+from safety.joint import FAMILIES, ArmState, JointMap, arm_rows
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
 from safety.solver import project_raw as _project
@@ -77,6 +76,12 @@ NOISE_STD_MAX = 1.0
 V_MAX_MAX = 1e3
 #: The spaces :class:`SafetyFilter` projects in: the camera twist, or the joint rates.
 SPACES = ("camera", "joint")
+# family codes of the joint-space rows (indices into safety.joint.FAMILIES)
+_FAM_OF_IMAGE = np.array([FAMILIES.index("occlusion"), FAMILIES.index("fov")])
+_FAM_FOV = FAMILIES.index("fov")
+_FAM_ARM0 = FAMILIES.index("joint_limit")  # joint_limit, singularity, collision follow in this order
+_FAM_RATE = FAMILIES.index("rate")
+_NO_CODES = np.zeros(0, dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -461,26 +466,27 @@ class SafetyFilter:
         :meth:`constraints`; FoV rows only from ``fov_features = (features, depths,
         image_bounds)`` when ``state`` is None), the arm barriers ``G_q qd >= g_q`` (joint
         limits, singularity, collision; rows that cannot bind in the rate box dropped, see
-        :func:`safety.joint.never_binding`), and the family name of every row of
+        :func:`safety.joint.never_binding`), and the family code (index into
+        :data:`safety.joint.FAMILIES`) of every row of
         ``G_v`` then ``G_q``. Mode ``"none"`` has none of them (the rate box only).
         """
         G_v = g_v = block = None
-        fam_v: list = []
+        fam_v = _NO_CODES
         if self.spec.certificate is not None:
             if state is not None:
                 G_v, g_v, block = self.constraints(state)
                 n_fov = 4 * state.num_features if self.fov else 0
                 n_lin = 0 if G_v is None else G_v.shape[0]
-                fam_v = ["occlusion"] * (n_lin - n_fov) + ["fov"] * n_fov
+                fam_v = np.repeat(_FAM_OF_IMAGE, (n_lin - n_fov, n_fov))
             elif self.fov and fov_features is not None:
                 features, depths, bounds = fov_features
                 G_v, g_v = fov_rows_of_features(features, depths, bounds, self.gamma, self.fov_shift)
-                fam_v = ["fov"] * G_v.shape[0]
+                fam_v = np.full(G_v.shape[0], _FAM_FOV)
         if self.spec.certificate is None:
             return G_v, g_v, block, np.zeros((0, 6)), np.zeros(0), fam_v
         G_q, g_q, codes = arm_rows(arm, self.joint_gamma, self.joint_margin, self.sigma_floor,
                                    self.singularity_gamma, self.collision_gamma, self.collision_margin)
-        return G_v, g_v, block, G_q, g_q, fam_v + [ARM_FAMILIES[c] for c in codes.tolist()]
+        return G_v, g_v, block, G_q, g_q, np.concatenate((fam_v, codes + _FAM_ARM0))
 
     def project_joint(self, state: ImageState | None, arm: ArmState, v_ref, fov_features=None) -> FilterResult:
         """Certified joint rates for the reference twist ``v_ref`` (see :mod:`safety.joint`).
@@ -550,15 +556,17 @@ class SafetyFilter:
         qd = np.clip(jm.Rinv @ y, -arm.qd_max, arm.qd_max)  # (rounding only: the rate rows hold)
         # families with an active (positive multiplier) or violated row at the answer
         n_lin = Gy.shape[0]
-        resid = Gy @ y - gy
-        if block_y is not None:
-            resid = np.concatenate((resid, block_y.values(y)))
         m_blk = 0 if block_y is None else block_y.count
-        labels = families + ["rate"] * G_rate.shape[0] + ["occlusion"] * m_blk
-        mult_all = mult[:n_lin + m_blk]
-        hit = (mult_all > 0.0) | (resid < -self.tol)
-        active = tuple(f for f in ("occlusion", "fov", "joint_limit", "singularity", "collision", "rate")
-                       if any(h and lab == f for h, lab in zip(hit, labels, strict=True)))
+        codes = np.concatenate((families, np.full(G_rate.shape[0], _FAM_RATE), np.zeros(m_blk, dtype=np.int64)))
+        hit = mult[:n_lin + m_blk] > 0.0
+        if not feasible:  # violated rows too (a feasible answer violates none by more than tol)
+            resid = Gy @ y - gy
+            if m_blk:
+                resid = np.concatenate((resid, block_y.values(y)))
+            hit |= resid < -self.tol
+        present = np.zeros(len(FAMILIES), dtype=bool)
+        present[codes[hit]] = True
+        active = tuple(f for f, on in zip(FAMILIES, present.tolist(), strict=True) if on)
         intervened = bool(iters > 0 or not np.array_equal(y, y_ref))
         return FilterResult(arm.J_cam @ qd, bool(feasible), intervened, float(slack), float(viol),
                             perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),
