@@ -19,7 +19,9 @@ Joint space (``--only-joint`` runs this section alone; written to ``--joint-out`
     directly in ``qd``, is solved by cvxpy + clarabel
     (:func:`safety.reference.solve_joint_rebuild`, rebuilt per call) on the first
     ``--joint-cvxpy-states`` problems, timed once each, in the same run. ``median_us``,
-    ``p99_us`` and ``rows`` (median number of kept arm rows) per mode.
+    ``p99_us`` and ``rows`` (median number of kept arm rows) per mode; the baseline measured
+    in the same run is the camera-space ``project`` on the same image states and references
+    (``camera_project_median_us``), so the joint-space overhead can be read on a loaded machine.
 
 What is measured (all times are wall-clock ``time.perf_counter`` around one call, in one
 process, one thread; ``project`` includes building the constraints from the state):
@@ -484,6 +486,16 @@ def _bench_joint(args, tqdm) -> dict:
             statuses[res.status] += 1
             active.update(res.active)
             rows.append(filt.joint_constraints(st, arm)[3].shape[0])
+        # baseline in the same run: the camera-space filter on the same image states and references
+        cam = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+                           fov=True)
+        cam_times = []
+        for st, _, v, _ in problems:
+            best = np.inf
+            for _r in range(args.repeats):
+                _, t = _timed(cam.project, st, v)
+                best = min(best, t)
+            cam_times.append(best)
         cv_times, cv_dev = [], []
         for st, arm, v, _ in problems[: section["cvxpy_states"]]:
             (qd, status), t = _timed(solve_joint_rebuild, filt, st, arm, v)
@@ -496,6 +508,8 @@ def _bench_joint(args, tqdm) -> dict:
             "median_us": _us(np.median(times)), "p99_us": _us(np.percentile(times, 99)),
             "max_us": _us(times.max()), "statuses": dict(statuses), "active_counts": dict(active),
             "median_arm_rows": float(np.median(rows)),
+            "camera_project_median_us": _us(np.median(cam_times)),
+            "camera_project_p99_us": _us(np.percentile(cam_times, 99)),
             "cvxpy_median_us": _us(np.median(cv_times)) if cv_times else None,
             "cvxpy_p99_us": _us(np.percentile(cv_times, 99)) if cv_times else None,
             "ratio_cvxpy_median": float(np.median(cv_times) / np.median(times)) if cv_times else None,
@@ -508,10 +522,12 @@ def _bench_joint(args, tqdm) -> dict:
 def _print_joint(section: dict) -> None:
     print(f"\njoint space ({section['states']} problems, cvxpy on {section['cvxpy_states']}; "
           f"ArmState.from_context {section['arm_state_from_context_us']:.1f} us)")
-    print(f"{'mode':14s} {'median us':>10s} {'p99 us':>9s} {'cvxpy med':>10s} {'ratio':>7s} {'rows':>5s}  statuses")
+    print(f"{'mode':14s} {'median us':>10s} {'p99 us':>9s} {'camera med':>10s} {'cvxpy med':>10s} {'ratio':>7s} "
+          f"{'rows':>5s}  statuses")
     for mode, r in section["modes"].items():
         cv = r["cvxpy_median_us"]
-        print(f"{mode:14s} {r['median_us']:10.1f} {r['p99_us']:9.1f} {cv if cv else float('nan'):10.1f} "
+        print(f"{mode:14s} {r['median_us']:10.1f} {r['p99_us']:9.1f} {r['camera_project_median_us']:10.1f} "
+              f"{cv if cv else float('nan'):10.1f} "
               f"{r['ratio_cvxpy_median'] or float('nan'):7.1f} {r['median_arm_rows']:5.0f}  {r['statuses']}")
 
 

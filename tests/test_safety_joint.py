@@ -286,6 +286,23 @@ def test_mode_none_is_damped_least_squares_inside_the_rate_box_and_clipped_outsi
 # ----------------------------------------------------------------------------- hard box, infeasible, active
 
 
+def _violation(filt, state, arm, qd):
+    """Worst violation at ``qd`` of every constraint: image rows and block on ``J qd``, the
+    unpruned reference arm rows, the rate box."""
+    G, g, block = filt.constraints(state)
+    V = arm.J_cam @ qd
+    worst = [0.0]
+    if G is not None:
+        worst.append(float(np.max(g - G @ V)))
+    if block is not None:
+        worst.append(float(np.max(-block.values(V))))
+    Ga, ga = reference_arm_rows(filt, arm)
+    worst.append(float(np.max(ga - Ga @ qd)))
+    worst.append(float(np.max(np.abs(qd) - arm.qd_max)))
+    return max(worst)
+
+
+
 def test_infeasible_problems_keep_the_rate_box_and_are_flagged_not_raised():
     rng = np.random.default_rng(9)
     filt = _filter("prcbc_robust", collision_gamma=50.0)
@@ -297,13 +314,17 @@ def test_infeasible_problems_keep_the_rate_box_and_are_flagged_not_raised():
         c = np.array([0.5 * (a[3] + b[3]) + np.array([0.0, 0.0, 0.01])])
         v = np.array([[0.0, 0.0, -3.0]])
         arm = make_arm(q, c, v, np.array([0.1]))
-        res = filt.project_joint(random_state(rng), arm, rng.normal(size=6) * VMAX)
+        st = random_state(rng)
+        res = filt.project_joint(st, arm, rng.normal(size=6) * VMAX)
         assert np.all(np.abs(res.joint_rates) <= QD_MAX)
         assert np.allclose(res.twist, arm.J_cam @ res.joint_rates, atol=1e-12)
         if not res.feasible:
             n_infeasible += 1
             assert res.status in ("infeasible", "iteration_limit", "numerical") and res.max_violation > 0
             assert "collision" in res.active
+            # the reported violation is the violation of the returned rates (recomputed from the
+            # unpruned reference rows): the solver's answer itself was inside the rate box
+            assert np.isclose(res.max_violation, _violation(filt, st, arm, res.joint_rates), rtol=1e-6, atol=1e-9)
     assert n_infeasible >= 5
 
 
