@@ -233,8 +233,14 @@ def _check_against_cvxpy(filt, state, arm, v_ref, fov_features=None):
     return res, qd_ref
 
 
-@pytest.mark.parametrize("mode", MODES + ("none",))
-@pytest.mark.parametrize("n_obs", [1, 3])
+_CVXPY_CASES = [(mode, 1) for mode in MODES + ("none",)] + [
+    # 9 features x 3 obstacles: the nonlinear modes' cvxpy problems take 5-15 s here
+    pytest.param(mode, 3, marks=pytest.mark.slow) if mode in ("prcbc", "prcbc_tight", "prcbc_robust") else (mode, 3)
+    for mode in MODES + ("none",)
+]
+
+
+@pytest.mark.parametrize("mode, n_obs", _CVXPY_CASES)
 def test_every_mode_matches_cvxpy_in_joint_space(mode, n_obs):
     rng = np.random.default_rng(100 + MODES.__len__() * n_obs + len(mode))
     n_cases = 4 if n_obs == 1 else 5
