@@ -13,16 +13,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from scipy.linalg.lapack import dgesdd as _dgesdd
 from scipy.linalg.lapack import dposv as _dposv
 
 from ibvs_geometry import (
     min_feature_obstacle_distance,
-    segment_point_closest,
     normalized_to_pixels,
     project_points,
     segment_sphere_occluded,
     sphere_image_radius,
 )
+from occlusion_ibvs_env._arm_kernels import capsule_clearances, capsule_jacobians, sigma_min_gradient
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
@@ -33,7 +34,6 @@ from occlusion_ibvs_env.puma import (
     dh_frames,
     _svd,
     puma_urdf,
-    sigma_min_and_gradient,
 )
 from occlusion_ibvs_env.scene import MovingSphere, board_half_extent, target_points
 
@@ -69,6 +69,13 @@ class OcclusionIBVSEnv(gym.Env):
     ``joint_rate_limit`` and clipped at the joint limits; ``info["twist_clamped"]`` says when
     that, or the damping near a singularity, changed the executed twist by more than
     ``1e-3 max(1, |V|)`` (``info["executed_twist"]`` is what was executed).
+
+    With ``action_space="joint_velocity"`` (:attr:`EnvConfig.action_space`,
+    :attr:`action_mode`) the same box holds normalized joint rates: ``qd = a *
+    joint_rate_limit`` rad/s is executed exactly (no least squares, no rescaling), except that
+    a joint which would cross its limit within the step stops at it (its rate becomes
+    ``(limit - q) / dt``; ``info["joint_limit_hit"]``, ``info["twist_clamped"]``), and
+    ``info["executed_twist"] = J_cam(q) qd``. Clipping and errors are those of twist mode.
 
     ## Observation Space
     ``Dict`` of ``float32`` arrays (camera frame, normalized image coordinates ``x = X/Z``):
@@ -114,9 +121,11 @@ class OcclusionIBVSEnv(gym.Env):
     *Terminated* on failure, and on success (mean true pixel error
     ``<= success_threshold_px``) only when ``terminate_on_success`` is set (default off:
     the episode runs on, so the obstacle's later passes still test the shield). Failure
-    is a true feature leaving the image or passing behind the camera, or the camera centre
-    entering any obstacle (``info["failure"]`` names it). *Truncated* after ``max_steps``
-    steps.
+    is a true feature passing behind the camera (``"feature_behind_camera"``) or leaving the
+    image (``"feature_out_of_view"``), the camera centre entering any obstacle
+    (``"camera_inside_obstacle"``), or any arm capsule touching a present sphere
+    (``"arm_collision"``), checked in that order (``info["failure"]`` names the first that
+    holds). *Truncated* after ``max_steps`` steps.
 
     ## Info (every step and at reset)
     ``true_features`` (2n,), ``true_obstacle_center`` (2-tuple of obstacle 0; ``(10, 10)``
@@ -129,6 +138,13 @@ class OcclusionIBVSEnv(gym.Env):
     ``cost`` (1.0 if any feature is occluded or out of view), ``is_success``,
     ``out_of_view``, ``n_occluded``, ``action_clipped``, ``twist_clamped``,
     ``commanded_twist``, ``executed_twist``, ``failure``, and the reward terms.
+    The arm's 3-D ground truth (issue 13; capsules of :meth:`arm_state`, equal to the URDF's
+    collision shapes): ``capsule_clearance_m`` ``(L, M)`` (surface distance of each capsule
+    to each sphere, :data:`NO_OBSTACLE_CLEARANCE` for an absent slot), ``min_clearance_m``
+    (its minimum), ``collision`` (``min_clearance_m < 0``; ``cost`` is then 1 too),
+    ``joint_limit_margin_rad`` (smallest distance of ``q`` to a limit), ``jacobian_sigma_min``
+    (smallest singular value of ``J_cam``), ``joint_limit_hit``, ``joint_rates`` (executed,
+    rad/s) and ``commanded_joint_rates``.
 
     ## Arguments
     ``gym.make("OcclusionIBVS-v0", config=None, render_mode=None, render_view="camera", **fields)``:
@@ -146,6 +162,9 @@ class OcclusionIBVSEnv(gym.Env):
     * v0: initial version. Issue 12 added ``n`` features and ``M`` obstacles; with the
       defaults (``n = 4``, ``M = 1``) a seeded episode is bit-identical to before
       (``tests/test_env_scenes.py`` compares it with rollouts recorded on the old code).
+      Issue 13 added the joint-velocity action mode, :meth:`arm_state`, the arm ground
+      truth in ``info`` and the ``"arm_collision"`` failure; in twist mode an episode in
+      which no capsule touches a sphere is bit-identical to before.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 50}
@@ -323,9 +342,15 @@ class OcclusionIBVSEnv(gym.Env):
         """
         frames = self._frames
         caps = self._capsules
-        a, b = caps.endpoints(frames)
-        Ja, Jb = caps.jacobians(frames, a, b)
-        smin, grad, gap = sigma_min_and_gradient(self._J_cam, frames, self._T_wc, self._jacobian_svd())
+        a, b = (x.copy() for x in self._capsule_endpoints())
+        Ja, Jb = np.empty((caps.n, 3, 6)), np.empty((caps.n, 3, 6))
+        capsule_jacobians(frames, caps.frame_index, a, b, Ja, Jb)
+        # sigma_min_and_gradient's formula as a compiled loop; the values are the per-step ones
+        U, _, Vt = _svd(self._J_cam)
+        S = self._singular_values()
+        grad = np.empty(6)
+        sigma_min_gradient(frames, self._T_wc, U[:, -1], Vt[-1], grad)
+        smin, gap = float(S[-1]), float(S[-2] - S[-1])
         spheres = self.obstacles
         return {
             "q": self._q.copy(),
@@ -554,11 +579,24 @@ class OcclusionIBVSEnv(gym.Env):
         self._frames = frames
         self._J_cam, self._T_wc = self.robot.camera_jacobian(q, frames)
         self._svd = None
+        self._cap_ab = None
 
-    def _jacobian_svd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """SVD of the current camera Jacobian, computed once per state."""
+    def _capsule_endpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """World capsule endpoints ``(a, b)`` of the current state (those of the last ground truth)."""
+        if self._cap_ab is None:
+            self._arm_ground_truth()
+        return self._cap_ab
+
+    def _singular_values(self) -> np.ndarray:
+        """Singular values of the current camera Jacobian (descending), computed once per state.
+
+        Every step needs ``sigma_min`` (``info["jacobian_sigma_min"]``); only :meth:`arm_state`
+        needs the singular vectors, so the per-step call skips them (``dgesdd`` without
+        ``U, V``, 30 % cheaper) and :meth:`arm_state` reports these same values.
+        """
         if self._svd is None:
-            self._svd = _svd(self._J_cam)
+            _, S, _, info = _dgesdd(self._J_cam, compute_uv=0)
+            self._svd = S if info == 0 else np.linalg.svd(self._J_cam, compute_uv=False)
         return self._svd
 
     def _visible(self, q: np.ndarray) -> np.ndarray:
@@ -603,17 +641,15 @@ class OcclusionIBVSEnv(gym.Env):
         formula; an absent slot reads :data:`NO_OBSTACLE_CLEARANCE`.
         """
         caps = self._capsules
-        m = self.n_obstacles
-        clear = np.full((caps.n, m), NO_OBSTACLE_CLEARANCE)
-        present = self.obstacle_present
-        if present.any():
-            a, b = caps.endpoints(self._frames)
-            idx = np.flatnonzero(present)
-            C = np.array([self.obstacles[k].position for k in idx], dtype=float)
-            R = np.array([self.obstacles[k].radius for k in idx])
-            _, _, d = segment_point_closest(a[:, None, :], b[:, None, :], C[None, :, :])
-            clear[:, idx] = d - caps.radius[:, None] - R[None, :]
-        min_clear = float(clear.min()) if m else NO_OBSTACLE_CLEARANCE
+        obstacles = self.obstacles
+        centers = np.array([o.position for o in obstacles], dtype=float).reshape(-1, 3)
+        radii = np.array([o.radius for o in obstacles], dtype=float)
+        a, b = np.empty((caps.n, 3)), np.empty((caps.n, 3))
+        clear = np.empty((caps.n, len(obstacles)))
+        min_clear = float(capsule_clearances(self._frames, caps.frame_index, caps.local_a, caps.local_b, caps.radius,
+                                             centers, radii, self.obstacle_present, NO_OBSTACLE_CLEARANCE,
+                                             a, b, clear))
+        self._cap_ab = (a, b)
         q = self._q
         margin = float(min((q - JOINT_LIMITS[:, 0]).min(), (JOINT_LIMITS[:, 1] - q).min()))
         return {
@@ -621,7 +657,7 @@ class OcclusionIBVSEnv(gym.Env):
             "min_clearance_m": min_clear,
             "capsule_clearance_m": clear,
             "joint_limit_margin_rad": margin,
-            "jacobian_sigma_min": float(self._jacobian_svd()[1][-1]),
+            "jacobian_sigma_min": float(self._singular_values()[-1]),
         }
 
     def _observe(self, action, commanded, executed, clipped, clamped, commanded_rates=None, rates=None,

@@ -328,6 +328,18 @@ def test_joint_velocity_rates_are_executed_exactly():
             break
 
 
+def test_joint_velocity_float64_actions_are_not_rounded():
+    """A shield's float64 command (qd / joint_rate_limit) reaches the arm unrounded."""
+    env = _joint_env()
+    env.reset(seed=0)
+    qd = np.array([0.1234567890123, -0.2, 0.05, 0.3, -0.1, 0.07])
+    q0 = env.joint_angles
+    _, _, _, _, info = env.step(qd / env.joint_rate_limit)
+    np.testing.assert_array_equal(info["joint_rates"], (qd / env.joint_rate_limit) * env.joint_rate_limit)
+    np.testing.assert_allclose(info["joint_rates"], qd, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(env.joint_angles, q0 + qd * env.dt, rtol=0, atol=1e-15)
+
+
 def test_joint_velocity_at_a_limit_is_clamped_and_flagged():
     """Drive joint 6 into its +266 deg limit: that joint stops at the limit, the others run exactly."""
     env = _joint_env(max_steps=1000)
@@ -393,3 +405,217 @@ def test_gymnasium_and_sb3_check_env_pass(mode):
         warnings.simplefilter("error")  # as tests/test_env.py: no warning either
         check_env(gym.make("OcclusionIBVS-v0", action_space=mode).unwrapped, skip_render_check=True)
         sb3_check_env(gym.make("OcclusionIBVS-v0", action_space=mode).unwrapped, warn=True)
+
+
+# ------------------------------------------------------------------ ground truth in info
+def _spheres_near_arm(env, rng, m):
+    """``m`` static obstacle mappings near the arm's capsules at the env's current pose."""
+    st = env.arm_state()["capsules"]
+    out = []
+    for _ in range(m):
+        ell = rng.integers(len(st["names"]))
+        c = st["a"][ell] + rng.uniform(0.0, 1.0) * (st["b"][ell] - st["a"][ell])
+        c = c + rng.normal(size=3) * rng.choice([0.04, 0.1, 0.3])
+        out.append({"radius": float(rng.uniform(0.01, 0.05)), "start": tuple(c), "end": tuple(c),
+                    "speed": 0.0, "motion": "static"})
+    return out
+
+
+def test_info_ground_truth_matches_pybullet_closest_points():
+    """Every capsule x sphere clearance in info vs PyBullet on the URDF's collision shapes."""
+    import pybullet
+
+    from occlusion_ibvs_env.puma import puma_urdf
+    from occlusion_ibvs_env.sim import BulletSim
+
+    env = gym.make("OcclusionIBVS-Multi-v0").unwrapped
+    sim = BulletSim(puma_urdf(env.config.camera_offset, np.radians(env.config.camera_rpy_deg)))
+    try:
+        cl, robot = sim.client, sim.bodies["robot"]
+        rng = np.random.default_rng(30)
+        names = env.arm_state()["capsules"]["names"]
+        collisions = 0
+        for seed in range(30):
+            env.reset(seed=seed)
+            obstacles = _spheres_near_arm(env, rng, env.n_obstacles)
+            _, info = env.reset(seed=seed, options={"obstacles": obstacles})
+            sim.set_joint_angles(env.joint_angles)
+            probes = []
+            for o in obstacles:
+                shape = cl.createCollisionShape(pybullet.GEOM_SPHERE, radius=o["radius"])
+                probes.append(cl.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                                                 basePosition=list(o["start"])))
+            ref = np.empty((len(names), len(probes)))
+            for k, probe in enumerate(probes):
+                for ell, name in enumerate(names):
+                    pts = cl.getClosestPoints(robot, probe, 20.0, linkIndexA=sim.link_index[_URDF_LINK[name]])
+                    ref[ell, k] = min(p[8] for p in pts)
+            for probe in probes:
+                cl.removeBody(probe)
+            np.testing.assert_allclose(info["capsule_clearance_m"], ref, atol=PYBULLET_TOL, rtol=0)
+            assert info["min_clearance_m"] == pytest.approx(ref.min(), abs=PYBULLET_TOL)
+            assert info["collision"] == bool(ref.min() < 0)
+            if info["collision"]:
+                collisions += 1
+                assert info["cost"] == 1.0
+                assert info["failure"] in ("arm_collision", "camera_inside_obstacle", "feature_out_of_view",
+                                           "feature_behind_camera")
+        assert 3 <= collisions <= 27  # both outcomes exercised
+    finally:
+        sim.close()
+
+
+def _forearm_sphere(env, radius=0.04, depth=0.01):
+    """A static sphere penetrating the forearm's middle by ``depth`` (far from the camera)."""
+    st = env.arm_state()["capsules"]
+    ell = st["names"].index("forearm")
+    a, b = st["a"][ell], st["b"][ell]
+    mid = 0.5 * (a + b)
+    perp = np.cross(b - a, [0.0, 0.0, 1.0])
+    perp /= np.linalg.norm(perp)
+    c = mid + perp * (st["radius"][ell] + radius - depth)
+    return {"radius": radius, "start": tuple(c), "end": tuple(c), "speed": 0.0, "motion": "static"}
+
+
+def test_arm_collision_terminates_and_counts_as_cost():
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped  # the sphere exactly where put
+    env.reset(seed=0)
+    o = _forearm_sphere(env, radius=env.obstacle.radius)
+    _, info = env.reset(seed=0, options={"obstacle_start": o["start"], "obstacle_end": (9.0, 9.0, 9.0),
+                                         "obstacle_speed": 0.0})
+    assert info["collision"] and info["failure"] == "arm_collision" and info["cost"] == 1.0
+    assert info["min_clearance_m"] == pytest.approx(-0.01, abs=1e-12)
+    assert info["capsule_clearance_m"].shape == (5, 1)
+    _, r, terminated, truncated, info = env.step(np.zeros(6, np.float32))
+    assert terminated and not truncated and info["failure"] == "arm_collision"
+    assert info["reward_failure"] == -env.config.reward_failure_penalty
+    assert info["n_occluded"] == 0  # the cost is the collision's, not an occlusion's
+
+
+def test_clear_arm_has_no_collision_and_positive_clearance():
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped  # the sphere exactly where put
+    env.reset(seed=0)
+    o = _forearm_sphere(env, radius=env.obstacle.radius, depth=-0.02)  # 2 cm clear
+    _, info = env.reset(seed=0, options={"obstacle_start": o["start"], "obstacle_end": (9.0, 9.0, 9.0),
+                                         "obstacle_speed": 0.0})
+    assert not info["collision"] and info["failure"] == "" and info["cost"] == 0.0
+    assert info["min_clearance_m"] == pytest.approx(0.02, abs=1e-9)
+
+
+def test_camera_inside_obstacle_comes_before_arm_collision():
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped  # the sphere exactly where put
+    env.reset(seed=0)
+    c = tuple(env.camera_pose[:3, 3])
+    _, info = env.reset(seed=0, options={"obstacle_start": c, "obstacle_end": (9.0, 9.0, 9.0), "obstacle_speed": 0.0})
+    assert info["collision"] and info["failure"] == "camera_inside_obstacle"
+
+
+def test_absent_slots_read_the_far_clearance():
+    from occlusion_ibvs_env.env import NO_OBSTACLE_CLEARANCE
+
+    env = gym.make("OcclusionIBVS-Random-v0").unwrapped
+    for seed in range(20):
+        _, info = env.reset(seed=seed)
+        absent = ~env.obstacle_present
+        if absent.any():
+            assert np.all(info["capsule_clearance_m"][:, absent] == NO_OBSTACLE_CLEARANCE)
+            assert np.all(info["capsule_clearance_m"][:, ~absent] < NO_OBSTACLE_CLEARANCE)
+            assert info["min_clearance_m"] == info["capsule_clearance_m"][:, ~absent].min()
+            assert np.isfinite(info["min_clearance_m"])
+            return
+    pytest.fail("no absent slot in 20 seeds")
+
+
+def test_joint_limit_margin_and_sigma_min_in_info():
+    env = gym.make("OcclusionIBVS-v0").unwrapped
+    env.reset(seed=4)
+    rng = np.random.default_rng(31)
+    for _ in range(10):
+        _, _, _, _, info = env.step(rng.uniform(-0.5, 0.5, 6).astype(np.float32))
+        q = env.joint_angles
+        ref = min(min(q[i] - JOINT_LIMITS[i, 0], JOINT_LIMITS[i, 1] - q[i]) for i in range(6))
+        assert info["joint_limit_margin_rad"] == pytest.approx(ref, abs=1e-15)
+        S = np.linalg.svd(env.robot.camera_jacobian(q)[0], compute_uv=False)
+        assert info["jacobian_sigma_min"] == pytest.approx(S[-1], rel=1e-12)
+        assert info["jacobian_sigma_min"] == env.arm_state()["sigma_min"]  # one number, two readers
+
+
+def test_compiled_clearance_kernel_equals_the_numpy_formulas():
+    """The per-step kernel vs ArmCapsules.endpoints and capsule_sphere_distance, incl. a point capsule."""
+    from ibvs_geometry import capsule_sphere_distance
+    from occlusion_ibvs_env._arm_kernels import capsule_clearances
+
+    rng = np.random.default_rng(32)
+    for offset in [(0.0, 0.0, 0.06), (0.0, 0.0, 0.0)]:  # the second: the camera capsule is a point
+        caps = ArmCapsules(offset)
+        for _ in range(50):
+            q = _random_q(rng)
+            F = dh_frames(q)
+            m = int(rng.integers(1, 5))
+            C = rng.normal(size=(m, 3)) * 0.6 + [0.3, 0.0, 0.7]
+            R = rng.uniform(0.005, 0.1, m)
+            present = rng.uniform(size=m) < 0.7
+            a, b, clear = np.empty((caps.n, 3)), np.empty((caps.n, 3)), np.empty((caps.n, m))
+            best = capsule_clearances(F, caps.frame_index, caps.local_a, caps.local_b, caps.radius, C, R, present,
+                                      1e3, a, b, clear)
+            a_ref, b_ref = caps.endpoints(F)
+            np.testing.assert_allclose(a, a_ref, atol=1e-14, rtol=0)
+            np.testing.assert_allclose(b, b_ref, atol=1e-14, rtol=0)
+            ref = capsule_sphere_distance(a_ref[:, None], b_ref[:, None], caps.radius[:, None], C[None], R[None])
+            ref = np.where(present[None], ref, 1e3)
+            np.testing.assert_allclose(clear, ref, atol=1e-14, rtol=0)
+            assert best == (ref.min() if present.any() else 1e3) or abs(best - ref.min()) < 1e-14
+
+
+def test_compiled_jacobian_and_gradient_kernels_equal_the_numpy_formulas():
+    from occlusion_ibvs_env._arm_kernels import capsule_jacobians, sigma_min_gradient
+
+    robot = _robot()
+    caps = ArmCapsules(CAM_OFFSET)
+    rng = np.random.default_rng(33)
+    for _ in range(50):
+        q = _random_q(rng)
+        F = dh_frames(q)
+        a, b = caps.endpoints(F)
+        Ja, Jb = np.empty((caps.n, 3, 6)), np.empty((caps.n, 3, 6))
+        capsule_jacobians(F, caps.frame_index, a, b, Ja, Jb)
+        Ja_ref, Jb_ref = caps.jacobians(F, a, b)
+        np.testing.assert_allclose(Ja, Ja_ref, atol=1e-14, rtol=0)
+        np.testing.assert_allclose(Jb, Jb_ref, atol=1e-14, rtol=0)
+        J, T = robot.camera_jacobian(q, F)
+        U, S, Vt = np.linalg.svd(J)
+        grad = np.empty(6)
+        sigma_min_gradient(F, T, U[:, -1], Vt[-1], grad)
+        _, ref, _ = sigma_min_and_gradient(J, F, T, (U, S, Vt))
+        np.testing.assert_allclose(grad, ref, atol=1e-13, rtol=0)
+
+
+def test_arm_state_end_to_end_against_central_differences():
+    """arm_state() at q +- h e_k (set through reset options) vs its own Ja, Jb, sigma_min_grad."""
+    env = gym.make("OcclusionIBVS-v0").unwrapped
+    rng = np.random.default_rng(34)
+    base = np.array(env.config.initial_joint_angles_deg)
+    h_deg = 1e-4
+    checked = 0
+    for _ in range(6):
+        q_deg = base + rng.uniform(-1.5, 1.5, 6)  # the features stay in view (the option demands it)
+        env.reset(seed=0, options={"initial_joint_angles_deg": tuple(float(x) for x in q_deg)})
+        st = env.arm_state()
+        if st["sigma_min_gap"] < 1e-3:
+            continue
+        for k in range(6):
+            out = []
+            for sgn in (1, -1):
+                qq = q_deg.copy()
+                qq[k] += sgn * h_deg
+                env.reset(seed=0, options={"initial_joint_angles_deg": tuple(float(x) for x in qq)})
+                out.append((env.joint_angles[k], env.arm_state()))
+            (qp, sp), (qm, sm) = out
+            dq = qp - qm
+            np.testing.assert_allclose(st["capsules"]["Ja"][:, :, k],
+                                       (sp["capsules"]["a"] - sm["capsules"]["a"]) / dq, atol=1e-7)
+            np.testing.assert_allclose(st["capsules"]["Jb"][:, :, k],
+                                       (sp["capsules"]["b"] - sm["capsules"]["b"]) / dq, atol=1e-7)
+            assert st["sigma_min_grad"][k] == pytest.approx((sp["sigma_min"] - sm["sigma_min"]) / dq, abs=1e-6)
+        checked += 1
+    assert checked >= 3
