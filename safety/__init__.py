@@ -31,10 +31,12 @@ from safety.barriers import (
     tight_coefficients,
 )
 from safety.exceptions import ConfigError, InputError, ShieldError
-from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
+from safety.filter import FILTER_MODES, SPACES, FilterResult, SafetyFilter
+from safety.joint import ArmState
 
 __all__ = [
     "FILTER_MODES",
+    "ArmState",
     "ConfigError",
     "FilterResult",
     "ImageState",
@@ -42,6 +44,7 @@ __all__ = [
     "PrCBCSafetyWrapper",
     "PrCBCVectorWrapper",
     "SafetyFilter",
+    "SPACES",
     "ShieldError",
     "barrier_values",
     "cbc_rows",
