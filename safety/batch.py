@@ -573,7 +573,7 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
     if order and N < SMALL_BATCH:
         for j, (G, g, rec) in zip(order, data.items, strict=True):
             try:
-                res = _kernels.project(V[j], filt._lb, filt._ub, G, g, *rec, filt.tol, 50, 1e8)
+                res = _kernels.project(V[j], filt._lb, filt._ub, G, g, *rec, filt.tol, 50, 1e8, 0)
             except SystemError as e:
                 if _interrupt_cause(e):
                     raise KeyboardInterrupt from None
