@@ -1,0 +1,629 @@
+"""A native Gymnasium vector env: ``N`` copies of a scene stepped together in batched numpy.
+
+``gym.make_vec("OcclusionIBVS-v0", num_envs=N, vectorization_mode="vector_entry_point")``
+(any id of :data:`occlusion_ibvs_env.scenes.SCENE_IDS`) returns an
+:class:`OcclusionIBVSVectorEnv`: one process, one numpy pass per step over all ``N``
+sub-environments (damped least squares, rate and joint limits, DH kinematics and camera
+Jacobian, obstacle motion, projection, noise, 3-D line-of-sight occlusion, field of view,
+failures, reward), with Gymnasium 1.x's default autoreset, ``AutoresetMode.NEXT_STEP``.
+
+Equivalence with the single env
+    Sub-env ``i`` is the single env seeded like Gymnasium's ``SyncVectorEnv`` seeds it
+    (``reset(seed=s)`` gives sub-env ``i`` the seed ``s + i``; a list gives one seed per
+    sub-env): for the same seeds and actions its observations, rewards, terminations,
+    truncations and infos equal the single env's to ``1e-12`` over whole episodes
+    (``tests/test_env_vector.py``). Not bit for bit: the batched Cholesky-free solve
+    (``np.linalg.solve`` instead of LAPACK ``dposv``) and batched matrix products round
+    differently in the last bits.
+
+    Resets are the single env's own code: each sub-env keeps an
+    :class:`~occlusion_ibvs_env.env.OcclusionIBVSEnv` (of the scene's class) whose
+    ``reset`` draws the episode (start pose, obstacles, and the Random scene's target and
+    obstacle count) from its own ``np_random``, in the single env's order; the vector env
+    then copies that state into its arrays. Resets happen once per episode, so this costs
+    little. Steps draw the measurement noise from the same generator: right after a reset
+    the vector env draws the whole episode's noise, ``max_steps x (2n + 2M)`` normals, in one
+    call (numpy's generator fills an array in order, so this is the same stream as one
+    draw of ``2n + 2M`` per step), and on an episode that ends early (or a reset before the
+    end) it rewinds the generator to the state before that draw and draws only the rows
+    the episode used, so the next reset draws exactly what the single env's would.
+
+Autoreset (next step)
+    A sub-env whose step returned ``terminated`` or ``truncated`` is reset on the *next*
+    ``step`` call: that call ignores its action and returns the reset observation, reward
+    0, ``terminated = truncated = False`` and the reset's info. No ``final_obs`` /
+    ``final_info`` keys (next-step mode has none: the last observation was the one
+    returned with the done flag).
+
+Infos
+    A dict of arrays, one row per sub-env, with the ``_key`` boolean masks of Gymnasium's
+    vector envs (every key is set for every sub-env on every step, so the masks are all
+    true). Shapes: the single env's value with a leading ``N``; ``failure`` is an object
+    array of strings, ``true_obstacle_center`` an ``(N, 2)`` float array (the single env's
+    is a 2-tuple), booleans are ``bool`` arrays, counts ``int64``.
+
+Supported configs
+    Every scene (``SCENE_IDS``) with any :class:`~occlusion_ibvs_env.config.EnvConfig`
+    whose fields are the ones this module knows (:data:`SUPPORTED_FIELDS`: twist actions,
+    features projected from the exact kinematics). A config field added later (an action
+    mode, an image-feature mode) set to anything but its default raises
+    :class:`ConfigError` naming it, as does a scene class that overrides ``step`` or the
+    observation, and ``render_mode`` (no rendering here: use the single env).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from occlusion_ibvs_env.config import EnvConfig
+from occlusion_ibvs_env.config_tools import ConfigError
+from occlusion_ibvs_env.env import (
+    _COORD_BOUND,
+    _DEPTH_BOUND,
+    _OBSTACLE_BOUND,
+    _REWARD_TERMS,
+    _TRACKING_TOL,
+    MIN_DEPTH,
+    OcclusionIBVSEnv,
+)
+from occlusion_ibvs_env.puma import DH_A, DH_ALPHA, DH_D, JOINT_LIMITS
+
+#: The :class:`EnvConfig` fields the vector env implements; any other field must keep its default.
+SUPPORTED_FIELDS = (
+    "image_width", "image_height", "focal_px", "principal_point", "camera_offset", "camera_rpy_deg", "dt",
+    "max_linear_speed", "max_angular_speed", "joint_rate_limit", "dls_damping", "desired_joint_angles_deg",
+    "initial_joint_angles_deg", "initial_joint_noise_deg", "target_distance", "target_size", "target_grid",
+    "target_points", "obstacle_radius", "obstacle_start", "obstacle_end", "obstacle_speed", "obstacle_motion",
+    "obstacle_start_jitter", "obstacle_speed_jitter", "obstacles", "noise_std_px", "max_steps",
+    "success_threshold_px", "terminate_on_success", "reward_error_weight", "reward_progress_weight",
+    "reward_occlusion_weight", "reward_success_bonus", "reward_failure_penalty", "reward_action_weight",
+    "render_width", "render_height",
+)
+
+#: ``MovingSphere.motion`` codes of the batched obstacle arrays.
+_STATIC, _PINGPONG, _CONSTANT = 0, 1, 2
+_MOTION_CODE = {"static": _STATIC, "pingpong": _PINGPONG, "constant": _CONSTANT}
+#: ``info["failure"]`` by code (0: none).
+_FAILURES = np.array(["", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle"], dtype=object)
+
+_COS_ALPHA = np.cos(DH_ALPHA)
+_SIN_ALPHA = np.sin(DH_ALPHA)
+
+
+def check_vector_config(config: EnvConfig, env_class: type) -> None:
+    """Raise :class:`ConfigError` unless the vector env implements ``config`` on ``env_class``."""
+    defaults = {f.name: f for f in dataclasses.fields(EnvConfig)}
+    for name, f in defaults.items():
+        if name in SUPPORTED_FIELDS:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if getattr(config, name) != default:
+            raise ConfigError(f"EnvConfig.{name} = {getattr(config, name)!r} is not supported by the native vector "
+                              f"env (it implements {list(SUPPORTED_FIELDS)} only); use "
+                              "gym.make_vec(..., vectorization_mode='sync') for this config", field=name)
+    for method in ("step", "_observe", "_reward", "_set_kinematics"):
+        if getattr(env_class, method) is not getattr(OcclusionIBVSEnv, method):
+            raise ConfigError(f"{env_class.__name__}.{method} overrides OcclusionIBVSEnv's: the native vector env "
+                              "only batches the base env's step; use vectorization_mode='sync'", field="env_class")
+
+
+def camera_kinematics_batch(q: np.ndarray, flange_to_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched :meth:`Puma560.camera_jacobian`: ``(J_cam (N, 6, 6), T_world_camera (N, 4, 4))``.
+
+    The same DH chain ``T_6 = A_1 ... A_6``, ``A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``
+    (:func:`occlusion_ibvs_env.puma.link_transforms`), for ``q`` of shape ``(N, 6)``; the
+    Jacobian columns ``[R^T (z_{i-1} x (p_c - p_{i-1})); R^T z_{i-1}]``.
+    """
+    n = q.shape[0]
+    c, s = np.cos(q), np.sin(q)
+    A = np.zeros((n, 6, 4, 4))
+    A[:, :, 0, 0] = c
+    A[:, :, 0, 1] = -s * _COS_ALPHA
+    A[:, :, 0, 2] = s * _SIN_ALPHA
+    A[:, :, 0, 3] = DH_A * c
+    A[:, :, 1, 0] = s
+    A[:, :, 1, 1] = c * _COS_ALPHA
+    A[:, :, 1, 2] = -c * _SIN_ALPHA
+    A[:, :, 1, 3] = DH_A * s
+    A[:, :, 2, 1] = _SIN_ALPHA
+    A[:, :, 2, 2] = _COS_ALPHA
+    A[:, :, 2, 3] = DH_D
+    A[:, :, 3, 3] = 1.0
+    frames = np.empty((n, 6, 4, 4))  # world poses of DH frames 0..5 (frame 0 is the identity)
+    frames[:, 0] = np.eye(4)
+    frames[:, 1] = A[:, 0]
+    for i in range(1, 5):
+        np.matmul(frames[:, i], A[:, i], out=frames[:, i + 1])
+    T6 = frames[:, 5] @ A[:, 5]
+    T_c = T6 @ flange_to_camera
+    R = T_c[:, :3, :3]
+    z = frames[:, :, :3, 2]  # (N, 6, 3): z_{i-1}
+    d = T_c[:, None, :3, 3] - frames[:, :, :3, 3]
+    cross = np.empty_like(z)
+    cross[..., 0] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
+    cross[..., 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
+    cross[..., 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
+    J = np.empty((n, 6, 6))
+    J[:, :3] = (cross @ R).transpose(0, 2, 1)
+    J[:, 3:] = (z @ R).transpose(0, 2, 1)
+    return J, T_c
+
+
+class OcclusionIBVSVectorEnv(VectorEnv):
+    """``num_envs`` copies of a scene stepped together (see the module docstring).
+
+    Args:
+        num_envs: ``N >= 1``.
+        config: an :class:`EnvConfig`, a YAML path or ``None``, as for the single env.
+        env_class: the scene class (default :class:`OcclusionIBVSEnv`; the registered
+            vector entry points pass their scene's).
+        **kwargs: the single env's keyword arguments (``scene_seed`` for the Random scene,
+            any :class:`EnvConfig` field).
+
+    Raises:
+        ConfigError: for ``num_envs < 1``, a config or scene the vector env does not
+            implement (:func:`check_vector_config`), or ``render_mode``.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, config: EnvConfig | str | None = None,
+                 env_class: type = OcclusionIBVSEnv, render_mode: str | None = None, **kwargs: Any):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ConfigError(f"num_envs = {num_envs!r} is invalid: must be an integer >= 1", field="num_envs")
+        if render_mode is not None:
+            raise ConfigError(f"render_mode = {render_mode!r} is not supported by the native vector env; render a "
+                              "single env (gym.make) instead", field="render_mode")
+        kwargs.pop("max_episode_steps", None) if kwargs.get("max_episode_steps") is None else None
+        if "max_episode_steps" in kwargs:
+            raise ConfigError(f"max_episode_steps = {kwargs['max_episode_steps']!r} is not an option of the vector "
+                              "env; set the EnvConfig field max_steps", field="max_episode_steps")
+        self.num_envs = int(num_envs)
+        self._envs = [env_class(config, **kwargs) for _ in range(self.num_envs)]
+        first = self._envs[0]
+        check_vector_config(first.config, env_class)
+        self.env_class = env_class
+        self.config = cfg = first.config
+        self.render_mode = None
+        self.metadata = {**self.metadata, "render_fps": first.metadata["render_fps"]}
+        self.single_observation_space = first.observation_space
+        self.single_action_space = first.action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.n_features, self.n_obstacles = first.n_features, first.n_obstacles
+        self.twist_scale = first.twist_scale.copy()
+        self.dt = float(cfg.dt)
+        self._flange_to_camera = first.camera.flange_to_camera.copy()
+        self._f = float(first.camera.focal_px)
+        self._principal = first._principal.copy()
+        self._image_size = first._image_size.copy()
+        self._noise_std = float(first._noise_std)
+        self._noise_dim = 2 * self.n_features + 2 * self.n_obstacles
+        self._rate_limit = float(cfg.joint_rate_limit)
+        self._damping_eye = cfg.dls_damping**2 * np.eye(6)
+        self._max_steps = int(cfg.max_steps)
+        N, n, m = self.num_envs, self.n_features, self.n_obstacles
+        self._q = np.zeros((N, 6))
+        self._J = np.zeros((N, 6, 6))
+        self._T = np.tile(np.eye(4), (N, 1, 1))
+        self._target = np.zeros((N, n, 3))
+        self._desired32 = np.zeros((N, 2 * n), dtype=np.float32)
+        self._desired = np.zeros((N, 2 * n))
+        self._ob_start = np.zeros((N, m, 3))
+        self._ob_end = np.zeros((N, m, 3))
+        self._ob_dir = np.zeros((N, m, 3))
+        self._ob_pos = np.zeros((N, m, 3))
+        self._ob_vel = np.zeros((N, m, 3))
+        self._ob_speed = np.zeros((N, m))
+        self._ob_length = np.zeros((N, m))
+        self._ob_travelled = np.zeros((N, m))
+        self._ob_motion = np.zeros((N, m), dtype=np.int64)
+        self._ob_radius = np.ones((N, m))
+        self._present = np.ones((N, m), dtype=bool)
+        self._steps = np.zeros(N, dtype=np.int64)
+        self._prev_err = np.zeros(N)
+        self._noise = np.zeros((N, self._max_steps, self._noise_dim))
+        self._rng_state: list[dict | None] = [None] * N
+        self._autoreset = np.zeros(N, dtype=bool)
+        self._started = False
+        self.closed = False
+
+    # ------------------------------------------------------------------ public helpers
+    @property
+    def sub_env_class(self) -> type:
+        return self.env_class
+
+    def safety_context(self) -> dict[str, Any]:
+        """The single env's :meth:`~OcclusionIBVSEnv.safety_context` (the same for every sub-env)."""
+        return self._envs[0].safety_context()
+
+    @property
+    def np_random(self) -> tuple[np.random.Generator, ...]:
+        """Each sub-env's generator (the one its single-env twin would use)."""
+        return tuple(e.np_random for e in self._envs)
+
+    @property
+    def joint_angles(self) -> np.ndarray:
+        """``(N, 6)`` joint angles (rad)."""
+        return self._q.copy()
+
+    @property
+    def camera_poses(self) -> np.ndarray:
+        """``(N, 4, 4)`` world poses of the cameras."""
+        return self._T.copy()
+
+    @property
+    def obstacle_positions(self) -> np.ndarray:
+        """``(N, M, 3)`` world positions of the spheres."""
+        return self._ob_pos.copy()
+
+    def obstacle_image_drifts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Batched :meth:`OcclusionIBVSEnv.obstacle_image_drifts`: ``(sdot (N, M, 2), rdot (N, M))``."""
+        R, t = self._T[:, :3, :3], self._T[:, :3, 3]
+        C = (self._ob_pos - t[:, None, :]) @ R
+        u = self._ob_vel @ R
+        Z = C[..., 2]
+        ok = self._present & (Z > MIN_DEPTH)
+        Zs = np.where(ok, Z, 1.0)
+        x, y = C[..., 0] / Zs, C[..., 1] / Zs
+        sdot = np.stack(((u[..., 0] - x * u[..., 2]) / Zs, (u[..., 1] - y * u[..., 2]) / Zs), axis=-1)
+        rdot = -self._ob_radius * u[..., 2] / Zs**2
+        return np.where(ok[..., None], sdot, 0.0), np.where(ok, rdot, 0.0)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        """Reset every sub-env (or those of ``options["reset_mask"]``); seeds as ``SyncVectorEnv``'s."""
+        N = self.num_envs
+        if seed is None:
+            seeds = [None] * N
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(N)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != N:
+                raise ValueError(f"seed = {seed!r}: a list of seeds must have num_envs = {N} entries, "
+                                 f"got {len(seeds)}")
+        options = dict(options) if options is not None else None
+        mask = np.ones(N, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = options.pop("reset_mask")
+            if not isinstance(mask, np.ndarray) or mask.shape != (N,) or mask.dtype != np.bool_ or not mask.any():
+                raise ValueError(f"options['reset_mask'] = {mask!r} must be a bool numpy array of shape ({N},) "
+                                 "with at least one True")
+            if not self._started and not mask.all():
+                raise ValueError("options['reset_mask'] before the first full reset(): reset every sub-env first")
+        obs = self._empty_obs() if not self._started else self._obs
+        infos = self._infos if self._started else None
+        for i in np.flatnonzero(mask):
+            o, info = self._reset_one(int(i), seeds[i], options)
+            infos = self._put_row(obs, infos, int(i), o, info)
+        self._obs, self._infos = obs, infos
+        self._autoreset[mask] = False
+        self._started = True
+        return self._copy_obs(obs), self._copy_infos(infos, mask)
+
+    def step(self, actions):
+        if not self._started:
+            raise RuntimeError("step() called before reset()")
+        N = self.num_envs
+        a = np.array(actions, dtype=float)
+        if a.shape != (N, 6):
+            raise ValueError(f"actions must have shape ({N}, 6), got shape {a.shape}: {actions!r}")
+        resetting = self._autoreset.copy()
+        if resetting.any():
+            a[resetting] = 0.0
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"actions[{i}] must be finite, got {np.asarray(actions)[i]!r}")
+        obs, reward, terminated, truncated, info = self._step_batch(a)
+        for i in np.flatnonzero(resetting):
+            o, rinfo = self._reset_one(int(i), None, None)
+            self._put_row(obs, info, int(i), o, rinfo)
+            reward[i] = 0.0
+            terminated[i] = truncated[i] = False
+        done = terminated | truncated
+        for i in np.flatnonzero(done & (self._steps < self._max_steps)):
+            self._rewind_noise(int(i))
+        self._autoreset = done
+        self._obs, self._infos = obs, info
+        return obs, reward, terminated, truncated, info
+
+    def close_extras(self, **kwargs):
+        for e in self._envs:
+            e.close()
+
+    # ------------------------------------------------------------------ reset internals
+    def _reset_one(self, i: int, seed, options):
+        """Reset sub-env ``i`` with the single env's own code; copy its state into the arrays."""
+        env = self._envs[i]
+        if self._started and self._rng_state[i] is not None and self._steps[i] < self._max_steps:
+            self._rewind_noise(i)  # a reset before the episode's end: give back the unused noise
+        o, info = env.reset(seed=seed, options=options)
+        self._q[i] = env._q
+        self._J[i] = env._J_cam
+        self._T[i] = env._T_wc
+        self._target[i] = env.target_world
+        self._desired32[i] = env._desired
+        self._desired[i] = env._desired_flat
+        for k, sphere in enumerate(env.obstacles):
+            self._ob_start[i, k] = sphere.start
+            self._ob_end[i, k] = sphere.end
+            self._ob_dir[i, k] = sphere.direction
+            self._ob_pos[i, k] = sphere.position
+            self._ob_vel[i, k] = sphere.velocity
+            self._ob_speed[i, k] = sphere.speed
+            self._ob_length[i, k] = sphere.length
+            self._ob_travelled[i, k] = sphere._travelled
+            self._ob_motion[i, k] = _MOTION_CODE[sphere.motion]
+            self._ob_radius[i, k] = sphere.radius
+        self._present[i] = env.obstacle_present
+        self._steps[i] = 0
+        self._prev_err[i] = info["feature_error_px"]
+        rng = env.np_random
+        if self._noise_std > 0:
+            self._rng_state[i] = rng.bit_generator.state
+            self._noise[i] = rng.normal(0.0, self._noise_std, (self._max_steps, self._noise_dim))
+        else:
+            self._rng_state[i] = None
+        return o, info
+
+    def _rewind_noise(self, i: int):
+        """Put sub-env ``i``'s generator where the single env's is after ``steps[i]`` steps."""
+        state = self._rng_state[i]
+        if state is None:
+            return
+        rng = self._envs[i].np_random
+        rng.bit_generator.state = state
+        used = int(self._steps[i])
+        if used:
+            rng.normal(0.0, self._noise_std, (used, self._noise_dim))
+        self._rng_state[i] = None
+
+    def _empty_obs(self) -> dict[str, np.ndarray]:
+        return {k: np.zeros((self.num_envs, *sp.shape), dtype=sp.dtype)
+                for k, sp in self.single_observation_space.spaces.items()}
+
+    def _put_row(self, obs, infos, i, o, info):
+        for k, v in o.items():
+            obs[k][i] = v
+        if infos is None:
+            infos = self._empty_infos()
+        for k, v in info.items():
+            infos[k][i] = v
+        return infos
+
+    def _empty_infos(self) -> dict[str, np.ndarray]:
+        N, n, m = self.num_envs, self.n_features, self.n_obstacles
+        infos = {
+            "true_features": np.zeros((N, 2 * n)), "true_obstacle_center": np.zeros((N, 2)),
+            "true_obstacle_centers": np.zeros((N, m, 2)), "occluded": np.zeros((N, n), dtype=bool),
+            "occluded_pairs": np.zeros((N, n, m), dtype=bool), "n_occluded": np.zeros(N, dtype=np.int64),
+            "min_distance_px": np.zeros(N), "feature_error_px": np.zeros(N), "out_of_view": np.zeros(N, dtype=bool),
+            "cost": np.zeros(N), "is_success": np.zeros(N, dtype=bool), "failure": np.full(N, "", dtype=object),
+            "action_clipped": np.zeros(N, dtype=bool), "twist_clamped": np.zeros(N, dtype=bool),
+            "commanded_twist": np.zeros((N, 6)), "executed_twist": np.zeros((N, 6)),
+        }
+        infos.update({k: np.zeros(N) for k in _REWARD_TERMS})
+        return self._with_masks(infos)
+
+    def _with_masks(self, infos):
+        ones = np.ones(self.num_envs, dtype=bool)
+        for k in [k for k in infos if not k.startswith("_")]:
+            infos["_" + k] = ones.copy()
+        return infos
+
+    @staticmethod
+    def _copy_obs(obs):
+        return {k: v.copy() for k, v in obs.items()}
+
+    def _copy_infos(self, infos, mask):
+        out = {k: v.copy() for k, v in infos.items()}
+        if not mask.all():  # a partial reset reports only the sub-envs it reset
+            for k in [k for k in out if k.startswith("_")]:
+                out[k] = mask.copy()
+        return out
+
+    # ------------------------------------------------------------------ the batched step
+    def _step_batch(self, a: np.ndarray):
+        """One step of every sub-env; the single env's :meth:`~OcclusionIBVSEnv.step` in batch."""
+        lo, hi = a.min(axis=1), a.max(axis=1)
+        clipped = (lo < -1.0) | (hi > 1.0)
+        a = np.minimum(np.maximum(a, -1.0), 1.0)
+        commanded = a * self.twist_scale
+        # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
+        J = self._J
+        Jt = J.transpose(0, 2, 1)
+        JJt = J @ Jt + self._damping_eye
+        x = np.linalg.solve(JJt, commanded[:, :, None])
+        qdot = (Jt @ x)[:, :, 0]
+        peak = np.abs(qdot).max(axis=1) / self._rate_limit
+        over = peak > 1.0
+        qdot = np.where(over[:, None], qdot / np.where(over, peak, 1.0)[:, None], qdot)
+        clamped = over
+        q_old = self._q
+        q_new = q_old + qdot * self.dt
+        lo_lim, hi_lim = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
+        out = ((q_new < lo_lim) | (q_new > hi_lim)).any(axis=1)
+        if out.any():
+            q_lim = np.minimum(np.maximum(q_new, lo_lim), hi_lim)
+            q_new = np.where(out[:, None], q_lim, q_new)
+            qdot = np.where(out[:, None], (q_lim - q_old) / self.dt, qdot)
+            clamped = clamped | out
+        executed = (J @ qdot[:, :, None])[:, :, 0]
+        dev = executed - commanded
+        clamped = clamped | ((dev * dev).sum(axis=1) > _TRACKING_TOL**2 * np.maximum(1.0, (commanded * commanded)
+                                                                                        .sum(axis=1)))
+        self._q = q_new
+        self._J, self._T = camera_kinematics_batch(q_new, self._flange_to_camera)
+        self._move_obstacles()
+        self._steps += 1
+        obs, info = self._observe_batch()
+        info["action_clipped"] = clipped
+        info["twist_clamped"] = clamped
+        info["commanded_twist"] = commanded
+        info["executed_twist"] = executed
+        reward = self._reward_batch(a, info)
+        cfg = self.config
+        failed = info["_failure_code"] > 0
+        del info["_failure_code"]
+        terminated = failed | (info["is_success"] if cfg.terminate_on_success else False)
+        truncated = ~terminated & (self._steps >= self._max_steps)
+        return obs, reward, terminated, truncated, self._with_masks(info)
+
+    def _move_obstacles(self):
+        """:meth:`MovingSphere.step` for every sphere of every sub-env."""
+        dt = self.dt
+        moving = self._ob_speed != 0.0
+        const = moving & (self._ob_motion == _CONSTANT)
+        if const.any():
+            self._ob_pos = np.where(const[..., None], self._ob_pos + self._ob_vel * dt, self._ob_pos)
+        ping = moving & (self._ob_motion == _PINGPONG)
+        if ping.any():
+            travelled = np.where(ping, self._ob_travelled + self._ob_speed * dt, self._ob_travelled)
+            self._ob_travelled = travelled
+            L = self._ob_length
+            phase = np.fmod(travelled, np.where(ping, 2.0 * L, 1.0))
+            fwd = (phase <= L)[..., None]
+            d = self._ob_dir
+            pos = np.where(fwd, self._ob_start + d * phase[..., None], self._ob_end - d * (phase - L)[..., None])
+            vel = np.where(fwd, d * self._ob_speed[..., None], -d * self._ob_speed[..., None])
+            self._ob_pos = np.where(ping[..., None], pos, self._ob_pos)
+            self._ob_vel = np.where(ping[..., None], vel, self._ob_vel)
+
+    def _observe_batch(self):
+        """The single env's :meth:`~OcclusionIBVSEnv._observe`, one row per sub-env."""
+        N, n, m = self.num_envs, self.n_features, self.n_obstacles
+        f = self._f
+        bo, db = _OBSTACLE_BOUND, _DEPTH_BOUND
+        R, t = self._T[:, :3, :3], self._T[:, :3, 3]
+        P = (self._target - t[:, None, :]) @ R  # (N, n, 3)
+        Z = P[..., 2]
+        behind = (Z <= MIN_DEPTH).any(axis=1)
+        s_true = P[..., :2] / np.maximum(Z, MIN_DEPTH)[..., None]
+        flat = s_true.reshape(N, 2 * n)
+        if self._noise_std > 0:
+            noise = self._noise[np.arange(N), np.minimum(self._steps, self._max_steps) - 1]
+        else:
+            noise = np.zeros((N, self._noise_dim))
+        features = np.minimum(np.maximum(flat + noise[:, :2 * n], -_COORD_BOUND), _COORD_BOUND)
+        # obstacles
+        C = (self._ob_pos - t[:, None, :]) @ R  # (N, m, 3)
+        cx, cy, cz = C[..., 0], C[..., 1], C[..., 2]
+        present = self._present
+        front = present & (cz > MIN_DEPTH)
+        czs = np.where(front, cz, 1.0)
+        xo, yo = cx / czs, cy / czs
+        true_centers = np.where(front[..., None], np.stack((xo, yo), axis=-1), bo)
+        on = noise[:, 2 * n:].reshape(N, m, 2)
+        centers = np.where(front[..., None],
+                           np.minimum(np.maximum(np.stack((xo + on[..., 0], yo + on[..., 1]), axis=-1), -bo), bo), bo)
+        depths = np.where(present, np.minimum(np.maximum(cz, -db), db), 0.0)
+        radius_n = self._ob_radius / czs
+        radii = np.where(front, np.minimum(radius_n, bo), 0.0)
+        dx = s_true[:, :, None, 0] - xo[:, None, :]  # (N, n, m)
+        dy = s_true[:, :, None, 1] - yo[:, None, :]
+        dist = f * (np.sqrt((dx * dx + dy * dy).min(axis=1)) - radius_n)  # (N, m)
+        min_dist = np.where(front, dist, math.inf).min(axis=1)
+        # 3-D line of sight: closest point t* P of segment [0, P] to C (ibvs_geometry.segment_sphere_occluded)
+        PC = np.einsum("nid,nkd->nik", P, C)
+        PP = (P * P).sum(axis=2)
+        tt = np.minimum(np.maximum(PC / PP[:, :, None], 0.0), 1.0)  # (N, n, m)
+        gap = tt[..., None] * P[:, :, None, :] - C[:, None, :, :]
+        pairs = ((gap * gap).sum(axis=3) < (self._ob_radius * self._ob_radius)[:, None, :]) & present[:, None, :]
+        pairs = np.where(behind[:, None, None], present[:, None, :], pairs)
+        occluded = pairs.any(axis=2) | behind[:, None]
+        inside = (present & (cx * cx + cy * cy + cz * cz <= self._ob_radius * self._ob_radius)).any(axis=1)
+        e = (flat - self._desired) * f
+        ex, ey = e[:, 0::2], e[:, 1::2]
+        err_px = np.sqrt(ex * ex + ey * ey).mean(axis=1)
+        pix = s_true * f + self._principal
+        in_view = ~behind & ((pix >= 0.0) & (pix <= self._image_size)).all(axis=(1, 2))
+        code = np.where(behind, 1, np.where(~in_view, 2, np.where(inside, 3, 0)))
+        n_occ = occluded.sum(axis=1)
+        obs = {
+            "features": features.astype(np.float32),
+            "desired_features": self._desired32.copy(),
+            "feature_depths": np.minimum(np.maximum(Z, 0.0), _DEPTH_BOUND).astype(np.float32),
+            "obstacle_center": centers.reshape(N, 2 * m).astype(np.float32),
+            "obstacle_depth": depths.astype(np.float32),
+            "obstacle_radius": radii.astype(np.float32),
+        }
+        info = {
+            "true_features": flat,
+            "true_obstacle_center": true_centers[:, 0].copy(),
+            "true_obstacle_centers": true_centers,
+            "occluded": occluded,
+            "occluded_pairs": pairs,
+            "n_occluded": n_occ,
+            "min_distance_px": min_dist,
+            "feature_error_px": err_px,
+            "out_of_view": ~in_view,
+            "cost": np.where((n_occ > 0) | ~in_view, 1.0, 0.0),
+            "is_success": (err_px <= self.config.success_threshold_px) & (code == 0),
+            "failure": _FAILURES[code],
+            "_failure_code": code,
+        }
+        return obs, info
+
+    def _reward_batch(self, a, info):
+        """The single env's :meth:`~OcclusionIBVSEnv._reward`; the terms go into ``info``."""
+        cfg = self.config
+        err = info["feature_error_px"]
+        terms = {
+            "reward_error": -cfg.reward_error_weight * err / 100.0,
+            "reward_progress": cfg.reward_progress_weight * (self._prev_err - err) / 100.0,
+            "reward_occlusion": -cfg.reward_occlusion_weight * info["n_occluded"] / self.n_features,
+            "reward_success": np.where(info["is_success"], cfg.reward_success_bonus, 0.0),
+            "reward_failure": np.where(info["_failure_code"] > 0, -cfg.reward_failure_penalty, 0.0),
+            "reward_action": -cfg.reward_action_weight * (a * a).sum(axis=1),
+        }
+        self._prev_err = err
+        info.update(terms)
+        total = np.zeros(self.num_envs)
+        for k in _REWARD_TERMS:
+            total = total + terms[k]
+        return total
+
+
+def _vector_class(name: str, env_class: type) -> type:
+    """A vector env class bound to one scene (the ``vector_entry_point`` of its id)."""
+
+    def __init__(self, num_envs: int = 1, config=None, **kwargs):
+        OcclusionIBVSVectorEnv.__init__(self, num_envs, config, env_class=env_class, **kwargs)
+
+    doc = f":class:`OcclusionIBVSVectorEnv` of :class:`{env_class.__module__}.{env_class.__name__}`."
+    return type(name, (OcclusionIBVSVectorEnv,), {"__init__": __init__, "__doc__": doc, "__module__": __name__})
+
+
+def _scene_classes() -> dict[str, type]:
+    from occlusion_ibvs_env import scenes
+
+    return {"OcclusionIBVS-v0": OcclusionIBVSEnv, "OcclusionIBVS-Pass-v0": scenes.PassScene,
+            "OcclusionIBVS-Block-v0": scenes.BlockScene, "OcclusionIBVS-Fast-v0": scenes.FastScene,
+            "OcclusionIBVS-Multi-v0": scenes.MultiScene, "OcclusionIBVS-Random-v0": scenes.RandomScene}
+
+
+_SCENES = _scene_classes()
+DefaultVectorEnv = _vector_class("DefaultVectorEnv", _SCENES["OcclusionIBVS-v0"])
+PassVectorEnv = _vector_class("PassVectorEnv", _SCENES["OcclusionIBVS-Pass-v0"])
+BlockVectorEnv = _vector_class("BlockVectorEnv", _SCENES["OcclusionIBVS-Block-v0"])
+FastVectorEnv = _vector_class("FastVectorEnv", _SCENES["OcclusionIBVS-Fast-v0"])
+MultiVectorEnv = _vector_class("MultiVectorEnv", _SCENES["OcclusionIBVS-Multi-v0"])
+RandomVectorEnv = _vector_class("RandomVectorEnv", _SCENES["OcclusionIBVS-Random-v0"])
+_CLASSES = {"OcclusionIBVS-v0": DefaultVectorEnv, "OcclusionIBVS-Pass-v0": PassVectorEnv,
+            "OcclusionIBVS-Block-v0": BlockVectorEnv, "OcclusionIBVS-Fast-v0": FastVectorEnv,
+            "OcclusionIBVS-Multi-v0": MultiVectorEnv, "OcclusionIBVS-Random-v0": RandomVectorEnv}
+
+#: ``vector_entry_point`` of each scene id (``occlusion_ibvs_env/__init__.py`` registers them).
+VECTOR_ENTRY_POINTS = {sid: f"occlusion_ibvs_env.vector:{cls.__name__}" for sid, cls in _CLASSES.items()}
+
+__all__ = ["SUPPORTED_FIELDS", "VECTOR_ENTRY_POINTS", "BlockVectorEnv", "DefaultVectorEnv", "FastVectorEnv",
+           "MultiVectorEnv", "OcclusionIBVSVectorEnv", "PassVectorEnv", "RandomVectorEnv",
+           "camera_kinematics_batch", "check_vector_config"]
