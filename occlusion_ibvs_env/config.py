@@ -12,6 +12,7 @@ value, and, for a file, the file and the line.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -229,6 +230,8 @@ class EnvConfig:
             return self
         if not isinstance(options, Mapping):
             raise ConfigError(f"reset options must be a mapping, got {options!r}", field="options")
+        if not options:  # no override: this very config (a frozen, already validated instance)
+            return self
         unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
         if unknown:
             raise ConfigError(f"unknown reset option(s) {unknown}; valid: {list(RESET_OPTIONS)}", field=unknown[0])
@@ -252,9 +255,12 @@ class EnvConfig:
         return {k: _plain(v) for k, v in dataclasses.asdict(self).items()}
 
     # ------------------------------------------------------------------ derived
-    @property
+    @functools.cached_property
     def obstacle_configs(self) -> tuple[ObstacleConfig, ...]:
-        """The obstacles in force: :attr:`obstacles`, or the single ``obstacle_*`` fields as one."""
+        """The obstacles in force: :attr:`obstacles`, or the single ``obstacle_*`` fields as one.
+
+        Computed once per (frozen) config: building and validating an :class:`ObstacleConfig`
+        took most of a reset's time."""
         if self.obstacles:
             return self.obstacles
         return (ObstacleConfig(radius=self.obstacle_radius, start=self.obstacle_start, end=self.obstacle_end,

@@ -54,13 +54,13 @@ Supported configs
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from occlusion_ibvs_env import _vector_kernels as _k
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import (
@@ -87,8 +87,9 @@ SUPPORTED_FIELDS = (
 )
 
 #: ``MovingSphere.motion`` codes of the batched obstacle arrays.
-_STATIC, _PINGPONG, _CONSTANT = 0, 1, 2
-_MOTION_CODE = {"static": _STATIC, "pingpong": _PINGPONG, "constant": _CONSTANT}
+_MOTION_CODE = {"static": _k.STATIC, "pingpong": _k.PINGPONG, "constant": _k.CONSTANT}
+_JOINT_LO = np.ascontiguousarray(JOINT_LIMITS[:, 0])
+_JOINT_HI = np.ascontiguousarray(JOINT_LIMITS[:, 1])
 #: ``info["failure"]`` by code (0: none).
 _FAILURES = np.array(["", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle"], dtype=object)
 
@@ -98,7 +99,7 @@ _SIN_ALPHA = np.sin(DH_ALPHA)
 
 def check_vector_config(config: EnvConfig, env_class: type) -> None:
     """Raise :class:`ConfigError` unless the vector env implements ``config`` on ``env_class``."""
-    defaults = {f.name: f for f in dataclasses.fields(EnvConfig)}
+    defaults = {f.name: f for f in dataclasses.fields(config)}
     for name, f in defaults.items():
         if name in SUPPORTED_FIELDS:
             continue
@@ -114,45 +115,19 @@ def check_vector_config(config: EnvConfig, env_class: type) -> None:
 
 
 def camera_kinematics_batch(q: np.ndarray, flange_to_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched :meth:`Puma560.camera_jacobian`: ``(J_cam (N, 6, 6), T_world_camera (N, 4, 4))``.
+    """Batched :meth:`Puma560.camera_jacobian`: ``(J_cam (N, 6, 6), T_world_camera (N, 4, 4))`` for ``q (N, 6)``.
 
-    The same DH chain ``T_6 = A_1 ... A_6``, ``A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``
-    (:func:`occlusion_ibvs_env.puma.link_transforms`), for ``q`` of shape ``(N, 6)``; the
-    Jacobian columns ``[R^T (z_{i-1} x (p_c - p_{i-1})); R^T z_{i-1}]``.
+    The compiled kinematics of the vector env's step
+    (:func:`occlusion_ibvs_env._vector_kernels.camera_kinematics`): the DH chain
+    ``T_6 = A_1 ... A_6``, ``A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``, and the Jacobian
+    columns ``[R^T (z_{i-1} x (p_c - p_{i-1})); R^T z_{i-1}]``.
     """
-    n = q.shape[0]
-    c, s = np.cos(q), np.sin(q)
-    A = np.zeros((n, 6, 4, 4))
-    A[:, :, 0, 0] = c
-    A[:, :, 0, 1] = -s * _COS_ALPHA
-    A[:, :, 0, 2] = s * _SIN_ALPHA
-    A[:, :, 0, 3] = DH_A * c
-    A[:, :, 1, 0] = s
-    A[:, :, 1, 1] = c * _COS_ALPHA
-    A[:, :, 1, 2] = -c * _SIN_ALPHA
-    A[:, :, 1, 3] = DH_A * s
-    A[:, :, 2, 1] = _SIN_ALPHA
-    A[:, :, 2, 2] = _COS_ALPHA
-    A[:, :, 2, 3] = DH_D
-    A[:, :, 3, 3] = 1.0
-    frames = np.empty((n, 6, 4, 4))  # world poses of DH frames 0..5 (frame 0 is the identity)
-    frames[:, 0] = np.eye(4)
-    frames[:, 1] = A[:, 0]
-    for i in range(1, 5):
-        np.matmul(frames[:, i], A[:, i], out=frames[:, i + 1])
-    T6 = frames[:, 5] @ A[:, 5]
-    T_c = T6 @ flange_to_camera
-    R = T_c[:, :3, :3]
-    z = frames[:, :, :3, 2]  # (N, 6, 3): z_{i-1}
-    d = T_c[:, None, :3, 3] - frames[:, :, :3, 3]
-    cross = np.empty_like(z)
-    cross[..., 0] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
-    cross[..., 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
-    cross[..., 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
-    J = np.empty((n, 6, 6))
-    J[:, :3] = (cross @ R).transpose(0, 2, 1)
-    J[:, 3:] = (z @ R).transpose(0, 2, 1)
-    return J, T_c
+    q = np.ascontiguousarray(q, dtype=float)
+    J, T = np.empty((len(q), 6, 6)), np.empty((len(q), 4, 4))
+    flange = np.ascontiguousarray(flange_to_camera, dtype=float)
+    for i in range(len(q)):
+        _k.camera_kinematics(q[i], DH_A, DH_D, _COS_ALPHA, _SIN_ALPHA, flange, J[i], T[i])
+    return J, T
 
 
 class OcclusionIBVSVectorEnv(VectorEnv):
@@ -206,7 +181,9 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         self._noise_std = float(first._noise_std)
         self._noise_dim = 2 * self.n_features + 2 * self.n_obstacles
         self._rate_limit = float(cfg.joint_rate_limit)
-        self._damping_eye = cfg.dls_damping**2 * np.eye(6)
+        self._damping2 = float(cfg.dls_damping**2)
+        self._weights = np.array([cfg.reward_error_weight, cfg.reward_progress_weight, cfg.reward_occlusion_weight,
+                                  cfg.reward_success_bonus, cfg.reward_failure_penalty, cfg.reward_action_weight])
         self._max_steps = int(cfg.max_steps)
         N, n, m = self.num_envs, self.n_features, self.n_obstacles
         self._q = np.zeros((N, 6))
@@ -228,9 +205,11 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         self._present = np.ones((N, m), dtype=bool)
         self._steps = np.zeros(N, dtype=np.int64)
         self._prev_err = np.zeros(N)
-        self._noise = np.zeros((N, self._max_steps, self._noise_dim))
+        self._noise = np.zeros((N, self._max_steps if self._noise_std > 0 else 1, self._noise_dim))
         self._rng_state: list[dict | None] = [None] * N
         self._autoreset = np.zeros(N, dtype=bool)
+        self._all_true = np.ones(N, dtype=bool)
+        self._all_true.flags.writeable = False
         self._started = False
         self.closed = False
 
@@ -298,8 +277,9 @@ class OcclusionIBVSVectorEnv(VectorEnv):
                                  "with at least one True")
             if not self._started and not mask.all():
                 raise ValueError("options['reset_mask'] before the first full reset(): reset every sub-env first")
-        obs = self._empty_obs() if not self._started else self._obs
-        infos = self._infos if self._started else None
+        # a partial reset starts from copies of the last step's arrays (the caller may hold those)
+        obs = self._copy_obs(self._obs) if self._started else self._empty_obs()
+        infos = {k: v.copy() for k, v in self._infos.items()} if self._started else None
         for i in np.flatnonzero(mask):
             o, info = self._reset_one(int(i), seeds[i], options)
             infos = self._put_row(obs, infos, int(i), o, info)
@@ -322,7 +302,7 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ValueError(f"actions[{i}] must be finite, got {np.asarray(actions)[i]!r}")
-        obs, reward, terminated, truncated, info = self._step_batch(a)
+        obs, reward, terminated, truncated, info = self._step_batch(a, ~resetting)
         for i in np.flatnonzero(resetting):
             o, rinfo = self._reset_one(int(i), None, None)
             self._put_row(obs, info, int(i), o, rinfo)
@@ -414,9 +394,10 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         return self._with_masks(infos)
 
     def _with_masks(self, infos):
-        ones = np.ones(self.num_envs, dtype=bool)
-        for k in [k for k in infos if not k.startswith("_")]:
-            infos["_" + k] = ones.copy()
+        """Add the ``_key`` masks: every key is set for every sub-env (one shared read-only array)."""
+        ones = self._all_true
+        for k in list(infos):
+            infos["_" + k] = ones
         return infos
 
     @staticmethod
@@ -431,165 +412,65 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         return out
 
     # ------------------------------------------------------------------ the batched step
-    def _step_batch(self, a: np.ndarray):
-        """One step of every sub-env; the single env's :meth:`~OcclusionIBVSEnv.step` in batch."""
-        lo, hi = a.min(axis=1), a.max(axis=1)
-        clipped = (lo < -1.0) | (hi > 1.0)
-        a = np.minimum(np.maximum(a, -1.0), 1.0)
-        commanded = a * self.twist_scale
-        # damped least squares: qdot = J^T (J J^T + lambda^2 I)^-1 V
-        J = self._J
-        Jt = J.transpose(0, 2, 1)
-        JJt = J @ Jt + self._damping_eye
-        x = np.linalg.solve(JJt, commanded[:, :, None])
-        qdot = (Jt @ x)[:, :, 0]
-        peak = np.abs(qdot).max(axis=1) / self._rate_limit
-        over = peak > 1.0
-        qdot = np.where(over[:, None], qdot / np.where(over, peak, 1.0)[:, None], qdot)
-        clamped = over
-        q_old = self._q
-        q_new = q_old + qdot * self.dt
-        lo_lim, hi_lim = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
-        out = ((q_new < lo_lim) | (q_new > hi_lim)).any(axis=1)
-        if out.any():
-            q_lim = np.minimum(np.maximum(q_new, lo_lim), hi_lim)
-            q_new = np.where(out[:, None], q_lim, q_new)
-            qdot = np.where(out[:, None], (q_lim - q_old) / self.dt, qdot)
-            clamped = clamped | out
-        executed = (J @ qdot[:, :, None])[:, :, 0]
-        dev = executed - commanded
-        clamped = clamped | ((dev * dev).sum(axis=1) > _TRACKING_TOL**2 * np.maximum(1.0, (commanded * commanded)
-                                                                                        .sum(axis=1)))
-        self._q = q_new
-        self._J, self._T = camera_kinematics_batch(q_new, self._flange_to_camera)
-        self._move_obstacles()
-        self._steps += 1
-        obs, info = self._observe_batch()
-        info["action_clipped"] = clipped
-        info["twist_clamped"] = clamped
-        info["commanded_twist"] = commanded
-        info["executed_twist"] = executed
-        reward = self._reward_batch(a, info)
-        cfg = self.config
-        failed = info["_failure_code"] > 0
-        del info["_failure_code"]
-        terminated = failed | (info["is_success"] if cfg.terminate_on_success else False)
-        truncated = ~terminated & (self._steps >= self._max_steps)
-        return obs, reward, terminated, truncated, self._with_masks(info)
-
-    def _move_obstacles(self):
-        """:meth:`MovingSphere.step` for every sphere of every sub-env."""
-        dt = self.dt
-        moving = self._ob_speed != 0.0
-        const = moving & (self._ob_motion == _CONSTANT)
-        if const.any():
-            self._ob_pos = np.where(const[..., None], self._ob_pos + self._ob_vel * dt, self._ob_pos)
-        ping = moving & (self._ob_motion == _PINGPONG)
-        if ping.any():
-            travelled = np.where(ping, self._ob_travelled + self._ob_speed * dt, self._ob_travelled)
-            self._ob_travelled = travelled
-            L = self._ob_length
-            phase = np.fmod(travelled, np.where(ping, 2.0 * L, 1.0))
-            fwd = (phase <= L)[..., None]
-            d = self._ob_dir
-            pos = np.where(fwd, self._ob_start + d * phase[..., None], self._ob_end - d * (phase - L)[..., None])
-            vel = np.where(fwd, d * self._ob_speed[..., None], -d * self._ob_speed[..., None])
-            self._ob_pos = np.where(ping[..., None], pos, self._ob_pos)
-            self._ob_vel = np.where(ping[..., None], vel, self._ob_vel)
-
-    def _observe_batch(self):
-        """The single env's :meth:`~OcclusionIBVSEnv._observe`, one row per sub-env."""
+    def _step_batch(self, a: np.ndarray, active: np.ndarray):
+        """One step of the ``active`` sub-envs: the compiled :func:`occlusion_ibvs_env._vector_kernels.step_kernel`."""
         N, n, m = self.num_envs, self.n_features, self.n_obstacles
-        f = self._f
-        bo, db = _OBSTACLE_BOUND, _DEPTH_BOUND
-        R, t = self._T[:, :3, :3], self._T[:, :3, 3]
-        P = (self._target - t[:, None, :]) @ R  # (N, n, 3)
-        Z = P[..., 2]
-        behind = (Z <= MIN_DEPTH).any(axis=1)
-        s_true = P[..., :2] / np.maximum(Z, MIN_DEPTH)[..., None]
-        flat = s_true.reshape(N, 2 * n)
-        if self._noise_std > 0:
-            noise = self._noise[np.arange(N), np.minimum(self._steps, self._max_steps) - 1]
-        else:
-            noise = np.zeros((N, self._noise_dim))
-        features = np.minimum(np.maximum(flat + noise[:, :2 * n], -_COORD_BOUND), _COORD_BOUND)
-        # obstacles
-        C = (self._ob_pos - t[:, None, :]) @ R  # (N, m, 3)
-        cx, cy, cz = C[..., 0], C[..., 1], C[..., 2]
-        present = self._present
-        front = present & (cz > MIN_DEPTH)
-        czs = np.where(front, cz, 1.0)
-        xo, yo = cx / czs, cy / czs
-        true_centers = np.where(front[..., None], np.stack((xo, yo), axis=-1), bo)
-        on = noise[:, 2 * n:].reshape(N, m, 2)
-        centers = np.where(front[..., None],
-                           np.minimum(np.maximum(np.stack((xo + on[..., 0], yo + on[..., 1]), axis=-1), -bo), bo), bo)
-        depths = np.where(present, np.minimum(np.maximum(cz, -db), db), 0.0)
-        radius_n = self._ob_radius / czs
-        radii = np.where(front, np.minimum(radius_n, bo), 0.0)
-        dx = s_true[:, :, None, 0] - xo[:, None, :]  # (N, n, m)
-        dy = s_true[:, :, None, 1] - yo[:, None, :]
-        dist = f * (np.sqrt((dx * dx + dy * dy).min(axis=1)) - radius_n)  # (N, m)
-        min_dist = np.where(front, dist, math.inf).min(axis=1)
-        # 3-D line of sight: closest point t* P of segment [0, P] to C (ibvs_geometry.segment_sphere_occluded)
-        PC = np.einsum("nid,nkd->nik", P, C)
-        PP = (P * P).sum(axis=2)
-        tt = np.minimum(np.maximum(PC / PP[:, :, None], 0.0), 1.0)  # (N, n, m)
-        gap = tt[..., None] * P[:, :, None, :] - C[:, None, :, :]
-        pairs = ((gap * gap).sum(axis=3) < (self._ob_radius * self._ob_radius)[:, None, :]) & present[:, None, :]
-        pairs = np.where(behind[:, None, None], present[:, None, :], pairs)
-        occluded = pairs.any(axis=2) | behind[:, None]
-        inside = (present & (cx * cx + cy * cy + cz * cz <= self._ob_radius * self._ob_radius)).any(axis=1)
-        e = (flat - self._desired) * f
-        ex, ey = e[:, 0::2], e[:, 1::2]
-        err_px = np.sqrt(ex * ex + ey * ey).mean(axis=1)
-        pix = s_true * f + self._principal
-        in_view = ~behind & ((pix >= 0.0) & (pix <= self._image_size)).all(axis=(1, 2))
-        code = np.where(behind, 1, np.where(~in_view, 2, np.where(inside, 3, 0)))
-        n_occ = occluded.sum(axis=1)
-        obs = {
-            "features": features.astype(np.float32),
-            "desired_features": self._desired32.copy(),
-            "feature_depths": np.minimum(np.maximum(Z, 0.0), _DEPTH_BOUND).astype(np.float32),
-            "obstacle_center": centers.reshape(N, 2 * m).astype(np.float32),
-            "obstacle_depth": depths.astype(np.float32),
-            "obstacle_radius": radii.astype(np.float32),
-        }
-        info = {
-            "true_features": flat,
-            "true_obstacle_center": true_centers[:, 0].copy(),
-            "true_obstacle_centers": true_centers,
-            "occluded": occluded,
-            "occluded_pairs": pairs,
-            "n_occluded": n_occ,
-            "min_distance_px": min_dist,
-            "feature_error_px": err_px,
-            "out_of_view": ~in_view,
-            "cost": np.where((n_occ > 0) | ~in_view, 1.0, 0.0),
-            "is_success": (err_px <= self.config.success_threshold_px) & (code == 0),
-            "failure": _FAILURES[code],
-            "_failure_code": code,
-        }
-        return obs, info
-
-    def _reward_batch(self, a, info):
-        """The single env's :meth:`~OcclusionIBVSEnv._reward`; the terms go into ``info``."""
         cfg = self.config
-        err = info["feature_error_px"]
-        terms = {
-            "reward_error": -cfg.reward_error_weight * err / 100.0,
-            "reward_progress": cfg.reward_progress_weight * (self._prev_err - err) / 100.0,
-            "reward_occlusion": -cfg.reward_occlusion_weight * info["n_occluded"] / self.n_features,
-            "reward_success": np.where(info["is_success"], cfg.reward_success_bonus, 0.0),
-            "reward_failure": np.where(info["_failure_code"] > 0, -cfg.reward_failure_penalty, 0.0),
-            "reward_action": -cfg.reward_action_weight * (a * a).sum(axis=1),
+        self._steps += active
+        # fresh arrays every step (a caller may keep them); rows of resetting sub-envs are filled later
+        e, f32, b = np.empty, np.float32, bool
+        out = {
+            "clipped": e(N, dtype=b), "clamped": e(N, dtype=b), "commanded": e((N, 6)), "executed": e((N, 6)),
+            "features": e((N, 2 * n), dtype=f32), "feature_depths": e((N, n), dtype=f32),
+            "obstacle_center": e((N, 2 * m), dtype=f32), "obstacle_depth": e((N, m), dtype=f32),
+            "obstacle_radius": e((N, m), dtype=f32), "true_features": e((N, 2 * n)), "true_centers": e((N, m, 2)),
+            "occluded": e((N, n), dtype=b), "pairs": e((N, n, m), dtype=b), "n_occ": e(N, dtype=np.int64),
+            "min_dist": e(N), "err_px": e(N), "out_of_view": e(N, dtype=b), "code": np.zeros(N, dtype=np.int64),
+            "is_success": e(N, dtype=b), "terms": e((N, 6)), "reward": e(N),
         }
-        self._prev_err = err
-        info.update(terms)
-        total = np.zeros(self.num_envs)
-        for k in _REWARD_TERMS:
-            total = total + terms[k]
-        return total
+        row = np.minimum(np.maximum(self._steps - 1, 0), self._noise.shape[1] - 1)
+        _k.step_kernel(active, a, self._q, self._J, self._T, self._target, self._desired, self._ob_start,
+                       self._ob_end, self._ob_dir, self._ob_pos, self._ob_vel, self._ob_speed, self._ob_length,
+                       self._ob_travelled, self._ob_motion, self._ob_radius, self._present, self._noise, row,
+                       self._noise_std > 0, self.twist_scale, self._damping2, self._rate_limit, _JOINT_LO, _JOINT_HI,
+                       self.dt, _TRACKING_TOL**2, DH_A, DH_D, _COS_ALPHA, _SIN_ALPHA, self._flange_to_camera,
+                       self._f, self._principal, self._image_size, MIN_DEPTH, _COORD_BOUND, _OBSTACLE_BOUND,
+                       _DEPTH_BOUND, float(cfg.success_threshold_px), self._weights, self._prev_err,
+                       *out.values())
+        obs = {
+            "features": out["features"],
+            "desired_features": self._desired32.copy(),
+            "feature_depths": out["feature_depths"],
+            "obstacle_center": out["obstacle_center"],
+            "obstacle_depth": out["obstacle_depth"],
+            "obstacle_radius": out["obstacle_radius"],
+        }
+        n_occ, out_of_view, terms = out["n_occ"], out["out_of_view"], out["terms"]
+        info = {
+            "true_features": out["true_features"],
+            "true_obstacle_center": out["true_centers"][:, 0].copy(),
+            "true_obstacle_centers": out["true_centers"],
+            "occluded": out["occluded"],
+            "occluded_pairs": out["pairs"],
+            "n_occluded": n_occ,
+            "min_distance_px": out["min_dist"],
+            "feature_error_px": out["err_px"],
+            "out_of_view": out_of_view,
+            "cost": ((n_occ > 0) | out_of_view).astype(float),
+            "is_success": out["is_success"],
+            "failure": _FAILURES[out["code"]],
+            "action_clipped": out["clipped"],
+            "twist_clamped": out["clamped"],
+            "commanded_twist": out["commanded"],
+            "executed_twist": out["executed"],
+        }
+        for j, key in enumerate(_REWARD_TERMS):
+            info[key] = terms[:, j]
+        terminated = out["code"] > 0
+        if cfg.terminate_on_success:
+            terminated = terminated | out["is_success"]
+        truncated = ~terminated & (self._steps >= self._max_steps)
+        return obs, out["reward"], terminated, truncated, self._with_masks(info)
 
 
 def _vector_class(name: str, env_class: type) -> type:
