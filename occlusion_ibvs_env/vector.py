@@ -308,10 +308,7 @@ class OcclusionIBVSVectorEnv(VectorEnv):
             self._put_row(obs, info, int(i), o, rinfo)
             reward[i] = 0.0
             terminated[i] = truncated[i] = False
-        done = terminated | truncated
-        for i in np.flatnonzero(done & (self._steps < self._max_steps)):
-            self._rewind_noise(int(i))
-        self._autoreset = done
+        self._autoreset = terminated | truncated  # reset on the next step (which rewinds the noise)
         self._obs, self._infos = obs, info
         return obs, reward, terminated, truncated, info
 
