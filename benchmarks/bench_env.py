@@ -1,6 +1,7 @@
 """Raw environment throughput: steps per second without rendering.
 
     python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--env-id ID ...] [--clock wall|cpu]
+                                   [--num-envs 1 16 64 256] [--vector-steps 20000]
                                    [--out benchmarks/results/env.json]
 
 Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
@@ -11,6 +12,14 @@ v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``). ``--clock cpu`` time
 ``time.process_time`` (this process's CPU time) instead of the wall clock: on a shared,
 loaded machine it is far steadier, and it is what to compare across runs there. Quote the
 median either way.
+
+``vector`` holds the native vector env (``gym.make_vec(id, num_envs=N,
+vectorization_mode="vector_entry_point")``, one process, one core) at each ``--num-envs``:
+sub-env steps per second over about ``--vector-steps`` sub-env steps per repeat (the same
+seeded uniform actions in ``[-1, 1]``, its own next-step autoresets included), and its ratio
+to the single env's raw rate measured in the same run (``speedup_vs_single``; both use one
+core, so it is also the per-core ratio). The numba kernel is compiled (or loaded from its
+cache) before the timing.
 """
 
 from __future__ import annotations
@@ -44,6 +53,19 @@ def time_steps(env, steps: int, seed: int, clock: str = "wall") -> float:
     return steps / (now() - t0)
 
 
+def time_vector_steps(venv, batch_steps: int, seed: int, clock: str = "wall") -> float:
+    """Sub-env steps per second of a vector env over ``batch_steps`` batched seeded random actions."""
+    now = CLOCKS[clock]
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-1, 1, (batch_steps, venv.num_envs, 6)).astype(np.float32)
+    venv.reset(seed=seed)
+    venv.step(actions[0])  # compile / load the kernel outside the timing
+    t0 = now()
+    for a in actions:
+        venv.step(a)
+    return batch_steps * venv.num_envs / (now() - t0)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000)
@@ -52,6 +74,11 @@ def main(argv=None):
                     help="scene id to time (repeatable; default: OcclusionIBVS-v0 and OcclusionIBVS-Multi-v0)")
     ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                     help="wall: time.perf_counter; cpu: time.process_time (steadier on a loaded machine)")
+    ap.add_argument("--num-envs", type=int, nargs="+", default=[1, 16, 64, 256],
+                    help="vector env sizes to time (default: %(default)s)")
+    ap.add_argument("--vector-steps", type=int, default=20000,
+                    help="sub-env steps per vector repeat, about (default: %(default)s)")
+    ap.add_argument("--vector-env-id", default="OcclusionIBVS-v0", help="scene of the vector timings")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "env.json"))
     args = ap.parse_args(argv)
     env_ids = args.env_ids or ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
@@ -74,6 +101,19 @@ def main(argv=None):
         print(f"{env_id:28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step  "
               f"(n={u.n_features}, M={u.n_obstacles})")
         env.close()
+    single = results["raw_unwrapped"]["steps_per_s_median"]
+    vector = {}
+    for n in args.num_envs:
+        venv = gym.make_vec(args.vector_env_id, num_envs=n, vectorization_mode="vector_entry_point")
+        batch_steps = max(args.vector_steps // n, 20)
+        rates = [time_vector_steps(venv, batch_steps, seed, args.clock) for seed in range(args.repeats)]
+        med = float(np.median(rates))
+        vector[str(n)] = {"num_envs": n, "batch_steps_per_repeat": batch_steps, "steps_per_s_median": med,
+                          "step_time_us_per_sub_env_median": 1e6 / med, "speedup_vs_single": med / single,
+                          "steps_per_s_all": rates}
+        print(f"vector N={n:<4d} {args.vector_env_id:18s} median {med:9.0f} steps/s  {1e6 / med:6.2f} us/sub-env "
+              f"step  ({med / single:5.1f}x the single env)")
+        venv.close()
     out = {
         "benchmark": "env_steps_per_second",
         "steps_per_repeat": args.steps,
@@ -84,6 +124,8 @@ def main(argv=None):
         "processor_count": __import__("os").cpu_count(),
         "results": results,
         "scenes": scenes,
+        "vector_env_id": args.vector_env_id,
+        "vector": vector,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

@@ -255,6 +255,43 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         rdot = -self._ob_radius * u[..., 2] / Zs**2
         return np.where(ok[..., None], sdot, 0.0), np.where(ok, rdot, 0.0)
 
+    #: Sub-env methods :meth:`call` runs on each sub-env's single env: they read the config only
+    #: (those envs' own state is the last reset's, not the batched state).
+    STATIC_METHODS = ("safety_context", "action_to_twist", "twist_to_action")
+    #: Sub-env attributes :meth:`get_attr` reads from each single env (fixed per instance).
+    STATIC_ATTRIBUTES = ("config", "n_features", "n_obstacles", "twist_scale", "dt", "camera", "desired_depths",
+                         "metadata", "observation_space", "action_space")
+
+    def call(self, name: str, *args, **kwargs) -> tuple:
+        """``SyncVectorEnv.call``'s contract (one result per sub-env) for what the batched state supports.
+
+        ``obstacle_image_drifts`` comes from the batched state (one ``(sdot (M, 2), rdot (M,))``
+        per sub-env); ``joint_angles`` and ``camera_pose`` likewise; the
+        :data:`STATIC_METHODS` run on each sub-env. Anything else raises ``AttributeError``
+        (the single envs behind the batch do not hold the current state).
+        """
+        if name == "obstacle_image_drifts":
+            sdot, rdot = self.obstacle_image_drifts()
+            return tuple((sdot[i], rdot[i]) for i in range(self.num_envs))
+        if name == "joint_angles":
+            return tuple(self._q.copy())
+        if name == "camera_pose":
+            return tuple(self._T.copy())
+        if name in self.STATIC_METHODS:
+            return tuple(getattr(e, name)(*args, **kwargs) for e in self._envs)
+        if name in self.STATIC_ATTRIBUTES:
+            return self.get_attr(name)
+        raise AttributeError(f"OcclusionIBVSVectorEnv.call({name!r}) is not supported: the native vector env "
+                             f"provides obstacle_image_drifts, joint_angles, camera_pose, {list(self.STATIC_METHODS)} "
+                             f"and the attributes {list(self.STATIC_ATTRIBUTES)}")
+
+    def get_attr(self, name: str) -> tuple:
+        """Each sub-env's attribute ``name`` (only :data:`STATIC_ATTRIBUTES`; see :meth:`call`)."""
+        if name not in self.STATIC_ATTRIBUTES:
+            raise AttributeError(f"OcclusionIBVSVectorEnv.get_attr({name!r}) is not supported; the fixed attributes "
+                                 f"are {list(self.STATIC_ATTRIBUTES)} (use call() for the state)")
+        return tuple(getattr(e, name) for e in self._envs)
+
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         """Reset every sub-env (or those of ``options["reset_mask"]``); seeds as ``SyncVectorEnv``'s."""
