@@ -42,6 +42,9 @@ from safety.wrapper import EPISODE_INFO_KEYS
 EPISODE_STATS_KEYS = ("episode_occluded_steps", "episode_success") + tuple(EPISODE_INFO_KEYS)
 MONITOR_KEYWORDS = EPISODE_STATS_KEYS
 
+#: ``TrainConfig.vec_env``: today's one-process-per-worker stack, or the native vector env.
+VEC_ENV_CHOICES = ("subproc", "native")
+
 PPO_DEFAULTS = {
     "learning_rate": 3e-4, "n_steps": 1024, "batch_size": 256, "n_epochs": 10, "gamma": 0.98,
     "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5, "max_grad_norm": 0.5,
@@ -57,7 +60,11 @@ class TrainConfig:
     ``penalty`` is the reward penalty on the correction norm). ``residual`` adds the
     policy's action, scaled by ``residual_scale``, to the IBVS law with ``ibvs_params``.
     ``ppo`` overrides :data:`PPO_DEFAULTS`. ``compare_episodes`` seeded episodes (seed
-    ``compare_seed + i``) compare the final policy with the MPC expert.
+    ``compare_seed + i``) compare the final policy with the MPC expert. ``vec_env``:
+    ``"subproc"`` (one process per worker, each a wrapped single env: SubprocVecEnv, or
+    DummyVecEnv for one) or ``"native"`` (:func:`make_native_vec_env`: the ``n_envs``
+    sub-envs stepped together in this process by the native vector env, behind the batched
+    shield).
     """
 
     total_timesteps: int = 300_000
@@ -80,6 +87,7 @@ class TrainConfig:
     compare_seed: int = 10_000
     compare_workers: int = 0
     mpc_params: dict = field(default_factory=dict)
+    vec_env: str = "subproc"
 
     def __post_init__(self):
         from agents.evaluation import check_integer_fields
@@ -101,6 +109,8 @@ class TrainConfig:
 
         if self.shield not in FILTER_MODES:
             bad("shield", f"must be one of {list(FILTER_MODES)}")
+        if self.vec_env not in VEC_ENV_CHOICES:
+            bad("vec_env", f"must be one of {list(VEC_ENV_CHOICES)}")
         for name in ("env_overrides", "shield_params", "ibvs_params", "ppo", "mpc_params"):
             if not isinstance(getattr(self, name), dict):
                 bad(name, "must be a mapping")
@@ -220,8 +230,123 @@ class _EnvFactory:
         return make_train_env(self.cfg, self.rank, self.monitor_dir)
 
 
-def make_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | None = None):
+class ResidualIBVSVectorWrapper(gym.vector.VectorWrapper):
+    """:class:`ResidualIBVSWrapper` for a vector env: ``clip(a_IBVS(obs_i) + scale * a_i, -1, 1)`` per sub-env.
+
+    The IBVS law is evaluated on each sub-env's latest observation (after a reset: the new
+    episode's first), as the single wrapper does.
+    """
+
+    def __init__(self, env, scale: float = 0.5, ibvs_params: dict | None = None):
+        super().__init__(env)
+        from agents.ibvs import IBVSController
+
+        self.scale = float(scale)
+        self.base = IBVSController.from_env(env, **(ibvs_params or {}))
+        self._obs = None
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = obs
+        self.base.reset()
+        return obs, info
+
+    def step(self, actions):
+        a = np.asarray(actions, dtype=np.float32)
+        if a.shape != (self.num_envs, 6) or not np.all(np.isfinite(a)):
+            raise ValueError(f"residual actions must be ({self.num_envs}, 6) finite numbers, got {actions!r}")
+        obs = self._obs
+        base = np.stack([self.base.act({k: v[i] for k, v in obs.items()}) for i in range(self.num_envs)])
+        obs, reward, terminated, truncated, info = self.env.step(
+            np.clip(base + self.scale * a, -1.0, 1.0).astype(np.float32))
+        self._obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+class EpisodeStatsVectorWrapper(gym.vector.VectorWrapper):
+    """:class:`EpisodeStatsWrapper` for a vector env: the :data:`EPISODE_STATS_KEYS` of each
+    finished episode in the final step's infos (masked to the sub-envs that finished; the
+    shield's keys zero when there is no shield). A sub-env being autoreset (next-step mode)
+    starts its counts afresh."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        n = self.num_envs
+        self._occluded = np.zeros(n, dtype=np.int64)
+        self._success = np.zeros(n, dtype=bool)
+        self._pending = np.zeros(n, dtype=bool)
+
+    def reset(self, *, seed=None, options=None):
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], dtype=bool)
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._occluded[mask] = 0
+        self._success[mask] = False
+        self._pending[mask] = False
+        return obs, info
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        fresh = self._pending
+        self._occluded[fresh] = 0
+        self._success[fresh] = False
+        live = ~fresh
+        self._occluded += live & np.asarray(info["occluded"]).any(axis=1)
+        self._success |= live & np.asarray(info["is_success"], dtype=bool)
+        done = np.asarray(terminated) | np.asarray(truncated)
+        if done.any():
+            info = dict(info)
+            info["episode_occluded_steps"] = self._occluded.copy()
+            info["episode_success"] = self._success.astype(float)
+            for key in EPISODE_STATS_KEYS:
+                if key not in info:
+                    info[key] = np.zeros(self.num_envs)
+                info["_" + key] = done.copy()
+        self._pending = done.copy()
+        return obs, reward, terminated, truncated, info
+
+
+def make_native_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | None = None):
+    """The training stack on the native vector env, as an SB3 ``VecEnv``::
+
+        OcclusionIBVSVectorEnv (n_envs sub-envs, one process)
+          -> safety.vector.PrCBCVectorWrapper (one batched projection per step)
+          -> ResidualIBVSVectorWrapper (optional) -> EpisodeStatsVectorWrapper
+          -> agents.vec_env.GymnasiumVectorEnvAdapter -> VecMonitor (MONITOR_KEYWORDS)
+
+    the same layers, in the same order, as :func:`make_train_env`'s single-env stack.
+    """
+    import occlusion_ibvs_env  # noqa: F401
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.vec_env import GymnasiumVectorEnvAdapter
+
+    venv = gym.make_vec("OcclusionIBVS-v0", num_envs=n_envs, vectorization_mode="vector_entry_point",
+                        config=cfg.env_config, **cfg.env_overrides)
+    if cfg.shield != "none":
+        from safety.vector import PrCBCVectorWrapper
+
+        venv = PrCBCVectorWrapper(venv, mode=cfg.shield, **cfg.shield_params)
+    if cfg.residual:
+        venv = ResidualIBVSVectorWrapper(venv, cfg.residual_scale, cfg.ibvs_params)
+    venv = EpisodeStatsVectorWrapper(venv)
+    sb3 = GymnasiumVectorEnvAdapter(venv, info_keys=MONITOR_KEYWORDS)
+    sb3.seed(seed)
+    filename = None if monitor_dir is None else str(Path(monitor_dir) / "native")
+    return VecMonitor(sb3, filename=filename, info_keywords=MONITOR_KEYWORDS)
+
+
+def make_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | None = None,
+                 native: bool | None = None):
+    """The training (or evaluation) ``VecEnv``: :func:`make_native_vec_env` when ``native``
+    (default: ``cfg.vec_env == "native"``), else one wrapped single env per worker."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    if native is None:
+        native = cfg.vec_env == "native"
+    if native:
+        return make_native_vec_env(cfg, n_envs, seed, monitor_dir)
 
     factories = [_EnvFactory(cfg, i, monitor_dir) for i in range(n_envs)]
     if n_envs > 1:
@@ -278,7 +403,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
     torch.set_num_threads(1)
 
     venv = make_vec_env(cfg, cfg.n_envs, cfg.seed, str(out / "monitor"))
-    eval_env = make_vec_env(cfg, 1, cfg.seed + 1_000_000)
+    eval_env = make_vec_env(cfg, 1, cfg.seed + 1_000_000, native=False)  # EvalCallback: episodes one by one
     if cfg.vecnormalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=cfg.ppo_params()["gamma"])
         eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, clip_obs=10.0, training=False)

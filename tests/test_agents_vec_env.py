@@ -92,3 +92,79 @@ def test_adapter_refuses_a_same_step_autoreset_env():
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
     with pytest.raises(ValueError, match="next-step"):
         GymnasiumVectorEnvAdapter(venv)
+
+
+def _single_stack(sid, seed, kw, residual):
+    from agents.training import EpisodeStatsWrapper, ResidualIBVSWrapper
+
+    env = gym.make(sid, **kw)
+    if residual:
+        env = ResidualIBVSWrapper(env, 0.5, {"gain": 1.0})
+    env = EpisodeStatsWrapper(env)
+    env.reset(seed=seed)
+    return env
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_residual_and_episode_stats_vector_wrappers_equal_the_single_wrappers(residual):
+    from agents.training import EPISODE_STATS_KEYS, EpisodeStatsVectorWrapper, ResidualIBVSVectorWrapper
+
+    sid, n, kw = "OcclusionIBVS-Block-v0", 2, {"max_steps": 70}
+    venv = gym.make_vec(sid, num_envs=n, vectorization_mode="vector_entry_point", **kw)
+    if residual:
+        venv = ResidualIBVSVectorWrapper(venv, 0.5, {"gain": 1.0})
+    venv = EpisodeStatsVectorWrapper(venv)
+    venv.reset(seed=8)
+    singles = [_single_stack(sid, 8 + i, kw, residual) for i in range(n)]
+    rng = np.random.default_rng(4)
+    pending = np.zeros(n, dtype=bool)
+    finished = occluded_total = 0
+    for t in range(150):
+        a = rng.uniform(-0.2, 0.2, (n, 6)).astype(np.float32)
+        obs, r, te, tr, info = venv.step(a)
+        for i, env in enumerate(singles):
+            if pending[i]:
+                o, inf = env.reset()
+                r1, te1, tr1 = 0.0, False, False
+            else:
+                o, r1, te1, tr1, inf = env.step(a[i])
+            assert close(obs["features"][i], o["features"]) and close(r[i], r1), (t, i)
+            if te1 or tr1:
+                finished += 1
+                for key in EPISODE_STATS_KEYS:
+                    assert info["_" + key][i] and close(info[key][i], inf[key]), (t, i, key)
+                occluded_total += inf["episode_occluded_steps"]
+            elif "_episode_success" in info:
+                assert not info["_episode_success"][i]
+            pending[i] = te1 or tr1
+    assert finished >= 2 * n
+    if residual:  # the IBVS law drives the approach through the parked sphere's lines of sight
+        assert occluded_total > 0
+
+
+def test_native_training_stack_is_an_sb3_vec_env_with_the_monitor_keywords():
+    from agents.training import MONITOR_KEYWORDS, TrainConfig, make_vec_env
+
+    cfg = TrainConfig(n_envs=2, vec_env="native", env_overrides={"max_steps": 20})
+    venv = make_vec_env(cfg, 2, seed=0)
+    obs = venv.reset()
+    assert obs["features"].shape == (2, 8)
+    seen = 0
+    for _ in range(45):
+        obs, rewards, dones, infos = venv.step(np.zeros((2, 6), dtype=np.float32))
+        for i in np.flatnonzero(dones):
+            seen += 1
+            assert infos[i]["episode"]["l"] == 20
+            assert all(k in infos[i] for k in MONITOR_KEYWORDS)
+            assert infos[i]["safety_steps"] == 20  # the batched shield's episode statistics
+    assert seen == 4
+    venv.close()
+
+
+def test_train_config_vec_env_choices():
+    from agents.training import TrainConfig
+    from occlusion_ibvs_env import ConfigError
+
+    assert TrainConfig().vec_env == "subproc"
+    with pytest.raises(ConfigError, match="vec_env"):
+        TrainConfig(vec_env="ray")
