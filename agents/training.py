@@ -255,12 +255,54 @@ class ResidualIBVSVectorWrapper(gym.vector.VectorWrapper):
         a = np.asarray(actions, dtype=np.float32)
         if a.shape != (self.num_envs, 6) or not np.all(np.isfinite(a)):
             raise ValueError(f"residual actions must be ({self.num_envs}, 6) finite numbers, got {actions!r}")
-        obs = self._obs
-        base = np.stack([self.base.act({k: v[i] for k, v in obs.items()}) for i in range(self.num_envs)])
+        base = self.base_actions(self._obs)
         obs, reward, terminated, truncated, info = self.env.step(
             np.clip(base + self.scale * a, -1.0, 1.0).astype(np.float32))
         self._obs = obs
         return obs, reward, terminated, truncated, info
+
+    def base_actions(self, obs) -> np.ndarray:
+        """The IBVS law's action ``(N, 6)`` for every sub-env.
+
+        For the default law (constant gain, current interaction matrix) the regular rows are
+        computed in one batch, ``V = -lambda L^+ e`` saturated and normalized
+        (:meth:`IBVSController.twist`: the same numpy calls on stacked arrays); a row with a
+        non-finite value, a non-positive depth or a singular ``L`` (``sigma_min / sigma_max <
+        rcond``), and every row of another law, goes through ``IBVSController.act`` itself,
+        fallbacks and their counters included (the batched rows are not counted in
+        ``n_calls``).
+        """
+        from agents.ibvs import AdaptiveGain
+        from ibvs_geometry import point_interaction_matrix
+
+        n = self.num_envs
+        b = self.base
+        rows = range(n)
+        out = np.zeros((n, 6), dtype=np.float32)
+        if not isinstance(b.gain, AdaptiveGain) and b.interaction == "current":
+            f = np.asarray(obs["features"], dtype=float)
+            z = np.asarray(obs["feature_depths"], dtype=float)
+            e = f - np.asarray(obs["desired_features"], dtype=float)
+            finite = np.ones(n, dtype=bool)
+            for v in obs.values():
+                finite &= np.isfinite(np.asarray(v, dtype=float)).reshape(n, -1).all(axis=1)
+            finite &= (z > 0.0).all(axis=1)
+            s = f.reshape(n, -1, 2)
+            z_safe = np.where(finite[:, None], z, 1.0)
+            L = point_interaction_matrix(s[..., 0], s[..., 1], z_safe).reshape(n, -1, 6)
+            L = np.where(finite[:, None, None], L, 0.0)
+            sv = np.linalg.svd(L, compute_uv=False)
+            regular = finite & np.isfinite(sv).all(axis=1) & (sv[:, 0] > 0.0)
+            regular &= np.divide(sv[:, -1], sv[:, 0], out=np.zeros(n), where=regular) >= b.rcond
+            if regular.any():
+                V = -b.gain * (np.linalg.pinv(L[regular]) @ e[regular][:, :, None])[:, :, 0]
+                ratio = np.max(np.abs(V) / b.twist_scale, axis=1)
+                V = np.where((ratio > 1.0)[:, None], V / ratio[:, None], V)
+                out[regular] = np.clip(V / b.twist_scale, -1.0, 1.0).astype(np.float32)
+            rows = np.flatnonzero(~regular)
+        for i in rows:
+            out[i] = b.act({k: v[i] for k, v in obs.items()})
+        return out
 
 
 class EpisodeStatsVectorWrapper(gym.vector.VectorWrapper):

@@ -168,3 +168,23 @@ def test_train_config_vec_env_choices():
     assert TrainConfig().vec_env == "subproc"
     with pytest.raises(ConfigError, match="vec_env"):
         TrainConfig(vec_env="ray")
+
+
+def test_batched_ibvs_law_equals_the_controller_row_by_row():
+    """ResidualIBVSVectorWrapper.base_actions vs IBVSController.act, incl. a NaN row and a singular row."""
+    from agents.training import ResidualIBVSVectorWrapper
+
+    n = 6
+    venv = ResidualIBVSVectorWrapper(gym.make_vec("OcclusionIBVS-Multi-v0", num_envs=n,
+                                                  vectorization_mode="vector_entry_point"), 0.5, {"gain": 1.0})
+    obs, _ = venv.reset(seed=2)
+    obs = {k: v.copy() for k, v in obs.items()}
+    obs["features"][1, 3] = np.nan                     # bad observation: the zero fallback
+    obs["features"][2] = np.tile(obs["features"][2, :2], 9)  # all points at one place: L singular
+    obs["features"][3] *= 3.0                           # a large error: the twist saturates
+    got = venv.base_actions(obs)
+    for i in range(n):
+        ref = venv.base.act({k: v[i] for k, v in obs.items()})
+        assert np.array_equal(got[i], ref), (i, got[i], ref)
+    assert venv.base.fallback_counts["bad_observation"] == 2 and venv.base.fallback_counts["singular_interaction"] == 2
+    assert np.abs(got[3]).max() == pytest.approx(1.0)
