@@ -1,11 +1,15 @@
 """PPO training throughput (env steps per second) with and without the shield.
 
-    python benchmarks/bench_train.py [--timesteps 8192] [--repeats 3] [--out benchmarks/results/train.json]
+    python benchmarks/bench_train.py [--timesteps 8192] [--repeats 3] [--vec-env subproc native]
+                                     [--native-n-envs 2 16] [--out benchmarks/results/train.json]
 
 Each repeat trains a fresh PPO (the default ``configs/train/ppo_prcbc.yaml`` settings,
 2 ``SubprocVecEnv`` workers) for ``--timesteps`` steps, once with ``shield="none"`` and once
 with the default PrCBC shield, and times ``model.learn``. Medians are reported, with the
-shielded/unshielded ratio from the same run.
+shielded/unshielded ratio from the same run. ``--vec-env native`` adds cells trained on the
+native vector env behind the batched shield (``TrainConfig.vec_env = "native"``, one
+process) at each ``--native-n-envs``, keyed ``native<N>:<shield>``; the ``subproc`` cells keep
+their keys (``none``, ``prcbc``).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 
-def time_learn(shield: str, timesteps: int, seed: int) -> float:
+def time_learn(shield: str, timesteps: int, seed: int, vec_env: str = "subproc", n_envs: int | None = None) -> float:
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
@@ -27,6 +31,7 @@ def time_learn(shield: str, timesteps: int, seed: int) -> float:
 
     cfg = TrainConfig.from_yaml(Path(__file__).resolve().parents[1] / "configs/train/ppo_prcbc.yaml",
                                 shield=shield, seed=seed)
+    cfg = TrainConfig(**{**cfg.to_dict(), "vec_env": vec_env, "n_envs": n_envs or cfg.n_envs})
     if shield == "none":
         cfg = TrainConfig(**{**cfg.to_dict(), "shield_params": {}})
     torch.set_num_threads(1)
@@ -45,21 +50,31 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--timesteps", type=int, default=8192)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--vec-env", nargs="+", choices=("subproc", "native"), default=["subproc"])
+    ap.add_argument("--native-n-envs", type=int, nargs="+", default=[2, 16])
+    ap.add_argument("--shields", nargs="+", default=["none", "prcbc"])
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "train.json"))
     args = ap.parse_args(argv)
-    rates = {"none": [], "prcbc": []}
+    cells = {}
+    for shield in args.shields:
+        if "subproc" in args.vec_env:
+            cells[shield] = ("subproc", None, shield)
+        if "native" in args.vec_env:
+            for n in args.native_n_envs:
+                cells[f"native{n}:{shield}"] = ("native", n, shield)
+    rates = {k: [] for k in cells}
     for r in range(args.repeats):
-        for shield in rates:
-            rates[shield].append(time_learn(shield, args.timesteps, seed=r))
-            print(f"repeat {r} shield={shield:6s} {rates[shield][-1]:7.0f} steps/s", flush=True)
+        for key, (vec_env, n, shield) in cells.items():
+            rates[key].append(time_learn(shield, args.timesteps, seed=r, vec_env=vec_env, n_envs=n))
+            print(f"repeat {r} {key:16s} {rates[key][-1]:7.0f} steps/s", flush=True)
     med = {k: float(np.median(v)) for k, v in rates.items()}
     out = {"benchmark": "ppo_train_steps_per_second", "timesteps": args.timesteps, "repeats": args.repeats,
-           "n_envs": 2, "steps_per_s_median": med, "steps_per_s_all": rates,
-           "shielded_over_unshielded": med["prcbc"] / med["none"]}
+           "n_envs": 2, "native_n_envs": args.native_n_envs, "steps_per_s_median": med, "steps_per_s_all": rates}
+    if "none" in med and "prcbc" in med:
+        out["shielded_over_unshielded"] = med["prcbc"] / med["none"]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"median: none {med['none']:.0f} steps/s, prcbc {med['prcbc']:.0f} steps/s "
-          f"(ratio {out['shielded_over_unshielded']:.2f}); wrote {args.out}")
+    print("median: " + ", ".join(f"{k} {v:.0f} steps/s" for k, v in med.items()) + f"; wrote {args.out}")
 
 
 if __name__ == "__main__":
