@@ -445,7 +445,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
     torch.set_num_threads(1)
 
     venv = make_vec_env(cfg, cfg.n_envs, cfg.seed, str(out / "monitor"))
-    eval_env = make_vec_env(cfg, 1, cfg.seed + 1_000_000, native=False)  # EvalCallback: episodes one by one
+    # the evaluation env has the training env's wrapper layers (sync_envs_normalization walks both)
+    eval_env = make_vec_env(cfg, 1, cfg.seed + 1_000_000)
     if cfg.vecnormalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=cfg.ppo_params()["gamma"])
         eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, clip_obs=10.0, training=False)

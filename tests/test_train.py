@@ -116,3 +116,22 @@ def test_shipped_policy_passes_a_short_evaluation(tmp_path):
     summary = run_evaluation(cfg, tmp_path, progress=False, plots=False)
     assert summary["occlusion_episodes"] == 0, summary
     assert summary["success_rate"] >= 0.8, summary
+
+
+@pytest.mark.slow
+def test_train_native_vec_env_tiny_budget(tmp_path):
+    """train.py with ``vec_env: native`` (native vector env behind the batched shield): it trains,
+    evaluates (EvalCallback on a native env of one: the same wrapper layers for VecNormalize's sync),
+    saves and compares."""
+    cfg = tmp_path / "native.yaml"
+    text = (ROOT / "configs" / "train" / "ppo_prcbc.yaml").read_text().replace("eval_freq: 20000", "eval_freq: 1024")
+    assert "eval_freq: 1024" in text
+    text += "vec_env: native\n"
+    cfg.write_text(text)
+    out = tmp_path / "run"
+    r = _train(out, "--config", str(cfg))
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((out / "train_result.json").read_text())
+    assert result["timesteps"] >= 2048 and set(result["comparison"]) == {"ppo", "mpc"}
+    assert (out / "eval" / "evaluations.npz").is_file()
+    assert list((out / "monitor").glob("native*.csv"))
