@@ -2,19 +2,20 @@
 
 ``gym.make_vec("OcclusionIBVS-v0", num_envs=N, vectorization_mode="vector_entry_point")``
 (any id of :data:`occlusion_ibvs_env.scenes.SCENE_IDS`) returns an
-:class:`OcclusionIBVSVectorEnv`: one process, one numpy pass per step over all ``N``
-sub-environments (damped least squares, rate and joint limits, DH kinematics and camera
-Jacobian, obstacle motion, projection, noise, 3-D line-of-sight occlusion, field of view,
-failures, reward), with Gymnasium 1.x's default autoreset, ``AutoresetMode.NEXT_STEP``.
+:class:`OcclusionIBVSVectorEnv`: one process, one compiled call per step over all ``N``
+sub-environments (:func:`occlusion_ibvs_env._vector_kernels.step_kernel`: damped least
+squares, rate and joint limits, DH kinematics and camera Jacobian, obstacle motion,
+projection, noise, 3-D line-of-sight occlusion, field of view, failures, reward), with
+Gymnasium 1.x's default autoreset, ``AutoresetMode.NEXT_STEP``.
 
 Equivalence with the single env
     Sub-env ``i`` is the single env seeded like Gymnasium's ``SyncVectorEnv`` seeds it
     (``reset(seed=s)`` gives sub-env ``i`` the seed ``s + i``; a list gives one seed per
     sub-env): for the same seeds and actions its observations, rewards, terminations,
     truncations and infos equal the single env's to ``1e-12`` over whole episodes
-    (``tests/test_env_vector.py``). Not bit for bit: the batched Cholesky-free solve
-    (``np.linalg.solve`` instead of LAPACK ``dposv``) and batched matrix products round
-    differently in the last bits.
+    (``tests/test_env_vector.py``; relative above 1, as pixel quantities reach hundreds).
+    Not bit for bit: the kernel's hand-written Cholesky solve (LAPACK ``dposv`` in the single
+    env) and its loop-order products round differently in the last bits.
 
     Resets are the single env's own code: each sub-env keeps an
     :class:`~occlusion_ibvs_env.env.OcclusionIBVSEnv` (of the scene's class) whose
