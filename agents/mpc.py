@@ -70,6 +70,27 @@ numbers are expanded to ``2 n x 2 n`` then, and a diagonal or matrix weight fixe
 mismatching observation raises ``ValueError``). The QP has ``6 N`` inputs and, with
 occlusion constraints, ``N M n`` rows and slacks.
 
+``feature_filter_gain`` (``K``, beyond the paper; ``1`` is the paper's raw measurement)
+    The features given to the QP are a constant-gain observer's estimate, not the raw
+    measurement. With ``u(k-1)`` the action this controller returned last step,
+    ``Z(k-1)`` the depths then and ``y(k)`` the measured features,
+
+    .. math::
+
+        \\hat s^-(k) = \\hat s(k-1) + \\Delta t\\, L(\\hat s(k-1), Z(k-1))\\, D u(k-1), \\qquad
+        \\hat s(k) = \\hat s^-(k) + K (y(k) - \\hat s^-(k))
+
+    (the first step of an episode, or the one after a bad observation, starts from
+    ``s_hat = y``). Derivation of the noise it removes: with an exact model and white
+    measurement noise ``w`` of variance ``sigma^2`` per coordinate, the estimation error
+    ``eps = s_hat - s`` obeys ``eps(k) = (1 - K) eps(k-1) + K w(k)``, so
+    ``E eps^2 = K / (2 - K) sigma^2`` (``K = 0.5``: a third of the raw variance). The
+    prediction term makes it track a moving camera without the lag of a plain low-pass
+    filter; what it does not know (a twist changed by a shield, the linearisation error of
+    one step) enters as a bias ``(1 - K) / K`` times the per-step model error, which the
+    next measurements wash out at the rate ``1 - K`` per step. The obstacle measurements
+    are used raw.
+
 Fallback: when the QP is not solved (proxsuite status other than ``PROXQP_SOLVED``, or a
 non-finite result) the controller plays the next input of the shifted previous plan
 (``fallback="previous_plan"``) and counts ``"qp_failed"``; with no previous plan left, or
@@ -107,6 +128,8 @@ _MIN_PREDICTED_DEPTH = 1e-3
 _SLACK_UPPER = 1e20
 #: Obstacle depth (m) below which the obstacle is treated as beside/behind the camera.
 _MIN_OBSTACLE_DEPTH = 1e-3
+#: Default observer gain on the measured features (``MPCController.feature_filter_gain``).
+DEFAULT_FEATURE_FILTER_GAIN = 0.5
 
 
 def _weight_matrix(name: str, value, dim: int | None) -> np.ndarray:
@@ -319,6 +342,8 @@ class MPCController(Controller):
         warm_start: ``"previous"``, ``"shifted"`` or ``"none"`` (:class:`ProxQPWorkspace`).
         eps_abs: proxsuite absolute tolerance.
         max_iter: proxsuite iteration limit.
+        feature_filter_gain: observer gain ``K`` in ``(0, 1]`` on the measured features
+            (module docstring); ``1.0`` feeds the raw measurement to the QP (the paper).
     """
 
     def __init__(
@@ -341,6 +366,7 @@ class MPCController(Controller):
         warm_start: str = "previous",
         eps_abs: float = 1e-9,
         max_iter: int = 1000,
+        feature_filter_gain: float = DEFAULT_FEATURE_FILTER_GAIN,
     ) -> None:
         super().__init__(twist_scale)
         self.dt = validate_positive("dt", dt)
@@ -374,6 +400,12 @@ class MPCController(Controller):
         self.warm_start = warm_start
         self.eps_abs = validate_positive("eps_abs", eps_abs)
         self.max_iter = int(max_iter)
+        K = feature_filter_gain
+        if isinstance(K, bool) or not isinstance(K, (int, float, np.integer, np.floating)) or not 0.0 < K <= 1.0:
+            raise ValueError(f"feature_filter_gain must be a number in (0, 1], got {feature_filter_gain!r}")
+        self.feature_filter_gain = float(K)
+        self._estimate: tuple[np.ndarray, np.ndarray] | None = None  # (s_hat, depths) of the last step
+        self._last_action: np.ndarray | None = None
 
         N = self.horizon
         self._D = np.diag(self.twist_scale)
@@ -398,14 +430,41 @@ class MPCController(Controller):
         self._plan = None
         self._plan_age = 0
         self._workspace = ProxQPWorkspace(self.eps_abs, self.max_iter, self.warm_start)
+        self._estimate = None
+        self._last_action = None
 
     def _get_memory(self):
         plan = None if self._plan is None else self._plan.copy()
-        return (plan, self._plan_age, self._workspace)
+        return (plan, self._plan_age, self._workspace, self._estimate, self._last_action)
 
     def _set_memory(self, memory) -> None:
-        plan, self._plan_age, self._workspace = memory
+        plan, self._plan_age, self._workspace, self._estimate, self._last_action = memory
         self._plan = None if plan is None else np.array(plan, dtype=float)
+
+    def act(self, obs) -> np.ndarray:
+        """:meth:`Controller.act`, remembering the returned action for the feature observer."""
+        action = super().act(obs)
+        if self.last_fallback == "bad_observation":
+            self._estimate = None  # the observer missed a measurement: restart from the next one
+        self._last_action = action.astype(float)
+        return action
+
+    def filter_features(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The observer's feature estimate ``s_hat(k)`` (module docstring) for this step.
+
+        Updates the stored estimate; ``feature_filter_gain = 1`` returns the measurement.
+        """
+        y = obs["features"]
+        prev = self._estimate
+        if self.feature_filter_gain == 1.0 or prev is None or self._last_action is None or prev[0].size != y.size:
+            s_hat = y.copy()
+        else:
+            s_prev, Z_prev = prev
+            L = interaction_matrix_stack(s_prev.reshape(-1, 2), Z_prev)
+            s_pred = s_prev + self.dt * L @ (self._last_action * self.twist_scale)
+            s_hat = s_pred + self.feature_filter_gain * (y - s_pred)
+        self._estimate = (s_hat, obs["feature_depths"].copy())
+        return s_hat
 
     def shifted_plan(self) -> np.ndarray | None:
         """The previous plan shifted by one step (last input repeated), or ``None``."""
@@ -658,6 +717,8 @@ class MPCController(Controller):
         return MPCSolution(found, nominal, predicted, max_slack, total_iter, done, time.perf_counter() - t0, status)
 
     def _compute(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, str | None]:
+        if self.feature_filter_gain != 1.0:
+            obs = {**obs, "features": self.filter_features(obs)}
         sol = self.plan(obs)
         self.last_solution = sol
         if not sol.found:
