@@ -188,6 +188,18 @@ def _segment_distance(centres: np.ndarray, points: np.ndarray, O: np.ndarray) ->
     return np.sqrt((r * r).sum(-1))
 
 
+def certified_blocked(tol: ToleranceSet, points_w: np.ndarray, O: np.ndarray, R: float) -> bool:
+    """Every camera centre within ``tol.r_tol`` of the goal centre is occluded by the sphere
+    ``(O, R)``: some feature has ``dist(O, [c*, P_i]) + r_tol < R`` (module docstring)."""
+    d = _segment_distance(tol.goal_centre[None], points_w, O)[0]
+    return bool(np.any(d + tol.r_tol < R))
+
+
+def clear_centres(tol: ToleranceSet, points_w: np.ndarray, O: np.ndarray, R: float) -> np.ndarray:
+    """``(K,)`` bools: the tolerance centres whose every line of sight misses the sphere ``(O, R)``."""
+    return (_segment_distance(tol.centres, points_w, O) >= R).all(axis=1)
+
+
 def seed_cap(env, seed: int, tol: ToleranceSet, hold_steps: int = 50) -> dict:
     """The window's verdict for one seed (module docstring): ``possible``, ``still_ok``,
     the goal-occluded steps, the steps without a witness, the ``blocked`` steps and
@@ -210,10 +222,8 @@ def seed_cap(env, seed: int, tol: ToleranceSet, hold_steps: int = 50) -> dict:
             # the env's own test at the goal centre (any frame centred there: the same segments)
             if segment_sphere_occluded(pts - c0, O - c0, R).any():
                 occ_goal = True
-            dg = _segment_distance(c0[None], pts, O)[0]
-            if np.any(dg + tol.r_tol < R):
-                blk = True
-            clear &= (_segment_distance(tol.centres, pts, O) >= R).all(axis=1)
+            blk = blk or certified_blocked(tol, pts, O, R)
+            clear &= clear_centres(tol, pts, O, R)
         if occ_goal:
             goal_occ.append(k)
         if blk:

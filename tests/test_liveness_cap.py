@@ -16,6 +16,8 @@ import occlusion_ibvs_env  # noqa: F401
 from agents.liveness import (
     _segment_distance,
     best_orientations,
+    certified_blocked,
+    clear_centres,
     goal_tolerance_set,
     obstacle_path,
     seed_cap,
@@ -97,7 +99,7 @@ def test_best_orientation_matches_an_independent_least_squares():
     rng = np.random.default_rng(1)
     centres = T[:3, 3] + rng.uniform(-0.08, 0.08, (5, 3)) @ T[:3, :3].T
     R = best_orientations(env.target_world, desired, centres, T[:3, :3])
-    for c, Rc in zip(centres, R):
+    for c, Rc in zip(centres, R, strict=True):
         def res(v, c=c):
             Rw = T[:3, :3] @ Rotation.from_rotvec(v).as_matrix()
             P = (env.target_world - c) @ Rw
@@ -151,7 +153,7 @@ def test_a_witness_is_a_real_pose_within_the_tolerance_with_every_line_of_sight_
     k = rep["goal_occluded_steps"][len(rep["goal_occluded_steps"]) // 2]
     path, radii, _ = obstacle_path(env, 20, k)
     O, R = path[k, 0], radii[0]
-    clear = (_segment_distance(tol.centres, env.target_world, O) >= R).all(axis=1)
+    clear = clear_centres(tol, env.target_world, O, R)
     assert rep["witness_every_step"] and clear.any()
     i = np.flatnonzero(clear)[np.argmin(np.linalg.norm(tol.centres[clear] - tol.goal_centre, axis=1))]
     c = tol.centres[i]
@@ -174,11 +176,12 @@ def test_blocked_certificate_fires_for_a_sphere_on_a_line_of_sight_larger_than_t
     P0 = env.target_world[0]
     O = tol.goal_centre + 0.5 * (P0 - tol.goal_centre)
     R = tol.r_tol + 0.01
-    d_goal = _segment_distance(tol.goal_centre[None], env.target_world, O)[0]
-    assert np.any(d_goal + tol.r_tol < R)
+    assert certified_blocked(tol, env.target_world, O, R)
+    assert not clear_centres(tol, env.target_world, O, R).any()
     assert all(segment_sphere_occluded((env.target_world - c)[None, 0], O - c, R)[0] for c in tol.centres)
     # a 1 cm sphere there occludes the goal pose, is not certified, and some centre sees past it
     R2 = 0.01
     assert segment_sphere_occluded((env.target_world - tol.goal_centre)[None, 0], O - tol.goal_centre, R2)[0]
-    assert not np.any(d_goal + tol.r_tol < R2)
+    assert not certified_blocked(tol, env.target_world, O, R2)
+    assert clear_centres(tol, env.target_world, O, R2).any()
     assert not all(segment_sphere_occluded((env.target_world - c)[None, 0], O - c, R2)[0] for c in tol.centres)

@@ -17,6 +17,7 @@ except ImportError:  # tests/ imported as a package
     from tests.test_agents_scene import DT, TWIST_SCALE, KinematicScene, camera_pose, default_scene
 
 GOAL = camera_pose([0.0, 0.0, -0.5], [0.0, 0.0, 0.0])  # default_scene's desired pose
+NOISE = float(np.sqrt(10.0) / 800)  # the env default 3.16 px at f = 800, normalized
 
 
 def _noisy(obs, rng, s):
@@ -26,7 +27,7 @@ def _noisy(obs, rng, s):
 
 
 @functools.lru_cache(maxsize=None)
-def _held_at_goal(K, steps=600, s=np.sqrt(10.0) / 800, seed=0):
+def _held_at_goal(K, steps=600, s=NOISE, seed=0):
     """The MPC fed noisy features at the goal: per-step estimation errors and true errors."""
     scene = KinematicScene(GOAL, GOAL)
     ctrl = MPCController(TWIST_SCALE, DT, feature_filter_gain=K)
