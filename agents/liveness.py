@@ -237,6 +237,46 @@ def seed_cap(env, seed: int, tol: ToleranceSet, hold_steps: int = 50) -> dict:
             "max_dodge_m": dodge}
 
 
+def shield_refuses_still_goal(env_id: str, seed: int, shield: str = "prcbc_robust", hold_steps: int = 50,
+                              shield_params: dict | None = None, env_config: str | None = None) -> list[int]:
+    """The window steps at which ``shield`` changes a zero twist of a camera held at the goal.
+
+    Not a geometric cap: the shield's own verdict. The env is reset with ``seed``, its camera
+    parked at the goal pose (joint angles set, no RNG drawn), and stepped with zero twists;
+    before each step the wrapper's filter is asked about a zero reference on the latest
+    observation (its noise is the episode's: the stream does not depend on the camera), and
+    its twist is *not* executed, so the camera stays at the goal. The shield's verdicts are
+    on noisy measurements, so they are the episode's own draws, not an expectation. A refusal at step ``k``
+    means a still camera at the goal is not in the shield's certified set then; a controller
+    behind this shield must move (the drift standoff of docs/RESULTS.md section 4 or a true
+    crossing), and holds the goal only if that motion stays within the tolerance.
+    """
+    import gymnasium as gym
+
+    import occlusion_ibvs_env  # noqa: F401
+    from safety import PrCBCSafetyWrapper
+
+    env = PrCBCSafetyWrapper(gym.make(env_id, config=env_config), mode=shield, **(shield_params or {}))
+    obs, _ = env.reset(seed=seed)
+    u = env.unwrapped
+    u._q = u._q_desired.copy()
+    u._set_kinematics(u._q)
+    # the reset observation (start pose) is used for step 1 only, far outside the window;
+    # observing again here would draw noise and shift the episode's stream by one step
+    T = int(u.config.max_steps)
+    refused = []
+    for k in range(1, T + 1):
+        env._last_obs = obs
+        env.action(np.zeros(6))
+        if k > T - hold_steps and env._last_result.intervened:
+            refused.append(k)
+        obs, _, term, trunc, _ = u.step(np.zeros(6))
+        if term or trunc:
+            break
+    env.close()
+    return refused
+
+
 def goal_tolerance_set(env, tol_px: float = 5.0) -> ToleranceSet:
     """:func:`tolerance_centres` of ``env``'s goal pose and target (after a reset)."""
     u = env.unwrapped
