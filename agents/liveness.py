@@ -321,9 +321,17 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--hold-steps", type=int, default=50)
     p.add_argument("--tol-px", type=float, default=5.0)
+    p.add_argument("--shield", default=None, help="also list the window steps where this shield mode refuses a "
+                   "still camera at the goal (shield_refuses_still_goal); not part of the cap")
     p.add_argument("--json", default=None, help="write the report here")
     a = p.parse_args(argv)
     rep = cap_report(a.env_id, range(a.seed, a.seed + a.episodes), a.hold_steps, a.tol_px, a.env_config)
+    if a.shield:
+        for r in rep["rows"]:
+            r["shield_refuses_still_steps"] = shield_refuses_still_goal(a.env_id, r["seed"], a.shield, a.hold_steps,
+                                                                        env_config=a.env_config)
+        rep["shield"] = a.shield
+        rep["shield_refuses_still_seeds"] = [r["seed"] for r in rep["rows"] if r["shield_refuses_still_steps"]]
     print(f"{a.env_id}: seeds {a.seed}-{a.seed + a.episodes - 1}, last {a.hold_steps} steps, {a.tol_px} px")
     print(f"  tolerance set: {rep['tolerance_centres']} grid centres, r_tol = {rep['r_tol_m']:.3f} m")
     print(f"  possible (no step certified blocked): {rep['possible']}/{a.episodes}")
@@ -335,6 +343,10 @@ def main(argv=None) -> int:
             print(f"  seed {r['seed']}: goal occluded on {len(g)} steps ({g[0]}-{g[-1]}), "
                   f"no witness on {len(r['no_witness_steps'])}, blocked on {len(r['blocked_steps'])}, "
                   f"dodge {100 * r['max_dodge_m']:.1f} cm")
+    if a.shield:
+        refused = rep["shield_refuses_still_seeds"]
+        print(f"  {a.shield} refuses a still camera at the goal on some window step in {len(refused)} seeds: "
+              f"{refused}")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(rep, fh, indent=1)
