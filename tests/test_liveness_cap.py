@@ -185,3 +185,17 @@ def test_blocked_certificate_fires_for_a_sphere_on_a_line_of_sight_larger_than_t
     assert not certified_blocked(tol, env.target_world, O, R2)
     assert clear_centres(tol, env.target_world, O, R2).any()
     assert not all(segment_sphere_occluded((env.target_world - c)[None, 0], O - c, R2)[0] for c in tol.centres)
+
+
+@pytest.mark.slow
+def test_the_shield_refuses_a_still_camera_where_the_goal_is_truly_occluded():
+    # seed 20: the goal pose is 3-D occluded on 13 window steps; the robust shield, which
+    # keeps the cone radius plus a noise margin, must refuse the zero twist on each of them
+    from agents.liveness import shield_refuses_still_goal
+
+    env = _env()
+    occluded = seed_cap(env, 20, _tol())["goal_occluded_steps"]
+    refused = shield_refuses_still_goal("OcclusionIBVS-v0", 20, "prcbc_robust")
+    assert occluded and set(occluded) <= set(refused)
+    # seed 1: nothing near the goal's lines of sight late in the episode, no refusal
+    assert seed_cap(env, 1, _tol())["still_ok"] and shield_refuses_still_goal("OcclusionIBVS-v0", 1) == []
