@@ -34,6 +34,8 @@ from occlusion_ibvs_env.scene import OBSTACLE_MOTIONS
 #: the other three set the single obstacle (``M = 1`` configs without an ``obstacles`` list).
 RESET_OPTIONS = ("initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacle_speed", "obstacles")
 _SINGLE_OBSTACLE_OPTIONS = ("obstacle_start", "obstacle_end", "obstacle_speed")
+#: Values of :attr:`EnvConfig.features_from`.
+FEATURE_SOURCES = ("projection", "image")
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,20 @@ class EnvConfig:
         ``noise_std_px``: standard deviation of the Gaussian pixel noise on every observed
         feature and on the obstacle centre (default ``sqrt(10)``, the paper's variance of
         10 px^2; 0 means exact). Depths are exact.
+        ``features_from``: ``"projection"`` (default: the true projection plus that noise)
+        or ``"image"``: every step renders the camera image and the features, their
+        depths and the obstacle are *detected* in it (:mod:`occlusion_ibvs_env.perception`;
+        the pixel noise is then the detector's own, ``noise_std_px`` is not used). Image
+        mode detects the default 4-corner target with one sphere only (v0, Pass, Block,
+        Fast); other targets raise :class:`ConfigError`. ``depths_from`` (image mode):
+        ``"pnp"`` (default, ``cv2.solvePnP`` on the target's known geometry) or
+        ``"exact"`` (the paper's setting). ``image_scale`` in ``(0, 1]``: the detection
+        image is rendered at ``image_scale`` times ``image_width x image_height`` (focal
+        length and principal point scaled alike). ``obstacle_drift``: what
+        ``obstacle_image_drifts()`` reports to a shield: ``"true"`` (the simulator's
+        velocity), ``"estimated"`` (a Kalman filter on the measured centres and radii,
+        :class:`~occlusion_ibvs_env.perception.ObstacleKalman`) or ``"auto"`` (default:
+        ``"true"`` for projection features, ``"estimated"`` for image features).
     Episode
         ``max_steps`` (truncation), ``success_threshold_px`` (mean true pixel error),
         ``terminate_on_success`` (default ``False``: the episode runs on after convergence,
@@ -162,6 +178,10 @@ class EnvConfig:
     obstacles: tuple[ObstacleConfig, ...] = ()
     # measurement
     noise_std_px: float = math.sqrt(10.0)
+    features_from: str = "projection"
+    depths_from: str = "pnp"
+    obstacle_drift: str = "auto"
+    image_scale: float = 1.0
     # episode
     max_steps: int = 400
     success_threshold_px: float = 5.0
@@ -344,6 +364,33 @@ class EnvConfig:
             bad(name, f"with target_distance {self.target_distance} the desired features "
                 f"{np.round(s[~inside], 3).tolist()} (normalized) fall outside the image bounds {self.image_bounds}")
 
+    def _validate_perception(self):
+        """``features_from``, ``depths_from``, ``obstacle_drift``, ``image_scale``; what image mode can detect."""
+        bad = self._bad
+        for name, allowed in (("features_from", FEATURE_SOURCES), ("depths_from", ("pnp", "exact")),
+                              ("obstacle_drift", ("auto", "true", "estimated"))):
+            if getattr(self, name) not in allowed:
+                bad(name, f"must be one of {allowed}")
+        if not (math.isfinite(self.image_scale) and 0.0 < self.image_scale <= 1.0):
+            bad("image_scale", "must be a number in (0, 1]")
+        if self.features_from == "image":
+            if self.target_grid is not None or self.target_points is not None:
+                bad("features_from", "needs the default 4-corner target (image mode detects its 4 markers); "
+                    f"this config sets target_grid={self.target_grid!r} / target_points")
+            if len(self.obstacle_configs) != 1:
+                bad("features_from", f"needs exactly one obstacle (image mode segments one red sphere); this config "
+                    f"has {len(self.obstacle_configs)}")
+            if min(round(self.image_scale * self.image_width), round(self.image_scale * self.image_height)) < 32:
+                bad("image_scale", f"gives a detection image smaller than 32 px ({self.image_width}x"
+                    f"{self.image_height} scaled by {self.image_scale})")
+
+    @property
+    def drift_source(self) -> str:
+        """``"true"`` or ``"estimated"``: :attr:`obstacle_drift` with ``"auto"`` resolved."""
+        if self.obstacle_drift == "auto":
+            return "estimated" if self.features_from == "image" else "true"
+        return self.obstacle_drift
+
     def _validate(self):
         """Ranges and relations; the types are already those of the annotations."""
         self._validate_ranges()
@@ -359,6 +406,7 @@ class EnvConfig:
         if self.obstacle_speed_jitter >= 1.0:
             bad("obstacle_speed_jitter", "must be < 1 (a fraction of obstacle_speed)")
         self._validate_target()
+        self._validate_perception()
         from occlusion_ibvs_env.puma import JOINT_LIMITS
 
         for name in ("desired_joint_angles_deg", "initial_joint_angles_deg"):

@@ -25,6 +25,12 @@ from ibvs_geometry import (
 from occlusion_ibvs_env.camera import PinholeCamera
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
+from occlusion_ibvs_env.perception import (
+    MARKER_RADIUS,
+    ImagePerception,
+    ObstacleKalman,
+    sphere_measurement_std_px,
+)
 from occlusion_ibvs_env.puma import JOINT_LIMITS, Puma560, dh_frames, puma_urdf
 from occlusion_ibvs_env.scene import MovingSphere, board_half_extent, target_points
 
@@ -192,11 +198,14 @@ class OcclusionIBVSEnv(gym.Env):
             "obstacle_center": spaces.Box(-ob, ob, shape=(2 * m,), dtype=np.float32),
             "obstacle_depth": spaces.Box(-db, db, shape=(m,), dtype=np.float32),
             "obstacle_radius": spaces.Box(0.0, ob, shape=(m,), dtype=np.float32),
+            **({"feature_valid": spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)}
+               if cfg.features_from == "image" else {}),
         })
         self._sim = None
         self._sim_dirty = True
         self._sim_radii: dict[str, float] = {}
         self._noise_std = cfg.noise_std_normalized
+        self._init_perception(cfg)
         self._rate_limit = cfg.joint_rate_limit
         self._damping_eye = cfg.dls_damping**2 * np.eye(6)
         self._q = self._q_initial.copy()
@@ -245,10 +254,41 @@ class OcclusionIBVSEnv(gym.Env):
         ``d/dt (X/Z, Y/Z) = ((u_x - x u_z) / Z, (u_y - y u_z) / Z)`` and
         ``d/dt (R/Z) = -R u_z / Z^2``.
 
+        With ``EnvConfig.obstacle_drift`` resolving to ``"estimated"`` (image features by
+        default) this returns the Kalman filter's estimate from the measured centres and
+        radii instead (:meth:`obstacle_drift_estimates`); the simulator's velocity is then
+        only in ``info["true_obstacle_drifts"]``.
+
         Returns:
             ``(sdot (M, 2), rdot (M,))``, one row per obstacle slot; zeros for a slot that
             is behind the camera (``Z <= 1 mm``) or absent.
         """
+        if self._drift_filters is not None:
+            est, _ = self.obstacle_drift_estimates()
+            return est[:, :2].copy(), est[:, 2].copy()
+        return self._true_obstacle_image_drifts()
+
+    def obstacle_drift_estimates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The Kalman estimates ``(M, 3)`` of ``(sdot_x, sdot_y, Rdot)`` and their covariances ``(M, 3, 3)``.
+
+        Zeros (and the prior covariance) for a slot the filter has not measured yet, or
+        that is not reported in the observation. Raises ``ValueError`` when
+        ``obstacle_drift`` is ``"true"`` (no filter runs).
+        """
+        if self._drift_filters is None:
+            raise ValueError("obstacle_drift_estimates() needs EnvConfig.obstacle_drift='estimated' (or image "
+                             "features with 'auto'); this env reports the simulator's drift")
+        m = self.n_obstacles
+        est, cov = np.zeros((m, 3)), np.zeros((m, 3, 3))
+        for k, kf in enumerate(self._drift_filters):
+            cov[k] = kf.drift_covariance
+            if self._drift_reported[k]:
+                sdot, rdot = kf.drift
+                est[k] = (sdot[0], sdot[1], rdot)
+        return est, cov
+
+    def _true_obstacle_image_drifts(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`obstacle_image_drifts` from the simulator's sphere velocities."""
         m = self.n_obstacles
         sdot, rdot = np.zeros((m, 2)), np.zeros(m)
         R_wc = self._T_wc[:3, :3]
@@ -299,6 +339,7 @@ class OcclusionIBVSEnv(gym.Env):
         self._set_kinematics(q0)
         self._steps = 0
         self._sim_dirty = True
+        self._reset_perception()
         obs, info = self._observe(action=np.zeros(6), commanded=np.zeros(6), executed=np.zeros(6),
                                   clipped=False, clamped=False)
         self._prev_error_px = info["feature_error_px"]
@@ -487,7 +528,7 @@ class OcclusionIBVSEnv(gym.Env):
             cfg = self.config
             self._sim = BulletSim(puma_urdf(cfg.camera_offset, np.radians(cfg.camera_rpy_deg)), gui=gui)
             for i in range(self.n_features):
-                self._sim.add_sphere(f"feature{i}", 0.008, rgba=(0.05, 0.05, 0.05, 1.0))
+                self._sim.add_sphere(f"feature{i}", MARKER_RADIUS, rgba=(0.05, 0.05, 0.05, 1.0))
             self._sim_radii = {}
             self._sim_dirty = self._target_dirty = True
         if self._target_dirty:
@@ -502,7 +543,8 @@ class OcclusionIBVSEnv(gym.Env):
                 name = _obstacle_body(k)
                 if self._sim_radii.get(name) != sphere.radius:  # a new radius needs a new visual shape
                     self._sim.remove(name)
-                    self._sim.add_sphere(name, sphere.radius, rgba=_OBSTACLE_RGBA[k % len(_OBSTACLE_RGBA)])
+                    self._sim.add_sphere(name, sphere.radius, rgba=_OBSTACLE_RGBA[k % len(_OBSTACLE_RGBA)],
+                                         segments=_SPHERE_SEGMENTS if self._perception is not None else None)
                     self._sim_radii[name] = sphere.radius
                 self._sim.set_position(name, sphere.position if self.obstacle_present[k] else _PARKED)
             self._sim_dirty = False
@@ -585,14 +627,23 @@ class OcclusionIBVSEnv(gym.Env):
         elif inside:
             failure = "camera_inside_obstacle"
         n_occ = int(occluded.sum())
+        extra_info = {}
+        obs_depths = Z
+        if self._perception is not None:
+            features, obs_depths, centers, depths, radii, extra_info = self._perceive(
+                executed, Z, depths, radii, s_true)
         obs = {
             "features": features.astype(np.float32),
             "desired_features": self._desired.copy(),
-            "feature_depths": np.minimum(np.maximum(Z, 0.0), _DEPTH_BOUND).astype(np.float32),
+            "feature_depths": np.minimum(np.maximum(obs_depths, 0.0), _DEPTH_BOUND).astype(np.float32),
             "obstacle_center": np.array(centers, dtype=np.float32),
             "obstacle_depth": np.array(depths, dtype=np.float32),
             "obstacle_radius": np.array(radii, dtype=np.float32),
         }
+        if self._perception is not None:
+            obs["feature_valid"] = extra_info["feature_valid"].astype(np.float32)
+        if self._drift_filters is not None:
+            extra_info.update(self._filter_drifts(obs, executed))
         info = {
             "true_features": flat,
             "true_obstacle_center": true_centers[0],
@@ -610,9 +661,109 @@ class OcclusionIBVSEnv(gym.Env):
             "twist_clamped": clamped,
             "commanded_twist": commanded,
             "executed_twist": executed,
+            **extra_info,
         }
         self._last = {"true_features": flat, "features": obs["features"], "occluded": occluded}
         return obs, info
+
+    # ------------------------------------------------------------------ perception (image mode)
+    def _init_perception(self, cfg: EnvConfig):
+        """The detector of ``features_from="image"`` and the drift filters of ``obstacle_drift="estimated"``."""
+        self._perception = None
+        self._drift_filters = None
+        self._drift_reported = np.zeros(self.n_obstacles, dtype=bool)
+        if cfg.features_from == "image":
+            s = cfg.image_scale
+            self._image_wh = (int(round(s * cfg.image_width)), int(round(s * cfg.image_height)))
+            self._image_focal = cfg.focal_px * s
+            self._image_principal = tuple(s * p for p in cfg.principal)
+            self._perception = ImagePerception(cfg.target_local_points, self._desired.reshape(-1, 2),
+                                               self._image_focal, self._image_principal, self.obstacles[0].radius)
+        if cfg.drift_source == "estimated":
+            if cfg.features_from == "image":
+                std = _IMAGE_OBSTACLE_STD_PX / self._image_focal
+            else:
+                std = max(cfg.noise_std_normalized, 1e-6)
+            self._drift_filters = [ObstacleKalman(o.radius, std) for o in self.obstacles]
+
+    def _reset_perception(self):
+        if self._perception is not None:
+            self._perception.reset()
+        if self._drift_filters is not None:
+            for kf in self._drift_filters:
+                kf.reset()
+            self._drift_reported[:] = False
+
+    def camera_image(self) -> np.ndarray:
+        """The raw detection image ``(h, w, 3)`` uint8 of image mode (no overlay; ``image_scale`` applied)."""
+        self._sync_sim()
+        w, h = self._image_wh
+        return self._sim.render(self._T_wc, w, h, self.camera.fov_y_deg)
+
+    def _perceive(self, executed, Z_true, depths, radii, s_true):
+        """Image mode: render, detect, PnP, fit the sphere; returns the observed quantities and info.
+
+        The obstacle slot (one sphere) reads the cone fit; when the sphere is not found it
+        reads the filter's prediction for up to ``_COAST_STEPS`` steps after the last
+        detection, then centre ``(10, 10)``, depth 0 and radius 0 (a slot to skip).
+        """
+        img = self.camera_image()
+        meas = self._perception.measure(img, executed, self.dt)
+        bo = _OBSTACLE_BOUND
+        features = np.minimum(np.maximum(meas.features.reshape(-1), -_COORD_BOUND), _COORD_BOUND)
+        obs_depths = Z_true if self.config.depths_from == "exact" else meas.depths
+        sphere = meas.obstacle
+        kf = self._drift_filters[0] if self._drift_filters is not None else None
+        if kf is not None:
+            z = None if sphere is None else np.array([sphere[0][0], sphere[0][1], sphere[2]])
+            if z is None and kf.initialised and kf.age + 1 >= _COAST_STEPS:
+                kf.reset()  # lost for too long: start again at the next detection
+            std = None if sphere is None else sphere_measurement_std_px(sphere[3], _IMAGE_OBSTACLE_STD_PX) / \
+                self._image_focal
+            kf.step(z, executed, self.dt, std)
+        if sphere is not None:
+            (xo, yo), zo, rn, _ = sphere
+            centers, o_depths, o_radii = [min(max(xo, -bo), bo), min(max(yo, -bo), bo)], [min(zo, _DEPTH_BOUND)], \
+                [min(rn, bo)]
+        elif kf is not None and kf.initialised:
+            x, y, r = kf.x[:3]
+            zo = self.obstacles[0].radius / max(r, 1e-6)
+            centers, o_depths, o_radii = [min(max(x, -bo), bo), min(max(y, -bo), bo)], [min(zo, _DEPTH_BOUND)], \
+                [min(max(r, 0.0), bo)]
+        else:
+            centers, o_depths, o_radii = [bo, bo], [0.0], [0.0]
+        info = {
+            "feature_valid": meas.valid.copy(),
+            "feature_status": meas.status.copy(),
+            "pnp_ok": meas.pnp_ok,
+            "obstacle_detected": sphere is not None,
+            "true_feature_depths": np.asarray(Z_true, dtype=float).copy(),
+            "true_obstacle_depths": np.array(depths, dtype=float),
+            "true_obstacle_radii": np.array(radii, dtype=float),
+        }
+        return features, obs_depths, centers, o_depths, o_radii, info
+
+    def _filter_drifts(self, obs, executed) -> dict:
+        """One Kalman step per obstacle slot on the observed centre and radius (``obstacle_drift="estimated"``).
+
+        Projection mode feeds the noisy centre and the radius of the observation; image
+        mode has already fed the cone fit (:meth:`_perceive`; no measurement when the
+        sphere was not found, std from :func:`sphere_measurement_std_px`). A slot lost for
+        ``_COAST_STEPS`` steps restarts its filter at the next detection.
+        """
+        centers = obs["obstacle_center"].reshape(-1, 2).astype(float)
+        for k, kf in enumerate(self._drift_filters):
+            if self._perception is None:  # (image mode stepped its filter in _perceive)
+                r = float(obs["obstacle_radius"][k])
+                z = None if (r <= 0 or obs["obstacle_depth"][k] <= 0) else np.array([*centers[k], r])
+                if z is None and kf.initialised and kf.age + 1 >= _COAST_STEPS:
+                    kf.reset()  # lost for too long: start again at the next detection
+                kf.step(z, executed, self.dt)
+            self._drift_reported[k] = kf.initialised and obs["obstacle_radius"][k] > 0
+        est, cov = self.obstacle_drift_estimates()
+        sdot, rdot = self._true_obstacle_image_drifts()
+        return {"obstacle_drift_estimate": est, "obstacle_drift_covariance": cov,
+                "true_obstacle_drifts": np.column_stack((sdot, rdot))}
 
     def _reward(self, action, info) -> tuple[float, dict[str, float]]:
         cfg = self.config
@@ -636,6 +787,16 @@ def _obstacle_body(k: int) -> str:
     """PyBullet body name of obstacle slot ``k`` (``"obstacle"`` for slot 0, as before)."""
     return "obstacle" if k == 0 else f"obstacle{k}"
 
+
+#: Segments of the image-mode obstacle mesh (PyBullet's own sphere is coarse enough to bias
+#: the cone fit's depth by 6 %; this mesh's silhouette is within 1e-4 of the radius).
+_SPHERE_SEGMENTS = 96
+#: Steps an undetected obstacle is still reported from its Kalman prediction (image mode).
+_COAST_STEPS = 10
+#: Pixel std of the measured obstacle centre and radius assumed by the image-mode filter
+#: (docs/RESULTS.md, perception study: the cone fit's centre error is below 0.2 px when the
+#: sphere is fully in view, a few px from a short arc at the image border).
+_IMAGE_OBSTACLE_STD_PX = 0.5
 
 _REWARD_TERMS = ("reward_error", "reward_progress", "reward_occlusion", "reward_success",
                  "reward_failure", "reward_action")

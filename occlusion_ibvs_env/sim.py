@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import tempfile
 
+import cv2
 import numpy as np
 import pybullet
 from pybullet_utils import bullet_client
@@ -47,8 +48,15 @@ class BulletSim:
         self.arm_joints = [self.link_index[f"link{i}"] for i in range(1, 7)]
 
     # ------------------------------------------------------------------ bodies
-    def add_sphere(self, name: str, radius: float, rgba=(0.85, 0.15, 0.1, 1.0)) -> int:
-        vis = self.client.createVisualShape(pybullet.GEOM_SPHERE, radius=radius, rgbaColor=list(rgba))
+    def add_sphere(self, name: str, radius: float, rgba=(0.85, 0.15, 0.1, 1.0), segments: int | None = None) -> int:
+        """A sphere; ``segments`` (e.g. 96) builds it as a fine mesh whose silhouette is within
+        ``1 - cos(pi / segments)`` of the true radius (PyBullet's own sphere is coarser)."""
+        if segments is None:
+            vis = self.client.createVisualShape(pybullet.GEOM_SPHERE, radius=radius, rgbaColor=list(rgba))
+        else:
+            vertices, indices, normals = sphere_mesh(radius, segments)
+            vis = self.client.createVisualShape(pybullet.GEOM_MESH, vertices=vertices, indices=indices,
+                                                normals=normals, rgbaColor=list(rgba))
         self.bodies[name] = self.client.createMultiBody(baseMass=0.0, baseVisualShapeIndex=vis)
         return self.bodies[name]
 
@@ -103,13 +111,35 @@ class BulletSim:
         proj = self.client.computeProjectionMatrixFOV(fov_y_deg, width / height, near, far)
         _, _, rgba, _, _ = self.client.getCameraImage(width, height, view, proj,
                                                       renderer=pybullet.ER_TINY_RENDERER)
-        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        return cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4), cv2.COLOR_RGBA2RGB)
 
     def close(self):
         try:
             self.client.disconnect()
         except Exception:  # already disconnected
             pass
+
+
+def sphere_mesh(radius: float, segments: int) -> tuple[list, list, list]:
+    """Vertices, triangle indices and normals of a UV sphere: ``segments`` around, ``segments // 2`` pole to pole.
+
+    The vertices lie on the sphere, so the mesh is inscribed; it is scaled by
+    ``1 / cos(pi / segments)`` so that its silhouette's mean radius is within
+    ``(1 - cos(pi / segments)) / 2`` of ``radius`` (1.3e-4 relative at 96 segments).
+    """
+    rows = max(segments // 2, 2)
+    scale = radius / np.cos(np.pi / segments) ** 0.5 / np.cos(np.pi / (2 * rows)) ** 0.5
+    theta = np.linspace(0.0, np.pi, rows + 1)
+    phi = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    normals = np.stack((np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)), axis=-1).reshape(-1, 3)
+    idx = []
+    for i in range(rows):
+        for j in range(segments):
+            a, b = i * segments + j, i * segments + (j + 1) % segments
+            c, d = a + segments, b + segments
+            idx += [a, c, b, b, c, d]
+    return (normals * scale).tolist(), idx, normals.tolist()
 
 
 def _quat_from_matrix(R: np.ndarray) -> list[float]:

@@ -43,6 +43,10 @@ obstacles: []
 
 # --- measurement
 noise_std_px: 3.1622776601683795  # sqrt(10): the paper's pixel variance of 10 px^2
+features_from: projection  # or image: detect markers, PnP depths and the sphere in the rendered camera image
+depths_from: pnp           # image mode: pnp (from the image) or exact (the paper's setting)
+obstacle_drift: auto       # what the shield's obstacle_drift reads: true, estimated (Kalman), auto
+image_scale: 1.0           # image mode: detection image = image_scale x (image_width x image_height)
 
 # --- episode
 max_steps: 400
