@@ -225,12 +225,14 @@ def camera_matrix(focal_px: float, principal) -> np.ndarray:
 
 
 def solve_target_pose(object_points: np.ndarray, image_px: np.ndarray, K: np.ndarray,
-                      guess: tuple[np.ndarray, np.ndarray] | None = None):
+                      guess: tuple[np.ndarray, np.ndarray] | None = None, allow_ambiguous: bool = False):
     """Pose ``(rvec, tvec)`` of the target from ``k >= 3`` correspondences, or ``None``.
 
     ``k >= 4``: IPPE (planar targets, no guess needed), refined by Levenberg-Marquardt
-    (``cv2.solvePnPRefineLM``); ``k = 3`` needs ``guess`` (the previous pose) and uses the
-    iterative solver from it (three points alone have up to four poses).
+    (``cv2.solvePnPRefineLM``), or the iterative solver from ``guess``; ``k = 3`` uses the
+    iterative solver from ``guess`` (the previous pose): three points alone have up to
+    four poses. Without a guess, ``allow_ambiguous`` takes SQPnP's (the global minimiser
+    of its objective, one of the four) instead of ``None``.
     """
     obj = np.ascontiguousarray(object_points, dtype=np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(image_px, dtype=np.float64).reshape(-1, 1, 2)
@@ -247,6 +249,8 @@ def solve_target_pose(object_points: np.ndarray, image_px: np.ndarray, K: np.nda
     elif k == 3 and guess is not None:
         ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, guess[0].copy(), guess[1].copy(),
                                       useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    elif k == 3 and allow_ambiguous:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
     else:
         return None
     if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
@@ -388,7 +392,7 @@ class ImagePerception:
         pose = None
         if use.sum() >= 3:
             pose = solve_target_pose(self.object_points[use], features[use] * self.f + self.principal, self.K,
-                                     self._pose)
+                                     self._pose, allow_ambiguous=True)
         if pose is not None:
             P = target_points_camera(self.object_points, pose)
             if np.any(P[:, 2] <= 1e-3):

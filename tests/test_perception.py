@@ -1,0 +1,310 @@
+"""Image features (issue 14): detector, PnP depths, cone fit and Kalman filter, on rendered images
+with known truth (the truth is the env's 3-D state: true projections, depths, line of sight)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import occlusion_ibvs_env  # noqa: F401
+from ibvs_geometry import point_interaction_matrix, radius_interaction_row
+from occlusion_ibvs_env.config import EnvConfig
+from occlusion_ibvs_env.config_tools import ConfigError
+from occlusion_ibvs_env.perception import (
+    STATUS_MISSING,
+    STATUS_OK,
+    STATUS_SUSPECT,
+    ObstacleKalman,
+    camera_matrix,
+    fit_sphere_cone,
+    label_by_layout,
+    solve_target_pose,
+    target_points_camera,
+)
+
+
+def _static_env(**kw):
+    """Image-mode v0 with a parked sphere and a deterministic start pose."""
+    return gym.make("OcclusionIBVS-v0", features_from="image", obstacle_motion="static", obstacle_speed=0.0,
+                    obstacle_start_jitter=0.0, obstacle_speed_jitter=0.0, initial_joint_noise_deg=0.0, **kw)
+
+
+def _truth(env, info):
+    u = env.unwrapped
+    P = u.camera.to_camera(u.camera_pose, u.target_world)
+    return info["true_features"].reshape(-1, 2), P
+
+
+# ---------------------------------------------------------------------------------- detector
+def test_markers_are_detected_at_the_true_projection_on_rendered_images():
+    """Every marker found, labelled right, centre within 0.3 px and unbiased (< 0.1 px mean):
+    the pixel-sampling convention (SAMPLE_OFFSET) is what removes a 0.5 px bias per axis."""
+    env = gym.make("OcclusionIBVS-v0", features_from="image", obstacle_start=(0.95, 0.6, 0.2),
+                   obstacle_end=(0.95, 0.7, 0.2))  # sphere far out of view
+    errs, derr = [], []
+    rng = np.random.default_rng(0)
+    obs, info = env.reset(seed=11)
+    for t in range(12):
+        obs, _, term, trunc, info = env.step(rng.uniform(-0.5, 0.5, 6).astype(np.float32))
+        true, P = _truth(env, info)
+        assert info["feature_status"].tolist() == [STATUS_OK] * 4, t
+        errs.append((obs["features"].reshape(-1, 2) - true) * 800.0)
+        derr.append(obs["feature_depths"] - P[:, 2])
+    errs, derr = np.array(errs).reshape(-1, 2), np.array(derr)
+    assert np.abs(errs).max() < 0.3
+    assert np.abs(errs.mean(axis=0)).max() < 0.1
+    assert np.abs(derr).max() < 2e-3          # PnP depths within 2 mm
+    np.testing.assert_allclose(info["true_feature_depths"], P[:, 2], rtol=0, atol=1e-12)
+
+
+def _place_sphere_on_sight_line(env, feature: int, depth: float, offset: float):
+    """A reset whose sphere sits on feature ``feature``'s line of sight at camera depth ``depth``,
+    moved ``offset`` metres sideways (camera x) from it."""
+    u = env.unwrapped
+    env.reset(seed=0)
+    T = u.camera_pose
+    p = u.target_world[feature]
+    P = u.camera.to_camera(T, p[None])[0]
+    Q = P * (depth / P[2]) + np.array([offset, 0.0, 0.0])
+    world = T[:3, :3] @ Q + T[:3, 3]
+    return env.reset(seed=0, options={"obstacle_start": tuple(world), "obstacle_end": tuple(world + 0.01)})
+
+
+def test_a_covered_marker_is_missing_and_predicted_by_pnp_from_the_others():
+    """Covered on the first image: missing, labels of the other three right (the PnP from three
+    points without a previous pose is ambiguous: its prediction is only rough). Covered after
+    a tracked image: predicted from the previous pose within 1 px, depths within 2 mm."""
+    env = _static_env()
+    obs, info = _place_sphere_on_sight_line(env, 0, 0.25, 0.0)
+    assert info["occluded"].tolist() == [True, False, False, False]   # 3-D truth
+    assert info["feature_status"][0] == STATUS_MISSING
+    assert info["feature_status"][1:].tolist() == [STATUS_OK] * 3
+    assert obs["feature_valid"].tolist() == [0.0, 1.0, 1.0, 1.0]
+    true, P = _truth(env, info)
+    np.testing.assert_allclose(obs["features"].reshape(-1, 2)[1:], true[1:], atol=0.3 / 800)
+    assert np.linalg.norm(obs["features"].reshape(-1, 2)[0] - true[0]) * 800 < 40.0
+    assert info["obstacle_detected"]
+    # now: a clear first image, then the sphere moves onto feature 0's line of sight
+    u = env.unwrapped
+    target = u.obstacles[0].position.copy()
+    env.reset(seed=0, options={"obstacle_start": (0.95, 0.6, 0.2), "obstacle_end": (0.95, 0.61, 0.2)})
+    u.obstacles[0].position = target
+    obs, _, _, _, info = env.step(np.zeros(6, np.float32))
+    true, P = _truth(env, info)
+    assert info["occluded"].tolist() == [True, False, False, False]
+    assert info["feature_status"].tolist() == [STATUS_MISSING, STATUS_OK, STATUS_OK, STATUS_OK]
+    assert np.linalg.norm(obs["features"].reshape(-1, 2)[0] - true[0]) * 800 < 1.0
+    np.testing.assert_allclose(obs["feature_depths"], P[:, 2], atol=2e-3)
+
+
+def test_a_partly_covered_marker_is_suspect_and_its_centre_is_biased():
+    env = _static_env()
+    u = env.unwrapped
+    env.reset(seed=0)
+    P = u.camera.to_camera(u.camera_pose, u.target_world[:1])[0]
+    r_img = 0.025 / 0.25 * 800.0   # sphere's image radius at depth 0.25 (px)
+    # offset so that the sphere's image edge crosses the marker's centre
+    offset = r_img / 800.0 * 0.25
+    obs, info = _place_sphere_on_sight_line(env, 0, 0.25, offset * 1.0)
+    true, _ = _truth(env, info)
+    assert info["feature_status"][0] == STATUS_SUSPECT
+    assert obs["feature_valid"][0] == 0.0
+    assert info["feature_status"][1:].tolist() == [STATUS_OK] * 3
+    del P
+    assert info["feature_valid"].tolist() == [False, True, True, True]
+    # the visible part of the marker is the one away from the sphere: its centroid moves away
+    e = (obs["features"][:2] - true[0]) * 800.0
+    away = true[0] - obs["obstacle_center"]
+    assert np.linalg.norm(e) > 0.5 and e @ away > 0.8 * np.linalg.norm(e) * np.linalg.norm(away)
+
+
+def test_image_mode_refuses_targets_it_cannot_detect():
+    with pytest.raises(ConfigError, match="features_from"):
+        gym.make("OcclusionIBVS-Multi-v0", features_from="image")
+    with pytest.raises(ConfigError, match="features_from"):
+        EnvConfig(features_from="image", target_grid=(2, 3))
+    with pytest.raises(ConfigError, match="image_scale"):
+        EnvConfig(image_scale=1.5)
+    with pytest.raises(ConfigError, match="depths_from"):
+        EnvConfig(depths_from="lidar")
+
+
+def test_image_mode_observation_and_exact_depth_option():
+    env = gym.make("OcclusionIBVS-v0", features_from="image", depths_from="exact")
+    obs, info = env.reset(seed=2)
+    assert env.observation_space.contains(obs)
+    assert "feature_valid" in obs
+    np.testing.assert_allclose(obs["feature_depths"], info["true_feature_depths"].astype(np.float32))
+    default = gym.make("OcclusionIBVS-v0")
+    o2, _ = default.reset(seed=2)
+    assert "feature_valid" not in o2 and "feature_valid" not in default.observation_space.spaces
+
+
+def test_smaller_detection_image_still_measures():
+    env = gym.make("OcclusionIBVS-v0", features_from="image", image_scale=0.5)
+    obs, info = env.reset(seed=4)
+    assert env.unwrapped.camera_image().shape == (240, 320, 3)
+    true = info["true_features"].reshape(-1, 2)
+    assert np.abs(obs["features"].reshape(-1, 2) - true).max() * 800 < 1.0
+
+
+# ---------------------------------------------------------------------------------- PnP
+def test_solve_target_pose_recovers_a_known_pose_from_four_and_from_three_points():
+    rng = np.random.default_rng(1)
+    obj = EnvConfig().target_local_points
+    K = camera_matrix(800.0, (320.0, 240.0))
+    for _ in range(5):
+        rvec = rng.normal(0, 0.3, 3)
+        tvec = np.array([0.02, -0.01, 0.2]) + rng.normal(0, 0.02, 3)
+        P = target_points_camera(obj, (rvec, tvec))
+        px = P[:, :2] / P[:, 2:3] * 800 + (320, 240)
+        pose = solve_target_pose(obj, px, K)
+        np.testing.assert_allclose(target_points_camera(obj, pose)[:, 2], P[:, 2], atol=1e-7)
+        guess = (rvec + 0.02, tvec + 0.005)
+        pose3 = solve_target_pose(obj[:3], px[:3], K, guess)
+        np.testing.assert_allclose(target_points_camera(obj, pose3)[:, 2], P[:, 2], atol=1e-4)  # LM stops at ~1e-5
+    assert solve_target_pose(obj[:3], px[:3], K) is None   # three points without a guess are ambiguous
+
+
+def test_label_by_layout_undoes_rotation_scale_shuffle_and_rejects_the_mirror():
+    layout = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float) * 0.1
+    rng = np.random.default_rng(2)
+    for angle in (-0.7, -0.2, 0.0, 0.4, 0.75):
+        c, s = math.cos(angle), math.sin(angle)
+        pts = 1.7 * layout @ np.array([[c, s], [-s, c]]) + (0.05, -0.02)
+        order = rng.permutation(4)
+        labels = label_by_layout(pts[order], layout)
+        np.testing.assert_array_equal(labels, order)
+        labels3 = label_by_layout(pts[order[:3]], layout)
+        np.testing.assert_array_equal(labels3, order[:3])
+
+
+# ---------------------------------------------------------------------------------- cone fit
+def _tangent_rays(C, R, k=60, arc=2 * math.pi):
+    """Unit rays tangent to the sphere (C, R): the cone about C with sin(alpha) = R / |C|."""
+    a = C / np.linalg.norm(C)
+    alpha = math.asin(R / np.linalg.norm(C))
+    e1 = np.cross(a, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    t = np.linspace(0, arc, k, endpoint=False)
+    return (math.cos(alpha) * a[None] + math.sin(alpha) * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2))
+
+
+@pytest.mark.parametrize("C", [(0.0, 0.0, 0.3), (0.12, -0.08, 0.25), (0.3, 0.2, 0.4)])
+def test_cone_fit_is_exact_for_an_off_axis_sphere_and_from_a_partial_arc(C):
+    C = np.array(C)
+    R = 0.025
+    np.testing.assert_allclose(fit_sphere_cone(_tangent_rays(C, R), R), C, atol=1e-10)
+    np.testing.assert_allclose(fit_sphere_cone(_tangent_rays(C, R, arc=math.pi / 2), R), C, atol=1e-8)
+    # a naive circle through the image points misplaces an off-axis sphere's centre
+    rays = _tangent_rays(C, R)
+    img = rays[:, :2] / rays[:, 2:3]
+    if np.linalg.norm(C[:2]) > 0:
+        assert np.linalg.norm(img.mean(axis=0) - C[:2] / C[2]) > 1e-4
+
+
+def test_rendered_sphere_centre_and_depth_from_its_silhouette():
+    env = _static_env()
+    obs, info = _place_sphere_on_sight_line(env, 2, 0.3, 0.06)
+    u = env.unwrapped
+    C = u._obstacle_cams[0]
+    assert info["obstacle_detected"]
+    np.testing.assert_allclose(obs["obstacle_center"], C[:2] / C[2], atol=0.3 / 800)
+    assert abs(obs["obstacle_depth"][0] - C[2]) < 3e-3
+    np.testing.assert_allclose(info["true_obstacle_depths"], [C[2]], atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------- Kalman filter
+def _simulate(kf, drift, twist, steps, rng, std, dt=0.02, R=0.025, q_drift=0.0):
+    """Exact kinematics of a sphere with own image drift under a camera twist; noisy measurements.
+
+    The drift follows the filter's random walk with intensity ``q_drift`` (0: constant).
+    Returns the NEES of the drift states per step."""
+    z = np.array([0.05, -0.03, R / 0.4])
+    drift = np.array(drift, dtype=float)
+    nees = []
+    for _ in range(steps):
+        # midpoint step of the true motion (independent of the filter's one-step Euler form)
+        B = np.vstack((point_interaction_matrix(z[0], z[1], R / z[2]), radius_interaction_row(z[0], z[1], R / z[2], R)))
+        zm = z + 0.5 * dt * (B @ twist + drift)
+        Bm = np.vstack((point_interaction_matrix(zm[0], zm[1], R / zm[2]),
+                        radius_interaction_row(zm[0], zm[1], R / zm[2], R)))
+        z = z + dt * (Bm @ twist + drift)
+        kf.step(z + rng.normal(0, std, 3), twist, dt)
+        e = kf.x[3:] - drift
+        nees.append(e @ np.linalg.solve(kf.P[3:, 3:], e))
+        drift = drift + rng.normal(0, q_drift * math.sqrt(dt), 3)
+    return np.array(nees), drift
+
+
+TWIST = np.array([0.02, -0.01, 0.03, 0.05, -0.03, 0.1])
+
+
+def test_kalman_drift_estimate_removes_the_camera_motion():
+    """Seeded Monte Carlo, constant drift, moving camera: the estimate converges to the
+    sphere's own image motion. The camera's part ``B V`` is the filter's input: without it
+    the estimate is off by ~0.06 in ``y`` (checked by hand)."""
+    std = 0.3 / 800
+    drift = np.array([0.12, -0.05, 0.004])
+    errs = []
+    for seed in range(30):
+        kf = ObstacleKalman(0.025, std, q_drift=0.02, q_state=1e-4)
+        _simulate(kf, drift, TWIST, 100, np.random.default_rng(seed), std)
+        errs.append(kf.x[3:] - drift)
+    errs = np.array(errs)
+    assert np.abs(errs.mean(axis=0)).max() < 0.002
+    assert np.sqrt((errs**2).mean(axis=0)).max() < 0.006
+
+
+def test_kalman_covariance_is_consistent_when_the_drift_is_its_random_walk():
+    """Mean NEES of the 3 drift states over 40 seeds x 50 late steps is 3 +- 20 %."""
+    std = 0.3 / 800
+    nees = []
+    for seed in range(40):
+        kf = ObstacleKalman(0.025, std, q_drift=0.1, q_state=1e-6)
+        ne, _ = _simulate(kf, [0.1, -0.05, 0.0], TWIST, 100, np.random.default_rng(100 + seed), std, q_drift=0.1)
+        nees.append(ne[-50:])
+    assert 2.4 < np.mean(nees) < 3.6
+
+
+def test_kalman_without_measurements_only_predicts_and_its_covariance_grows():
+    kf = ObstacleKalman(0.025, 1e-3)
+    assert kf.drift[0].tolist() == [0.0, 0.0] and not kf.initialised
+    kf.step(np.array([0.0, 0.0, 0.06]), np.zeros(6), 0.02)
+    P0 = kf.drift_covariance
+    for _ in range(5):
+        kf.step(None, np.zeros(6), 0.02)
+    assert np.all(np.diag(kf.drift_covariance) > np.diag(P0))
+    with pytest.raises(ValueError, match="meas_std"):
+        ObstacleKalman(0.025, float("nan"))
+
+
+def test_estimated_drift_in_projection_mode_is_the_filter_not_the_simulator():
+    env = gym.make("OcclusionIBVS-v0", obstacle_drift="estimated")
+    u = env.unwrapped
+    obs, info = env.reset(seed=5)
+    for _ in range(60):
+        obs, _, _, _, info = env.step(np.zeros(6, np.float32))
+    sdot, rdot = u.obstacle_image_drifts()
+    est, cov = u.obstacle_drift_estimates()
+    np.testing.assert_allclose(sdot[0], est[0, :2])
+    true = info["true_obstacle_drifts"][0]
+    assert not np.allclose(sdot[0], true[:2], atol=1e-9)
+    # static camera: the filter's drift is the sphere's image velocity, within a few sigma
+    assert np.all(np.abs(est[0, :2] - true[:2]) < 4 * np.sqrt(np.diag(cov[0])[:2]) + 0.01)
+    with pytest.raises(ValueError, match="obstacle_drift"):
+        gym.make("OcclusionIBVS-v0").unwrapped.obstacle_drift_estimates()
+
+
+def test_camera_image_is_the_detectors_input():
+    env = gym.make("OcclusionIBVS-v0", features_from="image")
+    env.reset(seed=0)
+    img = env.unwrapped.camera_image()
+    assert img.shape == (480, 640, 3) and img.dtype == np.uint8
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    assert (gray < 64).sum() > 200   # the four dark markers are in the picture
