@@ -77,6 +77,17 @@ def observation_shapes(space_or_obs, batched: bool = False) -> dict[str, tuple[i
     return out
 
 
+#: Observation keys a network trained without them ignores (dropped before it sees the
+#: observation): ``feature_valid``, which image features add (``features_from="image"``), so
+#: a policy trained on projections can be evaluated on image observations.
+OPTIONAL_OBSERVATION_KEYS = ("feature_valid",)
+
+
+def _without_optional(shapes: dict, model_shapes: dict) -> dict:
+    """``shapes`` without the optional keys the model does not have."""
+    return {k: v for k, v in shapes.items() if k in model_shapes or k not in OPTIONAL_OBSERVATION_KEYS}
+
+
 def describe_layout(shapes: dict[str, tuple[int, ...]]) -> str:
     """``"{features: (8,), ...} (4 features, 1 obstacle slot)"``: shapes, then ``n`` and ``M``
     when the keys are the env's."""
@@ -309,15 +320,16 @@ class PPOPolicy:
         """Raise :class:`ObservationSpaceError` if ``observation_space`` (an env's ``Dict``
         space) has another layout than the model's (module docstring)."""
         if self.observation_shapes is not None:
-            check_layout(self.observation_shapes, observation_shapes(observation_space), "this env", self.name)
+            given = _without_optional(observation_shapes(observation_space), self.observation_shapes)
+            check_layout(self.observation_shapes, given, "this env", self.name)
 
     def _check_observation(self, obs) -> None:
         if self.observation_shapes is None or not isinstance(obs, dict):
             return
-        given = observation_shapes(obs)
+        given = _without_optional(observation_shapes(obs), self.observation_shapes)
         if given == self.observation_shapes:
             return
-        batched = observation_shapes(obs, batched=True)
+        batched = _without_optional(observation_shapes(obs, batched=True), self.observation_shapes)
         if batched != self.observation_shapes:
             check_layout(self.observation_shapes, given, "the observation", self.name)
 
@@ -337,6 +349,8 @@ class PPOPolicy:
             ObservationSpaceError: if ``obs`` has another layout than the model's.
         """
         self._check_observation(obs)
+        if isinstance(obs, dict) and self.observation_shapes is not None:
+            obs = {k: v for k, v in obs.items() if k in self.observation_shapes or k not in OPTIONAL_OBSERVATION_KEYS}
         action, state = self.model.predict(self._normalize(obs), state=state, episode_start=episode_start,
                                            deterministic=deterministic)
         if self.residual_base is not None:

@@ -42,6 +42,12 @@ from safety.barriers import ImageState
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
 
+#: Default of ``PrCBCSafetyWrapper(invalid_margin_px=...)``: how far (px) a missing or
+#: suspect feature is moved towards the obstacle. Measured (docs/RESULTS.md, image
+#: features): the PnP prediction of a covered marker and the centroid of a partly covered
+#: one are within this of the truth in 99 % of the study's cases.
+DEFAULT_INVALID_MARGIN_PX = 8.0
+
 _CONTEXT_KEYS = ("focal_px", "principal_point", "image_size", "noise_std_px", "twist_scale")
 
 #: Flat episode-statistics keys added to the final step's ``info`` (for ``Monitor``).
@@ -114,6 +120,25 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       holds for any ``gamma > 0``; ``gamma * dt`` must stay well below 1 for the sampled loop.
     - ``penalty``: reward penalty ``penalty * ||a_safe - a||_2`` (action units) for
       shield-aware training; 0 disables it.
+    - ``invalid_margin_px``: the rule for a missing or suspect feature (below); default
+      :data:`DEFAULT_INVALID_MARGIN_PX`.
+
+    ## Missing and suspect features (image observations)
+    An observation with a ``feature_valid`` key (``features_from="image"``: 1 = detected
+    cleanly, 0 = missing, or suspect because its marker touches the sphere's image or the
+    image border, or is smaller than its depth predicts) marks features whose position is
+    not a measurement the noise model covers: a covered marker is not seen at all (the env
+    reports its PnP prediction from the others), a partly covered one has its centroid
+    pushed *away* from the sphere (the visible part is the far part), which overstates its
+    clearance. **Rule:** every invalid feature enters the certificates at its reported
+    position moved ``invalid_margin_px`` (pixels, converted with ``focal_px``) *towards the
+    centre of the nearest obstacle in front* (at most onto that centre). Over a disc of
+    radius ``margin`` around the reported position this is the point of smallest barrier
+    ``h = ||s - s_o||^2 - R_n^2`` for that obstacle, so the certificate is written for the
+    feature's worst position in the disc: it binds earlier and pushes harder to uncover a
+    feature that is (or is about to be) occluded. Valid features are unchanged; without a
+    ``feature_valid`` key (projection observations) nothing changes.
+    ``info["safety"]["n_invalid_features"]`` counts them per step.
 
     The wrapper pickles (for ``SubprocVecEnv``) whenever the wrapped env does.
     """
@@ -129,8 +154,17 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         obstacle_drift: bool | None = None,
         noise_std: float | None = None,
         penalty: float = 0.0,
+        invalid_margin_px: float | None = None,
     ):
         super().__init__(env)
+        margin = DEFAULT_INVALID_MARGIN_PX if invalid_margin_px is None else invalid_margin_px
+        try:
+            margin = float(margin)
+        except (TypeError, ValueError):
+            margin = float("nan")
+        if not (np.isfinite(margin) and margin >= 0.0):
+            raise ConfigError(f"invalid_margin_px must be a finite number >= 0, got {invalid_margin_px!r}")
+        self.invalid_margin_px = margin
         if mode not in FILTER_MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
         penalty = float(penalty)
@@ -218,6 +252,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             drift_v, drift_r = env_obstacle_drifts(self.env, M)
         features = np.asarray(obs["features"], dtype=float).reshape(-1, 2)
         depths = np.asarray(obs["feature_depths"], dtype=float).reshape(-1)
+        if "feature_valid" in obs:
+            features = self.conservative_features(features, obs["feature_valid"], centers.reshape(M, 2)[present])
         if M == 1:  # the single-obstacle form, as for OcclusionIBVS-v0
             z, r = float(Z_o[0]), float(R_n[0])
             return ImageState(
@@ -233,6 +269,29 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             obstacle_image_velocity=None if drift_v is None else drift_v[present],
             obstacle_radius_rate=None if drift_r is None else drift_r[present],
         )
+
+    def conservative_features(self, features: np.ndarray, valid, centers: np.ndarray) -> np.ndarray:
+        """``features (m, 2)`` with each invalid one moved ``invalid_margin_px`` towards the nearest
+        centre of ``centers (K, 2)`` (class docstring, "Missing and suspect features").
+
+        Raises:
+            InputError: if ``valid`` does not hold one finite entry per feature.
+        """
+        valid = np.asarray(valid, dtype=float).reshape(-1)
+        if valid.shape != (len(features),) or not np.isfinite(valid).all():
+            raise InputError(f"observation feature_valid must hold {len(features)} finite entries, got {valid!r}")
+        bad = valid < 0.5
+        if not bad.any() or len(centers) == 0 or self.invalid_margin_px == 0.0:
+            return features
+        out = features.copy()
+        margin = self.invalid_margin_px / self.focal_px
+        for i in np.flatnonzero(bad):
+            d = centers - features[i]
+            dist = np.linalg.norm(d, axis=1)
+            k = int(np.argmin(dist))
+            if dist[k] > 0.0:
+                out[i] = features[i] + d[k] * (min(margin, dist[k]) / dist[k])
+        return out
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed=None, options=None):
@@ -291,6 +350,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
 
     def step(self, action):
         safe_action, a = self._shield(*self._checked_action(action))
+        shielded_obs = self._last_obs
         obs, reward, terminated, truncated, info = self.env.step(safe_action)
         self._last_obs = obs
         res = self._last_result
@@ -300,6 +360,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         safety = res.as_info()  # (kkt_residual: finite or NaN, never inf)
         safety["correction_norm"] = correction
         safety["action_clipped"] = self._last_clipped
+        if "feature_valid" in shielded_obs:
+            safety["n_invalid_features"] = int((np.asarray(shielded_obs["feature_valid"]) < 0.5).sum())
         info = dict(info)
         info["action_clipped"] = bool(self._last_clipped or info.get("action_clipped", False))
         info["safety"] = safety
