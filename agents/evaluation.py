@@ -453,23 +453,33 @@ def true_certificate_rows(env, obs, info, shield_filter):
     feature ``i``); slots behind the camera or absent (:func:`agents.base.present_obstacles`)
     have no rows, and with none present the result is ``None``. A row violated by the
     executed twist is a violation of the chance constraint the PrCBC modes promise to keep
-    with probability ``>= sigma``.
+    with probability ``>= sigma``. Where the env reports estimates in the observation
+    (``features_from="image"``: PnP depths, the cone fit's depth and radius; an estimated
+    drift) the truth is taken from ``info`` (``true_feature_depths``,
+    ``true_obstacle_depths``, ``true_obstacle_radii``, ``true_obstacle_drifts``).
     """
     from safety import ImageState, cbc_rows
     from safety.wrapper import env_obstacle_drifts
 
-    present = present_obstacles(obs)
+    # image features (and estimated drifts): the observation's depths, radii and drifts are
+    # estimates; the truth is in info (true_feature_depths, true_obstacle_*), so use it there
+    Z_o = np.asarray(info.get("true_obstacle_depths", obs["obstacle_depth"]), float).reshape(-1)
+    R_n = np.asarray(info.get("true_obstacle_radii", obs["obstacle_radius"]), float).reshape(-1)
+    present = (Z_o > 0.0) & (R_n > 0.0) if "true_obstacle_depths" in info else present_obstacles(obs)
     if not present.any():
         return None
-    Z_o = np.asarray(obs["obstacle_depth"], float).reshape(-1)
-    R_n = np.asarray(obs["obstacle_radius"], float).reshape(-1)
+    depths = np.asarray(info.get("true_feature_depths", obs["feature_depths"]), float)
     centers = true_obstacle_centers(info, Z_o.size)
     drift_v = drift_r = None
     if shield_filter.obstacle_drift:
-        drift_v, drift_r = env_obstacle_drifts(env, Z_o.size)
+        if "true_obstacle_drifts" in info:
+            true_drift = np.asarray(info["true_obstacle_drifts"], float).reshape(Z_o.size, 3)
+            drift_v, drift_r = true_drift[:, :2], true_drift[:, 2]
+        else:
+            drift_v, drift_r = env_obstacle_drifts(env, Z_o.size)
         drift_v, drift_r = drift_v[present], drift_r[present]
     state = ImageState(features=np.asarray(info["true_features"], float).reshape(-1, 2),
-                       depths=np.asarray(obs["feature_depths"], float), obstacle_center=centers[present],
+                       depths=depths, obstacle_center=centers[present],
                        obstacle_depth=Z_o[present], obstacle_radius=R_n[present] * Z_o[present],
                        obstacle_image_velocity=drift_v, obstacle_radius_rate=drift_r)
     return cbc_rows(state, shield_filter.gamma, shield_filter.radius_model, drift=shield_filter.obstacle_drift)

@@ -1,0 +1,92 @@
+"""Image features (issue 14): closed-loop runs behind prcbc_robust, calibrated vs Gaussian.
+
+    python tools/perception_closed_loop.py [--episodes 20] [--image-scale 0.5]
+        [--calibration benchmarks/results/perception/summary_scale0.5.json]
+        [--out benchmarks/results/perception/closed_loop.json] [--only sweep|table]
+
+``sweep``: IBVS behind ``prcbc_robust`` on ``OcclusionIBVS-v0`` with image features, at
+every ``sigma`` of the study, ``noise_std`` calibrated for that ``sigma`` (split-conformal,
+``safety.calibration``): the certificate's violation rate at the true state against
+``1 - sigma``. ``table``: MPC and IBVS on ``OcclusionIBVS-v0`` and ``-Pass-v0`` at
+``sigma = 0.9``, calibrated and with the Gaussian assumption (``noise_std`` = the errors'
+per-axis RMS) beside it. Every run is :func:`agents.evaluation.run_evaluation` (one worker)
+with ``env_overrides={"features_from": "image", "image_scale": ...}``; the invalid-feature
+margin is the study's conformal 0.99 bound. Seeds ``0 .. episodes-1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from agents.evaluation import EvalConfig, run_evaluation  # noqa: E402
+
+KEYS = ("success_rate", "occlusion_episodes", "occluded_step_fraction", "certificate_violation_rate",
+        "certificate_violation_rate_active", "intervention_rate", "infeasible_steps", "min_distance_px_min",
+        "final_error_px_mean", "out_of_view_episodes")
+
+
+def _run(name, env_id, controller, shield_params, episodes, scale):
+    cfg = EvalConfig(name=name, episodes=episodes, seed=0, controller=controller, shield="prcbc_robust",
+                     shield_params=shield_params, env_id=env_id, workers=1,
+                     env_overrides={"features_from": "image", "image_scale": scale})
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as d:
+        s = run_evaluation(cfg, d, progress=False, plots=False)
+    row = {k: s.get(k) for k in KEYS}
+    row.update({"env_id": env_id, "controller": controller, "shield_params": shield_params,
+                "episodes": episodes, "wall_s": time.perf_counter() - t0})
+    print(name, json.dumps({k: row[k] for k in KEYS[:5]}), f"{row['wall_s']:.0f} s", flush=True)
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--image-scale", type=float, default=0.5)
+    ap.add_argument("--calibration", default=str(ROOT / "benchmarks/results/perception/summary_scale0.5.json"))
+    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/perception/closed_loop.json"))
+    ap.add_argument("--only", choices=("sweep", "table"), default=None)
+    args = ap.parse_args(argv)
+    cal = json.loads(Path(args.calibration).read_text())["calibration"]
+    f = 800.0
+    margin = cal["invalid_margin_px_conformal_0.99"] or 8.0
+    gauss = cal["gaussian_noise_std_px"] / f
+    out_path = Path(args.out)
+    result = json.loads(out_path.read_text()) if out_path.is_file() else {}
+    result.update({"command": "python tools/perception_closed_loop.py " + " ".join(argv or sys.argv[1:]),
+                   "image_scale": args.image_scale, "invalid_margin_px": margin, "calibration": args.calibration})
+    if args.only in (None, "sweep"):
+        sweep = {}
+        for sigma, row in cal["by_sigma"].items():
+            if row is None:
+                continue
+            sp = {"confidence": float(sigma), "noise_std": row["noise_std_px"] / f, "invalid_margin_px": margin}
+            sweep[sigma] = _run(f"ibvs sigma={sigma}", "OcclusionIBVS-v0", "ibvs", sp, args.episodes,
+                                args.image_scale)
+            sweep[sigma]["one_minus_sigma"] = 1.0 - float(sigma)
+        result["sweep"] = sweep
+        out_path.write_text(json.dumps(result, indent=2))
+    if args.only in (None, "table"):
+        table = {}
+        s90 = cal["by_sigma"]["0.9"]["noise_std_px"] / f
+        for env_id in ("OcclusionIBVS-v0", "OcclusionIBVS-Pass-v0"):
+            for controller in ("mpc", "ibvs"):
+                for label, std in (("calibrated", s90), ("gaussian", gauss)):
+                    sp = {"confidence": 0.9, "noise_std": std, "invalid_margin_px": margin}
+                    key = f"{env_id} {controller} {label}"
+                    table[key] = _run(key, env_id, controller, sp, args.episodes, args.image_scale)
+                    result["table"] = table
+                    out_path.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
