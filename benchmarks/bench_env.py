@@ -1,7 +1,7 @@
 """Raw environment throughput: steps per second without rendering.
 
     python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--env-id ID ...] [--clock wall|cpu]
-                                   [--out benchmarks/results/env.json]
+                                   [--image-steps 200] [--out benchmarks/results/env.json]
 
 Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
 and times them with ``time.perf_counter``; the JSON holds every repeat and the median.
@@ -11,6 +11,13 @@ v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``). ``--clock cpu`` time
 ``time.process_time`` (this process's CPU time) instead of the wall clock: on a shared,
 loaded machine it is far steadier, and it is what to compare across runs there. Quote the
 median either way.
+
+``image`` (issue 14) times ``features_from="image"`` on ``OcclusionIBVS-v0``: every step
+renders the camera (PyBullet TinyRenderer) and runs the detector, PnP and the sphere's
+cone fit, at 640x480 (``image_scale=1``) and at 320x240 (``image_scale=0.5``), with the
+projection-mode rate of the same run as the baseline; ``--image-steps`` steps per repeat
+(``0`` skips it). Each entry also splits the step into rendering and the rest
+(``render_ms_median``, the median of ``camera_image()`` alone over the same number of calls).
 """
 
 from __future__ import annotations
@@ -52,6 +59,8 @@ def main(argv=None):
                     help="scene id to time (repeatable; default: OcclusionIBVS-v0 and OcclusionIBVS-Multi-v0)")
     ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                     help="wall: time.perf_counter; cpu: time.process_time (steadier on a loaded machine)")
+    ap.add_argument("--image-steps", type=int, default=200,
+                    help="steps per repeat of the image-mode rows (0: skip them)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "env.json"))
     args = ap.parse_args(argv)
     env_ids = args.env_ids or ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
@@ -74,6 +83,26 @@ def main(argv=None):
         print(f"{env_id:28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step  "
               f"(n={u.n_features}, M={u.n_obstacles})")
         env.close()
+    image = {}
+    if args.image_steps > 0:
+        now = CLOCKS[args.clock]
+        for label, kwargs in (("projection_baseline", {}), ("image_640x480", {"features_from": "image"}),
+                              ("image_320x240", {"features_from": "image", "image_scale": 0.5})):
+            env = gym.make("OcclusionIBVS-v0", **kwargs)
+            repeats = max(3, args.repeats // 2)
+            rates = [time_steps(env.unwrapped, args.image_steps, seed, args.clock) for seed in range(repeats)]
+            row = {"steps_per_s_median": float(np.median(rates)), "steps_per_s_all": rates, **kwargs}
+            if kwargs:
+                times = []
+                for _ in range(args.image_steps):
+                    t0 = now()
+                    env.unwrapped.camera_image()
+                    times.append(now() - t0)
+                row["render_ms_median"] = 1e3 * float(np.median(times))
+            image[label] = row
+            print(f"{label:28s} median {np.median(rates):9.1f} steps/s"
+                  + (f"  (render {row['render_ms_median']:.1f} ms)" if kwargs else ""))
+            env.close()
     out = {
         "benchmark": "env_steps_per_second",
         "steps_per_repeat": args.steps,
@@ -84,6 +113,7 @@ def main(argv=None):
         "processor_count": __import__("os").cpu_count(),
         "results": results,
         "scenes": scenes,
+        "image": image,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

@@ -100,3 +100,39 @@ def test_a_projection_trained_policy_ignores_feature_valid_but_not_other_layouts
     policy.check_observation_space(env.observation_space)   # no error
     with pytest.raises(ObservationSpaceError):
         policy.predict(dict(_obs(9, 3), feature_valid=np.ones(9, np.float32)))
+
+
+def test_evaluation_in_image_mode_checks_certificates_at_the_3d_truth(tmp_path):
+    """run_evaluation through image features; true_certificate_rows reads the true depths,
+    obstacle depth/radius and drift from info, not the observation's estimates."""
+    from agents.evaluation import EvalConfig, run_evaluation, true_certificate_rows
+
+    cfg = EvalConfig(episodes=1, controller="ibvs", shield="prcbc_robust", env_id="OcclusionIBVS-v0", workers=1,
+                     max_steps=15, env_overrides={"features_from": "image", "image_scale": 0.5},
+                     shield_params={"confidence": 0.9, "noise_std": 0.3 / 800})
+    s = run_evaluation(cfg, tmp_path, progress=False, plots=False)
+    assert s["episodes"] == 1 and s["total_steps"] == 15
+    env = PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0", features_from="image", image_scale=0.5),
+                             mode="prcbc_robust")
+    obs, info = env.reset(seed=0)
+    G, g = true_certificate_rows(env, obs, info, env.filter)
+    fake = dict(obs, feature_depths=obs["feature_depths"] * 2, obstacle_depth=obs["obstacle_depth"] * 2)
+    G2, g2 = true_certificate_rows(env, fake, info, env.filter)
+    np.testing.assert_array_equal(G, G2)   # the observation's (estimated) depths are not used
+    np.testing.assert_array_equal(g, g2)
+
+
+@pytest.mark.slow
+def test_train_py_runs_in_image_mode(tmp_path):
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text("total_timesteps: 128\nn_envs: 1\nenv_overrides: {features_from: image, image_scale: 0.25}\n"
+                   "shield: prcbc_robust\nshield_params: {confidence: 0.9, noise_std: 0.0003}\n"
+                   "ppo: {n_steps: 64, batch_size: 32, n_epochs: 1}\neval_freq: 1000000\ncompare_episodes: 1\n"
+                   "compare_workers: 1\n")
+    r = subprocess.run([sys.executable, "train.py", "--config", str(cfg), "--max-steps", "30", "--out",
+                        str(tmp_path / "out"), "--no-progress"], cwd=root, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "out" / "model.zip").is_file()
