@@ -34,9 +34,10 @@ KEYS = ("success_rate", "occlusion_episodes", "occluded_step_fraction", "certifi
 
 
 def _run(name, env_id, controller, shield_params, episodes, scale):
+    """One :func:`run_evaluation` behind ``prcbc_robust``; ``scale=None``: projection features."""
+    overrides = {} if scale is None else {"features_from": "image", "image_scale": scale}
     cfg = EvalConfig(name=name, episodes=episodes, seed=0, controller=controller, shield="prcbc_robust",
-                     shield_params=shield_params, env_id=env_id, workers=1,
-                     env_overrides={"features_from": "image", "image_scale": scale})
+                     shield_params=shield_params, env_id=env_id, workers=1, env_overrides=overrides)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
         s = run_evaluation(cfg, d, progress=False, plots=False)
