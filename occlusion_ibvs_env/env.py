@@ -76,6 +76,18 @@ class OcclusionIBVSEnv(gym.Env):
     | ``obstacle_center`` | (2M,) | measured centres ``[x_1, y_1, ..., x_M, y_M]``, with pixel noise | normalized |
     | ``obstacle_depth`` | (M,) | depth ``Z_o`` of each sphere centre (exact) | m |
     | ``obstacle_radius`` | (M,) | ``R_n = R / Z_o`` of each sphere (the paper's image radius) | normalized |
+    | ``feature_valid`` | (n,) | image mode only: 1 detected cleanly, 0 missing or suspect | - |
+
+    With ``features_from="image"`` (``EnvConfig``) every entry is measured in the rendered
+    camera image (:mod:`occlusion_ibvs_env.perception`): features from the markers (a missing
+    one reads its PnP prediction), depths from PnP (``depths_from="exact"``: the true ones),
+    the sphere's centre, depth and radius from its cone fit (reported from the drift filter's
+    prediction for up to 10 steps after it was lost, then as an absent slot). ``info`` then
+    adds ``feature_valid``, ``feature_status`` (0 ok, 1 suspect, 2 missing), ``pnp_ok``,
+    ``obstacle_detected`` and the truth: ``true_feature_depths``, ``true_obstacle_depths``,
+    ``true_obstacle_radii``. With an estimated drift (``obstacle_drift``) it adds
+    ``obstacle_drift_estimate`` ``(M, 3)``, ``obstacle_drift_covariance`` ``(M, 3, 3)`` and
+    ``true_obstacle_drifts`` ``(M, 3)``.
 
     Values are clipped to the space bounds (``|x| <= 2``, ``|s_o| <= 10``, depths in
     ``[-10, 10]``), so no NaN or inf ever enters an observation. A slot whose sphere is
