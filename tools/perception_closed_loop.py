@@ -55,6 +55,9 @@ def main(argv=None):
     ap.add_argument("--calibration", default=str(ROOT / "benchmarks/results/perception/summary_scale0.5.json"))
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/perception/closed_loop.json"))
     ap.add_argument("--only", choices=("sweep", "table"), default=None)
+    ap.add_argument("--runs", nargs="*", default=None,
+                    help="table rows to run, as 'ENV_ID CONTROLLER calibrated|gaussian' (default: all); "
+                         "rows already in --out are kept")
     args = ap.parse_args(argv)
     cal = json.loads(Path(args.calibration).read_text())["calibration"]
     f = 800.0
@@ -76,13 +79,15 @@ def main(argv=None):
         result["sweep"] = sweep
         out_path.write_text(json.dumps(result, indent=2))
     if args.only in (None, "table"):
-        table = {}
+        table = result.get("table", {})
         s90 = cal["by_sigma"]["0.9"]["noise_std_px"] / f
         for env_id in ("OcclusionIBVS-v0", "OcclusionIBVS-Pass-v0"):
             for controller in ("mpc", "ibvs"):
                 for label, std in (("calibrated", s90), ("gaussian", gauss)):
                     sp = {"confidence": 0.9, "noise_std": std, "invalid_margin_px": margin}
                     key = f"{env_id} {controller} {label}"
+                    if args.runs is not None and key not in args.runs:
+                        continue
                     table[key] = _run(key, env_id, controller, sp, args.episodes, args.image_scale)
                     result["table"] = table
                     out_path.write_text(json.dumps(result, indent=2))
