@@ -308,3 +308,23 @@ def test_camera_image_is_the_detectors_input():
     assert img.shape == (480, 640, 3) and img.dtype == np.uint8
     gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     assert (gray < 64).sum() > 200   # the four dark markers are in the picture
+
+
+def test_an_unseen_sphere_is_an_absent_slot_and_a_lost_one_coasts_then_drops():
+    env = _static_env(image_scale=0.5)
+    u = env.unwrapped
+    obs, info = env.reset(seed=0, options={"obstacle_start": (0.95, 0.6, 0.2), "obstacle_end": (0.95, 0.61, 0.2)})
+    assert not info["obstacle_detected"]
+    assert obs["obstacle_depth"][0] == 0.0 and obs["obstacle_radius"][0] == 0.0   # skipped by every consumer
+    # in view: measured; then moved out of view: the filter's prediction for 9 more steps, then absent
+    _, info = _place_sphere_on_sight_line(env, 2, 0.3, 0.06)
+    assert info["obstacle_detected"]
+    seen = env.step(np.zeros(6, np.float32))[0]
+    u.obstacles[0].position = np.array([0.95, 0.6, 0.2])
+    depths = []
+    for _ in range(12):
+        obs, _, _, _, info = env.step(np.zeros(6, np.float32))
+        assert not info["obstacle_detected"]
+        depths.append(float(obs["obstacle_depth"][0]))
+    assert all(abs(d - seen["obstacle_depth"][0]) < 0.01 for d in depths[:9])   # coasting, static estimate
+    assert depths[-1] == 0.0
