@@ -3,6 +3,7 @@
     python tools/perception_study.py errors  [--states 500] [--seed 0] [--image-scale 1.0]
                                              [--out benchmarks/results/perception]
     python tools/perception_study.py figure  [--out docs/img/perception_camera_view.png]
+    python tools/perception_study.py drift   [--episodes 3] [--image-scale 0.5]   (Kalman drift vs truth, IBVS)
 
 ``errors`` draws ``--states`` seeded states of ``OcclusionIBVS-v0`` in image mode (640x480):
 the camera between the start and the goal pose (``q = q0 + a (q* - q0) + U(+-3 deg)`` per
@@ -315,6 +316,31 @@ def camera_view(path: Path) -> None:
     print("status", info["feature_status"].tolist(), "occluded", info["occluded"].tolist())
 
 
+def drift_study(episodes: int, scale: float) -> dict:
+    """The Kalman drift estimate against the simulator's drift in closed loop (IBVS, no shield)."""
+    from agents.ibvs import IBVSController
+
+    env = gym.make("OcclusionIBVS-v0", features_from="image", image_scale=scale)
+    u = env.unwrapped
+    ctl = IBVSController(u.twist_scale)
+    err, true_speed, rerr = [], [], []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=ep)
+        for _ in range(u.config.max_steps):
+            obs, _, term, trunc, info = env.step(ctl.act(obs))
+            if info["obstacle_detected"] and u._drift_filters[0].initialised:
+                e = info["obstacle_drift_estimate"][0] - info["true_obstacle_drifts"][0]
+                err.append(np.linalg.norm(e[:2]) * 800.0)
+                rerr.append(abs(e[2]) * 800.0)
+                true_speed.append(np.linalg.norm(info["true_obstacle_drifts"][0][:2]) * 800.0)
+            if term or trunc:
+                break
+    env.close()
+    return {"episodes": episodes, "image_scale": scale, "steps_with_estimate": len(err),
+            "centre_drift_error_px_per_s": _stats(err), "radius_drift_error_px_per_s": _stats(rerr),
+            "true_centre_drift_px_per_s": _stats(true_speed)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -325,11 +351,21 @@ def main(argv=None):
                    help="detection image scale (errors are still reported in 640x480 pixels)")
     e.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "perception"))
     e.add_argument("--figure", default=str(ROOT / "docs" / "img" / "perception_error.png"))
+    dr = sub.add_parser("drift")
+    dr.add_argument("--episodes", type=int, default=3)
+    dr.add_argument("--image-scale", type=float, default=0.5)
+    dr.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "perception" / "drift.json"))
     fg = sub.add_parser("figure")
     fg.add_argument("--out", default=str(ROOT / "docs" / "img" / "perception_camera_view.png"))
     args = ap.parse_args(argv)
     if args.cmd == "figure":
         camera_view(Path(args.out))
+        return 0
+    if args.cmd == "drift":
+        res = {"command": "python tools/perception_study.py " + " ".join(argv or sys.argv[1:]),
+               **drift_study(args.episodes, args.image_scale)}
+        Path(args.out).write_text(json.dumps(res, indent=2))
+        print(json.dumps(res, indent=1))
         return 0
     records = collect(args.states, args.seed, args.image_scale)
     out = Path(args.out)
