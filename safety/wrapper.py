@@ -44,9 +44,10 @@ from safety.filter import FILTER_MODES, FilterResult, SafetyFilter
 
 #: Default of ``PrCBCSafetyWrapper(invalid_margin_px=...)``: how far (px) a missing or
 #: suspect feature is moved towards the obstacle. Measured (docs/RESULTS.md, image
-#: features): the PnP prediction of a covered marker and the centroid of a partly covered
-#: one are within this of the truth in 99 % of the study's cases.
-DEFAULT_INVALID_MARGIN_PX = 8.0
+#: features; ``tools/perception_study.py``): the split-conformal 0.99 bound of the error of
+#: the invalid features' reported positions (PnP predictions of covered markers, centroids of
+#: partly covered ones) over 600 seeded states at 640x480 is 10.4 px (9.1 px at 320x240).
+DEFAULT_INVALID_MARGIN_PX = 10.4
 
 _CONTEXT_KEYS = ("focal_px", "principal_point", "image_size", "noise_std_px", "twist_scale")
 
