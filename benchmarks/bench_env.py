@@ -1,7 +1,7 @@
 """Raw environment throughput: steps per second without rendering.
 
     python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--env-id ID ...] [--clock wall|cpu]
-                                   [--num-envs 1 16 64 256] [--vector-steps 20000]
+                                   [--num-envs 1 16 64 256] [--vector-steps 20000] [--image-steps 200]
                                    [--out benchmarks/results/env.json]
 
 Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
@@ -23,6 +23,13 @@ seeded uniform actions in ``[-1, 1]``, its own next-step autoresets included), a
 to the single env's raw rate measured in the same run (``speedup_vs_single``; both use one
 core, so it is also the per-core ratio). The numba kernel is compiled (or loaded from its
 cache) before the timing.
+
+``image`` (issue 14) times ``features_from="image"`` on ``OcclusionIBVS-v0``: every step
+renders the camera (PyBullet TinyRenderer) and runs the detector, PnP and the sphere's
+cone fit, at 640x480 (``image_scale=1``) and at 320x240 (``image_scale=0.5``), with the
+projection-mode rate of the same run as the baseline; ``--image-steps`` steps per repeat
+(``0`` skips it). Each entry also splits the step into rendering and the rest
+(``render_ms_median``, the median of ``camera_image()`` alone over the same number of calls).
 """
 
 from __future__ import annotations
@@ -102,6 +109,8 @@ def main(argv=None):
     ap.add_argument("--vector-steps", type=int, default=20000,
                     help="sub-env steps per vector repeat, about (default: %(default)s)")
     ap.add_argument("--vector-env-id", default="OcclusionIBVS-v0", help="scene of the vector timings")
+    ap.add_argument("--image-steps", type=int, default=200,
+                    help="steps per repeat of the image-mode rows (0: skip them)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "env.json"))
     args = ap.parse_args(argv)
     env_ids = args.env_ids or ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
@@ -150,6 +159,26 @@ def main(argv=None):
         print(f"vector N={n:<4d} {args.vector_env_id:18s} median {med:9.0f} steps/s  {1e6 / med:6.2f} us/sub-env "
               f"step  ({med / single:5.1f}x the single env)")
         venv.close()
+    image = {}
+    if args.image_steps > 0:
+        now = CLOCKS[args.clock]
+        for label, kwargs in (("projection_baseline", {}), ("image_640x480", {"features_from": "image"}),
+                              ("image_320x240", {"features_from": "image", "image_scale": 0.5})):
+            env = gym.make("OcclusionIBVS-v0", **kwargs)
+            repeats = max(3, args.repeats // 2)
+            rates = [time_steps(env.unwrapped, args.image_steps, seed, args.clock) for seed in range(repeats)]
+            row = {"steps_per_s_median": float(np.median(rates)), "steps_per_s_all": rates, **kwargs}
+            if kwargs:
+                times = []
+                for _ in range(args.image_steps):
+                    t0 = now()
+                    env.unwrapped.camera_image()
+                    times.append(now() - t0)
+                row["render_ms_median"] = 1e3 * float(np.median(times))
+            image[label] = row
+            print(f"{label:28s} median {np.median(rates):9.1f} steps/s"
+                  + (f"  (render {row['render_ms_median']:.1f} ms)" if kwargs else ""))
+            env.close()
     out = {
         "benchmark": "env_steps_per_second",
         "steps_per_repeat": args.steps,
@@ -163,6 +192,7 @@ def main(argv=None):
         "arm": arm,
         "vector_env_id": args.vector_env_id,
         "vector": vector,
+        "image": image,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
