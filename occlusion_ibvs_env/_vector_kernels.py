@@ -33,8 +33,10 @@ import math
 import numpy as np
 from numba import njit
 
-# info["failure"] codes (vector._FAILURES)
-FAIL_NONE, FAIL_BEHIND, FAIL_OUT_OF_VIEW, FAIL_INSIDE = 0, 1, 2, 3
+from occlusion_ibvs_env._arm_kernels import capsule_clearances
+
+# info["failure"] codes (vector._FAILURES), in the single env's order of checks
+FAIL_NONE, FAIL_BEHIND, FAIL_OUT_OF_VIEW, FAIL_INSIDE, FAIL_ARM = 0, 1, 2, 3, 4
 STATIC, PINGPONG, CONSTANT = 0, 1, 2
 
 
@@ -69,8 +71,9 @@ def _solve_spd6(M, b, out):
 
 
 @njit(cache=True, error_model="numpy")
-def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T):
-    """Camera Jacobian ``J (6, 6)`` (camera frame) and pose ``T (4, 4)`` at joint angles ``q``, in place."""
+def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T, frames):
+    """Camera Jacobian ``J (6, 6)`` (camera frame), pose ``T (4, 4)`` and the DH frames ``0..6``
+    ``frames (7, 4, 4)`` (:func:`occlusion_ibvs_env.puma.dh_frames`) at joint angles ``q``, in place."""
     F = np.eye(4)
     G = np.empty((4, 4))
     A = np.zeros((4, 4))
@@ -78,6 +81,7 @@ def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T):
     z = np.empty((6, 3))
     p = np.empty((6, 3))
     for j in range(6):
+        frames[j, :, :] = F
         for r in range(3):
             z[j, r] = F[r, 2]
             p[j, r] = F[r, 3]
@@ -90,6 +94,7 @@ def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T):
             for col in range(4):
                 G[r, col] = F[r, 0] * A[0, col] + F[r, 1] * A[1, col] + F[r, 2] * A[2, col] + F[r, 3] * A[3, col]
         F[:, :] = G
+    frames[6, :, :] = F
     for r in range(4):
         for col in range(4):
             T[r, col] = (F[r, 0] * flange[0, col] + F[r, 1] * flange[1, col] + F[r, 2] * flange[2, col]
@@ -110,15 +115,22 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
                 twist_scale, damping2, rate_limit, joint_lo, joint_hi, dt, tracking_tol2,
                 dh_a, dh_d, cos_alpha, sin_alpha, flange,
                 f, principal, image_size, min_depth, coord_bound, obstacle_bound, depth_bound,
-                success_px, weights, prev_err,
-                clipped, clamped, commanded, executed,
+                success_px, weights, prev_err, cap_fidx, cap_local_a, cap_local_b, cap_radius, far,
+                clipped, clamped, commanded, executed, commanded_rates, rates, limit_hit,
                 features, feature_depths, obstacle_center, obstacle_depth, obstacle_radius,
                 true_features, true_centers, occluded, pairs, n_occ, min_dist, err_px, out_of_view, code,
-                is_success, terms, reward):
+                is_success, terms, reward, clearance, min_clearance, collision, margin, sigma_min):
     """Advance the sub-envs with ``active[i]`` by one step (state arrays in place) and fill the outputs.
 
     ``weights`` = ``(w_e, w_p, w_o, bonus, penalty, w_a)``; ``terms`` ``(N, 6)`` the reward
     terms in :data:`occlusion_ibvs_env.env._REWARD_TERMS` order; ``prev_err`` is updated.
+    ``cap_*`` are :class:`occlusion_ibvs_env.puma.ArmCapsules`' ``frame_index``, ``local_a``,
+    ``local_b``, ``radius``; ``far`` is :data:`occlusion_ibvs_env.env.NO_OBSTACLE_CLEARANCE`.
+    The arm ground truth (``clearance (N, L, M)``, ``min_clearance``, ``collision``,
+    ``margin``, ``sigma_min``) is the single env's ``_arm_ground_truth``: the clearances by
+    :func:`occlusion_ibvs_env._arm_kernels.capsule_clearances` (the same compiled function),
+    ``sigma_min`` by LAPACK ``dgesdd`` without singular vectors (numba's
+    ``np.linalg.norm(J, -2)``, the single env's routine).
     """
     N = actions.shape[0]
     n = target.shape[1]
@@ -130,6 +142,10 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
     a = np.empty(6)
     P = np.empty((n, 3))
     s = np.empty((n, 2))
+    frames = np.empty((7, 4, 4))
+    L = cap_fidx.shape[0]
+    cap_a = np.empty((L, 3))
+    cap_b = np.empty((L, 3))
     for i in range(N):
         if not active[i]:
             continue
@@ -159,6 +175,7 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
             for r in range(6):
                 acc += Ji[r, k] * x[r]
             qdot[k] = acc
+            commanded_rates[i, k] = acc
         was_clamped = False
         peak = 0.0
         for k in range(6):
@@ -192,9 +209,11 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
         if dev2 > tracking_tol2 * max(1.0, vv):
             was_clamped = True
         clamped[i] = was_clamped
+        limit_hit[i] = out
         for k in range(6):
             q[i, k] = qn[k]
-        camera_kinematics(q[i], dh_a, dh_d, cos_alpha, sin_alpha, flange, J[i], T[i])
+            rates[i, k] = qdot[k]
+        camera_kinematics(q[i], dh_a, dh_d, cos_alpha, sin_alpha, flange, J[i], T[i], frames)
         # ---- obstacles (MovingSphere.step)
         for k in range(m):
             sp = ob_speed[i, k]
@@ -314,6 +333,17 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
         err = err_sum / n
         err_px[i] = err
         out_of_view[i] = not in_view
+        # ---- arm ground truth (OcclusionIBVSEnv._arm_ground_truth)
+        mc = capsule_clearances(frames, cap_fidx, cap_local_a, cap_local_b, cap_radius, ob_pos[i], ob_radius[i],
+                                present[i], far, cap_a, cap_b, clearance[i])
+        min_clearance[i] = mc
+        hit = mc < 0.0
+        collision[i] = hit
+        mg = np.inf
+        for k in range(6):
+            mg = min(mg, q[i, k] - joint_lo[k], joint_hi[k] - q[i, k])
+        margin[i] = mg
+        sigma_min[i] = np.linalg.norm(J[i], -2)
         fail = FAIL_NONE
         if behind:
             fail = FAIL_BEHIND
@@ -321,6 +351,8 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
             fail = FAIL_OUT_OF_VIEW
         elif inside:
             fail = FAIL_INSIDE
+        elif hit:
+            fail = FAIL_ARM
         code[i] = fail
         success = err <= success_px and fail == FAIL_NONE
         is_success[i] = success

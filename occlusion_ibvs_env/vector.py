@@ -71,6 +71,7 @@ from occlusion_ibvs_env.env import (
     _REWARD_TERMS,
     _TRACKING_TOL,
     MIN_DEPTH,
+    NO_OBSTACLE_CLEARANCE,
     OcclusionIBVSEnv,
 )
 from occlusion_ibvs_env.puma import DH_A, DH_ALPHA, DH_D, JOINT_LIMITS
@@ -92,7 +93,8 @@ _MOTION_CODE = {"static": _k.STATIC, "pingpong": _k.PINGPONG, "constant": _k.CON
 _JOINT_LO = np.ascontiguousarray(JOINT_LIMITS[:, 0])
 _JOINT_HI = np.ascontiguousarray(JOINT_LIMITS[:, 1])
 #: ``info["failure"]`` by code (0: none).
-_FAILURES = np.array(["", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle"], dtype=object)
+_FAILURES = np.array(["", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle", "arm_collision"],
+                     dtype=object)
 
 _COS_ALPHA = np.cos(DH_ALPHA)
 _SIN_ALPHA = np.sin(DH_ALPHA)
@@ -124,10 +126,10 @@ def camera_kinematics_batch(q: np.ndarray, flange_to_camera: np.ndarray) -> tupl
     columns ``[R^T (z_{i-1} x (p_c - p_{i-1})); R^T z_{i-1}]``.
     """
     q = np.ascontiguousarray(q, dtype=float)
-    J, T = np.empty((len(q), 6, 6)), np.empty((len(q), 4, 4))
+    J, T, frames = np.empty((len(q), 6, 6)), np.empty((len(q), 4, 4)), np.empty((7, 4, 4))
     flange = np.ascontiguousarray(flange_to_camera, dtype=float)
     for i in range(len(q)):
-        _k.camera_kinematics(q[i], DH_A, DH_D, _COS_ALPHA, _SIN_ALPHA, flange, J[i], T[i])
+        _k.camera_kinematics(q[i], DH_A, DH_D, _COS_ALPHA, _SIN_ALPHA, flange, J[i], T[i], frames)
     return J, T
 
 
@@ -186,6 +188,12 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         self._weights = np.array([cfg.reward_error_weight, cfg.reward_progress_weight, cfg.reward_occlusion_weight,
                                   cfg.reward_success_bonus, cfg.reward_failure_penalty, cfg.reward_action_weight])
         self._max_steps = int(cfg.max_steps)
+        caps = first._capsules  # the arm capsules of the ground truth (ArmCapsules, fixed per config)
+        self._cap_fidx = np.ascontiguousarray(caps.frame_index, dtype=np.int64)
+        self._cap_local_a = np.ascontiguousarray(caps.local_a, dtype=float)
+        self._cap_local_b = np.ascontiguousarray(caps.local_b, dtype=float)
+        self._cap_radius = np.ascontiguousarray(caps.radius, dtype=float)
+        self.n_capsules = int(caps.n)
         N, n, m = self.num_envs, self.n_features, self.n_obstacles
         self._q = np.zeros((N, 6))
         self._J = np.zeros((N, 6, 6))
@@ -424,6 +432,10 @@ class OcclusionIBVSVectorEnv(VectorEnv):
             "cost": np.zeros(N), "is_success": np.zeros(N, dtype=bool), "failure": np.full(N, "", dtype=object),
             "action_clipped": np.zeros(N, dtype=bool), "twist_clamped": np.zeros(N, dtype=bool),
             "commanded_twist": np.zeros((N, 6)), "executed_twist": np.zeros((N, 6)),
+            "commanded_joint_rates": np.zeros((N, 6)), "joint_rates": np.zeros((N, 6)),
+            "joint_limit_hit": np.zeros(N, dtype=bool), "collision": np.zeros(N, dtype=bool),
+            "min_clearance_m": np.zeros(N), "capsule_clearance_m": np.zeros((N, self.n_capsules, m)),
+            "joint_limit_margin_rad": np.zeros(N), "jacobian_sigma_min": np.zeros(N),
         }
         infos.update({k: np.zeros(N) for k in _REWARD_TERMS})
         return self._with_masks(infos)
@@ -456,12 +468,15 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         e, f32, b = np.empty, np.float32, bool
         out = {
             "clipped": e(N, dtype=b), "clamped": e(N, dtype=b), "commanded": e((N, 6)), "executed": e((N, 6)),
+            "commanded_rates": e((N, 6)), "rates": e((N, 6)), "limit_hit": e(N, dtype=b),
             "features": e((N, 2 * n), dtype=f32), "feature_depths": e((N, n), dtype=f32),
             "obstacle_center": e((N, 2 * m), dtype=f32), "obstacle_depth": e((N, m), dtype=f32),
             "obstacle_radius": e((N, m), dtype=f32), "true_features": e((N, 2 * n)), "true_centers": e((N, m, 2)),
             "occluded": e((N, n), dtype=b), "pairs": e((N, n, m), dtype=b), "n_occ": e(N, dtype=np.int64),
             "min_dist": e(N), "err_px": e(N), "out_of_view": e(N, dtype=b), "code": np.zeros(N, dtype=np.int64),
             "is_success": e(N, dtype=b), "terms": e((N, 6)), "reward": e(N),
+            "clearance": e((N, self.n_capsules, m)), "min_clearance": e(N), "collision": e(N, dtype=b),
+            "margin": e(N), "sigma_min": e(N),
         }
         row = np.minimum(np.maximum(self._steps - 1, 0), self._noise.shape[1] - 1)
         _k.step_kernel(active, a, self._q, self._J, self._T, self._target, self._desired, self._ob_start,
@@ -471,6 +486,7 @@ class OcclusionIBVSVectorEnv(VectorEnv):
                        self.dt, _TRACKING_TOL**2, DH_A, DH_D, _COS_ALPHA, _SIN_ALPHA, self._flange_to_camera,
                        self._f, self._principal, self._image_size, MIN_DEPTH, _COORD_BOUND, _OBSTACLE_BOUND,
                        _DEPTH_BOUND, float(cfg.success_threshold_px), self._weights, self._prev_err,
+                       self._cap_fidx, self._cap_local_a, self._cap_local_b, self._cap_radius, NO_OBSTACLE_CLEARANCE,
                        *out.values())
         obs = {
             "features": out["features"],
@@ -480,7 +496,7 @@ class OcclusionIBVSVectorEnv(VectorEnv):
             "obstacle_depth": out["obstacle_depth"],
             "obstacle_radius": out["obstacle_radius"],
         }
-        n_occ, out_of_view, terms = out["n_occ"], out["out_of_view"], out["terms"]
+        n_occ, out_of_view, terms, collision = out["n_occ"], out["out_of_view"], out["terms"], out["collision"]
         info = {
             "true_features": out["true_features"],
             "true_obstacle_center": out["true_centers"][:, 0].copy(),
@@ -491,13 +507,21 @@ class OcclusionIBVSVectorEnv(VectorEnv):
             "min_distance_px": out["min_dist"],
             "feature_error_px": out["err_px"],
             "out_of_view": out_of_view,
-            "cost": ((n_occ > 0) | out_of_view).astype(float),
+            "cost": ((n_occ > 0) | out_of_view | collision).astype(float),
             "is_success": out["is_success"],
             "failure": _FAILURES[out["code"]],
             "action_clipped": out["clipped"],
             "twist_clamped": out["clamped"],
             "commanded_twist": out["commanded"],
             "executed_twist": out["executed"],
+            "commanded_joint_rates": out["commanded_rates"],
+            "joint_rates": out["rates"],
+            "joint_limit_hit": out["limit_hit"],
+            "collision": collision,
+            "min_clearance_m": out["min_clearance"],
+            "capsule_clearance_m": out["clearance"],
+            "joint_limit_margin_rad": out["margin"],
+            "jacobian_sigma_min": out["sigma_min"],
         }
         for j, key in enumerate(_REWARD_TERMS):
             info[key] = terms[:, j]

@@ -56,7 +56,7 @@ def run_side_by_side(sid, n, seed, steps, rng_seed, action_scale, **kw):
         check_row(obs, info, i, o, inf, "reset")
     rng = np.random.default_rng(rng_seed)
     pending = np.zeros(n, dtype=bool)
-    ends = {"terminated": 0, "truncated": 0}
+    ends = {"terminated": 0, "truncated": 0, "arm_collision": 0, "mixed_batches": 0}
     for t in range(steps):
         actions = (centring_actions(obs) + rng.uniform(-action_scale, action_scale, (n, 6))).astype(np.float32)
         obs, reward, term, trunc, info = venv.step(actions)
@@ -76,6 +76,8 @@ def run_side_by_side(sid, n, seed, steps, rng_seed, action_scale, **kw):
             pending[i] = te or tr
             ends["terminated"] += te
             ends["truncated"] += tr
+            ends["arm_collision"] += bool(te and inf["failure"] == "arm_collision")
+        ends["mixed_batches"] += bool(term.any() and not term.all())  # a sub-env ended while others ran on
     venv.close()
     return ends
 
@@ -111,6 +113,59 @@ def test_each_sub_env_equals_the_single_env_over_whole_episodes(sid, n, seed, st
     ends = run_side_by_side(sid, n, seed, steps, rng_seed=seed + 100, action_scale=scale, **kw)
     # the run crossed the episode ends it is meant to test, each sub-env at least once
     assert ends[expect] >= n, ends
+
+
+def _sphere_through_the_forearm(speed=0.1, gap=0.10):
+    """Config fields of a sphere that sweeps (pingpong) through the forearm's middle at the start pose.
+
+    It starts ``gap`` m clear of the forearm capsule, on a horizontal line perpendicular to it,
+    so with the start jitter each sub-env's arm is hit at a different step, well before the
+    camera is reached; geometry from the single env's :meth:`arm_state` at the nominal start.
+    """
+    env = gym.make("OcclusionIBVS-v0").unwrapped
+    st = env.arm_state()["capsules"]  # the constructor's state: the nominal initial pose
+    ell = st["names"].index("forearm")
+    a, b = st["a"][ell], st["b"][ell]
+    mid = 0.5 * (a + b)
+    perp = np.cross(b - a, [0.0, 0.0, 1.0])
+    perp /= np.linalg.norm(perp)
+    R = env.config.obstacle_radius
+    start = mid + perp * (st["radius"][ell] + R + gap)
+    end = mid - perp * 0.3
+    return {"obstacle_start": tuple(start), "obstacle_end": tuple(end), "obstacle_speed": speed,
+            "obstacle_motion": "pingpong", "obstacle_start_jitter": 0.02, "obstacle_speed_jitter": 0.3}
+
+
+def test_arm_collision_terminates_a_sub_env_mid_batch_like_the_single_env():
+    """A sphere swept through the forearm: ``arm_collision`` ends sub-envs at different steps, the
+    others run on, the ended ones autoreset; every row (clearances, cost, failure, reward) equals
+    the single env's to 1e-12."""
+    kw = {"max_steps": 150, **_sphere_through_the_forearm()}
+    ends = run_side_by_side("OcclusionIBVS-v0", 3, 21, 260, rng_seed=7, action_scale=0.2, **kw)
+    assert ends["arm_collision"] >= 3, ends  # the collision failure happened, in the single env too
+    assert ends["mixed_batches"] >= 1, ends  # some sub-env terminated while another ran on
+
+
+def test_arm_info_keys_shapes_and_dtypes_match_the_single_env():
+    n = 2
+    venv = make_vec("OcclusionIBVS-Multi-v0", n)
+    env = gym.make("OcclusionIBVS-Multi-v0").unwrapped
+    _, info = venv.reset(seed=0)
+    _, inf = env.reset(seed=0)
+    for k in ("collision", "min_clearance_m", "capsule_clearance_m", "joint_limit_margin_rad",
+              "jacobian_sigma_min", "joint_limit_hit", "joint_rates", "commanded_joint_rates"):
+        for where, got in (("reset", info), ("step", venv.step(np.zeros((n, 6), np.float32))[4])):
+            v = np.asarray(inf[k])
+            assert got[k].shape == (n, *v.shape), (where, k, got[k].shape, v.shape)
+            assert got[k].dtype == (bool if v.dtype == bool else v.dtype), (where, k, got[k].dtype)
+            assert got["_" + k].all(), (where, k)
+    assert info["capsule_clearance_m"].shape == (n, 5, env.n_obstacles)
+    venv.close()
+
+
+def test_joint_velocity_action_space_is_refused_with_a_clear_error():
+    with pytest.raises(ConfigError, match="action_space"):
+        make_vec("OcclusionIBVS-v0", 2, action_space="joint_velocity")
 
 
 def test_matches_gymnasium_sync_vector_env_autoreset_and_seeding():
