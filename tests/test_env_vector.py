@@ -33,7 +33,8 @@ def close(a, b):
         return np.array_equal(a.astype(b.dtype), b)
     a, b = a.astype(float), b.astype(float)
     both_inf = np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b))
-    err = np.where(both_inf, 0.0, np.abs(a - b))
+    with np.errstate(invalid="ignore"):  # inf - inf where both are inf (masked out)
+        err = np.where(both_inf, 0.0, np.abs(a - b))
     return bool(np.all(err <= TOL * np.maximum(1.0, np.where(both_inf, 1.0, np.abs(b)))))
 
 
@@ -160,6 +161,24 @@ def test_arm_info_keys_shapes_and_dtypes_match_the_single_env():
             assert got[k].dtype == (bool if v.dtype == bool else v.dtype), (where, k, got[k].dtype)
             assert got["_" + k].all(), (where, k)
     assert info["capsule_clearance_m"].shape == (n, 5, env.n_obstacles)
+    venv.close()
+
+
+def test_camera_inside_obstacle_is_reported_before_arm_collision_in_the_step():
+    """A static sphere on the camera also touches the camera capsule: the step reports the earlier
+    failure, ``camera_inside_obstacle``, with ``collision`` set, as the single env does."""
+    n = 2
+    venv = make_vec("OcclusionIBVS-v0", n, obstacle_start_jitter=0.0)
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped
+    env.reset(seed=0)
+    opts = {"obstacle_start": tuple(env.camera_pose[:3, 3]), "obstacle_end": (9.0, 9.0, 9.0), "obstacle_speed": 0.0}
+    venv.reset(seed=0, options=opts)
+    env.reset(seed=0, options=opts)
+    obs, r, term, trunc, info = venv.step(np.zeros((n, 6), np.float32))
+    o, r0, te, tr, inf = env.step(np.zeros(6, np.float32))
+    assert inf["collision"] and inf["failure"] == "camera_inside_obstacle"
+    check_row(obs, info, 0, o, inf, "step")
+    assert close(r[0], r0) and term[0] and not trunc[0]
     venv.close()
 
 
