@@ -5,7 +5,9 @@
 :class:`OcclusionIBVSVectorEnv`: one process, one compiled call per step over all ``N``
 sub-environments (:func:`occlusion_ibvs_env._vector_kernels.step_kernel`: damped least
 squares, rate and joint limits, DH kinematics and camera Jacobian, obstacle motion,
-projection, noise, 3-D line-of-sight occlusion, field of view, failures, reward), with
+projection, noise, 3-D line-of-sight occlusion, field of view, the arm's 3-D ground truth
+(capsule-sphere clearances, ``sigma_min`` of ``J_cam``, the joint-limit margin), failures,
+reward), with
 Gymnasium 1.x's default autoreset, ``AutoresetMode.NEXT_STEP``.
 
 Equivalence with the single env
@@ -41,15 +43,25 @@ Infos
     vector envs (every key is set for every sub-env on every step, so the masks are all
     true). Shapes: the single env's value with a leading ``N``; ``failure`` is an object
     array of strings, ``true_obstacle_center`` an ``(N, 2)`` float array (the single env's
-    is a 2-tuple), booleans are ``bool`` arrays, counts ``int64``.
+    is a 2-tuple), booleans are ``bool`` arrays, counts ``int64``. The arm keys of issue 13
+    are there too, computed in the same compiled step: ``capsule_clearance_m`` ``(N, L, M)``
+    (by :func:`occlusion_ibvs_env._arm_kernels.capsule_clearances`, the single env's own
+    compiled function), ``min_clearance_m``, ``collision`` (then ``cost`` is 1 and, after
+    the other failures, ``failure = "arm_collision"`` terminates the sub-env),
+    ``joint_limit_margin_rad``, ``jacobian_sigma_min`` (LAPACK ``dgesdd`` without singular
+    vectors, as in the single env), ``joint_limit_hit``, ``joint_rates`` (executed) and
+    ``commanded_joint_rates`` (the damped-least-squares rates before the rate and joint-limit
+    clamps, what the single env reports in twist mode).
 
 Supported configs
     Every scene (``SCENE_IDS``) with any :class:`~occlusion_ibvs_env.config.EnvConfig`
     whose fields are the ones this module knows (:data:`SUPPORTED_FIELDS`: twist actions,
-    features projected from the exact kinematics). A config field added later (an action
-    mode, an image-feature mode) set to anything but its default raises
-    :class:`ConfigError` naming it, as does a scene class that overrides ``step`` or the
-    observation, and ``render_mode`` (no rendering here: use the single env).
+    features projected from the exact kinematics). ``action_space="joint_velocity"`` is
+    refused: it raises :class:`ConfigError` naming ``action_space`` (use
+    ``vectorization_mode="sync"`` for it). Any other config field added later (an
+    image-feature mode) set to anything but its default raises :class:`ConfigError` naming
+    it, as does a scene class that overrides ``step`` or the observation, and
+    ``render_mode`` (no rendering here: use the single env).
 """
 
 from __future__ import annotations
