@@ -20,7 +20,12 @@ The maths, line by line as in :mod:`occlusion_ibvs_env.env`:
 * projection ``x = X / Z`` (from ``max(Z, 1 mm)`` when a point is behind the camera),
   noise, clipping to the space bounds, ``R / Z_o``, the paper's ``Dis``, the 3-D
   segment-sphere occlusion test (:func:`ibvs_geometry.segment_sphere_occluded`), field of
-  view, failures and the reward terms.
+  view, failures and the reward terms;
+* the arm ground truth of ``OcclusionIBVSEnv._arm_ground_truth`` (issue 13): the DH frames
+  of the kinematics above fed to :func:`occlusion_ibvs_env._arm_kernels.capsule_clearances`
+  (the single env's own compiled function, called from this kernel), the joint-limit margin,
+  ``sigma_min`` of ``J_cam`` by ``dgesdd`` without singular vectors (numba's
+  ``np.linalg.norm(J, -2)``), and the ``arm_collision`` failure, checked after the others.
 
 The equivalence test (``tests/test_env_vector.py``) holds this to the single env at
 ``1e-12``.
