@@ -182,6 +182,30 @@ def test_camera_inside_obstacle_is_reported_before_arm_collision_in_the_step():
     venv.close()
 
 
+def test_sigma_min6_equals_lapack_including_near_singular_matrices():
+    """The kernel's Jacobi ``sigma_min`` against numpy's SVD (LAPACK, independent): random matrices,
+    nearly rank-deficient ones, and J_cam at and near the PUMA's wrist singularity (q5 = 0)."""
+    from occlusion_ibvs_env._vector_kernels import sigma_min6
+
+    rng = np.random.default_rng(3)
+    mats = list(rng.normal(size=(200, 6, 6)))
+    for eps in (1e-3, 1e-6, 1e-9, 0.0):
+        M = rng.normal(size=(6, 6))
+        M[:, 5] = M[:, 4] * (1.0 + eps) + eps * M[:, 3]
+        mats.append(M)
+    env = OcclusionIBVSEnv()
+    q = np.tile(np.radians(env.config.initial_joint_angles_deg), (4, 1))
+    q[:, 4] = (0.0, 1e-4, 1e-2, 0.3)
+    J, _ = camera_kinematics_batch(q, env.camera.flange_to_camera)
+    mats += list(J)
+    scratch = np.empty((6, 6))
+    for M in mats:
+        ref = np.linalg.svd(M, compute_uv=False)[-1]
+        got = sigma_min6(np.ascontiguousarray(M), scratch)
+        assert abs(got - ref) <= 1e-13 * max(1.0, np.abs(M).max()), (got, ref)
+    assert np.linalg.svd(J[0], compute_uv=False)[-1] < 1e-10  # the wrist singularity was reached
+
+
 def test_joint_velocity_action_space_is_refused_with_a_clear_error():
     with pytest.raises(ConfigError, match="action_space"):
         make_vec("OcclusionIBVS-v0", 2, action_space="joint_velocity")
