@@ -49,7 +49,8 @@ Infos
     compiled function), ``min_clearance_m``, ``collision`` (then ``cost`` is 1 and, after
     the other failures, ``failure = "arm_collision"`` terminates the sub-env),
     ``joint_limit_margin_rad``, ``jacobian_sigma_min`` (one-sided Jacobi,
-    :func:`occlusion_ibvs_env._vector_kernels.sigma_min6`; LAPACK ``dgesdd`` in the single env), ``joint_limit_hit``, ``joint_rates`` (executed) and
+    :func:`occlusion_ibvs_env._vector_kernels.sigma_min6`; LAPACK ``dgesdd`` in the single
+    env), ``joint_limit_hit``, ``joint_rates`` (executed) and
     ``commanded_joint_rates`` (the damped-least-squares rates before the rate and joint-limit
     clamps, what the single env reports in twist mode).
 
