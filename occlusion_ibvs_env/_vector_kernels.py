@@ -83,7 +83,8 @@ def sigma_min6(J, A):
     with ``alpha = |a_p|^2``, ``beta = |a_q|^2``, ``gamma = a_p . a_q``, the rotation
     ``zeta = (beta - alpha) / (2 gamma)``, ``t = sign(zeta) / (|zeta| + sqrt(1 + zeta^2))``,
     ``c = 1 / sqrt(1 + t^2)``, ``s = c t`` makes ``a_p . a_q = 0``. Sweeps stop when every
-    pair has ``|gamma| <= 1e-16 sqrt(alpha beta)``; then ``A = U S`` and the singular values are
+    pair has ``|gamma| <= 1e-15 sqrt(alpha beta)`` (at 1e-16, below the
+    rounding of ``gamma``, some matrices never stop: measured); then ``A = U S`` and the singular values are
     the column norms (recomputed from the columns, not updated, to keep relative accuracy near
     rank deficiency). The same values as LAPACK's ``dgesdd`` to about ``1e-15`` (measured
     ``tests/test_env_vector.py``), and cheaper than numba's ``np.linalg.norm(J, -2)``
@@ -103,7 +104,7 @@ def sigma_min6(J, A):
                     al += A[r, p] * A[r, p]
                     be += A[r, q] * A[r, q]
                     ga += A[r, p] * A[r, q]
-                if abs(ga) > 1e-16 * math.sqrt(al * be):
+                if abs(ga) > 1e-15 * math.sqrt(al * be):
                     rotated = True
                     z = (be - al) / (2.0 * ga)
                     t = (1.0 if z >= 0.0 else -1.0) / (abs(z) + math.sqrt(1.0 + z * z))
