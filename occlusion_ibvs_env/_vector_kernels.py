@@ -20,7 +20,12 @@ The maths, line by line as in :mod:`occlusion_ibvs_env.env`:
 * projection ``x = X / Z`` (from ``max(Z, 1 mm)`` when a point is behind the camera),
   noise, clipping to the space bounds, ``R / Z_o``, the paper's ``Dis``, the 3-D
   segment-sphere occlusion test (:func:`ibvs_geometry.segment_sphere_occluded`), field of
-  view, failures and the reward terms.
+  view, failures and the reward terms;
+* the arm ground truth of ``OcclusionIBVSEnv._arm_ground_truth`` (issue 13): the DH frames
+  of the kinematics above fed to :func:`occlusion_ibvs_env._arm_kernels.capsule_clearances`
+  (the single env's own compiled function, called from this kernel), the joint-limit margin,
+  ``sigma_min`` of ``J_cam`` (:func:`sigma_min6`, one-sided Jacobi; the single env uses
+  LAPACK ``dgesdd``), and the ``arm_collision`` failure, checked after the others.
 
 The equivalence test (``tests/test_env_vector.py``) holds this to the single env at
 ``1e-12``.
@@ -33,8 +38,10 @@ import math
 import numpy as np
 from numba import njit
 
-# info["failure"] codes (vector._FAILURES)
-FAIL_NONE, FAIL_BEHIND, FAIL_OUT_OF_VIEW, FAIL_INSIDE = 0, 1, 2, 3
+from occlusion_ibvs_env._arm_kernels import capsule_clearances
+
+# info["failure"] codes (vector._FAILURES), in the single env's order of checks
+FAIL_NONE, FAIL_BEHIND, FAIL_OUT_OF_VIEW, FAIL_INSIDE, FAIL_ARM = 0, 1, 2, 3, 4
 STATIC, PINGPONG, CONSTANT = 0, 1, 2
 
 
@@ -69,8 +76,59 @@ def _solve_spd6(M, b, out):
 
 
 @njit(cache=True, error_model="numpy")
-def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T):
-    """Camera Jacobian ``J (6, 6)`` (camera frame) and pose ``T (4, 4)`` at joint angles ``q``, in place."""
+def sigma_min6(J, A):
+    """Smallest singular value of a 6x6 ``J`` by one-sided (Hestenes) Jacobi; ``A (6, 6)`` is scratch.
+
+    Plane rotations of column pairs ``(p, q)`` orthogonalize the columns of ``A = J V``:
+    with ``alpha = |a_p|^2``, ``beta = |a_q|^2``, ``gamma = a_p . a_q``, the rotation
+    ``zeta = (beta - alpha) / (2 gamma)``, ``t = sign(zeta) / (|zeta| + sqrt(1 + zeta^2))``,
+    ``c = 1 / sqrt(1 + t^2)``, ``s = c t`` makes ``a_p . a_q = 0``. Sweeps stop when every
+    pair has ``|gamma| <= 1e-15 sqrt(alpha beta)`` (at 1e-16, below the
+    rounding of ``gamma``, some matrices never stop: measured); then ``A = U S`` and the singular values are
+    the column norms (recomputed from the columns, not updated, to keep relative accuracy near
+    rank deficiency). The same values as LAPACK's ``dgesdd`` to about ``1e-15`` (measured
+    ``tests/test_env_vector.py``), and cheaper than numba's ``np.linalg.norm(J, -2)``
+    (``dgesdd`` with its workspace query and copies: about 5 us against 3.5 us per call).
+    """
+    for r in range(6):
+        for c in range(6):
+            A[r, c] = J[r, c]
+    for _sweep in range(60):
+        rotated = False
+        for p in range(5):
+            for q in range(p + 1, 6):
+                al = 0.0
+                be = 0.0
+                ga = 0.0
+                for r in range(6):
+                    al += A[r, p] * A[r, p]
+                    be += A[r, q] * A[r, q]
+                    ga += A[r, p] * A[r, q]
+                if abs(ga) > 1e-15 * math.sqrt(al * be):
+                    rotated = True
+                    z = (be - al) / (2.0 * ga)
+                    t = (1.0 if z >= 0.0 else -1.0) / (abs(z) + math.sqrt(1.0 + z * z))
+                    c = 1.0 / math.sqrt(1.0 + t * t)
+                    sn = c * t
+                    for r in range(6):
+                        x, y = A[r, p], A[r, q]
+                        A[r, p] = c * x - sn * y
+                        A[r, q] = sn * x + c * y
+        if not rotated:
+            break
+    smin = np.inf
+    for p in range(6):
+        acc = 0.0
+        for r in range(6):
+            acc += A[r, p] * A[r, p]
+        smin = min(smin, math.sqrt(acc))
+    return smin
+
+
+@njit(cache=True, error_model="numpy")
+def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T, frames):
+    """Camera Jacobian ``J (6, 6)`` (camera frame), pose ``T (4, 4)`` and the DH frames ``0..6``
+    ``frames (7, 4, 4)`` (:func:`occlusion_ibvs_env.puma.dh_frames`) at joint angles ``q``, in place."""
     F = np.eye(4)
     G = np.empty((4, 4))
     A = np.zeros((4, 4))
@@ -78,6 +136,7 @@ def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T):
     z = np.empty((6, 3))
     p = np.empty((6, 3))
     for j in range(6):
+        frames[j, :, :] = F
         for r in range(3):
             z[j, r] = F[r, 2]
             p[j, r] = F[r, 3]
@@ -90,6 +149,7 @@ def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T):
             for col in range(4):
                 G[r, col] = F[r, 0] * A[0, col] + F[r, 1] * A[1, col] + F[r, 2] * A[2, col] + F[r, 3] * A[3, col]
         F[:, :] = G
+    frames[6, :, :] = F
     for r in range(4):
         for col in range(4):
             T[r, col] = (F[r, 0] * flange[0, col] + F[r, 1] * flange[1, col] + F[r, 2] * flange[2, col]
@@ -110,15 +170,21 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
                 twist_scale, damping2, rate_limit, joint_lo, joint_hi, dt, tracking_tol2,
                 dh_a, dh_d, cos_alpha, sin_alpha, flange,
                 f, principal, image_size, min_depth, coord_bound, obstacle_bound, depth_bound,
-                success_px, weights, prev_err,
-                clipped, clamped, commanded, executed,
+                success_px, weights, prev_err, cap_fidx, cap_local_a, cap_local_b, cap_radius, far,
+                clipped, clamped, commanded, executed, commanded_rates, rates, limit_hit,
                 features, feature_depths, obstacle_center, obstacle_depth, obstacle_radius,
                 true_features, true_centers, occluded, pairs, n_occ, min_dist, err_px, out_of_view, code,
-                is_success, terms, reward):
+                is_success, terms, reward, clearance, min_clearance, collision, margin, sigma_min):
     """Advance the sub-envs with ``active[i]`` by one step (state arrays in place) and fill the outputs.
 
     ``weights`` = ``(w_e, w_p, w_o, bonus, penalty, w_a)``; ``terms`` ``(N, 6)`` the reward
     terms in :data:`occlusion_ibvs_env.env._REWARD_TERMS` order; ``prev_err`` is updated.
+    ``cap_*`` are :class:`occlusion_ibvs_env.puma.ArmCapsules`' ``frame_index``, ``local_a``,
+    ``local_b``, ``radius``; ``far`` is :data:`occlusion_ibvs_env.env.NO_OBSTACLE_CLEARANCE`.
+    The arm ground truth (``clearance (N, L, M)``, ``min_clearance``, ``collision``,
+    ``margin``, ``sigma_min``) is the single env's ``_arm_ground_truth``: the clearances by
+    :func:`occlusion_ibvs_env._arm_kernels.capsule_clearances` (the same compiled function),
+    ``sigma_min`` by :func:`sigma_min6` (the single env: LAPACK ``dgesdd``).
     """
     N = actions.shape[0]
     n = target.shape[1]
@@ -130,6 +196,11 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
     a = np.empty(6)
     P = np.empty((n, 3))
     s = np.empty((n, 2))
+    frames = np.empty((7, 4, 4))
+    L = cap_fidx.shape[0]
+    cap_a = np.empty((L, 3))
+    cap_b = np.empty((L, 3))
+    svd_scratch = np.empty((6, 6))
     for i in range(N):
         if not active[i]:
             continue
@@ -159,6 +230,7 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
             for r in range(6):
                 acc += Ji[r, k] * x[r]
             qdot[k] = acc
+            commanded_rates[i, k] = acc
         was_clamped = False
         peak = 0.0
         for k in range(6):
@@ -192,9 +264,11 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
         if dev2 > tracking_tol2 * max(1.0, vv):
             was_clamped = True
         clamped[i] = was_clamped
+        limit_hit[i] = out
         for k in range(6):
             q[i, k] = qn[k]
-        camera_kinematics(q[i], dh_a, dh_d, cos_alpha, sin_alpha, flange, J[i], T[i])
+            rates[i, k] = qdot[k]
+        camera_kinematics(q[i], dh_a, dh_d, cos_alpha, sin_alpha, flange, J[i], T[i], frames)
         # ---- obstacles (MovingSphere.step)
         for k in range(m):
             sp = ob_speed[i, k]
@@ -314,6 +388,17 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
         err = err_sum / n
         err_px[i] = err
         out_of_view[i] = not in_view
+        # ---- arm ground truth (OcclusionIBVSEnv._arm_ground_truth)
+        mc = capsule_clearances(frames, cap_fidx, cap_local_a, cap_local_b, cap_radius, ob_pos[i], ob_radius[i],
+                                present[i], far, cap_a, cap_b, clearance[i])
+        min_clearance[i] = mc
+        hit = mc < 0.0
+        collision[i] = hit
+        mg = np.inf
+        for k in range(6):
+            mg = min(mg, q[i, k] - joint_lo[k], joint_hi[k] - q[i, k])
+        margin[i] = mg
+        sigma_min[i] = sigma_min6(J[i], svd_scratch)
         fail = FAIL_NONE
         if behind:
             fail = FAIL_BEHIND
@@ -321,6 +406,8 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
             fail = FAIL_OUT_OF_VIEW
         elif inside:
             fail = FAIL_INSIDE
+        elif hit:
+            fail = FAIL_ARM
         code[i] = fail
         success = err <= success_px and fail == FAIL_NONE
         is_success[i] = success
