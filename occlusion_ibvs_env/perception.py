@@ -402,7 +402,12 @@ class ImagePerception:
             depths = P[:, 2].copy()
             predicted = P[:, :2] / P[:, 2:3]
         else:
-            depths = self._depths.copy() if self._depths is not None else np.zeros(n)
+            # no pose: keep the last depths; on the first image (fewer than 3 usable markers right
+            # after reset) fall back to the goal pose's depths (the target geometry in the desired
+            # camera frame, known to the controller anyway): finite and positive, so the shield
+            # gets a valid state, and every such feature is missing or suspect (never OK here),
+            # so the shield's invalid-feature rule applies to it
+            depths = self._depths.copy() if self._depths is not None else self.object_points[:, 2].copy()
             predicted = self._last.copy() if self._last is not None else features.copy()
         missing = status == STATUS_MISSING
         features[missing] = predicted[missing]

@@ -398,6 +398,9 @@ class SafetyFilter:
                 ``state`` are not finite
                 (the message names the array and the state's extreme values).
         """
+        if self.space != "camera":
+            raise ConfigError(f"project() solves the camera-space problem; this filter has space={self.space!r}: "
+                              "call project_joint()")
         t0 = perf_counter()
         v = np.array(v_ref, dtype=float)
         if v.shape != (6,):
@@ -425,6 +428,9 @@ class SafetyFilter:
         ``bad_data`` flag instead of an exception for a problem with non-finite data; see
         :mod:`safety.batch` for layouts and what raises for the whole batch.
         """
+        if self.space != "camera":
+            raise ConfigError(f"project_batch() solves the camera-space problem; this filter has space={self.space!r}: "
+                              "call project_joint()")
         return _project_batch(self, states, v_refs)
 
     def project_fov_only(self, features, depths, image_bounds, v_ref) -> FilterResult:
@@ -439,6 +445,9 @@ class SafetyFilter:
             InputError: on bad features, depths or bounds, or a ``v_ref`` that is not 6
                 finite numbers.
         """
+        if self.space != "camera":
+            raise ConfigError(f"project_fov_only() solves the camera-space problem; this filter has "
+                              f"space={self.space!r}: call project_joint()")
         t0 = perf_counter()
         v = np.array(v_ref, dtype=float)
         if v.shape != (6,) or not np.isfinite(v).all():

@@ -59,6 +59,24 @@ def _forwarded(env, name: str):
     raise AttributeError(f"{type(env).__name__} has no {name}() (nor has its unwrapped vector env)")
 
 
+def _check_supported(env) -> None:
+    """Refuse sub-envs whose actions are not twists, or whose observations carry image
+    features' validity (``feature_valid``): shielding them here would pass actions through
+    that the certificates do not describe (ConfigError, naming the fix)."""
+    try:
+        modes = list(_forwarded(env, "get_attr")("action_mode"))
+    except AttributeError:  # an env without action modes takes twists
+        modes = []
+    if any(m != "twist" for m in modes):
+        raise ConfigError(f"the vector shield certifies twists, but the sub-envs have action_mode {modes!r}: "
+                          "make them with action_space='twist' (a joint-space vector shield does not exist yet)")
+    space = getattr(env, "single_observation_space", None)
+    if space is not None and "feature_valid" in getattr(space, "spaces", {}):
+        raise ConfigError("the sub-envs observe image features (feature_valid): the vector shield does not apply "
+                          "the invalid-feature rule of PrCBCSafetyWrapper yet; shield each sub-env with "
+                          "PrCBCSafetyWrapper instead")
+
+
 def _autoreset_mode(env) -> str:
     """``"next_step"``, ``"same_step"`` or ``"disabled"`` (Gymnasium's ``AutoresetMode``,
     whose values are ``"NextStep"``, ...; a missing entry is Gymnasium's default)."""
@@ -106,6 +124,7 @@ class PrCBCVectorWrapper(VectorWrapper):
                 if not np.array_equal(np.asarray(other[k], dtype=float), np.asarray(ctx[k], dtype=float)):
                     raise ConfigError(f"sub-env {i} has safety_context()[{k!r}] = {other[k]!r}, sub-env 0 {ctx[k]!r}: "
                                       "one filter needs the same camera constants")
+        _check_supported(env)
         self._drift_method = self._find_drift_method(env)
         if obstacle_drift is None:
             obstacle_drift = self._drift_method is not None

@@ -227,8 +227,16 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         joint_options = dict(joint_options or {})
         if space == "joint":
             self.joint_rate_limit = self._check_joint_env(base, ctx, joint_options)
-        elif joint_options:
-            raise ConfigError(f"joint_options={joint_options!r} need space='joint'")
+        else:
+            if joint_options:
+                raise ConfigError(f"joint_options={joint_options!r} need space='joint'")
+            # the camera-space shield certifies a twist: an env that reads the action as joint
+            # rates would execute it as something else, unshielded
+            action_mode = getattr(base, "action_mode", "twist")
+            if action_mode != "twist":
+                raise ConfigError(f"space='camera' certifies twists, but {type(base).__name__} has "
+                                  f"action_mode={action_mode!r}: use space='joint' with it, or make the env "
+                                  "with action_space='twist'")
         self.filter = SafetyFilter(
             mode=mode,
             confidence=confidence,
