@@ -617,6 +617,9 @@ _SIGINT_ROUNDS = r'''
 import os, signal, sys, threading, time
 import numpy as np
 from safety import solver
+# a test run started in the background by a non-interactive shell inherits SIGINT as ignored:
+# restore Python's handler (as the scripts' run_main does), or no interrupt would ever arrive
+signal.signal(signal.SIGINT, signal.default_int_handler)
 solver.warmup()
 rng = np.random.default_rng(int(sys.argv[1]))
 v = rng.normal(size=6); lb = -np.ones(6); ub = np.ones(6)
@@ -638,9 +641,13 @@ for r in range(12):
 
     t = threading.Thread(target=fire, daemon=True)
     t.start()
+    deadline = time.monotonic() + 60.0
     try:
         while True:
             call()
+            if time.monotonic() > deadline:
+                print("no interrupt within 60 s in round", r)
+                sys.exit(2)
     except KeyboardInterrupt as e:
         inside += e.__traceback__.tb_next is not None  # raised below this frame: in the call
     except SystemError as e:
@@ -663,8 +670,10 @@ def test_ctrl_c_during_a_kernel_call_is_a_keyboard_interrupt():
     as numba's ``SystemError: ... returned a result with an exception set`` (which broke
     the scripts' Ctrl-C path: a traceback and exit code 1 instead of 130). Before the fix,
     about one interrupt in six landed inside a kernel and came out as SystemError, so twelve
-    rounds without one are a real check. The SIGINT is repeated every 0.2 s until the loop
-    has seen it (a single one was once lost on a loaded CI machine, and the round hung)."""
+    rounds without one are a real check. The subprocess restores Python's SIGINT handler (a
+    test run started in the background inherits SIGINT as ignored, and the round then hung
+    until the timeout), repeats the signal every 0.2 s until the loop has seen it, and gives
+    up after 60 s per round."""
     import subprocess
     import sys
     from pathlib import Path
