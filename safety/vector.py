@@ -41,7 +41,7 @@ from safety.barriers import ImageState
 from safety.batch import FovOnly, project_problems
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, SafetyFilter
-from safety.wrapper import _CONTEXT_KEYS, EPISODE_INFO_KEYS
+from safety.wrapper import _CONTEXT_KEYS, EPISODE_INFO_KEYS, camera_constants
 
 #: Keys of ``infos["safety"]`` (those of the single wrapper's ``info["safety"]``).
 SAFETY_INFO_KEYS = ("twist", "feasible", "intervened", "slack", "max_violation", "solve_time_s", "iterations",
@@ -131,16 +131,7 @@ class PrCBCVectorWrapper(VectorWrapper):
         if obstacle_drift and self._drift_method is None:
             raise ConfigError("obstacle_drift=True but the sub-envs have neither obstacle_image_drifts() nor "
                               "obstacle_image_drift()")
-        self.focal_px = float(ctx["focal_px"])
-        px, py = (float(v) for v in ctx["principal_point"])
-        width, height = (float(v) for v in ctx["image_size"])
-        f = self.focal_px
-        self.image_bounds = (-px / f, (width - px) / f, -py / f, (height - py) / f)
-        self.twist_scale = np.array(ctx["twist_scale"], dtype=float)
-        if self.twist_scale.shape != (6,) or np.any(self.twist_scale <= 0.0):
-            raise ConfigError(f"safety_context()['twist_scale'] must be 6 positive values, got {ctx['twist_scale']!r}")
-        if noise_std is None:
-            noise_std = float(ctx["noise_std_px"]) / self.focal_px
+        self.focal_px, self.image_bounds, self.twist_scale, noise_std = camera_constants(ctx, noise_std)
         self.mode = mode
         self.penalty = penalty
         self.filter = SafetyFilter(mode=mode, confidence=confidence, gamma=gamma, noise_std=noise_std,

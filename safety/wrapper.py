@@ -211,16 +211,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
                 f"obstacle_drift=True but {type(base).__name__} has neither obstacle_image_drifts() nor "
                 "obstacle_image_drift()"
             )
-        self.focal_px = float(ctx["focal_px"])
-        px, py = (float(v) for v in ctx["principal_point"])
-        width, height = (float(v) for v in ctx["image_size"])
-        f = self.focal_px
-        self.image_bounds = (-px / f, (width - px) / f, -py / f, (height - py) / f)
-        self.twist_scale = np.array(ctx["twist_scale"], dtype=float)
-        if self.twist_scale.shape != (6,) or np.any(self.twist_scale <= 0.0):
-            raise ConfigError(f"safety_context()['twist_scale'] must be 6 positive values, got {ctx['twist_scale']!r}")
-        if noise_std is None:
-            noise_std = float(ctx["noise_std_px"]) / self.focal_px
+        self.focal_px, self.image_bounds, self.twist_scale, noise_std = camera_constants(ctx, noise_std)
         self.mode = mode
         self.penalty = penalty
         self.space = space
@@ -467,6 +458,23 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             "safety_infeasible_steps": self._n_infeasible,
             "safety_mean_correction_norm": self._sum_correction / n,
         }
+
+
+def camera_constants(ctx: dict, noise_std: float | None) -> tuple[float, tuple, np.ndarray, float]:
+    """``(focal_px, image_bounds, twist_scale, noise_std)`` of a ``safety_context()`` dict, for
+    both shield wrappers: the normalized image bounds ``(x_min, x_max, y_min, y_max)``, the
+    checked twist scale (6 positive values, else ConfigError), and ``noise_std`` (normalized),
+    defaulting to ``noise_std_px / focal_px`` when None."""
+    f = float(ctx["focal_px"])
+    px, py = (float(v) for v in ctx["principal_point"])
+    width, height = (float(v) for v in ctx["image_size"])
+    bounds = (-px / f, (width - px) / f, -py / f, (height - py) / f)
+    twist_scale = np.array(ctx["twist_scale"], dtype=float)
+    if twist_scale.shape != (6,) or np.any(twist_scale <= 0.0):
+        raise ConfigError(f"safety_context()['twist_scale'] must be 6 positive values, got {ctx['twist_scale']!r}")
+    if noise_std is None:
+        noise_std = float(ctx["noise_std_px"]) / f
+    return f, bounds, twist_scale, noise_std
 
 
 def env_obstacle_drifts(env: gym.Env, M: int) -> tuple[np.ndarray, np.ndarray]:
