@@ -188,3 +188,43 @@ def test_batched_ibvs_law_equals_the_controller_row_by_row():
         assert np.array_equal(got[i], ref), (i, got[i], ref)
     assert venv.base.fallback_counts["bad_observation"] == 2 and venv.base.fallback_counts["singular_interaction"] == 2
     assert np.abs(got[3]).max() == pytest.approx(1.0)
+
+
+def test_shipped_policy_acts_the_same_on_the_native_training_stack():
+    """models/ppo_prcbc.zip (trained on the one-env-per-worker stack) in closed loop on the native
+    stack (vector env -> batched shield -> batched IBVS residual) and on the single-env stack
+    (DummyVecEnv of make_train_env, the evaluation's layers), same seeds: same observations,
+    actions, rewards and dones over 130 steps, across an episode end. So the shipped policy
+    evaluates identically in the new pipeline and need not be retrained for it."""
+    import signal
+    from pathlib import Path
+
+    from agents.policy import load_policy
+    from agents.training import TrainConfig, _EnvFactory, make_vec_env
+
+    root = Path(__file__).resolve().parents[1]
+    policy = load_policy(root / "models" / "ppo_prcbc.zip")
+    cfg = TrainConfig.from_yaml(root / "configs" / "train" / "ppo_prcbc.yaml", env_overrides={"max_steps": 90})
+    n, seed = 3, 321
+    native = make_vec_env(cfg, n, seed, native=True)
+    handler = signal.getsignal(signal.SIGINT)  # (_EnvFactory ignores SIGINT, for SubprocVecEnv workers)
+    try:
+        single = DummyVecEnv([_EnvFactory(cfg, i, None) for i in range(n)])
+    finally:
+        signal.signal(signal.SIGINT, handler)
+    single.seed(seed)
+    o_nat, o_one = native.reset(), single.reset()
+    dones_seen = 0
+    for t in range(130):
+        assert_obs_equal(o_nat, o_one, t)
+        a_nat, _ = policy.model.predict(policy.normalizer.normalize_obs(o_nat), deterministic=True)
+        a_one, _ = policy.model.predict(policy.normalizer.normalize_obs(o_one), deterministic=True)
+        np.testing.assert_allclose(a_nat, a_one, rtol=0, atol=1e-6, err_msg=f"step {t}")
+        assert np.abs(a_nat).max() > 1e-3  # the policy acts
+        o_nat, r_nat, d_nat, _ = native.step(a_nat)
+        o_one, r_one, d_one, _ = single.step(a_one)
+        assert close(r_nat, r_one) and np.array_equal(d_nat, d_one), t
+        dones_seen += int(d_nat.sum())
+    assert dones_seen == n  # every sub-env crossed one episode end (90 steps)
+    native.close()
+    single.close()
