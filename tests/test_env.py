@@ -11,19 +11,13 @@ import occlusion_ibvs_env  # noqa: F401  (registers the id)
 from ibvs_geometry import interaction_matrix_stack
 from occlusion_ibvs_env import EnvConfig, OcclusionIBVSEnv
 
+from _env_helpers import ibvs_action
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def make(**kw):
     return gym.make("OcclusionIBVS-v0", **kw)
-
-
-def ibvs_action(env, obs, gain=1.0):
-    s = obs["features"].reshape(-1, 2)
-    L = interaction_matrix_stack(s, obs["feature_depths"])
-    V = -gain * np.linalg.pinv(L) @ (obs["features"] - obs["desired_features"])
-    a = env.unwrapped.twist_to_action(V)
-    return a / max(1.0, float(np.abs(a).max()))
 
 
 def test_gymnasium_check_env():

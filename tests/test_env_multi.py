@@ -14,6 +14,8 @@ import pytest
 import occlusion_ibvs_env  # noqa: F401
 from occlusion_ibvs_env import ConfigError, EnvConfig, ObstacleConfig, OcclusionIBVSEnv
 
+from _env_helpers import ibvs_action
+
 OBSTACLE_BOUND = 10.0
 
 
@@ -31,16 +33,6 @@ def brute_force_occluded(cam_centre, points, centre, radius, samples=4001):
         occ.append(d < 0.0)
         margin.append(d)
     return np.array(occ), np.array(margin)
-
-
-def ibvs_action(env, obs, gain=1.0):
-    from ibvs_geometry import interaction_matrix_stack
-
-    s = obs["features"].reshape(-1, 2)
-    L = interaction_matrix_stack(s, obs["feature_depths"])
-    V = -gain * np.linalg.pinv(L) @ (obs["features"] - obs["desired_features"])
-    a = env.unwrapped.twist_to_action(V)
-    return a / max(1.0, float(np.abs(a).max()))
 
 
 @pytest.mark.parametrize("sid,seed", [("OcclusionIBVS-Multi-v0", 0), ("OcclusionIBVS-Random-v0", 5)])
