@@ -1,7 +1,7 @@
 """The ``arm`` suite (issue 13): the same controllers behind ``prcbc_robust`` in camera and in joint space.
 
 ``evaluate.py --suite arm --episodes N --out DIR`` runs, on each scene of :data:`ARM_SCENES`
-(v0, Block, Fast, Multi), each controller of :data:`ARM_CONTROLLERS` (MPC, IBVS, and the
+(v0, Block, Fast, Multi, Arm), each controller of :data:`ARM_CONTROLLERS` (MPC, IBVS, and the
 shipped PPO policy when ``models/ppo_prcbc.zip`` exists and the scene has the observation
 shapes it was trained on) behind ``PrCBCSafetyWrapper(mode="prcbc_robust")`` with its
 defaults, once with ``space="camera"`` (the env in twist mode: the env's damped least
@@ -9,8 +9,11 @@ squares maps the twist to joint rates and may clamp it) and once with ``space="j
 (the env in ``action_space="joint_velocity"``; the shield's own joint rates with the
 joint-limit, singularity and collision barriers). Each cell is an :class:`EvalConfig` run
 (``DIR/<scene>/<controller>_<space>/``); the table ``DIR/arm.json`` / ``DIR/arm.md`` has per
-cell: episodes, held success, occlusion episodes, arm-collision episodes, joint-limit-hit
+cell: episodes, held success, occlusion episodes, arm-collision episodes, the smallest
+arm-sphere clearance, steps with a collision barrier binding (joint space only), joint-limit-hit
 steps, steps with ``twist_clamped``, infeasible steps and the shield's median/p99 time.
+``OcclusionIBVS-Arm-v0`` is the scene whose sphere hits the forearm of a controller that does
+not yield: on the other four the collision barriers never bind.
 """
 
 from __future__ import annotations
@@ -21,12 +24,14 @@ from pathlib import Path
 
 from agents.evaluation import EvalConfig, run_evaluation
 
-ARM_SCENES = ("OcclusionIBVS-v0", "OcclusionIBVS-Block-v0", "OcclusionIBVS-Fast-v0", "OcclusionIBVS-Multi-v0")
+ARM_SCENES = ("OcclusionIBVS-v0", "OcclusionIBVS-Block-v0", "OcclusionIBVS-Fast-v0", "OcclusionIBVS-Multi-v0",
+              "OcclusionIBVS-Arm-v0")
 ARM_CONTROLLERS = ("mpc", "ibvs", "ppo")
 ARM_SPACES = ("camera", "joint")
 PPO_MODEL = "models/ppo_prcbc.zip"
-COLUMNS = ("episodes", "success_rate", "occlusion_episodes", "arm_collision_episodes", "joint_limit_hit_steps",
-           "twist_clamped_steps", "infeasible_steps", "filter_time_us_median", "filter_time_us_p99")
+COLUMNS = ("episodes", "success_rate", "occlusion_episodes", "arm_collision_episodes", "min_clearance_m_min",
+           "collision_active_steps", "joint_limit_hit_steps", "twist_clamped_steps", "infeasible_steps",
+           "filter_time_us_median", "filter_time_us_p99")
 
 
 def _short(scene: str) -> str:
@@ -78,14 +83,18 @@ def run_arm_suite(out_dir, *, episodes=None, workers=None, max_steps=None, progr
 
 def arm_table(cells: dict) -> str:
     """The Markdown table of the cells."""
-    head = ("| cell | episodes | held success | occlusion ep. | arm collision ep. | joint-limit hits | "
-            "twist_clamped steps | infeasible steps | shield us (median / p99) |")
-    lines = [head, "|" + "---|" * 9]
+    head = ("| cell | episodes | held success | occlusion ep. | arm collision ep. | min clearance m | "
+            "collision-active steps | joint-limit hits | twist_clamped steps | infeasible steps | "
+            "shield us (median / p99) |")
+    lines = [head, "|" + "---|" * 11]
     for name, c in cells.items():
         med, p99 = c.get("filter_time_us_median"), c.get("filter_time_us_p99")
         t = f"{med:.0f} / {p99:.0f}" if med is not None and p99 is not None else "-"
+        clear = c.get("min_clearance_m_min")
+        clear = f"{clear:+.3f}" if clear is not None else "-"
         lines.append(f"| {name} | {c['episodes']} | {c['success_rate']:.2f} | {c['occlusion_episodes']} | "
-                     f"{c['arm_collision_episodes']} | {c['joint_limit_hit_steps']} | {c['twist_clamped_steps']} | "
+                     f"{c['arm_collision_episodes']} | {clear} | {c['collision_active_steps']} | "
+                     f"{c['joint_limit_hit_steps']} | {c['twist_clamped_steps']} | "
                      f"{c['infeasible_steps']} | {t} |")
     return "\n".join(lines) + "\n"
 
@@ -103,5 +112,5 @@ if __name__ != "__main__":
     from agents.suite import Suite, register_suite
 
     register_suite(Suite("arm", _run_suite, _validate_suite,
-                         "MPC/IBVS/PPO behind prcbc_robust in camera vs joint space on v0, Block, Fast, Multi "
+                         "MPC/IBVS/PPO behind prcbc_robust in camera vs joint space on v0, Block, Fast, Multi, Arm "
                          "(agents.arm_suite)"))

@@ -38,6 +38,12 @@ on the true state):
   constraint ``Pr(certificate holds) >= sigma``; ``filter_time_us_median`` and ``controller_time_us_median``: medians
   over all steps; ``filter_time_us_p99``: the 99th percentile of the shield's solve time over all steps;
   ``stalled_steps``: the episodes' stalled steps summed.
+* Arm (issue 13): ``arm_collision_episodes``: episodes with ``info["collision"]`` at some
+  step (env ground truth on the URDF capsules); ``min_clearance_m_min``: the smallest
+  ``info["min_clearance_m"]`` (capsule-sphere surface distance, negative inside) over all
+  steps of all episodes; ``collision_active_steps``: steps where a joint-space shield reported
+  its collision family binding (``"collision" in info["safety"]["active"]``: a collision
+  barrier row active or violated at its answer; always 0 in camera space, which has none).
 * ``controller_fallbacks``: steps where the controller played its fallback action instead of
   its law (:data:`agents.base.FALLBACK_REASONS`; a residual policy's IBVS base counts too),
   summed over episodes; ``controller_fallback_counts``: the same per reason. In
@@ -85,7 +91,8 @@ SUMMARY_KEYS = (
     "min_distance_px_min", "min_distance_px_mean", "min_distance_px_var", "final_error_px_mean",
     "steps_to_success_mean", "intervention_rate", "infeasible_steps", "filter_time_us_median", "filter_time_us_p99",
     "controller_time_us_median", "controller_fallbacks", "controller_fallback_counts",
-    "arm_collision_episodes", "joint_limit_hit_steps", "twist_clamped_steps",
+    "arm_collision_episodes", "joint_limit_hit_steps", "twist_clamped_steps", "min_clearance_m_min",
+    "collision_active_steps",
 )
 #: ``episodes.csv`` columns of the controller's fallback steps: the total, then one per reason.
 FALLBACK_FIELDS = ("fallbacks",) + tuple(f"fallback_{r}" for r in FALLBACK_REASONS)
@@ -95,7 +102,7 @@ EPISODE_FIELDS = (
     "any_occlusion", "out_of_view", "failure", "dis_min_px", "dis_mean_px", "dis_var_px", "interventions",
     "infeasible_steps", "cert_pairs", "cert_violations", "cert_pairs_active", "cert_violations_active", "return",
     "filter_time_us_median", "controller_time_us_median", "wall_time_s",
-    "arm_collision", "joint_limit_hit_steps", "twist_clamped_steps",
+    "arm_collision", "joint_limit_hit_steps", "twist_clamped_steps", "min_clearance_m", "collision_active_steps",
 ) + FALLBACK_FIELDS
 
 
@@ -319,7 +326,8 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
     twist_scale = np.asarray(env.unwrapped.twist_scale, dtype=float)
     occluded_steps = interventions = infeasible = 0
     arm_collision = False
-    limit_hits = clamped_steps = 0
+    limit_hits = clamped_steps = collision_active = 0
+    min_clearance = float(info.get("min_clearance_m", math.inf))
     total_reward = 0.0
     out_of_view = False
     if record:
@@ -347,6 +355,7 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         arm_collision |= bool(info.get("collision", False))
         limit_hits += int(bool(info.get("joint_limit_hit", False)))
         clamped_steps += int(bool(info.get("twist_clamped", False)))
+        min_clearance = min(min_clearance, float(info.get("min_clearance_m", math.inf)))
         out_of_view |= bool(info["out_of_view"])
         if math.isfinite(info["min_distance_px"]):
             dis.append(info["min_distance_px"])
@@ -358,6 +367,7 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
             interventions += int(shield["intervened"])
             infeasible += int(not shield["feasible"])
             filt_t.append(shield["solve_time_s"])
+            collision_active += int("collision" in shield.get("active", ()))
         if record:
             trace.append(_trace_row(env, obs, info))
         if terminated or truncated:
@@ -394,6 +404,8 @@ def run_episode(cfg: EvalConfig, index: int, record: bool = False) -> dict[str, 
         "arm_collision": arm_collision,
         "joint_limit_hit_steps": limit_hits,
         "twist_clamped_steps": clamped_steps,
+        "min_clearance_m": min_clearance,
+        "collision_active_steps": collision_active,
         "return": total_reward,
         "filter_time_us_median": float(np.median(filt_t) * 1e6) if filt_t else "",
         "controller_time_us_median": float(np.median(ctrl_t) * 1e6),
@@ -589,8 +601,17 @@ def summarize(rows: list[dict], extras: list[dict]) -> dict[str, Any]:
         "arm_collision_episodes": int(sum(bool(r.get("arm_collision", False)) for r in rows)),
         "joint_limit_hit_steps": int(sum(int(r.get("joint_limit_hit_steps", 0) or 0) for r in rows)),
         "twist_clamped_steps": int(sum(int(r.get("twist_clamped_steps", 0) or 0) for r in rows)),
+        "min_clearance_m_min": _min_clearance(rows),
+        "collision_active_steps": int(sum(int(r.get("collision_active_steps", 0) or 0) for r in rows)),
         "total_steps": int(steps),
     }
+
+
+def _min_clearance(rows) -> float | None:
+    """The smallest finite per-episode ``min_clearance_m`` (rows from before the column: left out)."""
+    vals = [float(r["min_clearance_m"]) for r in rows if r.get("min_clearance_m", "") not in ("", None)]
+    vals = [v for v in vals if math.isfinite(v)]
+    return min(vals) if vals else None
 
 
 def _reached(row) -> bool:

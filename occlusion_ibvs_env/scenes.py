@@ -31,6 +31,7 @@ SCENE_IDS = (
     "OcclusionIBVS-Fast-v0",
     "OcclusionIBVS-Multi-v0",
     "OcclusionIBVS-Random-v0",
+    "OcclusionIBVS-Arm-v0",
 )
 
 
@@ -247,6 +248,44 @@ class RandomScene(OcclusionIBVSEnv):
         self._reset_obstacles(configs, rng, present=np.arange(m) < count)
 
 
+class ArmScene(OcclusionIBVSEnv):
+    """``OcclusionIBVS-Arm-v0``: a sphere that sweeps through the forearm at the goal pose.
+
+    v0's target, start and 8 s (400 steps); its sphere is replaced by one (``R = 0.03``)
+    that moves at constant velocity (``motion="constant"``, ``0.2 m/s +- 20 %``, start
+    jittered by ``+-1 cm`` per axis) along world ``-y``, horizontally through the arm's
+    plane (``y = -0.15``) at ``(0.34, -0.15, 0.92)``, where the forearm lies once the arm
+    is at the goal pose (6-7 cm inside it). It starts 0.6 m to the side and reaches the
+    arm's plane 2.5 to 3.75 s in, after a controller that goes straight to the goal has
+    arrived there. Its centre stays behind the camera's image plane (depth ``<= 0.02 m``
+    at the start, negative once the camera moves forward), so it is never in the image and
+    never occludes: a shield that only certifies the lines of sight ignores it, and what
+    keeps the arm off it can only be an arm-sphere collision barrier. Measured over seeds
+    0-19 (``tools/arm_collisions.py``): unshielded IBVS and MPC, and both behind the
+    camera-space ``prcbc_robust``, hit the forearm (once the upper arm) in 20 of 20
+    episodes, between steps 107 and 164. A safe answer exists: the arm can move the forearm
+    out of the sphere's path while it passes (0.8 s) and go back; the joint-space shield
+    (``space="joint"``, default 2 cm ``collision_margin``) does that (docs/RESULTS.md).
+    Tests the collision barriers in closed loop. Why not a crossing during the approach:
+    a sphere ahead of the camera's image plane, even far to the side and out of view, stops
+    the ``prcbc_robust`` camera short of that plane (the cone model's image radius is
+    infinite once the sphere's tangent cone reaches the image plane's horizon; measured with
+    a crossing at ``(0.46, -0.15, 0.82)``, 0.7 s in: 18 and 20 of 20 collisions unshielded,
+    0 of 20 behind the camera-space shield), so such a scene measures that side effect, not
+    the barriers.
+    """
+
+    scene_overrides: dict[str, Any] = {
+        "obstacle_radius": 0.03,
+        "obstacle_start": (0.34, 0.45, 0.92),
+        "obstacle_end": (0.34, -0.15, 0.92),
+        "obstacle_speed": 0.2,
+        "obstacle_motion": "constant",
+        "obstacle_start_jitter": 0.01,
+        "obstacle_speed_jitter": 0.2,
+    }
+
+
 def _segment_clear(a: np.ndarray, b: np.ndarray, c: np.ndarray, clearance: float) -> bool:
     """Whether the segment ``[a, b]`` stays farther than ``clearance`` from the point ``c``."""
     ab = b - a
@@ -277,7 +316,8 @@ SCENE_ENTRY_POINTS = {
     "OcclusionIBVS-Fast-v0": "occlusion_ibvs_env.scenes:FastScene",
     "OcclusionIBVS-Multi-v0": "occlusion_ibvs_env.scenes:MultiScene",
     "OcclusionIBVS-Random-v0": "occlusion_ibvs_env.scenes:RandomScene",
+    "OcclusionIBVS-Arm-v0": "occlusion_ibvs_env.scenes:ArmScene",
 }
 
-__all__ = ["SCENE_ENTRY_POINTS", "SCENE_IDS", "BlockScene", "FastScene", "MultiScene", "PassScene",
+__all__ = ["SCENE_ENTRY_POINTS", "SCENE_IDS", "ArmScene", "BlockScene", "FastScene", "MultiScene", "PassScene",
            "RandomScene"]

@@ -560,7 +560,8 @@ def _scene_classes() -> dict[str, type]:
 
     return {"OcclusionIBVS-v0": OcclusionIBVSEnv, "OcclusionIBVS-Pass-v0": scenes.PassScene,
             "OcclusionIBVS-Block-v0": scenes.BlockScene, "OcclusionIBVS-Fast-v0": scenes.FastScene,
-            "OcclusionIBVS-Multi-v0": scenes.MultiScene, "OcclusionIBVS-Random-v0": scenes.RandomScene}
+            "OcclusionIBVS-Multi-v0": scenes.MultiScene, "OcclusionIBVS-Random-v0": scenes.RandomScene,
+            "OcclusionIBVS-Arm-v0": scenes.ArmScene}
 
 
 _SCENES = _scene_classes()
@@ -570,13 +571,15 @@ BlockVectorEnv = _vector_class("BlockVectorEnv", _SCENES["OcclusionIBVS-Block-v0
 FastVectorEnv = _vector_class("FastVectorEnv", _SCENES["OcclusionIBVS-Fast-v0"])
 MultiVectorEnv = _vector_class("MultiVectorEnv", _SCENES["OcclusionIBVS-Multi-v0"])
 RandomVectorEnv = _vector_class("RandomVectorEnv", _SCENES["OcclusionIBVS-Random-v0"])
+ArmVectorEnv = _vector_class("ArmVectorEnv", _SCENES["OcclusionIBVS-Arm-v0"])
 _CLASSES = {"OcclusionIBVS-v0": DefaultVectorEnv, "OcclusionIBVS-Pass-v0": PassVectorEnv,
             "OcclusionIBVS-Block-v0": BlockVectorEnv, "OcclusionIBVS-Fast-v0": FastVectorEnv,
-            "OcclusionIBVS-Multi-v0": MultiVectorEnv, "OcclusionIBVS-Random-v0": RandomVectorEnv}
+            "OcclusionIBVS-Multi-v0": MultiVectorEnv, "OcclusionIBVS-Random-v0": RandomVectorEnv,
+            "OcclusionIBVS-Arm-v0": ArmVectorEnv}
 
 #: ``vector_entry_point`` of each scene id (``occlusion_ibvs_env/__init__.py`` registers them).
 VECTOR_ENTRY_POINTS = {sid: f"occlusion_ibvs_env.vector:{cls.__name__}" for sid, cls in _CLASSES.items()}
 
-__all__ = ["SUPPORTED_FIELDS", "VECTOR_ENTRY_POINTS", "BlockVectorEnv", "DefaultVectorEnv", "FastVectorEnv",
-           "MultiVectorEnv", "OcclusionIBVSVectorEnv", "PassVectorEnv", "RandomVectorEnv",
+__all__ = ["SUPPORTED_FIELDS", "VECTOR_ENTRY_POINTS", "ArmVectorEnv", "BlockVectorEnv", "DefaultVectorEnv",
+           "FastVectorEnv", "MultiVectorEnv", "OcclusionIBVSVectorEnv", "PassVectorEnv", "RandomVectorEnv",
            "camera_kinematics_batch", "check_vector_config"]

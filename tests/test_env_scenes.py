@@ -22,14 +22,16 @@ SHAPES = {
     "OcclusionIBVS-Fast-v0": (4, 1),
     "OcclusionIBVS-Multi-v0": (9, 3),
     "OcclusionIBVS-Random-v0": (4, 3),  # scene_seed 0: the 2x2 grid
+    "OcclusionIBVS-Arm-v0": (4, 1),
 }
 YAML = {"OcclusionIBVS-Pass-v0": "pass", "OcclusionIBVS-Block-v0": "block", "OcclusionIBVS-Fast-v0": "fast",
-        "OcclusionIBVS-Multi-v0": "multi", "OcclusionIBVS-Random-v0": "random"}
+        "OcclusionIBVS-Multi-v0": "multi", "OcclusionIBVS-Random-v0": "random", "OcclusionIBVS-Arm-v0": "arm"}
 
 
 def test_scene_ids_are_registered_in_order():
     assert SCENE_IDS == ("OcclusionIBVS-v0", "OcclusionIBVS-Pass-v0", "OcclusionIBVS-Block-v0",
-                         "OcclusionIBVS-Fast-v0", "OcclusionIBVS-Multi-v0", "OcclusionIBVS-Random-v0")
+                         "OcclusionIBVS-Fast-v0", "OcclusionIBVS-Multi-v0", "OcclusionIBVS-Random-v0",
+                         "OcclusionIBVS-Arm-v0")
     for sid in SCENE_IDS:
         assert gym.spec(sid).entry_point == SCENE_ENTRY_POINTS[sid]
 
@@ -211,3 +213,38 @@ def test_rgb_array_works_for_every_scene(sid):
     ext = u.render_external()
     assert ext.shape == (u.config.render_height, u.config.render_width, 3)
     env.close()
+
+
+def _arm_scene_episode(space: str, seed: int) -> tuple[float, bool, int]:
+    """IBVS behind ``prcbc_robust`` in ``space`` on the Arm scene (the evaluation's env and
+    controller): ``(smallest arm-sphere clearance, collision, steps with a collision row binding)``."""
+    from agents.evaluation import EvalConfig, run_episode
+
+    cfg = EvalConfig(episodes=1, controller="ibvs", shield="prcbc_robust", env_id="OcclusionIBVS-Arm-v0",
+                     space=space, seed=seed)
+    row = run_episode(cfg, 0)["row"]
+    return row["min_clearance_m"], row["arm_collision"], row["collision_active_steps"]
+
+
+def test_arm_scene_sphere_reaches_the_arm_of_a_camera_space_shielded_episode():
+    """The scene cannot silently become harmless: behind the camera-space shield (which has no
+    collision barrier and does not see the sphere, behind its image plane) the sphere comes within
+    a few cm of a capsule; measured: it hits the forearm at about step 110-160 (seeds 0-19).
+    The sphere starts 0.6 m to the side, so the start pose itself is clear."""
+    env = gym.make("OcclusionIBVS-Arm-v0").unwrapped
+    _, info = env.reset(seed=3)
+    assert info["min_clearance_m"] > 0.3
+    depth = (np.linalg.inv(env.camera_pose) @ np.append(env.obstacle.position, 1.0))[2]
+    assert env.obstacle.motion == "constant" and depth < env.obstacle.radius  # out of view, behind
+    clearance, _, active = _arm_scene_episode("camera", 3)
+    assert clearance < 0.03
+    assert active == 0  # camera space has no collision family
+
+
+def test_arm_scene_joint_space_shield_yields_with_its_collision_barriers():
+    """The same episode behind the joint-space shield: a collision row binds on some steps and
+    the arm never touches the sphere (clearance >= 0; the barrier's margin is 2 cm, measured
+    about 2.1 cm closest). Fails if the barriers are dropped (the arm then hits it as above)."""
+    clearance, collision, active = _arm_scene_episode("joint", 3)
+    assert not collision and clearance > 0.0
+    assert active > 0
