@@ -106,9 +106,9 @@ def check_row(obs, info, i, o, inf, where):
     ("OcclusionIBVS-Pass-v0", 2, 1, 120, 0.5, {"max_steps": 80}, "truncated"),
     ("OcclusionIBVS-Block-v0", 2, 2, 120, 0.5, {"max_steps": 80}, "truncated"),
     ("OcclusionIBVS-Fast-v0", 2, 4, 120, 0.5, {"max_steps": 80, "noise_std_px": 0.0}, "truncated"),
-    # the sphere that hits the forearm at the goal pose: small random actions keep the arm near the
-    # start, whole 400-step episodes (the sphere passes 2.5-3.75 s in), then the next one's start
-    ("OcclusionIBVS-Arm-v0", 2, 7, 420, 0.05, {}, "truncated"),
+    # the scene's own sphere (constant motion, 0.2 m/s) sweeps through the arm 2-3 s in: each sub-env
+    # ends on arm_collision at its own step, then autoresets
+    ("OcclusionIBVS-Arm-v0", 2, 7, 250, 0.05, {}, "arm_collision"),
     # success ends the episode
     ("OcclusionIBVS-v0", 2, 6, 200, 0.05, {"terminate_on_success": True, "success_threshold_px": 100.0},
      "terminated"),
