@@ -1,0 +1,32 @@
+"""The ``arm`` suite (agents.arm_suite) on the scene that puts a sphere on the arm (issue 13)."""
+
+from __future__ import annotations
+
+import json
+
+from agents.arm_suite import ARM_SCENES, arm_configs, arm_table, run_arm_suite
+
+
+def test_arm_scene_is_in_the_suite_with_both_spaces():
+    assert "OcclusionIBVS-Arm-v0" in ARM_SCENES
+    cfgs = arm_configs(episodes=3, scenes=("OcclusionIBVS-Arm-v0",), controllers=("mpc", "ibvs"))
+    assert [(c.name, c.space, c.shield, c.env_id) for c in cfgs] == [
+        (f"Arm/{ctrl}_{space}", space, "prcbc_robust", "OcclusionIBVS-Arm-v0")
+        for ctrl in ("mpc", "ibvs") for space in ("camera", "joint")]
+
+
+def test_arm_suite_cells_report_the_collision_and_the_barriers_that_prevent_it(tmp_path):
+    """Seed 0, 130 steps (the sphere reaches IBVS's forearm at step 112, measured): camera space
+    collides with no collision row (it has none); joint space binds collision rows and stays clear."""
+    doc = run_arm_suite(tmp_path, episodes=1, max_steps=130, progress=False, scenes=("OcclusionIBVS-Arm-v0",),
+                        controllers=("ibvs",))
+    cam, joint = doc["cells"]["Arm/ibvs_camera"], doc["cells"]["Arm/ibvs_joint"]
+    assert cam["arm_collision_episodes"] == 1 and cam["min_clearance_m_min"] < 0
+    assert cam["collision_active_steps"] == 0
+    assert joint["arm_collision_episodes"] == 0 and joint["min_clearance_m_min"] > 0
+    assert joint["collision_active_steps"] > 0
+    assert json.loads((tmp_path / "arm.json").read_text())["cells"] == doc["cells"]
+    table = (tmp_path / "arm.md").read_text()
+    assert table == arm_table(doc["cells"])
+    assert "| collision-active steps |" in table.splitlines()[0]
+    assert f"| {cam['min_clearance_m_min']:+.3f} | 0 |" in table
