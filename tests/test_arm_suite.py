@@ -30,3 +30,22 @@ def test_arm_suite_cells_report_the_collision_and_the_barriers_that_prevent_it(t
     assert table == arm_table(doc["cells"])
     assert "| collision-active steps |" in table.splitlines()[0]
     assert f"| {cam['min_clearance_m_min']:+.3f} | 0 |" in table
+
+
+def test_arm_collisions_tool_records_the_hit_and_the_yield():
+    """tools/arm_collisions.py on seed 0: in camera space IBVS hits the forearm (measured at step
+    112); in joint space the collision rows bind, it never touches, and the arm is pushed off its
+    goal pose while the sphere passes (measured: the camera moves 0.2-0.3 m on seeds 100-101)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from arm_collisions import run_cell
+
+    (cam,) = run_cell("OcclusionIBVS-Arm-v0", "ibvs", "prcbc_robust", [0])
+    assert cam["failure"] == "arm_collision" and cam["collision_capsule"] == "forearm"
+    assert cam["min_clearance_m"] < 0 and cam["collision_active_steps"] == 0
+    (joint,) = run_cell("OcclusionIBVS-Arm-v0", "ibvs", "prcbc_robust", [0], space="joint")
+    assert joint["collision_step"] is None and joint["failure"] == "" and joint["min_clearance_m"] > 0
+    assert joint["collision_active_steps"] > 0 and joint["reached_goal"]
+    assert joint["max_camera_move_after_goal_m"] > 0.05
