@@ -263,9 +263,10 @@ class ArmScene(OcclusionIBVSEnv):
     keeps the arm off it can only be an arm-sphere collision barrier. Measured over seeds
     0-19 (``tools/arm_collisions.py``): unshielded IBVS and MPC, and both behind the
     camera-space ``prcbc_robust``, hit the forearm (once the upper arm) in 20 of 20
-    episodes, between steps 107 and 164. A safe answer exists: the arm can move the forearm
-    out of the sphere's path while it passes (0.8 s) and go back; the joint-space shield
-    (``space="joint"``, default 2 cm ``collision_margin``) does that (docs/RESULTS.md).
+    episodes, between steps 107 and 164. A safe answer exists: the arm can give way while the
+    sphere passes and go back; the joint-space shield (``space="joint"``, default 2 cm
+    ``collision_margin``) does that (docs/RESULTS.md: seeds 100-149, 0 of 50 collisions and
+    50 of 50 held for IBVS and for MPC, the camera moved up to 0.35 m meanwhile).
     Tests the collision barriers in closed loop. Why not a crossing during the approach:
     a sphere ahead of the camera's image plane, even far to the side and out of view, stops
     the ``prcbc_robust`` camera short of that plane (the cone model's image radius is
