@@ -42,6 +42,7 @@ from occlusion_ibvs_env.puma import (
     puma_urdf,
 )
 from occlusion_ibvs_env.scene import MovingSphere, board_half_extent, target_points
+from occlusion_ibvs_env.windowed import CAMERA_FAR, CAMERA_NEAR, plan_windows
 
 #: Depth below which a point counts as behind the camera (m).
 MIN_DEPTH = 1e-3
@@ -868,10 +869,52 @@ class OcclusionIBVSEnv(gym.Env):
             self._drift_reported[:] = False
 
     def camera_image(self) -> np.ndarray:
-        """The raw detection image ``(h, w, 3)`` uint8 of image mode (no overlay; ``image_scale`` applied)."""
+        """The full camera frame ``(h, w, 3)`` uint8 of image mode (no overlay; ``image_scale`` applied)."""
         self._sync_sim()
         w, h = self._image_wh
         return self._sim.render(self._T_wc, w, h, self.camera.fov_y_deg)
+
+    def detection_image(self) -> np.ndarray:
+        """What the detector reads each step: :meth:`camera_image`'s pixels wherever they are dark or red.
+
+        Rendered window by window (:mod:`occlusion_ibvs_env.windowed`): only the blocks around
+        the marker and obstacle spheres, each pixel-identical to the same block of the full
+        frame, on a white frame (the renderer's background); the full frame itself when a part
+        of the arm may be in view, a sphere reaches the near plane, or the GUI is open. The
+        detector's output is a function of the dark and the red mask only, so it is the same
+        as on :meth:`camera_image` (``tests/test_windowed_render.py``), at a fraction of the
+        cost (docs/RESULTS.md, "Image features: speed").
+        """
+        self._sync_sim()
+        sim = self._sim
+        w, h = self._image_wh
+        plan = None if sim.gui else self._window_plan()
+        if plan is None:
+            return self.camera_image()
+        names = [_obstacle_body(k) for k in range(self.n_obstacles)]
+        img = np.full((h, w, 3), 255, dtype=np.uint8)
+        sim.set_visible("robot", False)
+        try:
+            for (col, row, ww, hh), shown in plan:
+                for k, name in enumerate(names):
+                    sim.set_visible(name, k in shown)
+                img[row:row + hh, col:col + ww] = sim.render(self._T_wc, w, h, self.camera.fov_y_deg,
+                                                             window=(col, row, ww, hh))
+        finally:
+            sim.set_visible("robot", True)
+            for name in names:
+                sim.set_visible(name, True)
+        return img
+
+    def _window_plan(self) -> list | None:
+        """:func:`occlusion_ibvs_env.windowed.plan_windows` for the bodies as PyBullet holds them now."""
+        sim = self._sim
+        w, h = self._image_wh
+        markers = [(sim.position(f"feature{i}"), MARKER_RADIUS) for i in range(self.n_features)]
+        obstacles = [(sim.position(name), self._sim_radii[name])
+                     for name in (_obstacle_body(k) for k in range(self.n_obstacles))]
+        return plan_windows(self._T_wc, w, h, self.camera.fov_y_deg, CAMERA_NEAR, CAMERA_FAR, markers, obstacles,
+                            sim.visual_capsules("robot"))
 
     def _perceive(self, executed, Z_true, depths, radii, s_true):
         """Image mode: render, detect, PnP, fit the sphere; returns the observed quantities and info.
@@ -880,7 +923,7 @@ class OcclusionIBVSEnv(gym.Env):
         reads the filter's prediction for up to ``_COAST_STEPS`` steps after the last
         detection, then centre ``(10, 10)``, depth 0 and radius 0 (a slot to skip).
         """
-        img = self.camera_image()
+        img = self.detection_image()
         meas = self._perception.measure(img, executed, self.dt)
         bo = _OBSTACLE_BOUND
         features = np.minimum(np.maximum(meas.features.reshape(-1), -_COORD_BOUND), _COORD_BOUND)

@@ -57,6 +57,9 @@ MARKER_RADIUS = 0.008
 DARK_MAX = 64
 #: Smallest HSV value (brightness) of an obstacle pixel (:func:`obstacle_mask`).
 RED_MIN = 80
+#: Largest G or B value of any colour that :func:`obstacle_mask`'s HSV test accepts (every one
+#: of the 2^24 RGB colours is checked in ``tests/test_windowed_render.py``).
+RED_GB_MAX = 157
 #: Smallest marker component (px) that counts as a detection.
 MIN_MARKER_AREA = 6
 #: Smallest obstacle component (px) that is fitted.
@@ -86,8 +89,20 @@ def obstacle_mask(img: np.ndarray) -> np.ndarray:
     """uint8 mask (0/255) of the obstacle's red pixels (any shading of the lit sphere).
 
     HSV: hue within 10 (of 180) of red, saturation ``>= 150``, value ``>= RED_MIN``;
-    shading scales R, G, B together, so it keeps hue and saturation.
+    shading scales R, G, B together, so it keeps hue and saturation. The HSV test runs
+    only on the bounding box of the pixels that can pass it at all (R ``>= RED_MIN``, G and
+    B ``<=`` :data:`RED_GB_MAX`): the same mask, at a third of the cost of converting the
+    whole image.
     """
+    candidates = cv2.inRange(img, (RED_MIN, 0, 0), (255, RED_GB_MAX, RED_GB_MAX))
+    x, y, w, h = cv2.boundingRect(candidates)
+    out = np.zeros(img.shape[:2], dtype=np.uint8)
+    if w > 0:
+        out[y:y + h, x:x + w] = _red_hsv_mask(img[y:y + h, x:x + w])
+    return out
+
+
+def _red_hsv_mask(img: np.ndarray) -> np.ndarray:
     hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
     low = cv2.inRange(hsv, (0, 150, RED_MIN), (10, 255, 255))
     high = cv2.inRange(hsv, (170, 150, RED_MIN), (180, 255, 255))

@@ -17,6 +17,8 @@ import numpy as np
 import pybullet
 from pybullet_utils import bullet_client
 
+from occlusion_ibvs_env.windowed import CAMERA_FAR, CAMERA_NEAR
+
 
 class BulletSim:
     """A PyBullet world holding the PUMA, the target board and the obstacle spheres.
@@ -28,11 +30,14 @@ class BulletSim:
 
     def __init__(self, urdf_text: str, gui: bool = False):
         mode = pybullet.GUI if gui else pybullet.DIRECT
+        self.gui = gui
         try:
             self.client = bullet_client.BulletClient(connection_mode=mode)
         except Exception as e:  # pragma: no cover - depends on a display
             raise RuntimeError(f"could not start PyBullet in {'GUI' if gui else 'DIRECT'} mode: {e}") from e
         self.bodies: dict[str, int] = {}
+        self._colours: dict[str, list] = {}   # per body: (link, shape index, rgba) of each visual shape
+        self._hidden: set[str] = set()
         fd, path = tempfile.mkstemp(suffix=".urdf", prefix="puma560_")
         with os.fdopen(fd, "w") as fh:
             fh.write(urdf_text)
@@ -71,6 +76,8 @@ class BulletSim:
     def remove(self, name: str) -> None:
         """Remove the body ``name`` if there is one (a sphere's radius is fixed, so a new one replaces it)."""
         body = self.bodies.pop(name, None)
+        self._colours.pop(name, None)
+        self._hidden.discard(name)
         if body is not None:
             self.client.removeBody(body)
 
@@ -98,26 +105,124 @@ class BulletSim:
 
     # ------------------------------------------------------------------ images
     def render(self, eye_pose: np.ndarray, width: int, height: int, fov_y_deg: float,
-               near: float = 0.01, far: float = 5.0) -> np.ndarray:
+               near: float = CAMERA_NEAR, far: float = CAMERA_FAR,
+               window: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """RGB image ``(height, width, 3)`` uint8 seen from a camera at ``eye_pose``.
 
         ``eye_pose`` follows the vision convention (``z`` forward, ``y`` down); TinyRenderer
-        is used, so this works headless.
+        is used, so this works headless. ``window = (col, row, w, h)`` renders only that
+        block of the ``width x height`` frame and returns it, ``(h, w, 3)``: the pixels of
+        ``render(...)[row:row + h, col:col + w]`` (an off-centre frustum over the block,
+        :func:`window_projection`; the float32 rounding of that projection can flip a pixel
+        whose sample lies within about 1e-5 px of a triangle's edge, see
+        ``tests/test_windowed_render.py``). TinyRenderer's cost is mostly per pixel of the frame, background included,
+        so a block costs about its share of the frame.
         """
         eye = eye_pose[:3, 3]
         target = eye + eye_pose[:3, 2]
         up = -eye_pose[:3, 1]
         view = self.client.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist())
         proj = self.client.computeProjectionMatrixFOV(fov_y_deg, width / height, near, far)
-        _, _, rgba, _, _ = self.client.getCameraImage(width, height, view, proj,
-                                                      renderer=pybullet.ER_TINY_RENDERER)
+        if window is not None:
+            proj = window_projection(proj, width, height, window)
+            width, height = int(window[2]), int(window[3])
+        _, _, rgba, _, _ = self.client.getCameraImage(width, height, view, proj, renderer=pybullet.ER_TINY_RENDERER,
+                                                      flags=pybullet.ER_NO_SEGMENTATION_MASK)
         return cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4), cv2.COLOR_RGBA2RGB)
+
+    def set_visible(self, name: str, visible: bool) -> None:
+        """Show or hide body ``name`` in the renders.
+
+        A hidden body's shapes get alpha 0, which TinyRenderer skips before any vertex work
+        (a shown body costs its triangles in every render, in view or not: the 96-segment
+        sphere about 2.7 ms); showing it again restores the colours it had.
+        """
+        if visible == (name not in self._hidden):
+            return
+        body = self.bodies[name]
+        if name not in self._colours:
+            counts: dict[int, int] = {}
+            shapes = []
+            for data in self.client.getVisualShapeData(body):
+                link = data[1]
+                shapes.append((link, counts.get(link, 0), tuple(data[7])))
+                counts[link] = counts.get(link, 0) + 1
+            self._colours[name] = shapes
+        for link, index, rgba in self._colours[name]:
+            self.client.changeVisualShape(body, link, shapeIndex=index,
+                                          rgbaColor=list(rgba) if visible else [*rgba[:3], 0.0])
+        if visible:
+            self._hidden.discard(name)
+        else:
+            self._hidden.add(name)
+
+    def position(self, name: str) -> np.ndarray:
+        """World position ``(3,)`` of body ``name``'s base (where it is rendered)."""
+        return np.array(self.client.getBasePositionAndOrientation(self.bodies[name])[0], dtype=float)
+
+    def visual_capsules(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World-frame capsules ``(a (k, 3), b (k, 3), r (k,))``, one containing each visual shape of ``name``.
+
+        Capsules and cylinders lie along their local ``z`` with PyBullet's ``(length, radius)``
+        (a cylinder is inside the capsule of its axis and radius), a sphere is a point with its
+        radius, a box a point with its half diagonal; a mesh or any other shape gets an
+        infinite radius (extent unknown: never culled). The visual frames are composed with
+        the link's inertial frame, where PyBullet keeps them (``puma_urdf`` puts every inertial
+        origin at its link's origin; ``tests/test_windowed_render.py`` compares the robot's
+        capsules with :class:`occlusion_ibvs_env.puma.ArmCapsules`).
+        """
+        body = self.bodies[name]
+        a, b, r = [], [], []
+        for data in self.client.getVisualShapeData(body):
+            link, geom, dims, pos, orn = data[1], data[2], data[3], data[5], data[6]
+            if link < 0:
+                frame_pos, frame_orn = self.client.getBasePositionAndOrientation(body)
+            else:
+                state = self.client.getLinkState(body, link, computeForwardKinematics=True)
+                frame_pos, frame_orn = state[0], state[1]
+            centre, orn = self.client.multiplyTransforms(frame_pos, frame_orn, pos, orn)
+            R = np.array(self.client.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            half = np.zeros(3)
+            if geom in (pybullet.GEOM_CAPSULE, pybullet.GEOM_CYLINDER):
+                half, radius = 0.5 * dims[0] * R[:, 2], dims[1]
+            elif geom == pybullet.GEOM_SPHERE:
+                radius = dims[0]
+            elif geom == pybullet.GEOM_BOX:
+                radius = 0.5 * float(np.linalg.norm(dims))
+            else:
+                radius = np.inf
+            a.append(np.asarray(centre) - half)
+            b.append(np.asarray(centre) + half)
+            r.append(float(radius))
+        return np.array(a).reshape(-1, 3), np.array(b).reshape(-1, 3), np.array(r)
 
     def close(self):
         try:
             self.client.disconnect()
         except Exception:  # already disconnected
             pass
+
+
+def window_projection(proj, width: int, height: int, window) -> list[float]:
+    """The projection matrix (16 floats, OpenGL's column-major) that renders only ``window``.
+
+    ``window = (col, row, w, h)`` is a block of the ``width x height`` frame of ``proj``
+    (rows counted from the top). TinyRenderer maps normalized device coordinates to window
+    coordinates ``x_w = w / 2 (x_ndc + 1)`` and samples them at integers; the block's
+    ``x_ndc' = (width / w) x_ndc + (width - w - 2 col) / w`` (and the same in ``y``, with the
+    block's bottom edge ``height - row - h``, as ``y`` is up there) puts every sample of the
+    block where the frame has it. Only the first two rows of the matrix change (depth and
+    the near-plane clipping are untouched).
+    """
+    col, row, w, h = (int(v) for v in window)
+    if not (0 <= col and 0 <= row and w > 0 and h > 0 and col + w <= width and row + h <= height):
+        raise ValueError(f"window {tuple(window)} is not inside the {width}x{height} frame")
+    M = np.array(proj, dtype=float).reshape(4, 4).T
+    bottom = height - row - h
+    S = np.eye(4)
+    S[0, 0], S[0, 3] = width / w, (width - w - 2 * col) / w
+    S[1, 1], S[1, 3] = height / h, (height - h - 2 * bottom) / h
+    return (S @ M).T.reshape(-1).tolist()
 
 
 def sphere_mesh(radius: float, segments: int) -> tuple[list, list, list]:
