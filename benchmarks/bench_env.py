@@ -2,7 +2,7 @@
 
     python benchmarks/bench_env.py [--steps 4000] [--repeats 7] [--env-id ID ...] [--clock wall|cpu]
                                    [--num-envs 1 16 64 256] [--vector-steps 20000] [--image-steps 200]
-                                   [--out benchmarks/results/env.json]
+                                   [--only-image] [--out benchmarks/results/env.json]
 
 Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
 and times them with ``time.perf_counter``; the JSON holds every repeat and the median.
@@ -29,13 +29,18 @@ renders the camera (PyBullet TinyRenderer) and runs the detector, PnP and the sp
 cone fit, at 640x480 (``image_scale=1``) and at 320x240 (``image_scale=0.5``), with the
 projection-mode rate of the same run as the baseline; ``--image-steps`` steps per repeat
 (``0`` skips it). Each entry also splits the step into rendering and the rest
-(``render_ms_median``, the median of ``camera_image()`` alone over the same number of calls).
+(``render_ms_median``, the median of ``camera_image()`` alone over the same number of calls: the
+full frame) and, where the env has it, ``detection_render_ms_median``, the same for
+``detection_image()`` (what a step renders since the windowed detection image) and
+``full_frame_fallbacks``, the steps of one more seeded run whose detection image was the full
+frame. ``--only-image`` times only these rows (default output ``results/env_image.json``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -96,6 +101,44 @@ def time_vector_steps(venv, batch_steps: int, seed: int, clock: str = "wall") ->
     return batch_steps * venv.num_envs / (now() - t0)
 
 
+def _time_arm_rows(arm: dict, args) -> None:
+    """The ``arm`` rows: v0 in the joint-velocity action mode and ``arm_state()`` on v0 and Multi-v0."""
+    env = gym.make("OcclusionIBVS-v0", action_space="joint_velocity")
+    rates = [time_steps(env.unwrapped, args.steps, seed, args.clock) for seed in range(args.repeats)]
+    arm["OcclusionIBVS-v0 joint_velocity"] = {"steps_per_s_median": float(np.median(rates)),
+                                              "step_time_us_median": 1e6 / float(np.median(rates)),
+                                              "steps_per_s_all": rates}
+    print(f"{'v0 joint_velocity':28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step")
+    env.close()
+    for env_id in ("OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"):
+        times = time_arm_state(gym.make(env_id).unwrapped, args.steps, args.repeats, args.clock)
+        arm[f"{env_id} arm_state"] = {"arm_state_us_median": float(np.median(times)), "arm_state_us_all": times}
+        print(f"{env_id + ' arm_state()':28s} median {np.median(times):6.1f} us/call")
+
+
+def _median_ms(render, calls: int, now) -> float:
+    """Median milliseconds of ``render()`` over ``calls`` calls at the env's current state."""
+    times = []
+    for _ in range(calls):
+        t0 = now()
+        render()
+        times.append(now() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def _full_frame_steps(env, steps: int, seed: int = 0) -> int:
+    """Steps of a seeded random run whose detection image fell back to the full frame."""
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    n = 0
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 6).astype(np.float32))
+        n += env._window_plan() is None
+        if term or trunc:
+            env.reset()
+    return n
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000)
@@ -111,11 +154,19 @@ def main(argv=None):
     ap.add_argument("--vector-env-id", default="OcclusionIBVS-v0", help="scene of the vector timings")
     ap.add_argument("--image-steps", type=int, default=200,
                     help="steps per repeat of the image-mode rows (0: skip them)")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "env.json"))
+    ap.add_argument("--only-image", action="store_true", help="time only the image-mode rows")
+    ap.add_argument("--out", default=None, help="output JSON (default results/env.json, with --only-image "
+                                                "results/env_image.json)")
     args = ap.parse_args(argv)
-    env_ids = args.env_ids or ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
+    if args.out is None:
+        args.out = str(Path(__file__).parent / "results" / ("env_image.json" if args.only_image else "env.json"))
+    if args.only_image:
+        args.env_ids, args.num_envs, args.steps = [], [], 0
+    env_ids = args.env_ids if args.env_ids is not None else ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
+    load_start = os.getloadavg()
     results = {}
-    for label, wrap in (("raw_unwrapped", False), ("gym_make_with_checkers", True)):
+    raw_rows = () if args.only_image else (("raw_unwrapped", False), ("gym_make_with_checkers", True))
+    for label, wrap in raw_rows:
         env = gym.make("OcclusionIBVS-v0")
         target = env if wrap else env.unwrapped
         rates = [time_steps(target, args.steps, seed, args.clock) for seed in range(args.repeats)]
@@ -134,19 +185,10 @@ def main(argv=None):
               f"(n={u.n_features}, M={u.n_obstacles})")
         env.close()
     arm = {}
-    env = gym.make("OcclusionIBVS-v0", action_space="joint_velocity")
-    rates = [time_steps(env.unwrapped, args.steps, seed, args.clock) for seed in range(args.repeats)]
-    arm["OcclusionIBVS-v0 joint_velocity"] = {"steps_per_s_median": float(np.median(rates)),
-                                              "step_time_us_median": 1e6 / float(np.median(rates)),
-                                              "steps_per_s_all": rates}
-    print(f"{'v0 joint_velocity':28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step")
-    env.close()
-    for env_id in ("OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"):
-        times = time_arm_state(gym.make(env_id).unwrapped, args.steps, args.repeats, args.clock)
-        arm[f"{env_id} arm_state"] = {"arm_state_us_median": float(np.median(times)), "arm_state_us_all": times}
-        print(f"{env_id + ' arm_state()':28s} median {np.median(times):6.1f} us/call")
+    if not args.only_image:
+        _time_arm_rows(arm, args)
 
-    single = results["raw_unwrapped"]["steps_per_s_median"]
+    single = results["raw_unwrapped"]["steps_per_s_median"] if results else None
     vector = {}
     for n in args.num_envs:
         venv = gym.make_vec(args.vector_env_id, num_envs=n, vectorization_mode="vector_entry_point")
@@ -169,15 +211,17 @@ def main(argv=None):
             rates = [time_steps(env.unwrapped, args.image_steps, seed, args.clock) for seed in range(repeats)]
             row = {"steps_per_s_median": float(np.median(rates)), "steps_per_s_all": rates, **kwargs}
             if kwargs:
-                times = []
-                for _ in range(args.image_steps):
-                    t0 = now()
-                    env.unwrapped.camera_image()
-                    times.append(now() - t0)
-                row["render_ms_median"] = 1e3 * float(np.median(times))
+                u = env.unwrapped
+                row["render_ms_median"] = _median_ms(u.camera_image, args.image_steps, now)
+                if hasattr(u, "detection_image"):
+                    row["detection_render_ms_median"] = _median_ms(u.detection_image, args.image_steps, now)
+                    row["full_frame_fallbacks"] = _full_frame_steps(u, args.image_steps)
             image[label] = row
             print(f"{label:28s} median {np.median(rates):9.1f} steps/s"
-                  + (f"  (render {row['render_ms_median']:.1f} ms)" if kwargs else ""))
+                  + (f"  (full frame {row['render_ms_median']:.1f} ms" if kwargs else "")
+                  + (f", detection image {row['detection_render_ms_median']:.1f} ms, full-frame fallbacks "
+                     f"{row['full_frame_fallbacks']}/{args.image_steps}" if "full_frame_fallbacks" in row else "")
+                  + (")" if kwargs else ""))
             env.close()
     out = {
         "benchmark": "env_steps_per_second",
@@ -186,7 +230,9 @@ def main(argv=None):
         "clock": args.clock,
         "python": platform.python_version(),
         "machine": platform.machine(),
-        "processor_count": __import__("os").cpu_count(),
+        "processor_count": os.cpu_count(),
+        "load_average_1_5_15_min": {"start": list(load_start), "end": list(os.getloadavg())},
+        "package": str(Path(occlusion_ibvs_env.__file__).parent),
         "results": results,
         "scenes": scenes,
         "arm": arm,

@@ -5,7 +5,8 @@ Modules, one job each: :mod:`config` (typed defaults and validation), :mod:`conf
 (the strict YAML loader, the annotation checks and :class:`ConfigError`, shared with the
 agents' configs), :mod:`puma` (DH
 kinematics and URDF), :mod:`camera` (intrinsics and mount), :mod:`scene` (target and moving
-obstacle), :mod:`sim` (the only PyBullet importer), :mod:`render` (image overlays) and
+obstacle), :mod:`sim` (the only PyBullet importer), :mod:`windowed` (which blocks of the frame image mode
+renders), :mod:`perception` (the image-mode detector), :mod:`render` (image overlays) and
 :mod:`env` (the Gymnasium env), :mod:`vector` (its native vector env: ``gym.make_vec(id, num_envs=N,
 vectorization_mode="vector_entry_point")``).
 """
