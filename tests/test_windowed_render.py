@@ -79,7 +79,7 @@ def test_a_window_renders_the_same_pixels_as_that_block_of_the_full_frame():
 
     Up to 3 pixels in all may differ: the off-centre projection is rounded to float32 in
     TinyRenderer, which moves a sample by about 1e-5 px and flips a pixel only when its
-    sample lies that close to a triangle's edge (0 of 1.1 M pixels here; a window off by one
+    sample lies that close to a triangle's edge (1 of 615 000 pixels here; a window off by one
     row or column differs in thousands)."""
     env = _env()
     u = next(_states(env, 1, seed=3))
