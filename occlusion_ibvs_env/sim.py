@@ -38,6 +38,7 @@ class BulletSim:
         self.bodies: dict[str, int] = {}
         self._colours: dict[str, list] = {}   # per body: (link, shape index, rgba) of each visual shape
         self._hidden: set[str] = set()
+        self._shapes: dict[str, tuple] = {}   # per body: its visual shapes' links and local geometry
         fd, path = tempfile.mkstemp(suffix=".urdf", prefix="puma560_")
         with os.fdopen(fd, "w") as fh:
             fh.write(urdf_text)
@@ -77,6 +78,7 @@ class BulletSim:
         """Remove the body ``name`` if there is one (a sphere's radius is fixed, so a new one replaces it)."""
         body = self.bodies.pop(name, None)
         self._colours.pop(name, None)
+        self._shapes.pop(name, None)
         self._hidden.discard(name)
         if body is not None:
             self.client.removeBody(body)
@@ -172,29 +174,34 @@ class BulletSim:
         capsules with :class:`occlusion_ibvs_env.puma.ArmCapsules`).
         """
         body = self.bodies[name]
-        a, b, r = [], [], []
-        for data in self.client.getVisualShapeData(body):
-            link, geom, dims, pos, orn = data[1], data[2], data[3], data[5], data[6]
-            if link < 0:
-                frame_pos, frame_orn = self.client.getBasePositionAndOrientation(body)
-            else:
-                state = self.client.getLinkState(body, link, computeForwardKinematics=True)
-                frame_pos, frame_orn = state[0], state[1]
-            centre, orn = self.client.multiplyTransforms(frame_pos, frame_orn, pos, orn)
-            R = np.array(self.client.getMatrixFromQuaternion(orn)).reshape(3, 3)
-            half = np.zeros(3)
-            if geom in (pybullet.GEOM_CAPSULE, pybullet.GEOM_CYLINDER):
-                half, radius = 0.5 * dims[0] * R[:, 2], dims[1]
-            elif geom == pybullet.GEOM_SPHERE:
-                radius = dims[0]
-            elif geom == pybullet.GEOM_BOX:
-                radius = 0.5 * float(np.linalg.norm(dims))
-            else:
-                radius = np.inf
-            a.append(np.asarray(centre) - half)
-            b.append(np.asarray(centre) + half)
-            r.append(float(radius))
-        return np.array(a).reshape(-1, 3), np.array(b).reshape(-1, 3), np.array(r)
+        if name not in self._shapes:   # the shapes are fixed: read them once
+            links, centres, axes, half, radius = [], [], [], [], []
+            for data in self.client.getVisualShapeData(body):
+                geom, dims = data[2], data[3]
+                R = np.array(self.client.getMatrixFromQuaternion(data[6])).reshape(3, 3)
+                links.append(data[1])
+                centres.append(data[5])
+                axes.append(R[:, 2])
+                if geom in (pybullet.GEOM_CAPSULE, pybullet.GEOM_CYLINDER):
+                    half.append(0.5 * dims[0])
+                    radius.append(dims[1])
+                else:
+                    half.append(0.0)
+                    radius.append(dims[0] if geom == pybullet.GEOM_SPHERE else
+                                  0.5 * float(np.linalg.norm(dims)) if geom == pybullet.GEOM_BOX else np.inf)
+            self._shapes[name] = (links, np.array(centres, dtype=float).reshape(-1, 3),
+                                  np.array(axes, dtype=float).reshape(-1, 3), np.array(half), np.array(radius))
+        links, centres, axes, half, radius = self._shapes[name]
+        moving = sorted({link for link in links if link >= 0})
+        frames = {-1: self.client.getBasePositionAndOrientation(body)}
+        for link, state in zip(moving, self.client.getLinkStates(body, moving, computeForwardKinematics=True),
+                               strict=True):
+            frames[link] = (state[0], state[1])
+        pos = np.array([frames[link][0] for link in links], dtype=float).reshape(-1, 3)
+        rot = np.array([_matrix_from_quat(frames[link][1]) for link in links]).reshape(-1, 3, 3)
+        c = pos + (rot @ centres[:, :, None])[:, :, 0]
+        d = (rot @ axes[:, :, None])[:, :, 0] * half[:, None]
+        return c - d, c + d, radius.copy()
 
     def close(self):
         try:
@@ -245,6 +252,14 @@ def sphere_mesh(radius: float, segments: int) -> tuple[list, list, list]:
             c, d = a + segments, b + segments
             idx += [a, c, b, b, c, d]
     return (normals * scale).tolist(), idx, normals.tolist()
+
+
+def _matrix_from_quat(q) -> np.ndarray:
+    """Rotation matrix of a unit quaternion ``[x, y, z, w]``."""
+    x, y, z, w = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _quat_from_matrix(R: np.ndarray) -> list[float]:

@@ -28,6 +28,7 @@ might be, or when a sphere reaches the near plane.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -100,19 +101,22 @@ def capsules_in_frustum(a: np.ndarray, b: np.ndarray, r: np.ndarray, f: float, w
     every point of the capsule is outside); the side planes are taken one pixel wide of
     the image. Conservative: ``True`` may still be out of view, ``False`` never is in it.
     """
-    a, b, r = np.atleast_2d(a), np.atleast_2d(b), np.asarray(r, dtype=float).reshape(-1)
-    tx, ty = (0.5 * width + 1.0) / f, (0.5 * height + 1.0) / f
-    # outward unit normals n and offsets d of the planes n . p <= d bounding the frustum
-    planes = [(np.array([0.0, 0.0, -1.0]), -near), (np.array([0.0, 0.0, 1.0]), far)]
-    for t, axis in ((tx, 0), (ty, 1)):
+    a, b, r = np.atleast_2d(a), np.atleast_2d(b), np.asarray(r, dtype=float).reshape(-1, 1)
+    n, d = _frustum_planes(float(f), int(width), int(height), float(near), float(far))
+    return ~((a @ n.T - d > r) & (b @ n.T - d > r)).any(axis=1)
+
+
+@functools.lru_cache(maxsize=16)
+def _frustum_planes(f: float, width: int, height: int, near: float, far: float) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit normals ``(6, 3)`` and offsets ``(6,)`` of the planes ``n . p <= d`` bounding the frustum."""
+    normals, offsets = [[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], [-near, far]
+    for t, axis in (((0.5 * width + 1.0) / f, 0), ((0.5 * height + 1.0) / f, 1)):
         for sign in (1.0, -1.0):
             n = np.zeros(3)
             n[axis], n[2] = sign, -t
-            planes.append((n / np.linalg.norm(n), 0.0))
-    visible = np.ones(len(r), dtype=bool)
-    for n, d in planes:
-        visible &= ~((a @ n - d > r) & (b @ n - d > r))
-    return visible
+            normals.append(n / np.linalg.norm(n))
+            offsets.append(0.0)
+    return np.array(normals), np.array(offsets)
 
 
 def merge_windows(boxes: list, obstacle_boxes: list) -> list[tuple[tuple[int, int, int, int], tuple[int, ...]]]:
@@ -127,6 +131,7 @@ def merge_windows(boxes: list, obstacle_boxes: list) -> list[tuple[tuple[int, in
         return tuple(k for k, ob in enumerate(obstacle_boxes)
                      if ob is not None and ob[0] < box[2] and box[0] < ob[2] and ob[1] < box[3] and box[1] < ob[3])
 
+    @functools.cache
     def cost(box):
         return CALL_COST_PX + (box[2] - box[0]) * (box[3] - box[1]) + OBSTACLE_COST_PX * len(shown(box))
 
