@@ -878,8 +878,9 @@ class OcclusionIBVSEnv(gym.Env):
         """What the detector reads each step: :meth:`camera_image`'s pixels wherever they are dark or red.
 
         Rendered window by window (:mod:`occlusion_ibvs_env.windowed`): only the blocks around
-        the marker and obstacle spheres, each pixel-identical to the same block of the full
-        frame, on a white frame (the renderer's background); the full frame itself when a part
+        the marker and obstacle spheres, each the same block of the full frame (up to a rare
+        pixel at a triangle's edge: float32 rounding), on a white frame (the renderer's
+        background); the full frame itself when a part
         of the arm may be in view, a sphere reaches the near plane, or the GUI is open. The
         detector's output is a function of the dark and the red mask only, so it is the same
         as on :meth:`camera_image` (``tests/test_windowed_render.py``), at a fraction of the

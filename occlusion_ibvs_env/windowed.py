@@ -47,7 +47,7 @@ CALL_COST_PX = 3_000
 OBSTACLE_COST_PX = 50_000
 
 
-def frustum_from_projection(width: int, height: int, fov_y_deg: float) -> tuple[float, float, float]:
+def frame_intrinsics(width: int, height: int, fov_y_deg: float) -> tuple[float, float, float]:
     """``(f, p_x, p_y)`` (px) of the frame TinyRenderer draws for ``fov_y_deg`` and ``width x height``.
 
     Pixel ``(row, col)`` is sampled at ``u = col, v = row + 1`` with ``u = f x + p_x``,
@@ -168,7 +168,7 @@ def plan_windows(T_world_camera: np.ndarray, width: int, height: int, fov_y_deg:
         ``[(col, row, w, h), shown obstacle indices)]``, or ``None``.
     """
     R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
-    f, px, py = frustum_from_projection(width, height, fov_y_deg)
+    f, px, py = frame_intrinsics(width, height, fov_y_deg)
     a, b, r = robot_capsules
     if len(r) and capsules_in_frustum((a - t) @ R, (b - t) @ R, r, f, width, height, near, far).any():
         return None

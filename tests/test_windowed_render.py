@@ -30,7 +30,7 @@ from occlusion_ibvs_env.windowed import (
     WINDOW_MARGIN_PX,
     capsules_in_frustum,
     clip_box,
-    frustum_from_projection,
+    frame_intrinsics,
     merge_windows,
     sphere_box,
 )
@@ -162,7 +162,7 @@ def test_the_arm_is_culled_only_when_no_pixel_of_it_is_in_view():
     sim = u._sim
     w, h = 160, 120
     fov = u.camera.fov_y_deg
-    f, _, _ = frustum_from_projection(w, h, fov)
+    f, _, _ = frame_intrinsics(w, h, fov)
     rng = np.random.default_rng(0)
     lo, hi = np.array(JOINT_LIMITS).T
     seen = culled = 0
