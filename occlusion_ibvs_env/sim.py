@@ -117,8 +117,8 @@ class BulletSim:
         ``render(...)[row:row + h, col:col + w]`` (an off-centre frustum over the block,
         :func:`window_projection`; the float32 rounding of that projection can flip a pixel
         whose sample lies within about 1e-5 px of a triangle's edge, see
-        ``tests/test_windowed_render.py``). TinyRenderer's cost is mostly per pixel of the frame, background included,
-        so a block costs about its share of the frame.
+        ``tests/test_windowed_render.py``). TinyRenderer's cost is mostly per pixel of the
+        frame, background included, so a block costs about its share of the frame.
         """
         eye = eye_pose[:3, 3]
         target = eye + eye_pose[:3, 2]
@@ -167,7 +167,7 @@ class BulletSim:
 
         Capsules and cylinders lie along their local ``z`` with PyBullet's ``(length, radius)``
         (a cylinder is inside the capsule of its axis and radius), a sphere is a point with its
-        radius, a box a point with its half diagonal; a mesh or any other shape gets an
+        radius, a box a point with the norm of its dimensions; a mesh or any other shape gets an
         infinite radius (extent unknown: never culled). The visual frames are composed with
         the link's inertial frame, where PyBullet keeps them (``puma_urdf`` puts every inertial
         origin at its link's origin; ``tests/test_windowed_render.py`` compares the robot's
@@ -187,15 +187,16 @@ class BulletSim:
                     radius.append(dims[1])
                 else:
                     half.append(0.0)
+                    # a box: the norm of its dimensions bounds it whether they are full or half extents
                     radius.append(dims[0] if geom == pybullet.GEOM_SPHERE else
-                                  0.5 * float(np.linalg.norm(dims)) if geom == pybullet.GEOM_BOX else np.inf)
+                                  float(np.linalg.norm(dims)) if geom == pybullet.GEOM_BOX else np.inf)
             self._shapes[name] = (links, np.array(centres, dtype=float).reshape(-1, 3),
                                   np.array(axes, dtype=float).reshape(-1, 3), np.array(half), np.array(radius))
         links, centres, axes, half, radius = self._shapes[name]
         moving = sorted({link for link in links if link >= 0})
         frames = {-1: self.client.getBasePositionAndOrientation(body)}
-        for link, state in zip(moving, self.client.getLinkStates(body, moving, computeForwardKinematics=True),
-                               strict=True):
+        states = self.client.getLinkStates(body, moving, computeForwardKinematics=True) if moving else ()
+        for link, state in zip(moving, states, strict=True):
             frames[link] = (state[0], state[1])
         pos = np.array([frames[link][0] for link in links], dtype=float).reshape(-1, 3)
         rot = np.array([_matrix_from_quat(frames[link][1]) for link in links]).reshape(-1, 3, 3)
