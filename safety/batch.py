@@ -43,6 +43,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from time import perf_counter
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,7 +52,7 @@ from safety import _kernels
 from safety._batch_kernels import project_many
 from ibvs_geometry import CONE_RADIUS_CAP
 from ibvs_geometry.sphere import CONE_RHO_EPS
-from safety.barriers import _CONE_FD_STEP, ROBUST_NORM_EPS, ImageState
+from safety.barriers import _CONE_FD_STEP, ROBUST_NORM_EPS, ImageState, _as_float_array, _as_positive_float
 from safety.constraints import NO_BLOCK
 from safety.exceptions import InputError
 from safety.solver import STATUS_NAMES, _interrupt_cause
@@ -158,13 +159,150 @@ class FovOnly:
         self.image_bounds = image_bounds
 
 
+class StateStack:
+    """``N`` image states as arrays with a leading axis ``N``, for :func:`project_problems`:
+    a vector env's observation turned into problems without one :class:`ImageState` (and
+    its per-object checks) per sub-env.
+
+    Row ``i`` (sub-env ``i``) is the problem the vector shield builds for it, as in
+    :meth:`safety.vector.PrCBCVectorWrapper.problems`:
+
+    * ``active[i]`` False: nothing to certify (``None``: the reference passes through);
+    * no slot ``present[i]``: the field-of-view rows alone (:class:`FovOnly`) when the
+      filter has them, else nothing (``None``);
+    * otherwise the :class:`ImageState` of the present slots, in slot order.
+
+    :func:`project_problems` groups the rows by their number of present slots and hands
+    each group's arrays to the batched builder directly; its answers equal those of the
+    list of problems above (tested to 1e-12; bit for bit on the tests' data).
+
+    Args:
+        features: ``(N, m, 2)`` normalized feature coordinates.
+        depths: ``(N, m)`` feature depths.
+        obstacle_center: ``(N, M, 2)`` normalized obstacle centres.
+        obstacle_depth: ``(N, M)`` obstacle depths ``Z_o``.
+        obstacle_radius: ``(N, M)`` *metric* radii ``R`` (as :class:`ImageState`'s).
+        present: ``(N, M)`` bool, the slots that enter the certificates.
+        image_bounds: ``(x_min, x_max, y_min, y_max)``, shared by the rows, or None.
+        focal_px: shared focal length in pixels, or None (checked as ImageState does).
+        obstacle_image_velocity: ``(N, M, 2)`` or None; ``obstacle_radius_rate``: ``(N, M)``
+            or None (given together, as in ImageState).
+        active: ``(N,)`` bool, or None for all rows.
+
+    Raises:
+        InputError: on arrays whose shapes disagree, and where :class:`ImageState` would
+            raise for a row that becomes an image state (a non-finite feature, centre or
+            drift of a present slot, a depth or metric radius that is not finite and > 0,
+            bad bounds or focal length); the message names the sub-env and the value. A
+            field-of-view-only row with bad data is flagged ``bad_data`` by the solve
+            instead, as a :class:`FovOnly` entry is.
+    """
+
+    __slots__ = ("features", "depths", "obstacle_center", "obstacle_depth", "obstacle_radius", "present",
+                 "image_bounds", "focal_px", "obstacle_image_velocity", "obstacle_radius_rate", "active")
+
+    def __init__(self, features, depths, obstacle_center, obstacle_depth, obstacle_radius, present,
+                 image_bounds=None, focal_px=None, obstacle_image_velocity=None, obstacle_radius_rate=None,
+                 active=None):
+        F = _stack_field("features", features, 3)
+        N, m = F.shape[:2]
+        if F.shape[2] != 2 or m < 1:
+            raise InputError(f"features must have shape (N, m, 2) with m >= 1, got {F.shape}")
+        Z = _stack_field("depths", depths, 2, (N, m))
+        C = _stack_field("obstacle_center", obstacle_center, 3)
+        M = C.shape[1]
+        if C.shape[0] != N or C.shape[2] != 2 or M < 1:
+            raise InputError(f"obstacle_center must have shape (N, M, 2) = ({N}, M, 2) with M >= 1, got {C.shape}")
+        Zo = _stack_field("obstacle_depth", obstacle_depth, 2, (N, M))
+        R = _stack_field("obstacle_radius", obstacle_radius, 2, (N, M))
+        P = np.asarray(present, dtype=bool)
+        if P.shape != (N, M):
+            raise InputError(f"present must have shape ({N}, {M}), got {P.shape}")
+        act = np.ones(N, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        if act.shape != (N,):
+            raise InputError(f"active must have shape ({N},), got {act.shape}")
+        has_v, has_r = obstacle_image_velocity is not None, obstacle_radius_rate is not None
+        if has_v != has_r:
+            raise InputError("obstacle_image_velocity and obstacle_radius_rate must be given together, got "
+                             f"{obstacle_image_velocity!r} and {obstacle_radius_rate!r}")
+        Vd = _stack_field("obstacle_image_velocity", obstacle_image_velocity, 3, (N, M, 2)) if has_v else None
+        Rd = _stack_field("obstacle_radius_rate", obstacle_radius_rate, 2, (N, M)) if has_v else None
+        if image_bounds is not None:
+            b = _as_float_array("image_bounds", image_bounds, (4,))
+            if not (b[0] < b[1] and b[2] < b[3]):
+                raise InputError(f"image_bounds must be (x_min, x_max, y_min, y_max) with min < max, got {tuple(b)}")
+            image_bounds = tuple(float(v) for v in b)
+        if focal_px is not None:
+            focal_px = _as_positive_float("focal_px", focal_px)
+        rows = act & P.any(axis=1)  # the rows that become image states: ImageState's checks
+        slot = rows[:, None] & P
+        _raise_first("features must be finite", F, rows & ~np.isfinite(F).all(axis=(1, 2)))
+        _raise_first("depths must be finite and > 0", Z, rows & ~(np.isfinite(Z) & (Z > 0.0)).all(axis=1))
+        _raise_first("obstacle_center of a present slot must be finite", C,
+                     (slot & ~np.isfinite(C).all(axis=2)).any(axis=1))
+        _raise_first("obstacle_depth of a present slot must be finite and > 0", Zo,
+                     (slot & ~(np.isfinite(Zo) & (Zo > 0.0))).any(axis=1))
+        _raise_first("obstacle_radius (metric) of a present slot must be finite and > 0", R,
+                     (slot & ~(np.isfinite(R) & (R > 0.0))).any(axis=1))
+        if has_v:
+            _raise_first("obstacle_image_velocity of a present slot must be finite", Vd,
+                         (slot & ~np.isfinite(Vd).all(axis=2)).any(axis=1))
+            _raise_first("obstacle_radius_rate of a present slot must be finite", Rd,
+                         (slot & ~np.isfinite(Rd)).any(axis=1))
+        self.features, self.depths, self.obstacle_center = F, Z, C
+        self.obstacle_depth, self.obstacle_radius, self.present, self.active = Zo, R, P, act
+        self.image_bounds, self.focal_px = image_bounds, focal_px
+        self.obstacle_image_velocity, self.obstacle_radius_rate = Vd, Rd
+
+    def __len__(self) -> int:
+        return self.features.shape[0]
+
+    @property
+    def has_drift(self) -> bool:
+        return self.obstacle_image_velocity is not None
+
+
+def _stack_field(name: str, value, ndim: int, shape: tuple | None = None) -> np.ndarray:
+    """``value`` as a float64 array of ``ndim`` dimensions (and ``shape`` when given); the
+    values are checked per row by :class:`StateStack`, not here."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name} must be an array of numbers, got {value!r}") from e
+    if arr.ndim != ndim or (shape is not None and arr.shape != shape):
+        want = shape if shape is not None else f"{ndim} dimensions"
+        raise InputError(f"{name} must have shape {want}, got {arr.shape}")
+    return arr
+
+
+def _raise_first(what: str, values: np.ndarray, bad: np.ndarray) -> None:
+    """InputError naming the first sub-env flagged in ``bad`` and its row of ``values``."""
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"sub-env {i}: {what}, got {values[i]!r}")
+
+
 # ---------------------------------------------------------------------------------------
 # certificate data of one layout group, batched (disc radius model)
 # ---------------------------------------------------------------------------------------
-def _stack_group(states, drift: bool, fov: bool):
-    """The group's states as arrays: features ``(n, m, 2)``, depths ``(n, m)``, centres
-    ``(n, M, 2)``, obstacle depths and metric radii ``(n, M)``, bounds ``(n, 4)`` (or None),
-    drift ``(n, M, 2)`` / ``(n, M)`` (or None)."""
+class _GroupArrays(NamedTuple):
+    """One layout group's states as arrays (what :func:`_group_data` reads): features
+    ``F (n, m, 2)``, depths ``Z (n, m)``, centres ``C (n, M, 2)``, obstacle depths ``Zo``
+    and metric radii ``R (n, M)``, bounds ``B (n, 4)`` (or None), drift ``Vd (n, M, 2)`` /
+    ``Rd (n, M)`` (or None)."""
+
+    F: np.ndarray
+    Z: np.ndarray
+    C: np.ndarray
+    Zo: np.ndarray
+    R: np.ndarray
+    B: np.ndarray | None
+    Vd: np.ndarray | None
+    Rd: np.ndarray | None
+
+
+def _stack_group(states, drift: bool, fov: bool) -> _GroupArrays:
+    """The group's :class:`ImageState` objects as :class:`_GroupArrays`."""
     F = np.stack([s.features for s in states])
     Z = np.stack([s.depths for s in states])
     C = np.stack([s._obs_centers for s in states])
@@ -176,7 +314,7 @@ def _stack_group(states, drift: bool, fov: bool):
         Rd = np.array([np.reshape(s.obstacle_radius_rate, -1) for s in states], dtype=float)
     else:
         Vd = Rd = None
-    return F, Z, C, Zo, R, B, Vd, Rd
+    return _GroupArrays(F, Z, C, Zo, R, B, Vd, Rd)
 
 
 def _fov_batch(F, L, B, gamma, shift):
@@ -306,7 +444,8 @@ def _cone_terms_batch(x_o, y_o, Zo, R, Vd, Rd, drift: bool, gradients: bool):
 
 
 def _group_data(filt, states):
-    """Certificate data of a group of one layout, in batched numpy.
+    """Certificate data of a group of one layout, in batched numpy: ``states`` is a
+    sequence of :class:`ImageState` or their :class:`_GroupArrays` (the stacked path).
 
     The formulas are those of :mod:`safety.barriers` (``barrier_terms``,
     ``_cbc_from_terms``, ``_prcbc_from_terms``, ``_tight_from_terms``,
@@ -319,7 +458,8 @@ def _group_data(filt, states):
     """
     gamma = filt.gamma
     drift = filt.obstacle_drift
-    F, Z, C, Zo, R, B, Vd, Rd = _stack_group(states, drift, filt.fov)
+    group = states if isinstance(states, _GroupArrays) else _stack_group(states, drift, filt.fov)
+    F, Z, C, Zo, R, B, Vd, Rd = group
     n, m = F.shape[:2]
     M = C.shape[1]
     P_ = M * m
@@ -544,24 +684,34 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
     """:func:`project_batch` where an entry of ``problems`` may also be a :class:`FovOnly`
     (the field-of-view rows alone, as :meth:`SafetyFilter.project_fov_only`) or ``None``
     (nothing to certify: ``v_ref`` passes through unchanged, as the wrapper does with no
-    obstacle in front and no FoV rows)."""
+    obstacle in front and no FoV rows).
+
+    ``problems`` may also be a :class:`StateStack` (row ``j``: the problem its docstring
+    describes): its rows are grouped by their number of present obstacle slots and built
+    from the stacked arrays, with no object per row, and always solved in one batched call
+    (also below :data:`SMALL_BATCH`)."""
     t0 = perf_counter()
+    N = len(problems)
     try:
         V = np.array(v_refs, dtype=float)
     except (TypeError, ValueError) as e:
         raise InputError(f"v_refs must be an (N, 6) array of numbers, got {v_refs!r}") from e
-    N = len(problems)
     if V.shape != (N, 6):
         raise InputError(f"v_refs must have shape (N, 6) = ({N}, 6) for {N} states, got {V.shape}")
     bad_ref = ~np.isfinite(V).all(axis=1)
     V[bad_ref] = 0.0  # (solved on a placeholder, then replaced by the fallback)
-    if filt.spec.certificate is None:
-        problems = [None] * N
-    passthrough, groups, singles = _classify(filt, problems)
-    if N < SMALL_BATCH:  # the single path's data and kernel, problem by problem (module docstring)
-        singles = sorted(singles + [j for idx in groups.values() for j in idx])
-        groups = {}
-    order, data, bad = _gather(filt, problems, groups, singles, bad_ref.copy())
+    small = False
+    if isinstance(problems, StateStack):
+        passthrough, order, data, bad = _gather_stack(filt, problems, bad_ref.copy())
+    else:
+        if filt.spec.certificate is None:
+            problems = [None] * N
+        passthrough, groups, singles = _classify(filt, problems)
+        small = N < SMALL_BATCH
+        if small:  # the single path's data and kernel, problem by problem (module docstring)
+            singles = sorted(singles + [j for idx in groups.values() for j in idx])
+            groups = {}
+        order, data, bad = _gather(filt, problems, groups, singles, bad_ref.copy())
     twists = V.copy()
     feasible = np.ones(N, dtype=bool)
     slack = np.zeros(N)
@@ -570,7 +720,7 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
     viol = np.zeros(N)
     codes = np.full(N, _kernels.OPTIMAL, dtype=np.int64)
     qp = np.zeros(N, dtype=np.int64)
-    if order and N < SMALL_BATCH:
+    if order and small:
         for j, (G, g, rec) in zip(order, data.items, strict=True):
             try:
                 res = _kernels.project(V[j], filt._lb, filt._ub, G, g, *rec, filt.tol, 50, 1e8, 0)
@@ -592,6 +742,68 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
         o = np.asarray(order)
         twists[o], feasible[o], slack[o], iters[o], kkt[o], viol[o], codes[o], qp[o] = out
     return _results(filt, V, twists, feasible, slack, iters, kkt, viol, codes, qp, bad, passthrough, t0)
+
+
+def _gather_stack(filt, stack: StateStack, bad):
+    """:func:`_classify` and :func:`_gather` for a :class:`StateStack`: ``(passthrough,
+    order, _Ragged, bad)``, one group per number ``k`` of present slots (the present slots'
+    arrays, in slot order) and one group of the field-of-view-only rows (a row with
+    non-finite features or a depth <= 0 there is flagged in ``bad``, as the single path's
+    :func:`~safety.barriers.fov_rows_of_features` raises for it)."""
+    N = len(stack)
+    order: list = []
+    data = _Ragged()
+    if filt.spec.certificate is None:
+        return np.ones(N, dtype=bool), order, data, bad
+    counts = stack.present.sum(axis=1)
+    image = stack.active & (counts > 0)
+    fov_only = stack.active & (counts == 0) if filt.fov else np.zeros(N, dtype=bool)
+    passthrough = ~(image | fov_only)
+    if image.any():
+        if filt.obstacle_drift and not stack.has_drift:
+            raise InputError("obstacle_drift=True but the StateStack carries no obstacle drift")
+    if (image.any() or fov_only.any()) and filt.fov and stack.image_bounds is None:
+        raise InputError("fov=True but the StateStack carries no image_bounds")
+    drift = filt.obstacle_drift
+    M = stack.present.shape[1]
+    B = None
+    with np.errstate(all="ignore"):  # overflow becomes inf/NaN data: flagged per problem by the kernel
+        for k in np.unique(counts[image]):
+            idx = np.flatnonzero(image & (counts == k))
+            n = idx.size
+            if filt.fov:
+                B = np.broadcast_to(np.asarray(stack.image_bounds), (n, 4))
+            sel = None if k == M else stack.present[idx]
+            group = _GroupArrays(
+                stack.features[idx], stack.depths[idx], _slots(stack.obstacle_center, idx, sel, k),
+                _slots(stack.obstacle_depth, idx, sel, k), _slots(stack.obstacle_radius, idx, sel, k), B,
+                _slots(stack.obstacle_image_velocity, idx, sel, k) if drift else None,
+                _slots(stack.obstacle_radius_rate, idx, sel, k) if drift else None)
+            G, g, kind, blk = _group_data(filt, group)
+            data.add_group(G, g, kind, blk, n)
+            order.extend(idx.tolist())
+        if fov_only.any():
+            F, Z = stack.features, stack.depths
+            ok = np.isfinite(F).all(axis=(1, 2)) & (np.isfinite(Z) & (Z > 0.0)).all(axis=1)
+            bad |= fov_only & ~ok
+            idx = np.flatnonzero(fov_only & ok)
+            if idx.size:
+                F, Z = F[idx], Z[idx]
+                L = point_interaction_matrix(F[..., 0], F[..., 1], Z)
+                G, g = _fov_batch(F, L, np.broadcast_to(np.asarray(stack.image_bounds), (idx.size, 4)), filt.gamma,
+                                  filt.fov_shift)
+                data.add_group(G, g, _kernels.NONE, None, idx.size)
+                order.extend(idx.tolist())
+    return passthrough, order, data, bad
+
+
+def _slots(a: np.ndarray, idx: np.ndarray, sel: np.ndarray | None, k: int) -> np.ndarray:
+    """Rows ``idx`` of the per-slot array ``a (N, M, ...)``, keeping the ``k`` slots marked in
+    ``sel (len(idx), M)`` (all when ``sel`` is None), in slot order: ``(len(idx), k, ...)``."""
+    rows = a[idx]
+    if sel is None:
+        return rows
+    return rows[sel].reshape((idx.size, int(k)) + a.shape[2:])
 
 
 def _classify(filt, problems):

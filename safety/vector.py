@@ -38,7 +38,7 @@ import numpy as np
 from gymnasium.vector import VectorWrapper
 
 from safety.barriers import ImageState
-from safety.batch import FovOnly, project_problems
+from safety.batch import SMALL_BATCH, FovOnly, StateStack, project_problems
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, SafetyFilter
 from safety.wrapper import _CONTEXT_KEYS, EPISODE_INFO_KEYS, camera_constants
@@ -177,10 +177,11 @@ class PrCBCVectorWrapper(VectorWrapper):
             sdot[i], rdot[i] = v, r
         return sdot, rdot
 
-    def problems(self, obs) -> list:
-        """One problem per sub-env for the batch: an :class:`ImageState` (the obstacle slots
-        in front), a :class:`~safety.batch.FovOnly` (none in front, FoV rows on) or None
-        (none in front, nothing to certify), as the single wrapper's ``image_state``."""
+    def _observed(self, obs):
+        """The observation's shield arrays, checked as the single wrapper checks them:
+        ``(features (N, m, 2), depths (N, m), centres (N, M, 2), Z_o (N, M), R_n (N, M),
+        present (N, M), drift velocities (N, M, 2) | None, radius rates (N, M) | None)``
+        (drifts only when the filter uses them and some slot is present)."""
         n = self.num_envs
         centers = np.asarray(obs["obstacle_center"], dtype=float).reshape(n, -1)
         Z_o = np.asarray(obs["obstacle_depth"], dtype=float).reshape(n, -1)
@@ -199,8 +200,18 @@ class PrCBCVectorWrapper(VectorWrapper):
         drift_v = drift_r = None
         if self.filter.obstacle_drift and present.any():
             drift_v, drift_r = self._drifts(M)
+        return features, depths, centers.reshape(n, M, 2), Z_o, R_n, present, drift_v, drift_r
+
+    def problems(self, obs) -> list:
+        """One problem per sub-env for the batch: an :class:`ImageState` (the obstacle slots
+        in front), a :class:`~safety.batch.FovOnly` (none in front, FoV rows on) or None
+        (none in front, nothing to certify), as the single wrapper's ``image_state``.
+        (:meth:`step` uses :meth:`state_stack`, the same problems as arrays, from
+        :data:`~safety.batch.SMALL_BATCH` sub-envs on.)"""
+        features, depths, centers, Z_o, R_n, present, drift_v, drift_r = self._observed(obs)
+        M = Z_o.shape[1]
         out = []
-        for i in range(n):
+        for i in range(self.num_envs):
             p = present[i]
             if not p.any():
                 out.append(FovOnly(features[i], depths[i], self.image_bounds) if self.filter.fov else None)
@@ -208,18 +219,29 @@ class PrCBCVectorWrapper(VectorWrapper):
             if M == 1:
                 z, r = float(Z_o[i, 0]), float(R_n[i, 0])
                 out.append(ImageState(
-                    features=features[i], depths=depths[i], obstacle_center=centers[i], obstacle_depth=z,
+                    features=features[i], depths=depths[i], obstacle_center=centers[i, 0], obstacle_depth=z,
                     obstacle_radius=r * z, focal_px=self.focal_px, image_bounds=self.image_bounds,
                     obstacle_image_velocity=None if drift_v is None else drift_v[i, 0],
                     obstacle_radius_rate=None if drift_r is None else float(drift_r[i, 0])))
                 continue
             z = Z_o[i][p]
             out.append(ImageState(
-                features=features[i], depths=depths[i], obstacle_center=centers[i].reshape(M, 2)[p], obstacle_depth=z,
+                features=features[i], depths=depths[i], obstacle_center=centers[i][p], obstacle_depth=z,
                 obstacle_radius=R_n[i][p] * z, focal_px=self.focal_px, image_bounds=self.image_bounds,
                 obstacle_image_velocity=None if drift_v is None else drift_v[i][p],
                 obstacle_radius_rate=None if drift_r is None else drift_r[i][p]))
         return out
+
+    def state_stack(self, obs, active=None) -> StateStack:
+        """The problems of :meth:`problems` as one :class:`~safety.batch.StateStack` (no
+        object per sub-env; the same checks, vectorised, naming the sub-env); ``active``
+        (``(N,)`` bool, default all) marks the sub-envs to shield, the others pass through."""
+        features, depths, centers, Z_o, R_n, present, drift_v, drift_r = self._observed(obs)
+        with np.errstate(over="ignore"):  # (an overflowing radius is refused by the stack, naming the sub-env)
+            R = R_n * Z_o
+        return StateStack(features, depths, centers, Z_o, R, present, image_bounds=self.image_bounds,
+                          focal_px=self.focal_px, obstacle_image_velocity=drift_v, obstacle_radius_rate=drift_r,
+                          active=active)
 
     def _checked_actions(self, actions):
         try:
@@ -266,8 +288,12 @@ class PrCBCVectorWrapper(VectorWrapper):
         n = self.num_envs
         v_ref = a * self.twist_scale
         shielded = ~self._pending_reset if self._reset_mode == "next_step" else np.ones(n, dtype=bool)
-        problems = self.problems(self._last_obs) if self.mode != "none" else [None] * n
-        problems = [p if s else None for p, s in zip(problems, shielded, strict=True)]
+        if self.mode == "none":
+            problems = [None] * n
+        elif n >= SMALL_BATCH:
+            problems = self.state_stack(self._last_obs, shielded)
+        else:  # (a few sub-envs: the single path's data, problem by problem; safety.batch)
+            problems = [p if s else None for p, s in zip(self.problems(self._last_obs), shielded, strict=True)]
         res = project_problems(self.filter, problems, v_ref)
         self.last_batch = res
         safe = np.clip(res.twists / self.twist_scale, -1.0, 1.0).astype(np.float32)
