@@ -39,7 +39,7 @@ from safety.wrapper import EPISODE_INFO_KEYS
 #: the shield's (:data:`safety.wrapper.EPISODE_INFO_KEYS`). ``Monitor`` records them, the
 #: wrapper fills in the shield's with zeros when there is no shield, and
 #: :class:`SafetyMetricsCallback` logs each one.
-EPISODE_STATS_KEYS = ("episode_occluded_steps", "episode_success") + tuple(EPISODE_INFO_KEYS)
+EPISODE_STATS_KEYS = ("episode_occluded_steps", "episode_collision_steps", "episode_success") + tuple(EPISODE_INFO_KEYS)
 MONITOR_KEYWORDS = EPISODE_STATS_KEYS
 
 #: ``TrainConfig.vec_env``: today's one-process-per-worker stack, or the native vector env.
@@ -120,7 +120,47 @@ class TrainConfig:
         from occlusion_ibvs_env import EnvConfig
 
         env_cfg = EnvConfig.from_yaml(self.env_config) if self.env_config else EnvConfig()
-        env_cfg.replace(**self.env_overrides)  # raises ValueError naming a bad field
+        env_cfg = env_cfg.replace(**self.env_overrides)  # raises ValueError naming a bad field
+        if self.shield != "none":
+            self._check_shield_params()
+        if self.vec_env == "native":
+            from occlusion_ibvs_env.env import OcclusionIBVSEnv
+            from occlusion_ibvs_env.vector import check_vector_config
+
+            try:
+                check_vector_config(env_cfg, OcclusionIBVSEnv)
+            except ConfigError as e:  # (names the EnvConfig field; say where it came from and the fix)
+                raise ConfigError(f"TrainConfig.vec_env = 'native' cannot run this env config "
+                                  f"(env_config / env_overrides): {e}; use vec_env='subproc'", field=e.field) from e
+
+    def _check_shield_params(self) -> None:
+        """Every ``shield_params`` key must be an argument of the shield wrapper that the
+        ``vec_env`` builds (:class:`safety.PrCBCSafetyWrapper`, or
+        :class:`safety.vector.PrCBCVectorWrapper` for ``"native"``, which has no joint-space
+        shield nor the invalid-feature rule): otherwise :class:`ConfigError` naming the key,
+        not a ``TypeError`` from the wrapper (in a worker process, for ``"subproc"``). A
+        single-wrapper option left at its default changes nothing and is accepted."""
+        import inspect
+
+        from occlusion_ibvs_env.config_tools import ConfigError
+        from safety import PrCBCSafetyWrapper
+        from safety.vector import PrCBCVectorWrapper
+
+        single = inspect.signature(PrCBCSafetyWrapper.__init__).parameters
+        vector = inspect.signature(PrCBCVectorWrapper.__init__).parameters
+        for key, value in self.shield_params.items():
+            if key in ("self", "env") or key not in single:
+                valid = sorted(k for k in single if k not in ("self", "env", "mode"))
+                raise ConfigError(f"TrainConfig.shield_params[{key!r}] = {value!r} is not an option of the shield "
+                                  f"wrapper; valid keys are {valid}", field="shield_params")
+            if key == "mode":
+                raise ConfigError(f"TrainConfig.shield_params['mode'] = {value!r}: the mode is TrainConfig.shield",
+                                  field="shield_params")
+            if self.vec_env == "native" and key not in vector and value != single[key].default:
+                raise ConfigError(f"TrainConfig.shield_params[{key!r}] = {value!r} is not supported with "
+                                  "vec_env='native' (safety.vector.PrCBCVectorWrapper takes "
+                                  f"{sorted(k for k in vector if k not in ('self', 'env', 'mode'))}); "
+                                  "use vec_env='subproc'", field="shield_params")
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "TrainConfig":
@@ -172,22 +212,28 @@ class ResidualIBVSWrapper(gym.ActionWrapper):
 class EpisodeStatsWrapper(gym.Wrapper):
     """Adds flat per-episode keys to the final step's ``info`` for ``Monitor(info_keywords=...)``.
 
-    ``episode_occluded_steps`` (ground-truth occluded steps), ``episode_success`` (reached
-    the success threshold at some step), and the shield's ``safety_*`` statistics (zeros
-    without a shield): every key of :data:`EPISODE_STATS_KEYS`.
+    ``episode_occluded_steps`` (ground-truth occluded steps), ``episode_collision_steps``
+    (steps with an arm-obstacle collision, ``info["collision"]``: the 3-D capsule-sphere
+    ground truth; the env ends the episode on one, so 0 or 1; an env without the key
+    counts none), ``episode_success`` (reached the success threshold at some step), and
+    the shield's ``safety_*`` statistics (zeros without a shield): every key of
+    :data:`EPISODE_STATS_KEYS`.
     """
 
     def reset(self, **kwargs):
         self._occluded = 0
+        self._collisions = 0
         self._success = False
         return self.env.reset(**kwargs)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._occluded += int(np.any(info["occluded"]))
+        self._collisions += int(bool(info.get("collision", False)))
         self._success |= bool(info["is_success"])
         if terminated or truncated:
             info["episode_occluded_steps"] = self._occluded
+            info["episode_collision_steps"] = self._collisions
             info["episode_success"] = float(self._success)
             for key in EPISODE_STATS_KEYS:
                 info.setdefault(key, 0.0)
@@ -315,6 +361,7 @@ class EpisodeStatsVectorWrapper(gym.vector.VectorWrapper):
         super().__init__(env)
         n = self.num_envs
         self._occluded = np.zeros(n, dtype=np.int64)
+        self._collisions = np.zeros(n, dtype=np.int64)
         self._success = np.zeros(n, dtype=bool)
         self._pending = np.zeros(n, dtype=bool)
 
@@ -324,6 +371,7 @@ class EpisodeStatsVectorWrapper(gym.vector.VectorWrapper):
             mask = np.asarray(options["reset_mask"], dtype=bool)
         obs, info = self.env.reset(seed=seed, options=options)
         self._occluded[mask] = 0
+        self._collisions[mask] = 0
         self._success[mask] = False
         self._pending[mask] = False
         return obs, info
@@ -332,14 +380,18 @@ class EpisodeStatsVectorWrapper(gym.vector.VectorWrapper):
         obs, reward, terminated, truncated, info = self.env.step(actions)
         fresh = self._pending
         self._occluded[fresh] = 0
+        self._collisions[fresh] = 0
         self._success[fresh] = False
         live = ~fresh
-        self._occluded += live & np.asarray(info["occluded"]).any(axis=1)
+        n = self.num_envs
+        self._occluded += live & np.asarray(info["occluded"]).reshape(n, -1).any(axis=1)
+        self._collisions += live & np.asarray(info.get("collision", np.zeros(n, dtype=bool)), dtype=bool)
         self._success |= live & np.asarray(info["is_success"], dtype=bool)
         done = np.asarray(terminated) | np.asarray(truncated)
         if done.any():
             info = dict(info)
             info["episode_occluded_steps"] = self._occluded.copy()
+            info["episode_collision_steps"] = self._collisions.copy()
             info["episode_success"] = self._success.astype(float)
             for key in EPISODE_STATS_KEYS:
                 if key not in info:
@@ -413,7 +465,8 @@ class SafetyMetricsCallback(BaseCallback):
     """Per finished episode: occlusions, success, and the shield's statistics.
 
     Logs every key of :data:`EPISODE_STATS_KEYS` under :func:`episode_stat_tag`, plus
-    ``safety/occlusion_episode`` (1 if the episode had an occluded step), as means over
+    ``safety/occlusion_episode`` (1 if the episode had an occluded step) and
+    ``safety/collision_episode`` (1 if the arm hit an obstacle), as means over
     the episodes finished since the last dump. Episodes whose final ``info`` lacks the keys
     (an env without :class:`EpisodeStatsWrapper`) are skipped.
     """
@@ -423,6 +476,7 @@ class SafetyMetricsCallback(BaseCallback):
             if not done or "episode_occluded_steps" not in info:
                 continue
             self.logger.record_mean("safety/occlusion_episode", float(info["episode_occluded_steps"] > 0))
+            self.logger.record_mean("safety/collision_episode", float(info["episode_collision_steps"] > 0))
             for key in EPISODE_STATS_KEYS:
                 self.logger.record_mean(episode_stat_tag(key), float(info[key]))
         return True

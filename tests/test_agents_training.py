@@ -81,3 +81,115 @@ def test_safety_metrics_callback_logs_every_statistic_of_finished_episodes():
     cb.locals = {"infos": [{}], "dones": [True]}
     cb._on_step()
     assert logger.values == {}
+
+
+class _CollidingEnv(_TwoStepEnv):
+    """_TwoStepEnv whose arm hits an obstacle on step ``hit`` (``info["collision"]``)."""
+
+    def __init__(self, hit: int):
+        self.hit = hit
+
+    def step(self, action):
+        obs, r, te, tr, info = super().step(action)
+        info["collision"] = self.t == self.hit
+        return obs, r, te, tr, info
+
+
+def test_episode_stats_wrapper_counts_arm_collisions():
+    for hit, expected in ((1, 1), (2, 1), (0, 0)):
+        env = EpisodeStatsWrapper(_CollidingEnv(hit))
+        env.reset(seed=0)
+        env.step(np.zeros(1, np.float32))
+        *_, info = env.step(np.zeros(1, np.float32))
+        assert info["episode_collision_steps"] == expected, hit
+        env.reset()  # a new episode starts from zero
+        env.step(np.zeros(1, np.float32))
+        *_, info = env.step(np.zeros(1, np.float32))
+        assert info["episode_collision_steps"] == expected
+    env = EpisodeStatsWrapper(_TwoStepEnv())  # an env without the key counts none
+    env.reset(seed=0)
+    env.step(np.zeros(1, np.float32))
+    assert env.step(np.zeros(1, np.float32))[-1]["episode_collision_steps"] == 0
+
+
+class _FakeVectorEnv(gym.vector.VectorEnv):
+    """Two sub-envs, episodes of 3 steps (next-step autoreset: the 4th step is the reset's),
+    sub-env 0 colliding on its episodes' 2nd step, sub-env 1 on none; occluded on step 1."""
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self):
+        self.num_envs = 2
+        self.single_observation_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, 2)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, 2)
+
+    def reset(self, *, seed=None, options=None):
+        self.t = np.zeros(2, dtype=int)
+        return np.zeros((2, 1), np.float32), {}
+
+    def step(self, actions):
+        self.t = np.where(self.t == 3, 0, self.t + 1)  # 0: the autoreset step
+        info = {"occluded": np.array([[t == 1, False] for t in self.t]), "is_success": np.zeros(2, dtype=bool),
+                "collision": np.array([self.t[0] == 2, False])}
+        done = self.t == 3
+        return np.zeros((2, 1), np.float32), np.zeros(2), done, np.zeros(2, dtype=bool), info
+
+
+def test_episode_stats_vector_wrapper_counts_arm_collisions():
+    from agents.training import EpisodeStatsVectorWrapper
+
+    venv = EpisodeStatsVectorWrapper(_FakeVectorEnv())
+    venv.reset(seed=0)
+    ends = 0
+    for step in range(1, 13):
+        *_, info = venv.step(np.zeros((2, 1), np.float32))
+        if step % 4 == 3:
+            ends += 1
+            assert list(info["episode_collision_steps"]) == [1, 0], step
+            assert list(info["episode_occluded_steps"]) == [1, 1], step
+            assert info["_episode_collision_steps"].all()
+        else:
+            assert "episode_collision_steps" not in info
+    assert ends == 3  # three episodes each: the counts restart after every autoreset
+
+
+def test_safety_metrics_callback_logs_collision_episodes():
+    cb = SafetyMetricsCallback()
+    logger = _Logger()
+    cb.model = SimpleNamespace(logger=logger)
+    base = {k: 0.0 for k in EPISODE_STATS_KEYS}
+    cb.locals = {"infos": [dict(base, episode_collision_steps=1), base], "dones": [True, True]}
+    cb._on_step()
+    assert logger.values["safety/collision_episode"] == [1.0, 0.0]
+    assert logger.values["safety/collision_steps"] == [1.0, 0.0]
+
+
+def test_native_training_refuses_options_it_does_not_support():
+    """ConfigError naming the key (not a TypeError from the vector wrapper, nor a late
+    error from the vector env once training has started)."""
+    import pytest
+
+    from agents.training import TrainConfig
+    from occlusion_ibvs_env import ConfigError
+
+    for params, key in (({"space": "joint"}, "space"), ({"invalid_margin_px": 3.0}, "invalid_margin_px"),
+                        ({"joint_options": {"mu": 0.1}}, "joint_options")):
+        with pytest.raises(ConfigError, match=rf"shield_params\['{key}'\].*vec_env='native'") as e:
+            TrainConfig(vec_env="native", shield_params=params)
+        assert e.value.field == "shield_params"
+        TrainConfig(vec_env="subproc", shield_params=params)  # the single wrapper takes them
+    TrainConfig(vec_env="native", shield_params={"space": "camera", "confidence": 0.8})  # (a default is fine)
+    for vec in ("native", "subproc"):  # a typo, or the mode twice, on either path
+        with pytest.raises(ConfigError, match=r"shield_params\['confidnce'\].*not an option"):
+            TrainConfig(vec_env=vec, shield_params={"confidnce": 0.9})
+        with pytest.raises(ConfigError, match=r"shield_params\['mode'\]"):
+            TrainConfig(vec_env=vec, shield_params={"mode": "cbc"})
+    TrainConfig(vec_env="native", shield="none", shield_params={"space": "joint"})  # (no shield: unused)
+    for overrides, name in (({"action_space": "joint_velocity"}, "action_space"),
+                            ({"features_from": "image"}, "features_from")):
+        with pytest.raises(ConfigError, match=rf"vec_env = 'native'.*EnvConfig.{name}.*vec_env='subproc'") as e:
+            TrainConfig(vec_env="native", env_overrides=overrides)
+        assert e.value.field == name
+        TrainConfig(vec_env="subproc", env_overrides=overrides)
