@@ -452,6 +452,27 @@ def make_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | No
     return venv
 
 
+#: Seed offset of the evaluation env (its episodes are never the training env's).
+EVAL_SEED_OFFSET = 1_000_000
+
+
+def make_eval_env(cfg: TrainConfig):
+    """The ``EvalCallback``'s env, with the training env's wrapper layers
+    (``sync_envs_normalization`` walks both), seeded ``cfg.seed + EVAL_SEED_OFFSET``.
+
+    ``"subproc"``: one wrapped single env (DummyVecEnv), whose ``eval_episodes`` episodes
+    run one after another. ``"native"``: a native vector env of ``eval_episodes`` sub-envs,
+    stepped together: SB3's ``evaluate_policy`` runs exactly one episode on each (its
+    per-env targets ``(n + i) // n`` are 1), with the same deterministic policy and the same
+    number of episodes; sub-env ``i``'s episodes are those of seed ``cfg.seed +
+    EVAL_SEED_OFFSET + i`` (on the 1-sub-env env they were the next episodes of seed
+    ``cfg.seed + EVAL_SEED_OFFSET``). Later evaluations draw further episodes from each
+    sub-env's own generator (seeded once, as the single env is).
+    """
+    n = cfg.eval_episodes if cfg.vec_env == "native" else 1
+    return make_vec_env(cfg, n, cfg.seed + EVAL_SEED_OFFSET)
+
+
 def episode_stat_tag(key: str) -> str:
     """TensorBoard tag of an :data:`EPISODE_STATS_KEYS` entry: ``safety/`` + the key without
     its ``episode_``/``safety_`` prefix (``safety_intervention_rate -> safety/intervention_rate``)."""
@@ -499,8 +520,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, command_line: str = "", prog
     torch.set_num_threads(1)
 
     venv = make_vec_env(cfg, cfg.n_envs, cfg.seed, str(out / "monitor"))
-    # the evaluation env has the training env's wrapper layers (sync_envs_normalization walks both)
-    eval_env = make_vec_env(cfg, 1, cfg.seed + 1_000_000)
+    eval_env = make_eval_env(cfg)
     if cfg.vecnormalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=cfg.ppo_params()["gamma"])
         eval_env = VecNormalize(eval_env, norm_obs=True, norm_reward=False, clip_obs=10.0, training=False)

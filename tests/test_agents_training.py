@@ -193,3 +193,39 @@ def test_native_training_refuses_options_it_does_not_support():
             TrainConfig(vec_env="native", env_overrides=overrides)
         assert e.value.field == name
         TrainConfig(vec_env="subproc", env_overrides=overrides)
+
+
+class _ZeroPolicy:
+    """A deterministic 'model' for evaluate_policy: the residual is zero (the IBVS law acts)."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        assert deterministic
+        return np.zeros((len(obs["features"]), 6), dtype=np.float32), None
+
+
+def test_native_evaluation_runs_its_episodes_in_parallel_with_the_same_meaning():
+    """make_eval_env (native): eval_episodes sub-envs, one episode each under evaluate_policy
+    (the EvalCallback's loop); episode i is the first episode of seed seed + EVAL_SEED_OFFSET + i,
+    exactly what a 1-sub-env eval env seeded so would run."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from agents.training import EVAL_SEED_OFFSET, TrainConfig, make_eval_env, make_vec_env
+
+    cfg = TrainConfig(vec_env="native", eval_episodes=3, seed=2, env_overrides={"max_steps": 15})
+    env = make_eval_env(cfg)
+    assert env.num_envs == 3
+    rewards, lengths = evaluate_policy(_ZeroPolicy(), env, n_eval_episodes=3, deterministic=True,
+                                       return_episode_rewards=True)
+    env.close()
+    assert len(rewards) == 3
+    alone = []
+    for i in range(3):
+        one = make_vec_env(cfg, 1, cfg.seed + EVAL_SEED_OFFSET + i)
+        r, n = evaluate_policy(_ZeroPolicy(), one, n_eval_episodes=1, deterministic=True, return_episode_rewards=True)
+        alone.append((n[0], r[0]))
+        one.close()
+    got = sorted(zip(lengths, rewards, strict=True))
+    assert len({r for _, r in alone}) == 3  # three different episodes
+    for (n1, r1), (n2, r2) in zip(got, sorted(alone), strict=True):
+        assert n1 == n2 and abs(r1 - r2) <= 1e-9 * max(1.0, abs(r2)), (got, alone)
+    assert make_eval_env(TrainConfig(vec_env="subproc", eval_episodes=3)).num_envs == 1  # episodes in turn

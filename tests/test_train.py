@@ -121,8 +121,8 @@ def test_shipped_policy_passes_a_short_evaluation(tmp_path):
 @pytest.mark.slow
 def test_train_native_vec_env_tiny_budget(tmp_path):
     """train.py with ``vec_env: native`` (native vector env behind the batched shield): it trains,
-    evaluates (EvalCallback on a native env of one: the same wrapper layers for VecNormalize's sync),
-    saves and compares."""
+    evaluates (EvalCallback on a native env of eval_episodes sub-envs, one episode each: the same
+    wrapper layers for VecNormalize's sync), saves and compares."""
     cfg = tmp_path / "native.yaml"
     text = (ROOT / "configs" / "train" / "ppo_prcbc.yaml").read_text().replace("eval_freq: 20000", "eval_freq: 1024")
     assert "eval_freq: 1024" in text
@@ -134,4 +134,5 @@ def test_train_native_vec_env_tiny_budget(tmp_path):
     result = json.loads((out / "train_result.json").read_text())
     assert result["timesteps"] >= 2048 and set(result["comparison"]) == {"ppo", "mpc"}
     assert (out / "eval" / "evaluations.npz").is_file()
+    assert np.load(out / "eval" / "evaluations.npz")["results"].shape[1] == 5  # eval_episodes per evaluation
     assert list((out / "monitor").glob("native*.csv"))
