@@ -8,8 +8,9 @@ Each repeat trains a fresh PPO (the default ``configs/train/ppo_prcbc.yaml`` set
 with the default PrCBC shield, and times ``model.learn``. Medians are reported, with the
 shielded/unshielded ratio from the same run. ``--vec-env native`` adds cells trained on the
 native vector env behind the batched shield (``TrainConfig.vec_env = "native"``, one
-process) at each ``--native-n-envs``, keyed ``native<N>:<shield>``; the ``subproc`` cells keep
-their keys (``none``, ``prcbc``).
+process) at each ``--native-n-envs``, keyed ``native<N>:<shield>``, with ``n_steps = 2048 // N``
+(the default config's rollout of ``2 x 1024`` steps, so every cell collects and updates on
+the same number of steps); the ``subproc`` cells keep their keys (``none``, ``prcbc``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,11 @@ def time_learn(shield: str, timesteps: int, seed: int, vec_env: str = "subproc",
 
     cfg = TrainConfig.from_yaml(Path(__file__).resolve().parents[1] / "configs/train/ppo_prcbc.yaml",
                                 shield=shield, seed=seed)
-    cfg = TrainConfig(**{**cfg.to_dict(), "vec_env": vec_env, "n_envs": n_envs or cfg.n_envs})
+    if n_envs:  # the default config's rollout (n_envs x n_steps = 2048 steps) split over n_envs sub-envs
+        rollout = cfg.n_envs * cfg.ppo_params()["n_steps"]
+        d = cfg.to_dict()
+        cfg = TrainConfig(**{**d, "n_envs": n_envs, "ppo": {**d["ppo"], "n_steps": rollout // n_envs}})
+    cfg = TrainConfig(**{**cfg.to_dict(), "vec_env": vec_env})
     if shield == "none":
         cfg = TrainConfig(**{**cfg.to_dict(), "shield_params": {}})
     torch.set_num_threads(1)

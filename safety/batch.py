@@ -389,50 +389,53 @@ def _cone_row(x, y, Z, R):
     return np.where(good[..., None], row, 0.0)
 
 
-def _capped_rc(x, y, Z, R):
-    """``(R_c, beyond)``: the cone radius and where it is beyond :data:`CONE_RADIUS_CAP`
-    (``_cone_rc`` of :mod:`safety.barriers` raises there)."""
-    rc = _cone_radius(x, y, Z, R)
-    return rc, ~(rc <= CONE_RADIUS_CAP)
-
-
 def _cone_terms_batch(x_o, y_o, Zo, R, Vd, Rd, drift: bool, gradients: bool):
     """The cone model's per-obstacle quantities, as :func:`safety.barriers.barrier_terms`
     (and ``_drift_terms``, ``_radius_gradients``) compute them, for ``(n, M)`` obstacles:
     ``(R_n, L_r (n, M, 6), l0 (n, M), capped (n, M), gradR (n, M, 2), JLr (n, M, 2, 6))``.
     A capped obstacle has ``R_n = CONE_RADIUS_CAP`` and zero rows, rate and derivatives."""
     h = _CONE_FD_STEP
-    R_c = _cone_radius(x_o, y_o, Zo, R)
+    # every cone radius this needs (the radius, then the central differences of the drift
+    # and of the gradients), in one elementwise call on stacked points: (K, n, M)
+    xs, ys, zs = [x_o], [y_o], [Zo]
+    if drift:
+        hz = _CONE_FD_STEP * Zo
+        xs += [x_o + h, x_o - h, x_o, x_o, x_o, x_o]
+        ys += [y_o, y_o, y_o + h, y_o - h, y_o, y_o]
+        zs += [Zo, Zo, Zo, Zo, Zo + hz, Zo - hz]
+    g0 = len(xs)
+    if gradients:
+        for ddx, ddy in ((h, 0.0), (0.0, h)):
+            xs += [x_o + ddx, x_o - ddx]
+            ys += [y_o + ddy, y_o - ddy]
+            zs += [Zo, Zo]
+    X, Y, ZZ = np.stack(xs), np.stack(ys), np.stack(zs)
+    rc = _cone_radius(X, Y, ZZ, R)
+    beyond = ~(rc <= CONE_RADIUS_CAP)  # (_cone_rc of safety.barriers raises there)
+    R_c = rc[0]
     capped = ~(np.isfinite(R_c) & (R_c <= CONE_RADIUS_CAP))
-    L_c = _cone_row(x_o, y_o, Zo, R)
     l0 = np.zeros(x_o.shape)
     if drift:
+        rxp, rxm, ryp, rym, rzp, rzm = rc[1:7]
         z_dot = -_pow2(Zo) * Rd / R
-        hz = _CONE_FD_STEP * Zo
-        rxp, bxp = _capped_rc(x_o + h, y_o, Zo, R)
-        rxm, bxm = _capped_rc(x_o - h, y_o, Zo, R)
-        ryp, byp = _capped_rc(x_o, y_o + h, Zo, R)
-        rym, bym = _capped_rc(x_o, y_o - h, Zo, R)
-        rzp, bzp = _capped_rc(x_o, y_o, Zo + hz, R)
-        rzm, bzm = _capped_rc(x_o, y_o, Zo - hz, R)
         dx = (rxp - rxm) / (2 * h)
         dy = (ryp - rym) / (2 * h)
         dz = (rzp - rzm) / (2 * hz)
         l0 = dx * Vd[..., 0] + dy * Vd[..., 1] + dz * z_dot
-        capped = capped | bxp | bxm | byp | bym | bzp | bzm
+        capped = capped | beyond[1:7].any(axis=0)
     gradR = JLr = None
     if gradients:
-        beyond = np.zeros(x_o.shape, dtype=bool)
-        JLr = np.empty(x_o.shape + (2, 6))
+        rows = _cone_row(np.concatenate((X[:1], X[g0:])), np.concatenate((Y[:1], Y[g0:])),
+                         np.concatenate((ZZ[:1], ZZ[g0:])), R)  # (5, n, M, 6)
+        L_c = rows[0]
         gradR = np.empty(x_o.shape + (2,))
-        for k, (ddx, ddy) in enumerate(((h, 0.0), (0.0, h))):
-            rp, bp = _capped_rc(x_o + ddx, y_o + ddy, Zo, R)
-            rm, bm = _capped_rc(x_o - ddx, y_o - ddy, Zo, R)
-            beyond |= bp | bm
-            gradR[..., k] = (rp - rm) / (2 * h)
-            JLr[..., k, :] = (_cone_row(x_o + ddx, y_o + ddy, Zo, R) - _cone_row(x_o - ddx, y_o - ddy, Zo, R)) / (2 * h)
-        capped_g = capped | beyond
+        JLr = np.empty(x_o.shape + (2, 6))
+        for k in range(2):
+            gradR[..., k] = (rc[g0 + 2 * k] - rc[g0 + 2 * k + 1]) / (2 * h)
+            JLr[..., k, :] = (rows[1 + 2 * k] - rows[2 + 2 * k]) / (2 * h)
+        capped_g = capped | beyond[g0:].any(axis=0)
     else:
+        L_c = _cone_row(x_o, y_o, Zo, R)
         capped_g = capped
     R_n = np.where(capped_g, CONE_RADIUS_CAP, R_c)
     L_r = np.where(capped_g[..., None], 0.0, L_c)

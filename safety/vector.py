@@ -158,8 +158,20 @@ class PrCBCVectorWrapper(VectorWrapper):
 
     # ------------------------------------------------------------------ helpers
     def _drifts(self, M: int):
-        """``(sdot (N, M, 2), rdot (N, M))`` from the sub-envs (see ``env_obstacle_drifts``)."""
+        """``(sdot (N, M, 2), rdot (N, M))`` from the sub-envs (see ``env_obstacle_drifts``).
+
+        A vector env that has ``obstacle_image_drifts()`` itself (the native one: batched,
+        ``(N, M, 2)`` and ``(N, M)`` arrays) is read in one call; otherwise each sub-env's
+        through ``call`` (``SyncVectorEnv``, ``AsyncVectorEnv``)."""
         n = self.num_envs
+        batched = getattr(self.env.unwrapped, "obstacle_image_drifts", None)
+        if self._drift_method == "obstacle_image_drifts" and callable(batched):
+            v, r = batched()
+            v, r = np.asarray(v, dtype=float), np.asarray(r, dtype=float)
+            if v.shape != (n, M, 2) or r.shape != (n, M):
+                raise InputError(f"the vector env's obstacle_image_drifts() must be (({n}, {M}, 2), ({n}, {M})), "
+                                 f"got {v.shape} and {r.shape}")
+            return v, r
         out = _forwarded(self.env, "call")(self._drift_method)
         sdot = np.empty((n, M, 2))
         rdot = np.empty((n, M))

@@ -244,3 +244,17 @@ def test_wrapper_step_at_small_batch_random_scene_equals_single_wrappers():
     iv, _, ended = _run_pair("OcclusionIBVS-Random-v0", SMALL_BATCH, 14, 21, {"mode": "prcbc_tight"},
                              {"max_steps": 7})
     assert iv > 0 and ended >= SMALL_BATCH
+
+
+def test_batched_drifts_of_the_native_env_are_read_in_one_call_and_checked(monkeypatch):
+    env = PrCBCVectorWrapper(gym.make_vec("OcclusionIBVS-v0", num_envs=SMALL_BATCH,
+                                          vectorization_mode="vector_entry_point"))
+    env.reset(seed=0)
+    base = env.env.unwrapped
+    v, r = env._drifts(1)
+    per_env = base.call("obstacle_image_drifts")  # the per-sub-env form: the same numbers
+    assert np.array_equal(v, np.stack([a for a, _ in per_env])) and np.array_equal(r, np.stack([b for _, b in per_env]))
+    monkeypatch.setattr(base, "obstacle_image_drifts", lambda: (np.zeros((SMALL_BATCH, 2)), np.zeros(SMALL_BATCH)))
+    with pytest.raises(InputError, match=r"obstacle_image_drifts\(\) must be"):
+        env.step(np.zeros((SMALL_BATCH, 6)))
+    env.close()
