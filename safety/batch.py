@@ -27,6 +27,15 @@ obstacles (or the single- and array-forms of one obstacle, whose certificates ar
 identical) are grouped, built per group and solved in one kernel call on ragged data
 (row offsets per problem); the results come back in the input order. Nothing is padded.
 
+**Stacked states.** :func:`project_problems` also takes a :class:`StateStack`: ``N``
+states as arrays with a leading axis (a vector env's observation, with a mask of the
+obstacle slots present and of the rows to shield), checked once with vectorised checks
+that name the row. Its rows are grouped by their number of present slots and go to
+:func:`_group_data` as arrays; the rows with no obstacle present get their field-of-view
+rows built together. No :class:`ImageState` is made; the answers equal those of the list
+of :class:`ImageState` / :class:`FovOnly` / None that the rows stand for (bit for bit in
+the tests). This is the vector shield's path (:mod:`safety.vector`).
+
 **Bad problems.** What raises for the whole batch: ``v_refs`` not of shape ``(N, 6)``,
 an entry of ``states`` that is not an :class:`ImageState`, a state without drift when the
 filter uses drift, or without image bounds when it uses FoV rows (a configuration error,

@@ -8,6 +8,11 @@ observations with ``features``, ``feature_depths``, ``obstacle_center``,
 checks, same state per sub-env, same filter, same actions, same ``info["safety"]`` fields
 and episode statistics (tested against ``N`` single wrappers stepping the same seeds), but
 with one :meth:`SafetyFilter.project_batch` call per step instead of ``N`` projections.
+From :data:`~safety.batch.SMALL_BATCH` sub-envs on, the step hands the observation to the
+solve as one :class:`~safety.batch.StateStack` (:meth:`PrCBCVectorWrapper.state_stack`:
+arrays with a leading sub-env axis, checked once, vectorised), not as ``N``
+:class:`ImageState` objects (:meth:`PrCBCVectorWrapper.problems`, still there and used
+below that size): the answers are the same bit for bit (tests/test_safety_vector_stack.py).
 It imports nothing from the environment package.
 
 Vector conventions (Gymnasium 1.x):
