@@ -198,6 +198,9 @@ class StateStack:
             or None (given together, as in ImageState).
         active: ``(N,)`` bool, or None for all rows.
 
+    The arrays are kept as given (float64 ones are not copied): the stack is meant to be
+    solved right away, not kept and changed after its checks.
+
     Raises:
         InputError: on arrays whose shapes disagree, and where :class:`ImageState` would
             raise for a row that becomes an image state (a non-finite feature, centre or
