@@ -161,3 +161,188 @@ def joint_map(J, mu, qd_max):
             acc += abs(R[i, j]) * qd_max[j]
         yb[i] = acc * (1.0 + 1e-9) + 1e-12
     return R, Rinv, T, yb, ok
+
+
+@njit(cache=True, error_model="numpy")
+def _interaction(pts, zs):
+    """``L``, ``dL/dx``, ``dL/dy`` ``(n, 2, 6)`` at the points ``pts (n, 2)``, depths ``zs``: the
+    formulas of :func:`ibvs_geometry.point_interaction_matrix` and
+    :func:`ibvs_geometry.interaction_matrix_gradients`."""
+    n = pts.shape[0]
+    L = np.zeros((n, 2, 6))
+    dx = np.zeros((n, 2, 6))
+    dy = np.zeros((n, 2, 6))
+    for i in range(n):
+        x = pts[i, 0]
+        y = pts[i, 1]
+        iz = 1.0 / zs[i]
+        L[i, 0, 0] = -iz
+        L[i, 0, 2] = x * iz
+        L[i, 0, 3] = x * y
+        L[i, 0, 4] = -(1.0 + x * x)
+        L[i, 0, 5] = y
+        L[i, 1, 1] = -iz
+        L[i, 1, 2] = y * iz
+        L[i, 1, 3] = 1.0 + y * y
+        L[i, 1, 4] = -x * y
+        L[i, 1, 5] = -x
+        dx[i, 0, 2] = iz
+        dx[i, 0, 3] = y
+        dx[i, 0, 4] = -2.0 * x
+        dx[i, 1, 4] = -y
+        dx[i, 1, 5] = -1.0
+        dy[i, 0, 3] = x
+        dy[i, 0, 5] = 1.0
+        dy[i, 1, 2] = iz
+        dy[i, 1, 3] = 2.0 * y
+        dy[i, 1, 4] = -x
+    return L, dx, dy
+
+
+@njit(cache=True, error_model="numpy")
+def _robust_pair(i, o, k, j, pts, L, dx, dy, Rn, Lr, a0, l0, gradR, JLr, general, gamma, q, c0, Mc, n):
+    """Pair ``j`` (feature ``i``, obstacle ``k`` at point ``o``) of :func:`robust_certificate`:
+    ``q[j]``, ``c0[j]``, ``Mc[j]``, ``n[j]`` (``Mc``, ``n`` zero on entry)."""
+    R_n = Rn[k]
+    R2 = 2.0 * R_n
+    ds0 = pts[i, 0] - pts[o, 0]
+    ds1 = pts[i, 1] - pts[o, 1]
+    # the CBC row (_cbc_from_terms): q = 2 Ds^T DL - 2 R_n L_r, c0 = -g
+    h = (ds0 * ds0 + ds1 * ds1) - R_n * R_n
+    for c in range(6):
+        q[j, c] = 2.0 * (ds0 * (L[i, 0, c] - L[o, 0, c]) + ds1 * (L[i, 1, c] - L[o, 1, c])) - R2 * Lr[k, c]
+    c0[j] = -((-gamma * h - 2.0 * (ds0 * a0[k, 0] + ds1 * a0[k, 1])) + R2 * l0[k])
+    for r in range(2):
+        for c in range(6):
+            DL2 = 2.0 * (L[i, r, c] - L[o, r, c])
+            dr = dx if r == 0 else dy  # rows of K = J(V)^T Ds: Ds^T dLdx V, Ds^T dLdy V
+            Ki = ds0 * dr[i, 0, c] + ds1 * dr[i, 1, c]
+            Ko = ds0 * dr[o, 0, c] + ds1 * dr[o, 1, c]
+            Mc[j, 2, r, c] = dx[i, r, c]
+            Mc[j, 2, 2 + r, c] = dy[i, r, c]
+            Mc[j, 3, r, c] = dx[o, r, c]
+            Mc[j, 3, 2 + r, c] = dy[o, r, c]
+            Mc[j, 0, r, c] = DL2 + 2.0 * Ki
+            mo = -DL2 - 2.0 * Ko
+            if general[k]:
+                mo = (mo - R2 * JLr[k, r, c]) - 2.0 * (gradR[k, r] * Lr[k, c])
+            Mc[j, 1, r, c] = mo
+    if not general[k]:  # grad R_n = 0 and the disc's J_r has two entries
+        Mc[j, 1, 0, 4] -= R2 * JLr[k, 0, 4]
+        Mc[j, 1, 1, 3] -= R2 * JLr[k, 1, 3]
+    Mc[j, 4, 0, 3] = 1.0  # (wx, wy)
+    Mc[j, 4, 1, 4] = 1.0
+    for r in range(2):
+        ds = ds0 if r == 0 else ds1
+        gd = (2.0 * gamma) * ds
+        n[j, 0, r] = 2.0 * a0[k, r] + gd
+        n[j, 1, r] = -2.0 * a0[k, r] - gd
+        if general[k]:
+            n[j, 1, r] -= 2.0 * (l0[k] + gamma * R_n) * gradR[k, r]
+
+
+@njit(cache=True, error_model="numpy")
+def robust_certificate(pts, zs, m, Rn, Lr, a0, l0, gradR, JLr, general, gamma, r1, r12, r13, fov, bounds, shift):
+    """The robust certificate of :func:`safety.barriers.robust_coefficients` and the FoV rows of
+    :func:`safety.barriers.fov_rows`, by the same formulas in the same order of operations.
+
+    ``pts (m + M, 2)``, ``zs (m + M,)``: the features then the obstacle centres (the state's
+    stacked layout); per obstacle ``k``, what :func:`safety.barriers.robust_obstacle_data`
+    returns: ``Rn[k]``, ``Lr[k] (6,)``, ``a0[k] (2,)``, ``l0[k]``, ``gradR[k] (2,)``,
+    ``JLr[k] (2, 6)`` and ``general[k]`` (False: the disc or capped form, where ``grad R_n =
+    0`` and ``J_r`` has the two disc entries only). ``r12 = r1^2``, ``r13 = r1^3`` (computed
+    by the caller as the numpy path does). Returns ``(q (M m, 6), c0, Mc (M m, 5, 4, 6),
+    n (M m, 5, 4), alpha (M m, 5), G_fov (4 m, 6), g_fov)`` (pairs obstacle-major); the
+    FoV rows are empty unless ``fov``.
+    """
+    M = pts.shape[0] - m
+    L, dx, dy = _interaction(pts, zs)
+    P = M * m
+    q = np.empty((P, 6))
+    c0 = np.empty(P)
+    Mc = np.zeros((P, 5, 4, 6))
+    n = np.zeros((P, 5, 4))
+    alpha = np.empty((P, 5))
+    s6 = np.sqrt(6.0)
+    for k in range(M):
+        for i in range(m):
+            j = k * m + i
+            _robust_pair(i, m + k, k, j, pts, L, dx, dy, Rn, Lr, a0, l0, gradR, JLr, general, gamma, q, c0, Mc, n)
+            ds0 = pts[i, 0] - pts[m + k, 0]
+            ds1 = pts[i, 1] - pts[m + k, 1]
+            alpha[j, 0] = r1
+            alpha[j, 1] = r1
+            alpha[j, 2] = 4.0 * r12
+            alpha[j, 3] = 4.0 * r12
+            alpha[j, 4] = s6 * (2.0 * r12 * np.sqrt(ds0 * ds0 + ds1 * ds1) + 4.0 * r13)
+    nf = 4 * m if fov else 0
+    Gf = np.empty((nf, 6))
+    gf = np.empty(nf)
+    if fov:  # _fov_arrays: -L_x, L_x, -L_y, L_y per feature
+        for i in range(m):
+            for c in range(6):
+                Gf[4 * i, c] = -L[i, 0, c]
+                Gf[4 * i + 1, c] = L[i, 0, c]
+                Gf[4 * i + 2, c] = -L[i, 1, c]
+                Gf[4 * i + 3, c] = L[i, 1, c]
+            x = pts[i, 0]
+            y = pts[i, 1]
+            gf[4 * i] = -gamma * ((bounds[1] - x) - shift)
+            gf[4 * i + 1] = -gamma * ((x - bounds[0]) - shift)
+            gf[4 * i + 2] = -gamma * ((bounds[3] - y) - shift)
+            gf[4 * i + 3] = -gamma * ((y - bounds[2]) - shift)
+    return q, c0, Mc, n, alpha, Gf, gf
+
+
+@njit(cache=True, error_model="numpy")
+def _times(X, T, out, row0):
+    """``out[row0 + i] = X[i] T`` for the rows of ``X (k, 6)`` (``T (6, 6)``)."""
+    for i in range(X.shape[0]):
+        for c in range(6):
+            acc = 0.0
+            for p in range(6):
+                acc += X[i, p] * T[p, c]
+            out[row0 + i, c] = acc
+
+
+@njit(cache=True, error_model="numpy")
+def joint_problem(J, mu, qd_max, v_ref, Gv, gv, Gq, gq, Bq, BM):
+    """The solver's data of the joint-space step in ``y = R qd`` (:mod:`safety.joint`).
+
+    :func:`joint_map`, then ``Gy = [Gv T; Gq R^-1; R^-1; -R^-1]``, ``gy = [gv; gq; -qd_max;
+    -qd_max]`` (the image rows, the arm rows, the 12 hard rate rows), ``y_ref = R^-T J^T
+    v_ref``, and the linear parts of a norm-sum block on ``y``: ``Bq T`` and ``BM T`` (``Bq
+    (n, 6)``, ``BM (n, K, 4, 6)``; empty for other blocks). Returns ``(Rinv, T, y_bound, ok,
+    Gy, gy, y_ref, Bq_y, BM_y)``."""
+    R, Rinv, T, yb, ok = joint_map(J, mu, qd_max)
+    nv = Gv.shape[0]
+    nq = Gq.shape[0]
+    Gy = np.empty((nv + nq + 12, 6))
+    gy = np.empty(nv + nq + 12)
+    _times(Gv, T, Gy, 0)
+    _times(Gq, Rinv, Gy, nv)
+    for i in range(nv):
+        gy[i] = gv[i]
+    for i in range(nq):
+        gy[nv + i] = gq[i]
+    r0 = nv + nq
+    for i in range(6):
+        for c in range(6):
+            Gy[r0 + i, c] = Rinv[i, c]
+            Gy[r0 + 6 + i, c] = -Rinv[i, c]
+        gy[r0 + i] = -qd_max[i]
+        gy[r0 + 6 + i] = -qd_max[i]
+    w = np.zeros(6)  # J^T v_ref, then R^-T (J^T v_ref)
+    for c in range(6):
+        for p in range(6):
+            w[c] += J[p, c] * v_ref[p]
+    y_ref = np.zeros(6)
+    for c in range(6):
+        for p in range(6):
+            y_ref[c] += Rinv[p, c] * w[p]
+    Bq_y = np.empty((Bq.shape[0], 6))
+    _times(Bq, T, Bq_y, 0)
+    BM_y = np.empty(BM.shape)
+    flat = BM.reshape(-1, 6)
+    _times(flat, T, BM_y.reshape(-1, 6), 0)
+    return Rinv, T, yb, ok, Gy, gy, y_ref, Bq_y, BM_y

@@ -1046,3 +1046,55 @@ def robust_coefficients(
         M=np.concatenate([c.M for c in parts]), n=np.concatenate([c.n for c in parts]),
         alpha=np.concatenate([c.alpha for c in parts]), eps=ROBUST_NORM_EPS,
     )
+
+
+def robust_obstacle_data(state: ImageState, radius_model: str = "disc", drift: bool = False) -> tuple:
+    """The per-obstacle inputs of the compiled robust certificate
+    (:func:`safety._arm_kernels.robust_certificate`, the joint-space shield's per-step path).
+
+    Exactly the per-obstacle choices of :func:`barrier_terms` and :func:`robust_coefficients`:
+    the radius and its rate row, the drift offsets, the cone model's central differences and
+    its cap (a capped obstacle has ``R_n = CONE_RADIUS_CAP`` and zero rate row, ``l0`` and
+    derivatives, its drift ``a0`` kept); the same functions compute them, so the same bad
+    states raise the same exceptions.
+
+    Returns:
+        ``(Rn (M,), Lr (M, 6), a0 (M, 2), l0 (M,), gradR (M, 2), JLr (M, 2, 6), general (M,))``
+        with ``general[k]`` False where obstacle ``k`` has the disc form (``grad R_n = 0``
+        and ``J_r`` with its two disc entries: the disc model, or a capped cone radius).
+    """
+    obs = state._obstacles
+    M = len(obs)
+    Rn = np.empty(M)
+    Lr = np.zeros((M, 6))
+    a0 = np.zeros((M, 2))
+    l0 = np.zeros(M)
+    gradR = np.zeros((M, 2))
+    JLr = np.zeros((M, 2, 6))
+    general = np.zeros(M, dtype=np.bool_)
+    for k, ob in enumerate(obs):
+        R_n, L_r = _radius_terms(ob, radius_model)
+        capped = radius_model == "cone" and R_n == CONE_RADIUS_CAP and not L_r.any()
+        rate = 0.0
+        if drift:
+            a0[k] = -ob.velocity
+            if not capped:
+                try:
+                    rate = _drift_terms(ob, radius_model)[1]
+                except _CapReached:
+                    capped = True
+        if not capped:
+            try:
+                gR, J = _radius_gradients(ob, radius_model)
+            except _CapReached:  # a difference point is beyond the cap: the capped terms
+                capped = True
+        if capped:  # the cap is a constant: its rate and derivatives vanish
+            Rn[k] = CONE_RADIUS_CAP
+            continue
+        Rn[k] = R_n
+        Lr[k] = L_r
+        l0[k] = rate
+        gradR[k] = gR
+        JLr[k] = J
+        general[k] = radius_model != "disc"
+    return Rn, Lr, a0, l0, gradR, JLr, general

@@ -58,11 +58,15 @@ from safety.barriers import (
     fov_rows_of_features,
     fov_rows,
     robust_coefficients,
+    robust_obstacle_data,
+    NormSumCoefficients,
+    ROBUST_NORM_EPS,
 )
 from safety.batch import project_batch as _project_batch
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
-from safety.joint import FAMILIES, ArmState, JointMap, arm_rows
+from safety.joint import FAMILIES, ArmState, arm_rows, block_in_y
+from safety._arm_kernels import joint_problem, robust_certificate
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
 from safety.solver import project_raw as _project
@@ -83,6 +87,11 @@ _FAM_FOV = FAMILIES.index("fov")
 _FAM_ARM0 = FAMILIES.index("joint_limit")  # joint_limit, singularity, collision follow in this order
 _FAM_RATE = FAMILIES.index("rate")
 _NO_CODES = np.zeros(0, dtype=np.int64)
+_RATE_CODES = np.full(12, _FAM_RATE, dtype=np.int64)
+_NO_G = np.zeros((0, 6))
+_NO_g = np.zeros(0)
+_NO_M = np.zeros((0, 1, 1, 6))
+_NO_BOUNDS = np.zeros(4)
 
 
 @dataclass(frozen=True)
@@ -333,6 +342,10 @@ class SafetyFilter:
         #: Robust variant's per-measurement disc radius (both discs hold w.p. ``sigma``).
         self.robust_radius = disc_confidence_radius(np.sqrt(confidence), noise_std)
         self.fov_shift = fov_quantile_shift(confidence, noise_std) if self.spec.probabilistic else 0.0
+        # the compiled robust certificate's constants, computed as robust_coefficients does
+        r1 = float(self.robust_radius)
+        self._r1, self._r1_2, self._r1_3 = r1, r1 * r1, r1**3
+        self._robust_eps_y = float(np.sqrt(ROBUST_NORM_EPS**2))  # (block_in_y's eps of the y-space block)
         for name in ("halfwidth", "tight_radius", "robust_radius", "fov_shift"):
             if not np.isfinite(getattr(self, name)):
                 raise ConfigError(
@@ -378,10 +391,7 @@ class SafetyFilter:
                 else:
                     G, g = np.vstack((G, Gf)), np.concatenate((g, gf))
         except (OverflowError, ZeroDivisionError, FloatingPointError) as e:
-            raise InputError(
-                f"the certificate data of mode {self.mode!r} cannot be computed at this state ({e}): "
-                f"{_state_magnitudes(state)}"
-            ) from e
+            raise self._certificate_error(state, e) from e
         return G, g, block
 
     def project(self, state: ImageState, v_ref) -> FilterResult:
@@ -489,24 +499,57 @@ class SafetyFilter:
         :func:`safety.joint.never_binding`), and the family code (index into
         :data:`safety.joint.FAMILIES`) of every row of
         ``G_v`` then ``G_q``. Mode ``"none"`` has none of them (the rate box only).
+
+        These are the documented (numpy) definitions; :meth:`project_joint` builds the
+        ``prcbc_robust`` certificate with a compiled kernel that computes the same data
+        (``tests/test_safety_joint_speed.py`` checks both the data and the answers).
         """
-        G_v = g_v = block = None
-        fam_v = _NO_CODES
-        if self.spec.certificate is not None:
-            if state is not None:
-                G_v, g_v, block = self.constraints(state)
-                n_fov = 4 * state.num_features if self.fov else 0
-                n_lin = 0 if G_v is None else G_v.shape[0]
-                fam_v = np.repeat(_FAM_OF_IMAGE, (n_lin - n_fov, n_fov))
-            elif self.fov and fov_features is not None:
-                features, depths, bounds = fov_features
-                G_v, g_v = fov_rows_of_features(features, depths, bounds, self.gamma, self.fov_shift)
-                fam_v = np.full(G_v.shape[0], _FAM_FOV)
+        G_v, g_v, block, fam_v = self._joint_image_rows(state, fov_features)
         if self.spec.certificate is None:
             return G_v, g_v, block, np.zeros((0, 6)), np.zeros(0), fam_v
-        G_q, g_q, codes = arm_rows(arm, self.joint_gamma, self.joint_margin, self.sigma_floor,
-                                   self.singularity_gamma, self.collision_gamma, self.collision_margin)
+        G_q, g_q, codes = self._arm_rows(arm)
         return G_v, g_v, block, G_q, g_q, np.concatenate((fam_v, codes + _FAM_ARM0))
+
+    def _joint_image_rows(self, state: ImageState | None, fov_features):
+        """``(G_v, g_v, block, family codes of G_v)`` of :meth:`joint_constraints` (numpy)."""
+        if self.spec.certificate is None:
+            return None, None, None, _NO_CODES
+        if state is not None:
+            G_v, g_v, block = self.constraints(state)
+            n_fov = 4 * state.num_features if self.fov else 0
+            n_lin = 0 if G_v is None else G_v.shape[0]
+            return G_v, g_v, block, np.repeat(_FAM_OF_IMAGE, (n_lin - n_fov, n_fov))
+        if self.fov and fov_features is not None:
+            features, depths, bounds = fov_features
+            G_v, g_v = fov_rows_of_features(features, depths, bounds, self.gamma, self.fov_shift)
+            return G_v, g_v, None, np.full(G_v.shape[0], _FAM_FOV)
+        return None, None, None, _NO_CODES
+
+    def _arm_rows(self, arm: ArmState):
+        return arm_rows(arm, self.joint_gamma, self.joint_margin, self.sigma_floor, self.singularity_gamma,
+                        self.collision_gamma, self.collision_margin)
+
+    def _robust_compiled(self, state: ImageState):
+        """``prcbc_robust``'s certificate at ``state`` by the compiled kernel
+        (:func:`safety._arm_kernels.robust_certificate`): ``(G_fov, g_fov, (q, c0, M, n,
+        alpha))``, the data of :meth:`constraints` (FoV rows, if ``fov``, and the
+        :class:`~safety.barriers.NormSumCoefficients`) to rounding."""
+        try:
+            Rn, Lr, a0, l0, gradR, JLr, general = robust_obstacle_data(state, self.radius_model,
+                                                                       self.obstacle_drift)
+        except (OverflowError, ZeroDivisionError, FloatingPointError) as e:
+            raise self._certificate_error(state, e) from e
+        bounds = _NO_BOUNDS if state.image_bounds is None else np.array(state.image_bounds)
+        q, c0, M, n, alpha, G_f, g_f = robust_certificate(
+            state._points, state._point_depths, state.num_features, Rn, Lr, a0, l0, gradR, JLr, general,
+            self.gamma, self._r1, self._r1_2, self._r1_3, self.fov, bounds, self.fov_shift)
+        return G_f, g_f, (q, c0, M, n, alpha)
+
+    def _certificate_error(self, state: ImageState, e: Exception) -> InputError:
+        return InputError(
+            f"the certificate data of mode {self.mode!r} cannot be computed at this state ({e}): "
+            f"{_state_magnitudes(state)}"
+        )
 
     def project_joint(self, state: ImageState | None, arm: ArmState, v_ref, fov_features=None) -> FilterResult:
         """Certified joint rates for the reference twist ``v_ref`` (see :mod:`safety.joint`).
@@ -521,6 +564,13 @@ class SafetyFilter:
         (``feasible=False``, the least-violation rates inside the box), never an error;
         ``active`` names the families that bind.
 
+        The per-step arithmetic is compiled (:mod:`safety._arm_kernels`): the arm rows, the
+        change of variables with the rows and the reference on ``y``
+        (:func:`~safety._arm_kernels.joint_problem`) and, for ``prcbc_robust`` with an image
+        state, the certificate itself; the other modes' certificates come from
+        :meth:`constraints`. The problem is the one :meth:`joint_constraints` and
+        :class:`~safety.joint.JointMap` define.
+
         Raises:
             InputError: on a ``v_ref`` that is not 6 finite numbers, an ``arm`` that is not
                 an :class:`~safety.joint.ArmState`, a ``state`` that is neither None nor an
@@ -530,6 +580,62 @@ class SafetyFilter:
                 hold in the sampled loop).
         """
         t0 = perf_counter()
+        v = self._joint_inputs(state, arm, v_ref)
+        robust = None
+        if state is not None and self.spec.block is NormSumBlock:
+            G_v, g_v, robust = self._robust_compiled(state)
+            block = None
+            fam_v = np.full(G_v.shape[0], _FAM_FOV)
+        else:
+            G_v, g_v, block, fam_v = self._joint_image_rows(state, fov_features)
+            if G_v is None:
+                G_v, g_v = _NO_G, _NO_g
+        if self.spec.certificate is None:
+            G_q, g_q, codes = _NO_G, _NO_g, _NO_CODES
+        else:
+            G_q, g_q, codes = self._arm_rows(arm)
+        Bq, BM = (_NO_G, _NO_M) if robust is None else (robust[0], robust[2])
+        Rinv, T, ub, ok, Gy, gy, y_ref, q_y, M_y = joint_problem(
+            arm.J_cam, self.mu, arm.qd_max, v, np.ascontiguousarray(G_v, dtype=np.float64),
+            np.ascontiguousarray(g_v, dtype=np.float64), G_q, g_q, Bq, BM)
+        if not ok:  # cannot happen for mu > 0 and finite J
+            raise InputError(f"J^T J + mu I is not positive definite (mu={self.mu!r}, J={arm.J_cam!r})")
+        if robust is None:
+            block_y = block_in_y(block, T)
+        else:
+            block_y = NormSumBlock(NormSumCoefficients(q=q_y, c0=robust[1], M=M_y, n=robust[3], alpha=robust[4],
+                                                       eps=self._robust_eps_y))
+        y, feasible, slack, iters, kkt, viol, mult, _, code, qp_iters = _project(
+            y_ref, -ub, ub, Gy, gy, block_y, self.tol, nhard=12)
+        if code == BAD_DATA:
+            raise InputError(f"{nonfinite_message(Gy, gy, block_y)} (mode {self.mode!r}, joint space; "
+                             f"{'no image state' if state is None else _state_magnitudes(state)})")
+        status = STATUS_NAMES[code]
+        if not np.isfinite(y).all():  # defensive: never hand NaN to a robot, and say so
+            y = np.zeros(6)
+            feasible = False
+            status = "numerical"
+        qd = np.clip(Rinv @ y, -arm.qd_max, arm.qd_max)  # (rounding only: the rate rows hold)
+        # families with an active (positive multiplier) or violated row at the answer
+        n_lin = Gy.shape[0]
+        m_blk = 0 if block_y is None else block_y.count
+        codes = np.concatenate((fam_v, codes + _FAM_ARM0, _RATE_CODES, np.zeros(m_blk, dtype=np.int64)))
+        hit = mult[:n_lin + m_blk] > 0.0
+        if not feasible:  # violated rows too (a feasible answer violates none by more than tol)
+            resid = Gy @ y - gy
+            if m_blk:
+                resid = np.concatenate((resid, block_y.values(y)))
+            hit |= resid < -self.tol
+        present = np.zeros(len(FAMILIES), dtype=bool)
+        present[codes[hit]] = True
+        active = tuple(f for f, on in zip(FAMILIES, present.tolist(), strict=True) if on)
+        intervened = bool(iters > 0 or not np.array_equal(y, y_ref))
+        return FilterResult(arm.J_cam @ qd, bool(feasible), intervened, float(slack), float(viol),
+                            perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),
+                            joint_rates=qd, active=active)
+
+    def _joint_inputs(self, state, arm, v_ref) -> np.ndarray:
+        """``v_ref`` as a float array after :meth:`project_joint`'s input checks (its Raises)."""
         v = np.array(v_ref, dtype=float)
         if v.shape != (6,):
             raise InputError(f"v_ref must have 6 entries, got shape {np.shape(v_ref)}: {v_ref!r}")
@@ -550,47 +656,7 @@ class SafetyFilter:
                 f"joint_gamma * dt = {self.joint_gamma} * {arm.dt} > 1: the joint-limit barrier would not hold "
                 f"between samples; use joint_gamma <= {1.0 / arm.dt:g}"
             )
-        G_v, g_v, block, G_q, g_q, families = self.joint_constraints(state, arm, fov_features)
-        jm = JointMap(arm.J_cam, self.mu, arm.qd_max)
-        G_rate, g_rate = jm.rate_rows()
-        G_parts = [G_q @ jm.Rinv, G_rate]
-        g_parts = [g_q, g_rate]
-        if G_v is not None:
-            G_parts.insert(0, G_v @ jm.T)
-            g_parts.insert(0, g_v)
-        Gy = np.ascontiguousarray(np.vstack(G_parts))
-        gy = np.ascontiguousarray(np.concatenate(g_parts))
-        block_y = jm.block(block)
-        y_ref = jm.y_ref(v)
-        ub = jm.y_bound
-        y, feasible, slack, iters, kkt, viol, mult, _, code, qp_iters = _project(
-            y_ref, -ub, ub, Gy, gy, block_y, self.tol, nhard=G_rate.shape[0])
-        if code == BAD_DATA:
-            raise InputError(f"{nonfinite_message(Gy, gy, block_y)} (mode {self.mode!r}, joint space; "
-                             f"{'no image state' if state is None else _state_magnitudes(state)})")
-        status = STATUS_NAMES[code]
-        if not np.isfinite(y).all():  # defensive: never hand NaN to a robot, and say so
-            y = np.zeros(6)
-            feasible = False
-            status = "numerical"
-        qd = np.clip(jm.Rinv @ y, -arm.qd_max, arm.qd_max)  # (rounding only: the rate rows hold)
-        # families with an active (positive multiplier) or violated row at the answer
-        n_lin = Gy.shape[0]
-        m_blk = 0 if block_y is None else block_y.count
-        codes = np.concatenate((families, np.full(G_rate.shape[0], _FAM_RATE), np.zeros(m_blk, dtype=np.int64)))
-        hit = mult[:n_lin + m_blk] > 0.0
-        if not feasible:  # violated rows too (a feasible answer violates none by more than tol)
-            resid = Gy @ y - gy
-            if m_blk:
-                resid = np.concatenate((resid, block_y.values(y)))
-            hit |= resid < -self.tol
-        present = np.zeros(len(FAMILIES), dtype=bool)
-        present[codes[hit]] = True
-        active = tuple(f for f, on in zip(FAMILIES, present.tolist(), strict=True) if on)
-        intervened = bool(iters > 0 or not np.array_equal(y, y_ref))
-        return FilterResult(arm.J_cam @ qd, bool(feasible), intervened, float(slack), float(viol),
-                            perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),
-                            joint_rates=qd, active=active)
+        return v
 
 
 def _check_joint_settings(space, mu, joint_gamma, singularity_gamma, collision_gamma, joint_margin,

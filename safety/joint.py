@@ -359,16 +359,20 @@ class JointMap:
 
     def block(self, block):
         """The nonlinear block ``f(V)`` as the block ``f(T y)`` of the same kind (exact)."""
-        if block is None:
-            return None
-        T = self.T
-        if isinstance(block, QuadraticBlock):
-            A = T.T @ block.A @ T  # (T^T A_i T for every i, broadcast)
-            return QuadraticBlock(A, block.b @ T, block.c)
-        if isinstance(block, HuberBlock):
-            return HuberBlock(TightCoefficients(q=block.q @ T, c0=block.c0, P=block.P @ T, p=block.p,
-                                                gamma=block.gamma, r=block.r))
-        if isinstance(block, NormSumBlock):
-            return NormSumBlock(NormSumCoefficients(q=block.q @ T, c0=block.c0, M=block.M @ T, n=block.n,
-                                                    alpha=block.alpha, eps=float(np.sqrt(block.eps2))))
-        raise TypeError(f"unknown block type {type(block).__name__}")
+        return block_in_y(block, self.T)
+
+
+def block_in_y(block, T: np.ndarray):
+    """The nonlinear block ``f(V)`` as the block ``f(T y)`` of the same kind (exact; None for None)."""
+    if block is None:
+        return None
+    if isinstance(block, QuadraticBlock):
+        A = T.T @ block.A @ T  # (T^T A_i T for every i, broadcast)
+        return QuadraticBlock(A, block.b @ T, block.c)
+    if isinstance(block, HuberBlock):
+        return HuberBlock(TightCoefficients(q=block.q @ T, c0=block.c0, P=block.P @ T, p=block.p,
+                                            gamma=block.gamma, r=block.r))
+    if isinstance(block, NormSumBlock):
+        return NormSumBlock(NormSumCoefficients(q=block.q @ T, c0=block.c0, M=block.M @ T, n=block.n,
+                                                alpha=block.alpha, eps=float(np.sqrt(block.eps2))))
+    raise TypeError(f"unknown block type {type(block).__name__}")
