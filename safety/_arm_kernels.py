@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from safety._kernels import block_count, block_eval
+
 #: Family codes of :func:`arm_rows` (index into ``ARM_FAMILIES``).
 ARM_FAMILIES = ("joint_limit", "singularity", "collision")
 
@@ -346,3 +348,56 @@ def joint_problem(J, mu, qd_max, v_ref, Gv, gv, Gq, gq, Bq, BM):
     flat = BM.reshape(-1, 6)
     _times(flat, T, BM_y.reshape(-1, 6), 0)
     return Rinv, T, yb, ok, Gy, gy, y_ref, Bq_y, BM_y
+
+
+@njit(cache=True, error_model="numpy")
+def joint_answer(y, y_ref, Rinv, J, qd_max, mult, codes_v, codes_q, fam_arm0, fam_rate, feasible, Gy, gy, blk, tol):
+    """What :meth:`safety.filter.SafetyFilter.project_joint` reports from the solver's ``y``:
+    ``(qd, twist, present, unchanged)`` with ``qd = clip(R^-1 y, -qd_max, qd_max)`` (rounding
+    only: the rate rows hold), ``twist = J qd``, ``present[f]`` True for every family ``f``
+    with a row active (positive multiplier in ``mult``, rows ``Gy`` then the block's) or, when
+    not ``feasible``, violated by more than ``tol``; the rows' families are ``codes_v`` (image
+    rows), ``codes_q + fam_arm0`` (arm rows), ``fam_rate`` (the 12 rate rows) and 0, the
+    occlusion family (the block's). ``unchanged``: ``y == y_ref`` exactly."""
+    qd = np.empty(6)
+    for i in range(6):
+        acc = 0.0
+        for p in range(6):
+            acc += Rinv[i, p] * y[p]
+        qd[i] = min(max(acc, -qd_max[i]), qd_max[i])
+    twist = np.zeros(6)
+    for i in range(6):
+        for p in range(6):
+            twist[i] += J[i, p] * qd[p]
+    n_lin = Gy.shape[0]
+    nv = codes_v.shape[0]
+    nq = codes_q.shape[0]
+    m_blk = block_count(blk)
+    f = np.zeros(m_blk)
+    if not feasible and m_blk > 0:
+        block_eval(blk, y, f, np.empty((m_blk, 6)))
+    present = np.zeros(6, dtype=np.bool_)
+    for i in range(n_lin + m_blk):
+        hit = mult[i] > 0.0
+        if not hit and not feasible:  # violated rows too (a feasible answer violates none by more than tol)
+            if i < n_lin:
+                r = 0.0
+                for p in range(6):
+                    r += Gy[i, p] * y[p]
+                r -= gy[i]
+            else:
+                r = f[i - n_lin]
+            hit = r < -tol
+        if hit:
+            if i < nv:
+                present[codes_v[i]] = True
+            elif i < nv + nq:
+                present[codes_q[i - nv] + fam_arm0] = True
+            elif i < n_lin:
+                present[fam_rate] = True
+            else:
+                present[0] = True
+    unchanged = True
+    for i in range(6):
+        unchanged = unchanged and y[i] == y_ref[i]
+    return qd, twist, present, unchanged

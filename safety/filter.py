@@ -63,10 +63,11 @@ from safety.barriers import (
     ROBUST_NORM_EPS,
 )
 from safety.batch import project_batch as _project_batch
+from safety.constraints import NO_BLOCK as _NO_BLOCK
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
 from safety.joint import FAMILIES, ArmState, arm_rows, block_in_y
-from safety._arm_kernels import joint_problem, robust_certificate
+from safety._arm_kernels import joint_answer, joint_problem, robust_certificate
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
 from safety.solver import project_raw as _project
@@ -585,7 +586,7 @@ class SafetyFilter:
         if state is not None and self.spec.block is NormSumBlock:
             G_v, g_v, robust = self._robust_compiled(state)
             block = None
-            fam_v = np.full(G_v.shape[0], _FAM_FOV)
+            fam_v = np.full(G_v.shape[0], _FAM_FOV, dtype=np.int64)
         else:
             G_v, g_v, block, fam_v = self._joint_image_rows(state, fov_features)
             if G_v is None:
@@ -615,22 +616,11 @@ class SafetyFilter:
             y = np.zeros(6)
             feasible = False
             status = "numerical"
-        qd = np.clip(Rinv @ y, -arm.qd_max, arm.qd_max)  # (rounding only: the rate rows hold)
-        # families with an active (positive multiplier) or violated row at the answer
-        n_lin = Gy.shape[0]
-        m_blk = 0 if block_y is None else block_y.count
-        codes = np.concatenate((fam_v, codes + _FAM_ARM0, _RATE_CODES, np.zeros(m_blk, dtype=np.int64)))
-        hit = mult[:n_lin + m_blk] > 0.0
-        if not feasible:  # violated rows too (a feasible answer violates none by more than tol)
-            resid = Gy @ y - gy
-            if m_blk:
-                resid = np.concatenate((resid, block_y.values(y)))
-            hit |= resid < -self.tol
-        present = np.zeros(len(FAMILIES), dtype=bool)
-        present[codes[hit]] = True
+        qd, twist, present, unchanged = joint_answer(
+            y, y_ref, Rinv, arm.J_cam, arm.qd_max, mult, fam_v, codes, _FAM_ARM0, _FAM_RATE, feasible, Gy, gy,
+            _NO_BLOCK if block_y is None else block_y.kernel, self.tol)
         active = tuple(f for f, on in zip(FAMILIES, present.tolist(), strict=True) if on)
-        intervened = bool(iters > 0 or not np.array_equal(y, y_ref))
-        return FilterResult(arm.J_cam @ qd, bool(feasible), intervened, float(slack), float(viol),
+        return FilterResult(twist, bool(feasible), bool(iters > 0 or not unchanged), float(slack), float(viol),
                             perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),
                             joint_rates=qd, active=active)
 
