@@ -165,3 +165,47 @@ def test_overflowing_states_raise_input_error_naming_the_data():
                       (dataclasses.replace(base, obstacle_center=np.array([1e200, 0.0])), "q .linear term")):
         with pytest.raises(InputError, match=f"certificate data are not finite: {where}"):
             _filter().project_joint(st, arm, np.zeros(6))
+
+
+def test_joint_answer_reports_violated_rows_of_an_infeasible_answer():
+    """Families come from positive multipliers and, for an infeasible answer only, from rows
+    violated by more than tol (rows: image, arm, 12 rate rows, then the block's)."""
+    from safety._arm_kernels import joint_answer
+    from safety.constraints import NO_BLOCK, NormSumBlock
+    from safety.barriers import NormSumCoefficients
+    from safety.joint import FAMILIES
+
+    rng = np.random.default_rng(36)
+    J = rng.normal(size=(6, 6))
+    Rinv = np.triu(rng.normal(size=(6, 6))) + 3 * np.eye(6)
+    y = rng.normal(size=6)
+    Gy = rng.normal(size=(2 + 2 + 12, 6))
+    gy = Gy @ y - 1.0  # every row holds by 1 ...
+    codes_v, codes_q = np.array([0, 1]), np.array([1, 2])  # occlusion, fov | singularity, collision
+    qd_max = np.full(6, 1e3)
+    mult = np.zeros(16)
+
+    def active(feasible, gy, mult, blk=NO_BLOCK):
+        qd, twist, present, same = joint_answer(y, y, Rinv, J, qd_max, mult, codes_v, codes_q, 2, 5, feasible, Gy,
+                                                gy, blk, 1e-10)
+        np.testing.assert_allclose(qd, Rinv @ y, rtol=1e-14)
+        np.testing.assert_allclose(twist, J @ qd, rtol=1e-13, atol=1e-13)
+        assert same
+        return tuple(f for f, on in zip(FAMILIES, present, strict=True) if on)
+
+    assert active(False, gy, mult) == ()
+    g2 = gy.copy()
+    g2[1] += 2.0  # ... but the FoV row (violated by 1) ...
+    g2[3] += 2.0  # ... and the collision row
+    assert active(False, g2, mult) == ("fov", "collision")
+    assert active(True, g2, mult) == ()  # a feasible answer reports multipliers only
+    m2 = mult.copy()
+    m2[2] = 1e-3  # the singularity row's multiplier
+    m2[10] = 1e-3  # a rate row's
+    assert active(True, g2, m2) == ("singularity", "rate")
+    # the block's rows: f(y) = q y + c0 - alpha ||M y + n||_eps, violated when c0 is very negative
+    coeffs = NormSumCoefficients(q=np.zeros((1, 6)), c0=np.array([-5.0]), M=np.zeros((1, 1, 4, 6)),
+                                 n=np.zeros((1, 1, 4)), alpha=np.ones((1, 1)), eps=1e-6)
+    blk = NormSumBlock(coeffs).kernel
+    assert active(False, gy, np.zeros(17), blk) == ("occlusion",)
+    assert active(True, gy, np.zeros(17), blk) == ()
