@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from safety._kernels import block_count, block_eval
+from safety._kernels import KernelBlock, block_count, block_eval
 
 #: Family codes of :func:`arm_rows` (index into ``ARM_FAMILIES``).
 ARM_FAMILIES = ("joint_limit", "singularity", "collision")
@@ -351,14 +351,18 @@ def joint_problem(J, mu, qd_max, v_ref, Gv, gv, Gq, gq, Bq, BM):
 
 
 @njit(cache=True, error_model="numpy")
-def joint_answer(y, y_ref, Rinv, J, qd_max, mult, codes_v, codes_q, fam_arm0, fam_rate, feasible, Gy, gy, blk, tol):
+def joint_answer(y, y_ref, Rinv, J, qd_max, mult, codes_v, codes_q, fam_arm0, fam_rate, feasible, Gy, gy, tol,
+                 kind, A, q, c, P, p, alpha, gamma, radius, eps2):
     """What :meth:`safety.filter.SafetyFilter.project_joint` reports from the solver's ``y``:
     ``(qd, twist, present, unchanged)`` with ``qd = clip(R^-1 y, -qd_max, qd_max)`` (rounding
     only: the rate rows hold), ``twist = J qd``, ``present[f]`` True for every family ``f``
     with a row active (positive multiplier in ``mult``, rows ``Gy`` then the block's) or, when
     not ``feasible``, violated by more than ``tol``; the rows' families are ``codes_v`` (image
     rows), ``codes_q + fam_arm0`` (arm rows), ``fam_rate`` (the 12 rate rows) and 0, the
-    occlusion family (the block's). ``unchanged``: ``y == y_ref`` exactly."""
+    occlusion family (the block's). ``unchanged``: ``y == y_ref`` exactly. The block is the
+    :class:`~safety._kernels.KernelBlock` given field by field (``*record``: a tuple argument
+    takes the dispatcher's slow path, see :func:`safety._kernels.project`)."""
+    blk = KernelBlock(kind, A, q, c, P, p, alpha, gamma, radius, eps2)
     qd = np.empty(6)
     for i in range(6):
         acc = 0.0

@@ -618,7 +618,7 @@ class SafetyFilter:
             status = "numerical"
         qd, twist, present, unchanged = joint_answer(
             y, y_ref, Rinv, arm.J_cam, arm.qd_max, mult, fam_v, codes, _FAM_ARM0, _FAM_RATE, feasible, Gy, gy,
-            _NO_BLOCK if block_y is None else block_y.kernel, self.tol)
+            self.tol, *(_NO_BLOCK if block_y is None else block_y.kernel))
         active = tuple(f for f, on in zip(FAMILIES, present.tolist(), strict=True) if on)
         return FilterResult(twist, bool(feasible), bool(iters > 0 or not unchanged), float(slack), float(viol),
                             perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),

@@ -187,7 +187,7 @@ def test_joint_answer_reports_violated_rows_of_an_infeasible_answer():
 
     def active(feasible, gy, mult, blk=NO_BLOCK):
         qd, twist, present, same = joint_answer(y, y, Rinv, J, qd_max, mult, codes_v, codes_q, 2, 5, feasible, Gy,
-                                                gy, blk, 1e-10)
+                                                gy, 1e-10, *blk)
         np.testing.assert_allclose(qd, Rinv @ y, rtol=1e-14)
         np.testing.assert_allclose(twist, J @ qd, rtol=1e-13, atol=1e-13)
         assert same
