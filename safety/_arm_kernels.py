@@ -1,13 +1,20 @@
 """Compiled per-step arithmetic of the joint-space shield (numba; see :mod:`safety.joint`).
 
-Two loops that numpy spends most of a control step's budget on in call overhead (tiny
-arrays): the arm barrier rows with the exact "cannot bind in the rate box" pruning
-(:func:`arm_rows`) and the change of variables ``y = R qd`` (:func:`joint_map`). They compute
-exactly what the documented numpy functions of :mod:`safety.joint` compute
-(:func:`~safety.joint.joint_limit_rows`, :func:`~safety.joint.singularity_row`,
-:func:`~safety.joint.collision_terms` with :mod:`ibvs_geometry.capsule`'s closest point,
-:func:`~safety.joint.never_binding`, :class:`~safety.joint.JointMap`);
-``tests/test_safety_joint.py`` checks that they agree.
+What numpy spends most of a control step's budget on in call overhead (tiny arrays):
+
+* the arm barrier rows with the exact "cannot bind in the rate box" pruning (:func:`arm_rows`)
+  and the change of variables ``y = R qd`` (:func:`joint_map`), the documented numpy
+  functions of :mod:`safety.joint` (:func:`~safety.joint.joint_limit_rows`,
+  :func:`~safety.joint.singularity_row`, :func:`~safety.joint.collision_terms` with
+  :mod:`ibvs_geometry.capsule`'s closest point, :func:`~safety.joint.never_binding`,
+  :class:`~safety.joint.JointMap`);
+* ``prcbc_robust``'s certificate and FoV rows (:func:`robust_certificate`, the formulas of
+  :func:`safety.barriers.robust_coefficients` and :func:`safety.barriers.fov_rows`), the
+  problem on ``y`` (:func:`joint_problem`) and the answer's bookkeeping (:func:`joint_answer`).
+
+``tests/test_safety_joint.py`` and ``tests/test_safety_joint_compiled.py`` check that they
+agree with the definitions (to rounding: numpy's BLAS products fuse multiply-adds that these
+loops do not).
 """
 
 from __future__ import annotations
