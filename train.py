@@ -33,7 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--total-timesteps", type=int, dest="total_timesteps",
                     help="environment steps to train for (default: " + cfg("total_timesteps") + ")")
     ap.add_argument("--n-envs", type=int, dest="n_envs",
-                    help="parallel environments, SubprocVecEnv workers when > 1 (default: " + cfg("n_envs") + ")")
+                    help="parallel environments: sub-envs of the native vector env (vec_env: native) or "
+                    "SubprocVecEnv workers (vec_env: subproc, when > 1); PPO's rollout is n_envs x ppo.n_steps "
+                    "(default: " + cfg("n_envs") + ")")
     ap.add_argument("--seed", type=int, help="seed of PPO and the environments (default: " + cfg("seed") + ")")
     ap.add_argument("--out", default=None, help="run folder, new or empty (default: runs/train/seed<SEED>)")
     ap.add_argument("--overwrite", action="store_true",

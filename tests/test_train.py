@@ -38,9 +38,11 @@ def _train(tmp_path, *extra, progress=False):
 
 def test_train_subprocess_tiny_budget(tmp_path):
     """The README's main command on a tiny budget, progress bar on (it imports rich: a
-    missing dependency fails here), SubprocVecEnv workers, comparison with the MPC expert."""
+    missing dependency fails here), the default config's native vector env behind the batched
+    shield (2 sub-envs here), comparison with the MPC expert."""
     r = _train(tmp_path, progress=True)
     assert r.returncode == 0, r.stderr[-3000:]
+    assert list((tmp_path / "monitor").glob("native*.csv")), "the default config trains on the native vector env"
     for name in ("model.zip", "model_vecnormalize.npz", "model_policy.yaml", "config.yaml", "command.txt",
                  "comparison.md", "comparison.json", "train_result.json"):
         assert (tmp_path / name).is_file(), name
@@ -119,20 +121,20 @@ def test_shipped_policy_passes_a_short_evaluation(tmp_path):
 
 
 @pytest.mark.slow
-def test_train_native_vec_env_tiny_budget(tmp_path):
-    """train.py with ``vec_env: native`` (native vector env behind the batched shield): it trains,
-    evaluates (EvalCallback on a native env of eval_episodes sub-envs, one episode each: the same
-    wrapper layers for VecNormalize's sync), saves and compares."""
-    cfg = tmp_path / "native.yaml"
-    text = (ROOT / "configs" / "train" / "ppo_prcbc.yaml").read_text().replace("eval_freq: 20000", "eval_freq: 1024")
-    assert "eval_freq: 1024" in text
-    text += "vec_env: native\n"
+def test_train_subproc_vec_env_tiny_budget(tmp_path):
+    """train.py with ``vec_env: subproc`` (one SubprocVecEnv worker per env, each with its own
+    PrCBCSafetyWrapper; the default before the native vector env): it trains, evaluates
+    (EvalCallback on one wrapped env, its episodes one after another), saves and compares."""
+    cfg = tmp_path / "subproc.yaml"
+    text = (ROOT / "configs" / "train" / "ppo_prcbc.yaml").read_text()
+    text = text.replace("eval_freq: 20000", "eval_freq: 1024").replace("vec_env: native", "vec_env: subproc")
+    assert "eval_freq: 1024" in text and "vec_env: subproc" in text
     cfg.write_text(text)
     out = tmp_path / "run"
     r = _train(out, "--config", str(cfg))
     assert r.returncode == 0, r.stderr[-3000:]
     result = json.loads((out / "train_result.json").read_text())
     assert result["timesteps"] >= 2048 and set(result["comparison"]) == {"ppo", "mpc"}
-    assert (out / "eval" / "evaluations.npz").is_file()
     assert np.load(out / "eval" / "evaluations.npz")["results"].shape[1] == 5  # eval_episodes per evaluation
-    assert list((out / "monitor").glob("native*.csv"))
+    monitors = sorted(p.name for p in (out / "monitor").glob("*.csv"))
+    assert monitors and not any(name.startswith("native") for name in monitors), monitors

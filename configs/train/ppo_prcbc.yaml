@@ -1,7 +1,7 @@
 # PPO behind the PrCBC shield (sigma = 0.9), residual on the IBVS law. Every key is an
 # agents.training.TrainConfig field; command-line flags override them.
 total_timesteps: 300000
-n_envs: 2
+n_envs: 8             # sub-envs of the native vector env, stepped together in this process
 seed: 0
 device: cpu
 env_config: configs/env/default.yaml
@@ -17,7 +17,7 @@ ibvs_params:
 vecnormalize: true
 ppo:
   learning_rate: 0.0003
-  n_steps: 1024
+  n_steps: 256         # per sub-env: 8 x 256 = a 2048-step rollout, as 2 x 1024 before
   batch_size: 256
   n_epochs: 10
   gamma: 0.98
@@ -28,3 +28,6 @@ checkpoint_freq: 50000
 compare_episodes: 50
 compare_seed: 10000
 compare_workers: 0
+# the native vector env behind the batched shield (one process); 'subproc' is one
+# SubprocVecEnv worker per env, each with its own PrCBCSafetyWrapper
+vec_env: native
