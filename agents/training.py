@@ -64,7 +64,9 @@ class TrainConfig:
     ``"subproc"`` (one process per worker, each a wrapped single env: SubprocVecEnv, or
     DummyVecEnv for one) or ``"native"`` (:func:`make_native_vec_env`: the ``n_envs``
     sub-envs stepped together in this process by the native vector env, behind the batched
-    shield).
+    shield). The class defaults keep the earlier stack (``"subproc"``, 2 workers, PPO's
+    ``n_steps`` 1024); ``configs/train/ppo_prcbc.yaml``, which ``train.py`` reads by default,
+    sets ``"native"`` with 8 sub-envs and ``n_steps`` 256 (the same 2048-step rollout).
     """
 
     total_timesteps: int = 300_000
