@@ -55,7 +55,7 @@ CELL_KEYS = ("episodes", "success_rate", "reached_rate", "occlusion_episodes", "
              "final_error_px_mean", "time_in_goal_mean", "stalled_steps", "stalled_step_fraction",
              "steps_to_success_mean", "intervention_rate", "infeasible_steps", "certificate_violation_rate",
              "certificate_violation_rate_active", "filter_time_us_median", "filter_time_us_p99",
-             "min_distance_px_min", "controller_fallbacks", "total_steps")
+             "min_distance_px_min", "controller_fallbacks", "total_steps", "arm_collision_episodes")
 
 
 @dataclass(frozen=True)

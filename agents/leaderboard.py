@@ -55,6 +55,7 @@ COLUMNS: tuple[tuple[str, Callable[[dict, dict], str]], ...] = (
     ("reached", lambda e, m: _count(m, "reached_rate")),
     ("occlusion eps", lambda e, m: _of(m, "occlusion_episodes")),
     ("out-of-view eps", lambda e, m: _of(m, "out_of_view_episodes")),
+    ("arm collision eps", lambda e, m: _of(m, "arm_collision_episodes")),
     ("final error px", lambda e, m: _fmt(m.get("final_error_px_mean"))),
     ("time in goal", lambda e, m: _fmt(m.get("time_in_goal_mean"))),
     ("stalled steps", lambda e, m: _fmt(m.get("stalled_steps"))),
@@ -290,7 +291,9 @@ many cores.
 Definitions are in `agents/evaluation.py`. *success (held)*: the true mean feature error is
 below the threshold over each of the last 50 steps; *reached*: below it at some step;
 *occlusion eps*: episodes with a 3-D line-of-sight occlusion of any feature by any sphere;
-*out-of-view eps*: a feature left the image; *final error px*: mean over episodes of the
+*out-of-view eps*: a feature left the image; *arm collision eps*: episodes where a sphere
+touched the arm (`info["collision"]`, capsule ground truth; `-` in a leaderboard run before
+the column existed); *final error px*: mean over episodes of the
 last step's error; *time in goal*: fraction of the steps after first reaching the goal spent
 in it (episodes that reached it); *stalled steps*: steps where the shield intervened, the
 executed twist was below 0.01 of full scale and the goal did not hold (summed over

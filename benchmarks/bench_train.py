@@ -3,13 +3,14 @@
     python benchmarks/bench_train.py [--timesteps 8192] [--repeats 3] [--vec-env subproc native]
                                      [--native-n-envs 2 16] [--out benchmarks/results/train.json]
 
-Each repeat trains a fresh PPO (the default ``configs/train/ppo_prcbc.yaml`` settings,
-2 ``SubprocVecEnv`` workers) for ``--timesteps`` steps, once with ``shield="none"`` and once
+Each repeat trains a fresh PPO (the ``configs/train/ppo_prcbc.yaml`` settings, on
+``SUBPROC_WORKERS`` = 2 ``SubprocVecEnv`` workers with ``n_steps`` 1024: the stack that was the
+default before the native vector env) for ``--timesteps`` steps, once with ``shield="none"`` and once
 with the default PrCBC shield, and times ``model.learn``. Medians are reported, with the
 shielded/unshielded ratio from the same run. ``--vec-env native`` adds cells trained on the
 native vector env behind the batched shield (``TrainConfig.vec_env = "native"``, one
 process) at each ``--native-n-envs``, keyed ``native<N>:<shield>``, with ``n_steps = 2048 // N``
-(the default config's rollout of ``2 x 1024`` steps, so every cell collects and updates on
+(the default config's rollout of 2048 steps, so every cell collects and updates on
 the same number of steps); the ``subproc`` cells keep their keys (``none``, ``prcbc``).
 """
 
@@ -22,6 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+#: ``SubprocVecEnv`` workers of the ``subproc`` cells (the default config's n_envs is the native env's).
+SUBPROC_WORKERS = 2
+
 
 def time_learn(shield: str, timesteps: int, seed: int, vec_env: str = "subproc", n_envs: int | None = None) -> float:
     import torch
@@ -32,6 +36,8 @@ def time_learn(shield: str, timesteps: int, seed: int, vec_env: str = "subproc",
 
     cfg = TrainConfig.from_yaml(Path(__file__).resolve().parents[1] / "configs/train/ppo_prcbc.yaml",
                                 shield=shield, seed=seed)
+    if vec_env == "subproc" and not n_envs:
+        n_envs = SUBPROC_WORKERS
     if n_envs:  # the default config's rollout (n_envs x n_steps = 2048 steps) split over n_envs sub-envs
         rollout = cfg.n_envs * cfg.ppo_params()["n_steps"]
         d = cfg.to_dict()
@@ -74,7 +80,8 @@ def main(argv=None):
             print(f"repeat {r} {key:16s} {rates[key][-1]:7.0f} steps/s", flush=True)
     med = {k: float(np.median(v)) for k, v in rates.items()}
     out = {"benchmark": "ppo_train_steps_per_second", "timesteps": args.timesteps, "repeats": args.repeats,
-           "n_envs": 2, "native_n_envs": args.native_n_envs, "steps_per_s_median": med, "steps_per_s_all": rates}
+           "n_envs": SUBPROC_WORKERS, "native_n_envs": args.native_n_envs, "steps_per_s_median": med,
+           "steps_per_s_all": rates}
     if "none" in med and "prcbc" in med:
         out["shielded_over_unshielded"] = med["prcbc"] / med["none"]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

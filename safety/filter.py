@@ -503,7 +503,7 @@ class SafetyFilter:
 
         These are the documented (numpy) definitions; :meth:`project_joint` builds the
         ``prcbc_robust`` certificate with a compiled kernel that computes the same data
-        (``tests/test_safety_joint_speed.py`` checks both the data and the answers).
+        (``tests/test_safety_joint_compiled.py`` checks both the data and the answers).
         """
         G_v, g_v, block, fam_v = self._joint_image_rows(state, fov_features)
         if self.spec.certificate is None:

@@ -194,7 +194,8 @@ def test_shipped_policy_acts_the_same_on_the_native_training_stack():
     """models/ppo_prcbc.zip (trained on the one-env-per-worker stack) in closed loop on the native
     stack (vector env -> batched shield -> batched IBVS residual) and on the single-env stack
     (DummyVecEnv of make_train_env, the evaluation's layers), same seeds: same observations,
-    actions, rewards and dones over 130 steps, across an episode end. So the shipped policy
+    actions, rewards and dones over 130 steps, across an episode end, with SMALL_BATCH
+    sub-envs: the batched shield's stacked-state path, which the default training takes. So the shipped policy
     evaluates identically in the new pipeline and need not be retrained for it."""
     import signal
     from pathlib import Path
@@ -205,7 +206,9 @@ def test_shipped_policy_acts_the_same_on_the_native_training_stack():
     root = Path(__file__).resolve().parents[1]
     policy = load_policy(root / "models" / "ppo_prcbc.zip")
     cfg = TrainConfig.from_yaml(root / "configs" / "train" / "ppo_prcbc.yaml", env_overrides={"max_steps": 90})
-    n, seed = 3, 321
+    from safety.batch import SMALL_BATCH
+
+    n, seed = SMALL_BATCH, 321  # (the stacked-state shield path of the default 8 sub-envs)
     native = make_vec_env(cfg, n, seed, native=True)
     handler = signal.getsignal(signal.SIGINT)  # (_EnvFactory ignores SIGINT, for SubprocVecEnv workers)
     try:

@@ -324,7 +324,8 @@ def test_leaderboard_doc_is_written_from_the_json_alone(tmp_path):
     from agents.leaderboard import estimate_wall_time, main
 
     metrics = {"episodes": 50, "success_rate": 0.96, "reached_rate": 1.0, "occlusion_episodes": 2,
-               "out_of_view_episodes": 0, "final_error_px_mean": 3.21, "time_in_goal_mean": 0.875,
+               "out_of_view_episodes": 0, "arm_collision_episodes": 1, "final_error_px_mean": 3.21,
+               "time_in_goal_mean": 0.875,
                "stalled_steps": 7, "steps_to_success_mean": 123.4, "intervention_rate": 0.25, "infeasible_steps": 3,
                "certificate_violation_rate": 0.012, "certificate_violation_rate_active": 0.0456,
                "filter_time_us_median": 210.0, "filter_time_us_p99": 987.0, "controller_fallbacks": 4}
@@ -342,7 +343,7 @@ def test_leaderboard_doc_is_written_from_the_json_alone(tmp_path):
     page.parent.mkdir()
     assert main([str(src), "--doc", str(page)]) == 0
     text = page.read_text()
-    assert "| mpc | prcbc_robust | 48/50 | 50/50 | 2/50 | 0/50 | 3.21 | 0.875 | 7 | 123 | 0.25 | 3 | " \
+    assert "| mpc | prcbc_robust | 48/50 | 50/50 | 2/50 | 0/50 | 1/50 | 3.21 | 0.875 | 7 | 123 | 0.25 | 3 | " \
            "0.012 / 0.0456 | 0.1 | 210 / 987 | 4 |" in text
     assert "| ppo | prcbc_robust | n/a |" in text and "* n/a: ppo + prcbc_robust: shapes differ" in text
     assert "![held success against occlusion episodes, OcclusionIBVS-v0](img/benchmark_OcclusionIBVS-v0.png)" in text
