@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "| ray (pip install -e '.[cluster]') (default: local)")
     ap.add_argument("--address", default=None, help="with --backend ray: a running Ray cluster's address, e.g. "
                     "auto or ray://HEAD:10001 (default: start a local Ray instance)")
+    ap.add_argument("--scenes", default=None, help="with --suite arm: a comma-separated subset of its scenes, "
+                    "full ids or short names (v0, Block, Fast, Multi, Arm) (default: all of them)")
     ap.add_argument("--episodes", type=int, help="seeded episodes; with --suite, a cap per run "
                     "(default: " + cfg("episodes") + ")")
     ap.add_argument("--seed", type=int,
@@ -81,7 +83,7 @@ def _run(args, argv) -> int:
     if args.suite is not None:
         return _run_suite(args, command)
     for flag, given in (("--quick", args.quick), ("--resume", args.resume), ("--backend", args.backend),
-                        ("--address", args.address)):
+                        ("--address", args.address), ("--scenes", args.scenes)):
         if given:
             raise ConfigError(f"{flag} is only used with --suite")
     from agents.evaluation import EvalConfig, run_evaluation
@@ -116,7 +118,7 @@ def _run_suite(args, command: str) -> int:
 
     suite = get_suite(args.suite)
     options = {k: v for k, v in (("quick", args.quick), ("resume", args.resume), ("backend", args.backend),
-                                 ("address", args.address)) if v}
+                                 ("address", args.address), ("scenes", args.scenes)) if v}
     suite.check_options(options)
     if args.address is not None and args.backend != "ray":
         raise ConfigError("--address is only used with --backend ray")

@@ -1,19 +1,19 @@
 """The ``arm`` suite (issue 13): the same controllers behind ``prcbc_robust`` in camera and in joint space.
 
 ``evaluate.py --suite arm --episodes N --out DIR`` runs, on each scene of :data:`ARM_SCENES`
-(v0, Block, Fast, Multi, Arm), each controller of :data:`ARM_CONTROLLERS` (MPC, IBVS, and the
-shipped PPO policy when ``models/ppo_prcbc.zip`` exists and the scene has the observation
-shapes it was trained on) behind ``PrCBCSafetyWrapper(mode="prcbc_robust")`` with its
-defaults, once with ``space="camera"`` (the env in twist mode: the env's damped least
-squares maps the twist to joint rates and may clamp it) and once with ``space="joint"``
-(the env in ``action_space="joint_velocity"``; the shield's own joint rates with the
-joint-limit, singularity and collision barriers). Each cell is an :class:`EvalConfig` run
-(``DIR/<scene>/<controller>_<space>/``); the table ``DIR/arm.json`` / ``DIR/arm.md`` has per
-cell: episodes, held success, occlusion episodes, arm-collision episodes, the smallest
-arm-sphere clearance, steps with a collision barrier binding (joint space only), joint-limit-hit
-steps, steps with ``twist_clamped``, infeasible steps and the shield's median/p99 time.
-``OcclusionIBVS-Arm-v0`` is the scene whose sphere hits the forearm of a controller that does
-not yield: on the other four the collision barriers never bind.
+(v0, Block, Fast, Multi, Arm; ``--scenes v0,Block`` keeps a subset), each controller of
+:data:`ARM_CONTROLLERS` (MPC, IBVS, and the shipped PPO policy when ``models/ppo_prcbc.zip``
+exists and the scene has the observation shapes it was trained on) behind
+``PrCBCSafetyWrapper(mode="prcbc_robust")`` with its defaults, once with ``space="camera"`` (the
+env in twist mode: the env's damped least squares maps the twist to joint rates and may clamp
+it) and once with ``space="joint"`` (the env in ``action_space="joint_velocity"``; the shield's
+own joint rates with the joint-limit, singularity and collision barriers). Each cell is an
+:class:`EvalConfig` run (``DIR/<scene>/<controller>_<space>/``); the table ``DIR/arm.json`` /
+``DIR/arm.md`` has per cell: episodes, held success, occlusion episodes, arm-collision episodes,
+the smallest arm-sphere clearance, steps with a collision barrier binding (joint space only),
+joint-limit-hit steps, steps with ``twist_clamped``, infeasible steps and the shield's
+median/p99 time. ``OcclusionIBVS-Arm-v0`` is the scene whose sphere hits the forearm of a
+controller that does not yield: on the other four the collision barriers never bind.
 """
 
 from __future__ import annotations
@@ -99,13 +99,32 @@ def arm_table(cells: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _run_suite(out_dir, *, episodes=None, workers=None, max_steps=None, progress=True, command_line=""):
+def parse_scenes(text: str | None) -> tuple[str, ...]:
+    """``--scenes``: a comma-separated subset of :data:`ARM_SCENES`, by full id or short name
+    (``v0``, ``Block``, ``Fast``, ``Multi``, ``Arm``; case-insensitive), in the suite's order;
+    ``None`` or empty: all of them. Raises :class:`~agents.errors.ConfigError` naming an unknown one."""
+    from agents.errors import ConfigError
+
+    if not text:
+        return ARM_SCENES
+    by_name = {_short(s).lower(): s for s in ARM_SCENES} | {s.lower(): s for s in ARM_SCENES}
+    wanted = [t.strip() for t in str(text).split(",") if t.strip()]
+    bad = [t for t in wanted if t.lower() not in by_name]
+    if bad or not wanted:
+        raise ConfigError(f"--scenes {text!r}: unknown scene(s) {bad}; choose from "
+                          f"{[_short(s) for s in ARM_SCENES]} or their ids {list(ARM_SCENES)}")
+    chosen = {by_name[t.lower()] for t in wanted}
+    return tuple(s for s in ARM_SCENES if s in chosen)
+
+
+def _run_suite(out_dir, *, episodes=None, workers=None, max_steps=None, progress=True, command_line="",
+               scenes=None):
     return run_arm_suite(out_dir, episodes=episodes, workers=workers, max_steps=max_steps, progress=progress,
-                         command_line=command_line)
+                         command_line=command_line, scenes=parse_scenes(scenes))
 
 
-def _validate_suite(episodes=None, workers=None, max_steps=None):
-    return arm_configs(episodes or 20, workers, max_steps)
+def _validate_suite(episodes=None, workers=None, max_steps=None, scenes=None):
+    return arm_configs(episodes or 20, workers, max_steps, scenes=parse_scenes(scenes))
 
 
 if __name__ != "__main__":
@@ -113,4 +132,4 @@ if __name__ != "__main__":
 
     register_suite(Suite("arm", _run_suite, _validate_suite,
                          "MPC/IBVS/PPO behind prcbc_robust in camera vs joint space on v0, Block, Fast, Multi, Arm "
-                         "(agents.arm_suite)"))
+                         "(agents.arm_suite)", options=("scenes",)))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from agents.arm_suite import ARM_SCENES, arm_configs, arm_table, run_arm_suite
+from agents.arm_suite import ARM_SCENES, arm_configs, arm_table, parse_scenes, run_arm_suite
 
 
 def test_arm_scene_is_in_the_suite_with_both_spaces():
@@ -49,3 +49,13 @@ def test_arm_collisions_tool_records_the_hit_and_the_yield():
     assert joint["collision_step"] is None and joint["failure"] == "" and joint["min_clearance_m"] > 0
     assert joint["collision_active_steps"] > 0 and joint["reached_goal"]
     assert joint["max_camera_move_after_goal_m"] > 0.05
+
+
+def test_scenes_option_keeps_a_subset_in_the_suite_order():
+    assert parse_scenes(None) == ARM_SCENES and parse_scenes("") == ARM_SCENES
+    assert parse_scenes("block, v0") == ("OcclusionIBVS-v0", "OcclusionIBVS-Block-v0")
+    assert parse_scenes("OcclusionIBVS-Arm-v0,Fast") == ("OcclusionIBVS-Fast-v0", "OcclusionIBVS-Arm-v0")
+    from agents.suite import get_suite
+
+    cfgs = get_suite("arm").validate(2, 1, None, scenes="Arm")
+    assert {c.env_id for c in cfgs} == {"OcclusionIBVS-Arm-v0"} and {c.space for c in cfgs} == {"camera", "joint"}

@@ -119,6 +119,9 @@ def test_bad_shield_and_missing_config_exit_nonzero(tmp_path):
     (("--suite", "benchmark", "--resume", "--overwrite"), ("--resume", "--overwrite")),
     (("--suite", "benchmark", "--backend", "spark"), ("spark", "local", "ray")),
     (("--suite", "nope"), ("nope", "benchmark")),
+    (("--scenes", "v0"), ("--scenes", "--suite")),
+    (("--suite", "benchmark", "--scenes", "v0"), ("benchmark", "scenes")),
+    (("--suite", "arm", "--scenes", "v0,Nowhere"), ("Nowhere", "Block", "OcclusionIBVS-Arm-v0")),
 ])
 def test_suite_flags_are_checked_before_anything_runs(tmp_path, capsys, args, words):
     import evaluate

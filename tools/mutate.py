@@ -108,6 +108,8 @@ TESTS_FOR: dict[str, tuple[str, ...]] = {
     "ibvs_geometry/capsule.py": ("tests/test_capsule.py", "tests/test_env_arm.py"),
     "occlusion_ibvs_env/puma.py": ("tests/test_env_arm.py", "tests/test_env_kinematics.py"),
     "safety/_kernels.py": ("tests/test_safety_solver.py", "tests/test_safety_reference.py"),
+    "safety/_arm_kernels.py": ("tests/test_safety_joint_compiled.py", "tests/test_safety_joint.py",
+                               "tests/test_safety_wrapper_joint.py"),
     "safety/": ("tests/test_safety_barriers.py", "tests/test_safety_solver.py", "tests/test_safety_reference.py"),
 }
 
