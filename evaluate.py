@@ -5,6 +5,7 @@
                        [--workers K] [--max-steps N] [--out DIR] [--overwrite] [--no-progress]
     python evaluate.py --suite paper|study|benchmark --out DIR [--backend local|ray [--address ADDR]]
     python evaluate.py --suite benchmark [--quick] [--resume] --out DIR
+    python evaluate.py --suite arm [--scenes v0,Block,Fast,Multi,Arm] [--episodes N] --out DIR
 
 Writes DIR/summary.json, DIR/episodes.csv (row by row), the plots of the first episode,
 the resolved config and the command line. Every argument, the config, the model files and

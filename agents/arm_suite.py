@@ -111,7 +111,8 @@ def parse_scenes(text: str | None) -> tuple[str, ...]:
     wanted = [t.strip() for t in str(text).split(",") if t.strip()]
     bad = [t for t in wanted if t.lower() not in by_name]
     if bad or not wanted:
-        raise ConfigError(f"--scenes {text!r}: unknown scene(s) {bad}; choose from "
+        what = f"unknown scene(s) {bad}" if bad else "names no scene"
+        raise ConfigError(f"--scenes {text!r}: {what}; choose from "
                           f"{[_short(s) for s in ARM_SCENES]} or their ids {list(ARM_SCENES)}")
     chosen = {by_name[t.lower()] for t in wanted}
     return tuple(s for s in ARM_SCENES if s in chosen)

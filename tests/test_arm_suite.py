@@ -55,6 +55,12 @@ def test_scenes_option_keeps_a_subset_in_the_suite_order():
     assert parse_scenes(None) == ARM_SCENES and parse_scenes("") == ARM_SCENES
     assert parse_scenes("block, v0") == ("OcclusionIBVS-v0", "OcclusionIBVS-Block-v0")
     assert parse_scenes("OcclusionIBVS-Arm-v0,Fast") == ("OcclusionIBVS-Fast-v0", "OcclusionIBVS-Arm-v0")
+    import pytest
+
+    from agents.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="names no scene"):
+        parse_scenes(" , ")
     from agents.suite import get_suite
 
     cfgs = get_suite("arm").validate(2, 1, None, scenes="Arm")
