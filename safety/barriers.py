@@ -798,7 +798,10 @@ def _prcbc_from_terms(t, gamma: float, e: float):
     if a0 is not _ZERO2:
         b += (2.0 / gamma**2) * (a0 @ DL)
     c = 2.0 * t.R_n**2 + 4.0 * e * e - (Ds * Ds).sum(1)
-    c += (a0 @ a0) / gamma**2 + (4.0 / gamma) * t.R_n * t.l0 - (2.0 / gamma) * (Ds @ a0)
+    # (a0 * a0).sum(), not a0 @ a0: BLAS's dot may fuse a multiply-add (it does on AVX-512
+    # CPUs), and the batched path (safety.batch) sums the elementwise products; one bit
+    # here moved an infeasible problem's least-violation answer by 6e-12
+    c += (a0 * a0).sum() / gamma**2 + (4.0 / gamma) * t.R_n * t.l0 - (2.0 / gamma) * (Ds @ a0)
     return A, b, c
 
 

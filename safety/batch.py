@@ -357,6 +357,16 @@ def _pow2(a):
     return np.asarray(_POW2(a, 2.0), dtype=float)
 
 
+def _pow3(a):
+    """``a ** 3`` as the single path computes it on numpy scalars (C ``pow``), elementwise.
+    numpy's array ``a ** 3`` is its ``power`` loop, which on CPUs with AVX-512 (numpy's
+    ``X86_V4``) is a SIMD ``pow`` that differs from C ``pow`` in the last bit: enough, through
+    the cone model's central differences, to move the batched data 1e-12 from the single
+    path's and an infeasible problem's least-violation answer by 1e-4 (measured on a 2-core
+    Xeon with AVX-512; CPUs without it gave equal bits)."""
+    return np.asarray(_POW2(a, 3.0), dtype=float)
+
+
 _POW2 = np.frompyfunc(math.pow, 2, 1)
 
 
@@ -390,7 +400,7 @@ def _cone_row(x, y, Z, R):
     den2 = _pow2(denom)
     dR_dt = tau * (2.0 * t * denom + tau * (1.0 + t * t)) / den2
     dR_dtau = (1.0 + t * t) / den2
-    dtau_dd2 = -(tau**3) / (2.0 * R * R)
+    dtau_dd2 = -_pow3(tau) / (2.0 * R * R)
     t_row = (x[..., None] * L_o[..., 0, :] + y[..., None] * L_o[..., 1, :]) / t[..., None]
     z2 = -2.0 * Z
     d2_row = np.zeros(x.shape + (6,))
