@@ -11,7 +11,7 @@ as the rows of one :class:`BatchResult`. Two stages:
    :mod:`ibvs_geometry.sphere` with a leading batch axis (:func:`_group_data`: every mode,
    FoV rows, drift, both radius models with the cone model's cap and central differences).
    Every operation is the single path's, in its order (``x ** 2`` of a Python float is C
-   ``pow``, which numpy's ``a ** 2`` is not: :func:`_pow2`), so the data agree to rounding
+   ``pow``, which numpy's ``a ** 2`` is not: :func:`_cpow`), so the data agree to rounding
    (tested to 1e-13; on the benchmark's problems the twists come out bit-identical); the
    tests compare the answers to 1e-12.
 2. **One kernel.** :func:`safety._batch_kernels.project_many` runs the single
@@ -349,25 +349,19 @@ def _fov_batch(F, L, B, gamma, shift):
 # ---------------------------------------------------------------------------------------
 # the cone radius model, batched (ibvs_geometry.sphere with arrays)
 # ---------------------------------------------------------------------------------------
-def _pow2(a):
-    """``a ** 2`` as the single path computes it on Python floats (C ``pow``), elementwise:
-    numpy's ``a ** 2`` is ``a * a``, which differs from ``pow(a, 2)`` in the last bit for
-    about 1 value in 1000, and the cone model's central differences (step 1e-6) would turn
-    that into a 1e-10 difference of a derivative."""
-    return np.asarray(_POW2(a, 2.0), dtype=float)
+def _cpow(a, e: float):
+    """``a ** e`` as the single path computes it on Python floats and numpy scalars (C
+    ``pow``), elementwise. numpy's array ``a ** 2`` is ``a * a``, which differs from ``pow(a,
+    2)`` in the last bit for about 1 value in 1000; its array ``a ** 3`` is the ``power`` loop,
+    which on CPUs with AVX-512 (numpy's ``X86_V4``) is a SIMD ``pow`` that differs from C
+    ``pow`` in the last bit. Through the cone model's central differences (step 1e-6) either
+    moves the batched data 1e-12 from the single path's, and an infeasible problem's
+    least-violation answer by up to 1e-4 (measured on a 2-core Xeon with AVX-512; CPUs without
+    it gave equal bits for the cube)."""
+    return np.asarray(_POW(a, float(e)), dtype=float)
 
 
-def _pow3(a):
-    """``a ** 3`` as the single path computes it on numpy scalars (C ``pow``), elementwise.
-    numpy's array ``a ** 3`` is its ``power`` loop, which on CPUs with AVX-512 (numpy's
-    ``X86_V4``) is a SIMD ``pow`` that differs from C ``pow`` in the last bit: enough, through
-    the cone model's central differences, to move the batched data 1e-12 from the single
-    path's and an infeasible problem's least-violation answer by 1e-4 (measured on a 2-core
-    Xeon with AVX-512; CPUs without it gave equal bits)."""
-    return np.asarray(_POW2(a, 3.0), dtype=float)
-
-
-_POW2 = np.frompyfunc(math.pow, 2, 1)
+_POW = np.frompyfunc(math.pow, 2, 1)
 
 
 def _cone_radius(x, y, Z, R):
@@ -397,10 +391,10 @@ def _cone_row(x, y, Z, R):
     good = ok & (denom > 0.0)
     denom = np.where(good, denom, 1.0)
     L_o = point_interaction_matrix(x, y, Z)
-    den2 = _pow2(denom)
+    den2 = _cpow(denom, 2.0)
     dR_dt = tau * (2.0 * t * denom + tau * (1.0 + t * t)) / den2
     dR_dtau = (1.0 + t * t) / den2
-    dtau_dd2 = -_pow3(tau) / (2.0 * R * R)
+    dtau_dd2 = -_cpow(tau, 3.0) / (2.0 * R * R)
     t_row = (x[..., None] * L_o[..., 0, :] + y[..., None] * L_o[..., 1, :]) / t[..., None]
     z2 = -2.0 * Z
     d2_row = np.zeros(x.shape + (6,))
@@ -439,7 +433,7 @@ def _cone_terms_batch(x_o, y_o, Zo, R, Vd, Rd, drift: bool, gradients: bool):
     l0 = np.zeros(x_o.shape)
     if drift:
         rxp, rxm, ryp, rym, rzp, rzm = rc[1:7]
-        z_dot = -_pow2(Zo) * Rd / R
+        z_dot = -_cpow(Zo, 2.0) * Rd / R
         dx = (rxp - rxm) / (2 * h)
         dy = (ryp - rym) / (2 * h)
         dz = (rzp - rzm) / (2 * hz)
@@ -500,7 +494,7 @@ def _group_data(filt, states):
     else:  # disc radius and its rate row (ibvs_geometry.radius_interaction_row), per obstacle
         R_n = R / Zo  # (n, M)
         L_r = np.zeros((n, M, 6))
-        L_r[..., 2] = R / _pow2(Zo)
+        L_r[..., 2] = R / _cpow(Zo, 2.0)
         L_r[..., 3] = R * y_o / Zo
         L_r[..., 4] = -R * x_o / Zo
     Ds = F[:, None] - C[:, :, None]  # (n, M, m, 2)
@@ -532,7 +526,7 @@ def _group_data(filt, states):
         b = -(2.0 / gamma) * ((Ds[..., None, :] @ DL)[..., 0, :] - (2.0 * R_n)[..., None, None] * L_r[:, :, None, :])
         if drift:
             b += (2.0 / gamma**2) * (a0[:, :, None, None, :] @ DL)[..., 0, :]
-        cc = (2.0 * _pow2(R_n))[..., None] + 4.0 * e * e - (Ds * Ds).sum(-1)
+        cc = (2.0 * _cpow(R_n, 2.0))[..., None] + 4.0 * e * e - (Ds * Ds).sum(-1)
         if drift:
             cc += ((a0 * a0).sum(-1) / gamma**2 + (4.0 / gamma) * R_n * l0)[..., None] - (2.0 / gamma) * Dsa0
         kind = _kernels.QUADRATIC
