@@ -116,7 +116,9 @@ class EnvConfig:
         the desired camera frame (m, each in front of the camera and in the image). At
         most one of the two may be set.
         ``initial_joint_angles_deg`` is the start; ``initial_joint_noise_deg`` adds a
-        uniform perturbation per joint at reset.
+        uniform perturbation per joint at reset. ``clear_start`` (default true) redraws the
+        episode at reset until no line of sight meets a sphere (see the env's "Starting
+        State"); false keeps an occluded draw.
     Obstacle
         A sphere of radius ``obstacle_radius`` moving from ``obstacle_start`` towards
         ``obstacle_end`` (world, m) at ``obstacle_speed`` (m/s): ``"pingpong"`` bounces
@@ -170,6 +172,7 @@ class EnvConfig:
     desired_joint_angles_deg: tuple[float, ...] = (0.0, 45.0, -180.0, 0.0, 45.0, 0.0)
     initial_joint_angles_deg: tuple[float, ...] = (-6.6, 58.8, -216.9, -8.1, 72.3, 33.1)
     initial_joint_noise_deg: float = 2.0
+    clear_start: bool = True
     target_distance: float = 0.5
     target_size: float = 0.16
     target_grid: tuple[int, int] | None = None

@@ -53,6 +53,12 @@ _DEPTH_BOUND = 10.0
 _PARKED = (0.0, 0.0, -50.0)
 #: ``info["min_clearance_m"]`` (and a clearance entry) when no sphere is present (m): finite, "far".
 NO_OBSTACLE_CLEARANCE = 1.0e3
+#: Draws :meth:`OcclusionIBVSEnv.reset` makes for a start with every line of sight clear
+#: (``EnvConfig.clear_start``) before it gives up with a :class:`ConfigError`.
+START_DRAWS = 100
+#: Reset options that place the start pose or a sphere: a start given this way is taken as
+#: it is, occluded or not (``clear_start`` redraws only what the scene draws).
+_PLACEMENT_OPTIONS = frozenset(("initial_joint_angles_deg", "obstacle_start", "obstacle_end", "obstacles"))
 #: Executed-vs-commanded twist difference (relative, for |V| > 1) above which ``twist_clamped`` is set.
 _TRACKING_TOL = 1e-3
 
@@ -128,7 +134,14 @@ class OcclusionIBVSEnv(gym.Env):
     ``+-initial_joint_noise_deg`` (redrawn until all features are in view); each obstacle at
     its start plus a uniform jitter of ``+-start_jitter`` m per axis, speed scaled by
     ``1 +- speed_jitter`` (for the single obstacle: the ``obstacle_*`` fields), slot by
-    slot. ``reset(options=...)`` accepts ``initial_joint_angles_deg``, ``obstacles`` (one
+    slot. With ``clear_start`` (the default) the whole draw is repeated, from the same
+    generator, until no line of sight meets a sphere (the 3-D test of ``info["occluded"]``):
+    a barrier certificate keeps a safe set invariant only from a safe start, so an episode
+    that begins occluded measures the scene, not the shield. A first draw that is clear is
+    kept, so such seeds are the same episodes as without the rule; after
+    :data:`START_DRAWS` occluded draws ``reset`` raises :class:`ConfigError`. A start placed
+    by reset options (start pose or spheres) is taken as given.
+    ``reset(options=...)`` accepts ``initial_joint_angles_deg``, ``obstacles`` (one
     :class:`~occlusion_ibvs_env.config.ObstacleConfig` mapping per slot) and, for a
     one-obstacle config without an ``obstacles`` list, ``obstacle_start``,
     ``obstacle_end`` and ``obstacle_speed``, to override them for the episode; they pass
@@ -438,6 +451,17 @@ class OcclusionIBVSEnv(gym.Env):
         options = {} if options is None else options
         cfg = self.config.with_reset_options(options)  # the config's own checks, or ConfigError
         q0 = self._draw_episode(cfg, options, self.np_random)
+        if cfg.clear_start and not _PLACEMENT_OPTIONS.intersection(options):
+            draws = 1
+            while (blocked := self._start_occlusion(q0)) is not None:
+                if draws == START_DRAWS:
+                    raise ConfigError(
+                        f"clear_start: the start is occluded in each of {START_DRAWS} draws (last: feature "
+                        f"{blocked[0]}'s line of sight meets sphere {blocked[1]}); move the obstacle off the "
+                        f"start's lines of sight, or set clear_start=False to start occluded on purpose",
+                        field="clear_start")
+                q0 = self._draw_episode(cfg, options, self.np_random)
+                draws += 1
         self._q = q0
         self._set_kinematics(q0)
         self._steps = 0
@@ -461,6 +485,18 @@ class OcclusionIBVSEnv(gym.Env):
         q0 = self._draw_start(cfg, options, rng)
         self._reset_obstacles(cfg.obstacle_configs, rng)
         return q0
+
+    def _start_occlusion(self, q0: np.ndarray) -> tuple[int, int] | None:
+        """``(feature, sphere)`` of the first line of sight that a present sphere meets at the
+        start pose ``q0`` (3-D segment test, the ground truth's), or ``None`` when all are clear."""
+        T = self.robot.camera_pose(q0)
+        P = self.camera.to_camera(T, self.target_world)
+        for k, sphere in enumerate(self.obstacles):
+            if self.obstacle_present[k]:
+                hit = segment_sphere_occluded(P, self.camera.to_camera(T, sphere.position), sphere.radius)
+                if hit.any():
+                    return int(np.argmax(hit)), k
+        return None
 
     def _draw_start(self, cfg: EnvConfig, options: dict, rng: np.random.Generator) -> np.ndarray:
         """The start joint angles: the option, or the configured ones perturbed (redrawn until in view)."""

@@ -93,9 +93,9 @@ from occlusion_ibvs_env.puma import DH_A, DH_ALPHA, DH_D, JOINT_LIMITS
 SUPPORTED_FIELDS = (
     "image_width", "image_height", "focal_px", "principal_point", "camera_offset", "camera_rpy_deg", "dt",
     "max_linear_speed", "max_angular_speed", "joint_rate_limit", "dls_damping", "desired_joint_angles_deg",
-    "initial_joint_angles_deg", "initial_joint_noise_deg", "target_distance", "target_size", "target_grid",
-    "target_points", "obstacle_radius", "obstacle_start", "obstacle_end", "obstacle_speed", "obstacle_motion",
-    "obstacle_start_jitter", "obstacle_speed_jitter", "obstacles", "noise_std_px", "max_steps",
+    "initial_joint_angles_deg", "initial_joint_noise_deg", "clear_start", "target_distance", "target_size",
+    "target_grid", "target_points", "obstacle_radius", "obstacle_start", "obstacle_end", "obstacle_speed",
+    "obstacle_motion", "obstacle_start_jitter", "obstacle_speed_jitter", "obstacles", "noise_std_px", "max_steps",
     "success_threshold_px", "terminate_on_success", "reward_error_weight", "reward_progress_weight",
     "reward_occlusion_weight", "reward_success_bonus", "reward_failure_penalty", "reward_action_weight",
     "render_width", "render_height",

@@ -156,7 +156,7 @@ def test_camera_inside_any_sphere_is_a_failure(slot):
     spheres = [ObstacleConfig(), ObstacleConfig(start=(0.9, -0.3, 0.9), end=(0.9, 0.0, 0.9)),
                ObstacleConfig(start=(0.9, 0.0, 0.4), end=(0.9, -0.3, 0.4))]
     spheres[slot] = ObstacleConfig(radius=0.03, start=here, end=here, motion="static")
-    env = OcclusionIBVSEnv(initial_joint_noise_deg=0.0, obstacles=tuple(spheres))
+    env = OcclusionIBVSEnv(initial_joint_noise_deg=0.0, obstacles=tuple(spheres), clear_start=False)
     _, info = env.reset(seed=0)
     assert info["failure"] == "camera_inside_obstacle"
     assert info["occluded_pairs"][:, slot].all()

@@ -24,6 +24,7 @@ action_space: twist   # or joint_velocity: normalized joint rates, qd = a * join
 desired_joint_angles_deg: [0.0, 45.0, -180.0, 0.0, 45.0, 0.0]
 initial_joint_angles_deg: [-6.6, 58.8, -216.9, -8.1, 72.3, 33.1]
 initial_joint_noise_deg: 2.0
+clear_start: true   # redraw the episode at reset until no line of sight meets a sphere
 target_distance: 0.5
 target_size: 0.16
 target_grid: null    # [rows, cols]: a grid over the square instead of its 4 corners
