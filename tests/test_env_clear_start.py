@@ -99,4 +99,5 @@ def test_the_vector_env_starts_from_the_same_clear_draws():
     obs, _ = venv.reset(seed=seeds)
     for i, (o, _, _) in enumerate(single):
         for k in o:
-            np.testing.assert_allclose(obs[k][i], o[k], rtol=0, atol=0, err_msg=f"sub-env {i}, {k}")
+            # the equivalence tests' tolerance (tests/test_env_vector.py): last bits may differ by CPU
+            np.testing.assert_allclose(obs[k][i], o[k], rtol=1e-12, atol=1e-12, err_msg=f"sub-env {i}, {k}")
