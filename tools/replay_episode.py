@@ -29,15 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.arm_suite import _short
 from agents.evaluation import EvalConfig, make_controller, make_env, true_certificate_rows
 from occlusion_ibvs_env import SCENE_IDS
 
 
 def scene_id(name: str) -> str:
     """A registered id from a short name (``v0``, ``Block``; case-insensitive) or a full id."""
-    by_name = {s.lower(): s for s in SCENE_IDS}
-    by_name |= {s.replace("OcclusionIBVS-", "").replace("-v0", "").lower(): s for s in SCENE_IDS if s != SCENE_IDS[0]}
-    by_name["v0"] = "OcclusionIBVS-v0"
+    by_name = {s.lower(): s for s in SCENE_IDS} | {_short(s).lower(): s for s in SCENE_IDS}
     if name.lower() not in by_name:
         raise ValueError(f"unknown scene {name!r}; choose from {sorted(by_name)}")
     return by_name[name.lower()]
@@ -99,10 +98,11 @@ def main(argv=None) -> int:
     scene = scene_id(args.scene)
     joint_options = json.loads(args.joint_options)
     params = {"joint_options": joint_options} if joint_options else {}
+    env_overrides = json.loads(args.env_overrides)
     out = {}
     for seed in parse_seeds(args.seeds):
         cfg = EvalConfig(episodes=1, seed=seed, controller=args.controller, shield=args.shield, env_id=scene,
-                         space=args.space, shield_params=params, env_overrides=json.loads(args.env_overrides))
+                         space=args.space, shield_params=params, env_overrides=env_overrides)
         steps = replay(cfg, seed)
         out[seed] = steps
         occ = [r["step"] for r in steps if r["occluded"]]
