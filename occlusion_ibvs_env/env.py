@@ -105,10 +105,12 @@ class OcclusionIBVSEnv(gym.Env):
 
     With ``features_from="image"`` (``EnvConfig``) every entry is measured in the rendered
     camera image (:mod:`occlusion_ibvs_env.perception`): features from the markers (a missing
-    one reads its PnP prediction), depths from PnP (``depths_from="exact"``: the true ones),
+    one reads its PnP prediction, a suspect one too when three clean markers give the pose),
+    depths from PnP (``depths_from="exact"``: the true ones),
     the sphere's centre, depth and radius from its cone fit (reported from the drift filter's
     prediction for up to 10 steps after it was lost, then as an absent slot). ``info`` then
-    adds ``feature_valid``, ``feature_status`` (0 ok, 1 suspect, 2 missing), ``pnp_ok``,
+    adds ``feature_valid``, ``feature_status`` (0 ok, 1 suspect, 2 missing),
+    ``feature_detected`` ``(2n,)`` (each marker's own centroid, NaN where missing), ``pnp_ok``,
     ``obstacle_detected`` and the truth: ``true_feature_depths``, ``true_obstacle_depths``,
     ``true_obstacle_radii``. With an estimated drift (``obstacle_drift``) it adds
     ``obstacle_drift_estimate`` ``(M, 3)``, ``obstacle_drift_covariance`` ``(M, 3, 3)`` and
@@ -299,7 +301,7 @@ class OcclusionIBVSEnv(gym.Env):
         and numpy values, so any env that returns the same keys can be shielded.
         """
         cfg = self.config
-        return {
+        ctx = {
             "focal_px": float(cfg.focal_px),
             "principal_point": tuple(float(v) for v in cfg.principal),
             "image_size": (cfg.image_width, cfg.image_height),
@@ -307,6 +309,11 @@ class OcclusionIBVSEnv(gym.Env):
             "twist_scale": self.twist_scale.copy(),
             "dt": float(cfg.dt),
         }
+        if cfg.features_from == "image":
+            # features are markers of this radius: one is measured cleanly only while it is
+            # wholly inside the image (the shield's field-of-view bounds, safety.wrapper)
+            ctx["marker_radius_m"] = float(MARKER_RADIUS)
+        return ctx
 
     def obstacle_image_drifts(self) -> tuple[np.ndarray, np.ndarray]:
         """Image motion of every obstacle caused by its *own* velocity (known in simulation).
@@ -988,6 +995,7 @@ class OcclusionIBVSEnv(gym.Env):
         info = {
             "feature_valid": meas.valid.copy(),
             "feature_status": meas.status.copy(),
+            "feature_detected": meas.detected.reshape(-1).copy(),
             "pnp_ok": meas.pnp_ok,
             "obstacle_detected": sphere is not None,
             "true_feature_depths": np.asarray(Z_true, dtype=float).copy(),

@@ -313,6 +313,7 @@ class Measurement:
     pnp_points: int               # correspondences used
     obstacle: tuple | None        # (centre (2,), Z_o, R_n, n_edge) of the sphere, None if not seen
     predicted: np.ndarray = field(default=None)  # (n, 2) PnP reprojection of every feature
+    detected: np.ndarray = field(default=None)   # (n, 2) the markers' own centroids, NaN where missing
 
     @property
     def valid(self) -> np.ndarray:
@@ -321,6 +322,29 @@ class Measurement:
 
 class ImagePerception:
     """Detection, labelling, PnP depths and the obstacle's cone fit for the 4-point target.
+
+    **What each feature reports** (:attr:`Measurement.features`, status in
+    :attr:`Measurement.status`): an *ok* marker (detected clean: away from the sphere's image
+    and the image border, and as large as its depth predicts) its own centroid; a *missing*
+    one its reprojection from the PnP pose of the others; a *suspect* one (touching the
+    sphere's image or the image border, or smaller than its depth predicts) its centroid,
+    except that a suspect touching the sphere's image is moved towards its PnP reprojection
+    when the pose was solved from at least three ok markers, starting from the previous
+    image's pose (three points alone have up to four poses; on the first image after
+    :meth:`reset` the centroid is kept): onto the reprojection if that
+    lies within the marker's image radius ``rho = r_m / Z_i`` (normalized) of the centroid,
+    else ``rho`` along the way. The reason: a partly covered marker's visible part is its
+    far side, so its centroid is biased *away from the sphere*, which overstates its
+    clearance, while the clean markers' pose predicts the centre better; and the centroid
+    of any visible part of a disc lies inside the disc, so the true centre is within ``rho``
+    of the centroid: a reprojection farther than that (a wrong three-point pose) is not
+    believed beyond it. In the detector study (``tools/perception_study.py errors``, 600
+    states at 320x240, docs/RESULTS.md) this cut the error of the suspects touching the
+    sphere from 2.2 px median, 8.0 px p95 (their centroids) to 0.3 and 3.8 px; for the
+    suspects at the border or too small the three-point reprojection was worse than their
+    centroid (1.3 against 1.0 px median, 10.6 against 3.9 px p95), so they keep it. The
+    centroids stay in :attr:`Measurement.detected`. A suspect feature keeps its status
+    either way, so the shield's invalid-feature rule still applies to it.
 
     Args:
         object_points: ``(n, 3)`` target points (m) in the target's own frame (here the
@@ -386,6 +410,7 @@ class ImagePerception:
         assignment; the first image after :meth:`reset` is labelled by
         :func:`label_by_layout`.
         """
+        prior = self._pose
         obst = obstacle_mask(img)
         blobs = detect_blobs(img, obst)
         sphere = measure_sphere(obst, self.f, self.principal, self.obstacle_radius)
@@ -394,9 +419,11 @@ class ImagePerception:
         assigned = self._assign(pts, blobs.areas, twist, dt)
         status = np.full(n, STATUS_MISSING)
         features = np.zeros((n, 2))
+        covered = np.zeros(n, dtype=bool)   # touches the sphere's image
         for i in np.flatnonzero(assigned >= 0):
             j = assigned[i]
             features[i] = pts[j]
+            covered[i] = blobs.near_obstacle[j]
             status[i] = STATUS_SUSPECT if (blobs.near_obstacle[j] or blobs.at_border[j]) else STATUS_OK
             if status[i] == STATUS_OK and self._depths is not None:
                 expected = math.pi * (self.f * self.marker_radius / max(self._depths[i], 1e-3)) ** 2
@@ -425,11 +452,22 @@ class ImagePerception:
             depths = self._depths.copy() if self._depths is not None else self.object_points[:, 2].copy()
             predicted = self._last.copy() if self._last is not None else features.copy()
         missing = status == STATUS_MISSING
+        detected = features.copy()
+        detected[missing] = np.nan
         features[missing] = predicted[missing]
+        if pose is not None and ok.sum() >= 3 and (ok.sum() >= 4 or prior is not None):
+            # a marker touching the sphere's image has its centroid biased away from the sphere
+            # (its visible part is its far part); the pose of >= 3 clean markers predicts it
+            # better, within the disc the true centre must lie in (class docstring)
+            for i in np.flatnonzero((status == STATUS_SUSPECT) & covered):
+                rho = self.marker_radius / max(depths[i], 1e-3)
+                d = predicted[i] - detected[i]
+                dist = float(np.linalg.norm(d))
+                features[i] = predicted[i] if dist <= rho else detected[i] + d * (rho / dist)
         self._depths = depths
-        self._last = np.where(missing[:, None], predicted, features)
+        self._last = features.copy()
         return Measurement(features=features, status=status, depths=depths, pnp_ok=pose is not None,
-                           pnp_points=int(use.sum()), obstacle=sphere, predicted=predicted)
+                           pnp_points=int(use.sum()), obstacle=sphere, predicted=predicted, detected=detected)
 
 
 # ---------------------------------------------------------------------------------- Kalman filter

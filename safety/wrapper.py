@@ -51,9 +51,11 @@ from safety.joint import ArmState
 #: Default of ``PrCBCSafetyWrapper(invalid_margin_px=...)``: how far (px) a missing or
 #: suspect feature is moved towards the obstacle. Measured (docs/RESULTS.md, image
 #: features; ``tools/perception_study.py``): the split-conformal 0.99 bound of the error of
-#: the invalid features' reported positions (PnP predictions of covered markers, centroids of
-#: partly covered ones) over 600 seeded states at 640x480 is 10.4 px (9.1 px at 320x240).
-DEFAULT_INVALID_MARGIN_PX = 10.4
+#: the invalid features' reported positions (PnP reprojections of covered markers and, from
+#: the second image on, of partly covered ones; centroids of border-cut ones) over 600 seeded states at 640x480 is
+#: 9.0 px (8.7 px at 320x240; 10.4 and 9.1 px while partly covered markers reported their
+#: centroids).
+DEFAULT_INVALID_MARGIN_PX = 9.0
 
 _CONTEXT_KEYS = ("focal_px", "principal_point", "image_size", "noise_std_px", "twist_scale")
 
@@ -160,6 +162,18 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
     ``feature_valid`` key (projection observations) nothing changes.
     ``info["safety"]["n_invalid_features"]`` counts them per step.
 
+    ## Markers and the field of view (image observations)
+    When ``safety_context()`` names ``marker_radius_m`` (``features_from="image"``: each
+    feature is a marker of that radius), the field-of-view barriers use the image bounds
+    shrunk on every side by ``r_m / min_i Z_i``, the largest marker's image radius
+    (:meth:`fov_bounds`). A marker cut by the image border is suspect and reports its
+    centroid, and the centroid of any visible part of a disc lies inside the disc, so it
+    errs by at most that radius, *inwards*: FoV barriers on the plain bounds let such a
+    feature's true centre leave the image while its report is still inside (IBVS on
+    ``OcclusionIBVS-Pass-v0`` ended 6 of 20 seeded episodes that way, pushed to the border by
+    the passing sphere; docs/RESULTS.md). With the inset, a report inside the bounds means a
+    true centre inside the image. Without the key the bounds are the image's.
+
     The wrapper pickles (for ``SubprocVecEnv``) whenever the wrapped env does.
     """
 
@@ -212,6 +226,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
                 "obstacle_image_drift()"
             )
         self.focal_px, self.image_bounds, self.twist_scale, noise_std = camera_constants(ctx, noise_std)
+        self.marker_radius_m = marker_radius(ctx)
         self.mode = mode
         self.penalty = penalty
         self.space = space
@@ -303,23 +318,42 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             drift_v, drift_r = env_obstacle_drifts(self.env, M)
         features = np.asarray(obs["features"], dtype=float).reshape(-1, 2)
         depths = np.asarray(obs["feature_depths"], dtype=float).reshape(-1)
+        bounds = self.fov_bounds(depths)
         if "feature_valid" in obs:
             features = self.conservative_features(features, obs["feature_valid"], centers.reshape(M, 2)[present])
         if M == 1:  # the single-obstacle form, as for OcclusionIBVS-v0
             z, r = float(Z_o[0]), float(R_n[0])
             return ImageState(
                 features=features, depths=depths, obstacle_center=centers, obstacle_depth=z,
-                obstacle_radius=r * z, focal_px=self.focal_px, image_bounds=self.image_bounds,
+                obstacle_radius=r * z, focal_px=self.focal_px, image_bounds=bounds,
                 obstacle_image_velocity=None if drift_v is None else drift_v[0],
                 obstacle_radius_rate=None if drift_r is None else float(drift_r[0]),
             )
         z = Z_o[present]
         return ImageState(
             features=features, depths=depths, obstacle_center=centers.reshape(M, 2)[present], obstacle_depth=z,
-            obstacle_radius=R_n[present] * z, focal_px=self.focal_px, image_bounds=self.image_bounds,
+            obstacle_radius=R_n[present] * z, focal_px=self.focal_px, image_bounds=bounds,
             obstacle_image_velocity=None if drift_v is None else drift_v[present],
             obstacle_radius_rate=None if drift_r is None else drift_r[present],
         )
+
+    def fov_bounds(self, depths) -> tuple[float, float, float, float]:
+        """The field-of-view barriers' bounds for features at ``depths`` (class docstring).
+
+        :attr:`image_bounds`, shrunk on every side by the largest marker image radius
+        ``r_m / Z_i`` when the env's ``safety_context()`` names a ``marker_radius_m`` (image
+        features); else :attr:`image_bounds` unchanged.
+        """
+        if self.marker_radius_m is None:
+            return self.image_bounds
+        z = np.asarray(depths, dtype=float).reshape(-1)
+        if z.size == 0 or not np.all(np.isfinite(z)) or np.any(z <= 0.0):
+            return self.image_bounds  # the ImageState's own checks name the bad depth
+        inset = self.marker_radius_m / float(z.min())
+        x0, x1, y0, y1 = self.image_bounds
+        # never invert the bounds: they keep at least a tenth of the image on each axis
+        inset = min(inset, 0.45 * (x1 - x0), 0.45 * (y1 - y0))
+        return (x0 + inset, x1 - inset, y0 + inset, y1 - inset)
 
     def conservative_features(self, features: np.ndarray, valid, centers: np.ndarray) -> np.ndarray:
         """``features (m, 2)`` with each invalid one moved ``invalid_margin_px`` towards the nearest
@@ -392,9 +426,9 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
                 res = self.filter.project(state, v_ref)
             elif self.filter.fov:  # no obstacle in front: the FoV barriers still hold
                 obs = self._last_obs
+                depths = np.asarray(obs["feature_depths"], dtype=float).reshape(-1)
                 res = self.filter.project_fov_only(np.asarray(obs["features"], dtype=float).reshape(-1, 2),
-                                                   np.asarray(obs["feature_depths"], dtype=float).reshape(-1),
-                                                   self.image_bounds, v_ref)
+                                                   depths, self.fov_bounds(depths), v_ref)
             else:
                 res = FilterResult(v_ref, True, False, 0.0, 0.0, 0.0, 0, self.mode)
         self._last_result = res
@@ -409,8 +443,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             obs = self._last_obs
             state = self.image_state(obs)
             if state is None and self.filter.fov:
-                fov = (np.asarray(obs["features"], dtype=float).reshape(-1, 2),
-                       np.asarray(obs["feature_depths"], dtype=float).reshape(-1), self.image_bounds)
+                depths = np.asarray(obs["feature_depths"], dtype=float).reshape(-1)
+                fov = (np.asarray(obs["features"], dtype=float).reshape(-1, 2), depths, self.fov_bounds(depths))
         res = self.filter.project_joint(state, arm, v_ref, fov_features=fov)
         action = np.clip(res.joint_rates / self.joint_rate_limit, -1.0, 1.0)
         # the rates the env will execute (action * limit, to rounding) and their twist
@@ -475,6 +509,24 @@ def camera_constants(ctx: dict, noise_std: float | None) -> tuple[float, tuple, 
     if noise_std is None:
         noise_std = float(ctx["noise_std_px"]) / f
     return f, bounds, twist_scale, noise_std
+
+
+def marker_radius(ctx: dict) -> float | None:
+    """``safety_context()["marker_radius_m"]`` (m, > 0), or None when the key is absent.
+
+    Raises:
+        ConfigError: if present but not a finite positive number.
+    """
+    if ctx.get("marker_radius_m") is None:
+        return None
+    try:
+        r = float(ctx["marker_radius_m"])
+    except (TypeError, ValueError):
+        r = float("nan")
+    if not (np.isfinite(r) and r > 0.0):
+        raise ConfigError(f"safety_context()['marker_radius_m'] must be a finite number > 0, got "
+                          f"{ctx['marker_radius_m']!r}")
+    return r
 
 
 def env_obstacle_drifts(env: gym.Env, M: int) -> tuple[np.ndarray, np.ndarray]:

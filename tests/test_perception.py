@@ -101,7 +101,7 @@ def test_a_covered_marker_is_missing_and_predicted_by_pnp_from_the_others():
     np.testing.assert_allclose(obs["feature_depths"], P[:, 2], atol=2e-3)
 
 
-def test_a_partly_covered_marker_is_suspect_and_its_centre_is_biased():
+def test_a_partly_covered_marker_is_suspect_its_centroid_biased_and_its_report_the_pnp_one():
     env = _static_env()
     u = env.unwrapped
     env.reset(seed=0)
@@ -117,9 +117,23 @@ def test_a_partly_covered_marker_is_suspect_and_its_centre_is_biased():
     del P
     assert info["feature_valid"].tolist() == [False, True, True, True]
     # the visible part of the marker is the one away from the sphere: its centroid moves away
-    e = (obs["features"][:2] - true[0]) * 800.0
+    e = (info["feature_detected"][:2] - true[0]) * 800.0
     away = true[0] - obs["obstacle_center"]
     assert np.linalg.norm(e) > 0.5 and e @ away > 0.8 * np.linalg.norm(e) * np.linalg.norm(away)
+    # the first image after reset has no earlier pose (three points alone are ambiguous): the
+    # centroid is reported
+    np.testing.assert_array_equal(obs["features"][:2], info["feature_detected"][:2].astype(np.float32))
+    assert not np.isnan(info["feature_detected"]).any()
+    # the same sphere arriving after a clean first image: the clean markers' reprojection
+    world = u.obstacles[0].position.copy()
+    env.reset(seed=0, options={"obstacle_start": (0.95, 0.8, 0.2), "obstacle_end": (0.95, 0.81, 0.2)})
+    u.obstacles[0].position = world
+    obs, _, _, _, info = env.step(np.zeros(6, np.float32))
+    true, _ = _truth(env, info)
+    assert info["feature_status"].tolist() == [STATUS_SUSPECT] + [STATUS_OK] * 3
+    e = (info["feature_detected"][:2] - true[0]) * 800.0
+    reported = np.linalg.norm(obs["features"][:2] - true[0]) * 800.0
+    assert np.linalg.norm(e) > 2.0 and reported < 0.25 * np.linalg.norm(e)
 
 
 def test_image_mode_refuses_targets_it_cannot_detect():
@@ -328,3 +342,106 @@ def test_an_unseen_sphere_is_an_absent_slot_and_a_lost_one_coasts_then_drops():
         depths.append(float(obs["obstacle_depth"][0]))
     assert all(abs(d - seen["obstacle_depth"][0]) < 0.01 for d in depths[:9])   # coasting, static estimate
     assert depths[-1] == 0.0
+
+
+# ------------------------------------------------------------------ suspect markers near the sphere
+#: a 0.16 m square target in its own frame (z = 0) and in the camera frame: turned 0.3 rad
+#: about the camera's y axis, 0.5 m ahead
+_OBJ = np.array([[-0.08, -0.08, 0.0], [0.08, -0.08, 0.0], [0.08, 0.08, 0.0], [-0.08, 0.08, 0.0]])
+_ROT = np.array([[math.cos(0.3), 0.0, math.sin(0.3)], [0.0, 1.0, 0.0], [-math.sin(0.3), 0.0, math.cos(0.3)]])
+_PTS = _OBJ @ _ROT.T + np.array([0.0, 0.0, 0.5])
+_F, _PP = 400.0, np.array([160.0, 120.0])
+
+
+def _synthetic_image(sphere=None, pts=_PTS):
+    """320x240 grey image with the four markers of ``_PTS`` (radius ``f r_m / Z`` px, drawn at
+    the sample convention's pixel positions) and optionally a red disc ``(centre_px, radius_px)``
+    drawn over them (the sphere in front)."""
+    from occlusion_ibvs_env.perception import MARKER_RADIUS, SAMPLE_OFFSET
+
+    img = np.full((240, 320, 3), 128, dtype=np.uint8)
+    rows, cols = np.mgrid[0:240, 0:320]
+    u, v = cols + SAMPLE_OFFSET[0], rows + SAMPLE_OFFSET[1]
+    for P in pts:
+        c = _F * P[:2] / P[2] + _PP
+        img[(u - c[0]) ** 2 + (v - c[1]) ** 2 <= (_F * MARKER_RADIUS / P[2]) ** 2] = 0
+    if sphere is not None:
+        (cx, cy), r = sphere
+        img[(u - cx) ** 2 + (v - cy) ** 2 <= r**2] = (220, 20, 20)
+    return img
+
+
+def _perception_after_a_clean_image():
+    from occlusion_ibvs_env.perception import ImagePerception
+
+    per = ImagePerception(_OBJ, _PTS[:, :2] / _PTS[:, 2:], _F, _PP, 0.025)
+    first = per.measure(_synthetic_image())
+    assert first.valid.all() and first.pnp_ok
+    return per
+
+
+def _cover_marker0(fraction_of_radius=0.6):
+    """A red disc of radius 30 px whose edge lies ``fraction_of_radius`` marker radii past
+    marker 0's centre (so most of marker 0 is covered), approaching from the left."""
+    from occlusion_ibvs_env.perception import MARKER_RADIUS
+
+    c0 = _F * _PTS[0, :2] / _PTS[0, 2] + _PP
+    rho = _F * MARKER_RADIUS / _PTS[0, 2]
+    R = 30.0
+    return (c0[0] - R + fraction_of_radius * rho, c0[1]), R
+
+
+def test_a_suspect_marker_touching_the_sphere_reads_its_pnp_reprojection():
+    """Its centroid is biased away from the sphere by several px; with three clean markers the
+    reported feature is their pose's reprojection (1.1 px off here: three points amplify the
+    clean centroids' 0.1-0.2 px pixelation), the centroid stays in ``detected``, and the status
+    stays suspect (the shield's rule still applies)."""
+    per = _perception_after_a_clean_image()
+    m = per.measure(_synthetic_image(_cover_marker0()))
+    true0 = _PTS[0, :2] / _PTS[0, 2]
+    assert m.status.tolist() == [STATUS_SUSPECT, STATUS_OK, STATUS_OK, STATUS_OK]
+    centroid_err = (m.detected[0] - true0) * _F
+    assert centroid_err[0] > 4.0 and abs(centroid_err[1]) < 0.5   # pushed right, away from the sphere
+    reported = np.linalg.norm((m.features[0] - true0) * _F)
+    assert reported < 1.5 and reported < 0.3 * np.linalg.norm(centroid_err)
+    np.testing.assert_allclose(m.features[0], m.predicted[0], atol=1e-15)
+    np.testing.assert_array_equal(m.features[1:], m.detected[1:])   # clean ones: their centroids
+
+
+def test_a_reprojection_farther_than_the_marker_radius_is_believed_only_that_far(monkeypatch):
+    """The true centre lies within ``rho = r_m / Z`` of the centroid of any visible part of the
+    marker; a (wrong) reprojection farther away moves the report exactly ``rho`` towards it."""
+    import occlusion_ibvs_env.perception as perception
+    from occlusion_ibvs_env.perception import MARKER_RADIUS
+
+    per = _perception_after_a_clean_image()
+    real = perception.target_points_camera
+    shift = np.array([0.0, 0.05, 0.0])   # 0.05 * Z normalized: 20 px down at Z = 0.5, far beyond rho
+
+    monkeypatch.setattr(perception, "target_points_camera", lambda pts, pose: real(pts, pose) + shift * real(
+        pts, pose)[:, 2:3])
+    m = per.measure(_synthetic_image(_cover_marker0()))
+    assert m.status[0] == STATUS_SUSPECT
+    d = m.predicted[0] - m.detected[0]
+    rho = MARKER_RADIUS / m.depths[0]
+    assert np.linalg.norm(d) > 2 * rho
+    np.testing.assert_allclose(m.features[0], m.detected[0] + rho * d / np.linalg.norm(d), rtol=0, atol=1e-12)
+
+
+def test_a_suspect_marker_at_the_image_border_keeps_its_centroid():
+    """Cut by the border, not touching the sphere: the three-point reprojection is not used
+    (the detector study found it worse than the centroid there)."""
+    from occlusion_ibvs_env.perception import ImagePerception
+
+    c, s = math.cos(0.35), math.sin(0.35)
+    turned = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ _ROT
+    centred = _OBJ @ turned.T + [0.0, 0.0, 0.5]
+    per = ImagePerception(_OBJ, centred[:, :2] / 0.5, _F, _PP, 0.025)
+    for dx in np.linspace(0.0, -0.106, 23):   # the target slides left, 4 px per image
+        pts = centred + [dx, 0.0, 0.0]
+        img = _synthetic_image(pts=pts)
+        m = per.measure(img)
+    assert (img[:, 0] == 0).any()   # marker 3, the leftmost, is cut by the left border
+    assert m.status.tolist() == [STATUS_OK, STATUS_OK, STATUS_OK, STATUS_SUSPECT] and m.pnp_ok
+    np.testing.assert_array_equal(m.features[3], m.detected[3])
+    assert np.linalg.norm(m.predicted[3] - m.detected[3]) > 1e-4   # a reprojection that was not used

@@ -136,3 +136,23 @@ def test_train_py_runs_in_image_mode(tmp_path):
                         str(tmp_path / "out"), "--no-progress"], cwd=root, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "out" / "model.zip").is_file()
+
+
+def test_image_env_names_its_marker_radius_and_the_shield_insets_the_fov_bounds():
+    """Image features are markers: the context carries their radius, and the wrapper's FoV
+    bounds keep every marker wholly in view (``r_m / min Z`` inside the image); projection
+    features are points, and their bounds are the image's."""
+    from occlusion_ibvs_env.perception import MARKER_RADIUS
+
+    img = PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0", features_from="image", image_scale=0.5),
+                             mode="prcbc_robust")
+    proj = PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0"), mode="prcbc_robust")
+    assert img.unwrapped.safety_context()["marker_radius_m"] == MARKER_RADIUS
+    assert "marker_radius_m" not in proj.unwrapped.safety_context()
+    obs, _ = img.reset(seed=0)
+    inset = MARKER_RADIUS / float(np.min(obs["feature_depths"]))
+    b = img.image_bounds
+    assert img.fov_bounds(obs["feature_depths"]) == pytest.approx(
+        (b[0] + inset, b[1] - inset, b[2] + inset, b[3] - inset), abs=1e-12)
+    obs, _ = proj.reset(seed=0)
+    assert proj.image_state(obs).image_bounds == proj.image_bounds

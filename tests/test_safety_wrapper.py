@@ -249,6 +249,50 @@ def test_fov_barriers_hold_without_a_visible_obstacle(mode):
     assert np.max(obs["features"][0::2]) > x_max
 
 
+class MarkerEnv(FakeIBVSEnv):
+    """FakeIBVSEnv whose features are markers of radius 8 mm (an image-feature env)."""
+
+    marker_radius_m = 0.008
+
+    def safety_context(self):
+        return {**super().safety_context(), "marker_radius_m": self.marker_radius_m}
+
+
+@pytest.mark.parametrize("visible", [True, False])
+def test_fov_bounds_are_inset_by_the_largest_marker_image_radius(visible):
+    """With ``marker_radius_m`` in the context the FoV barriers keep every reported feature
+    ``r_m / min Z`` inside the image (so the whole marker stays in view): the bounds the
+    ImageState carries, and the features' excursion in the loop, on both shield paths."""
+    right = np.array([-1.0, 0.0, 0.0, 0.0, 0.0, 0.0], np.float32)  # features move to +x
+    env = PrCBCSafetyWrapper(MarkerEnv(max_steps=200, obstacle_visible=visible, obstacle_start=(-0.1, 0.3)),
+                             mode="cbc", gamma=2.0, fov=True)
+    obs, _ = env.reset(seed=0)
+    inset = 0.008 / 1.0   # every depth is 1 m
+    assert env.fov_bounds(obs["feature_depths"]) == pytest.approx((-0.4 + inset, 0.4 - inset, -0.3 + inset,
+                                                                   0.3 - inset), abs=1e-15)
+    assert env.fov_bounds(np.array([1.0, 0.5, 2.0, 1.0])) == pytest.approx(
+        (-0.4 + 0.016, 0.4 - 0.016, -0.3 + 0.016, 0.3 - 0.016), abs=1e-15)   # the nearest marker sets it
+    if visible:
+        assert env.image_state(obs).image_bounds == pytest.approx(env.fov_bounds(obs["feature_depths"]), abs=1e-15)
+    worst = -np.inf
+    for _ in range(200):
+        obs, _, _, _, info = env.step(right)
+        worst = max(worst, float(np.max(obs["features"][0::2])))
+    assert 0.4 - inset - 2e-3 < worst <= 0.4 - inset + 1e-4
+    plain = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=200, obstacle_visible=visible, obstacle_start=(-0.1, 0.3)),
+                               mode="cbc", gamma=2.0, fov=True)
+    assert plain.marker_radius_m is None
+    assert plain.fov_bounds(np.ones(4)) == plain.image_bounds
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.01, float("nan"), "8 mm"])
+def test_a_bad_marker_radius_is_a_config_error(bad):
+    env = MarkerEnv()
+    env.marker_radius_m = bad
+    with pytest.raises(ValueError, match="marker_radius_m"):
+        PrCBCSafetyWrapper(env, mode="cbc")
+
+
 def test_nan_obstacle_is_not_read_as_no_obstacle():
     class NaNObstacle(FakeIBVSEnv):
         def _obs(self):

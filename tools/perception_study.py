@@ -104,6 +104,7 @@ def collect(states: int, seed: int, scale: float = 1.0) -> list[dict]:
         C = u._obstacle_cams[0]
         true = info["true_features"].reshape(-1, 2)
         meas = obs["features"].reshape(-1, 2).astype(float)
+        centroid = np.asarray(info["feature_detected"], dtype=float).reshape(-1, 2)
         n_cam = u.camera_pose[:3, :3].T @ board_normal_world
         rec = {"kind": kind, "features": []}
         R_true = info["true_obstacle_radii"][0]
@@ -112,6 +113,10 @@ def collect(states: int, seed: int, scale: float = 1.0) -> list[dict]:
             ray = P[i] / np.linalg.norm(P[i])
             rec["features"].append({
                 "err_px": ((meas[i] - true[i]) * f).tolist(),
+                # the marker's own centroid (what a suspect marker reported before it read its
+                # PnP reprojection); None where missing
+                "centroid_err_px": ((centroid[i] - true[i]) * f).tolist() if np.isfinite(centroid[i]).all()
+                else None,
                 "status": int(info["feature_status"][i]),
                 "occluded": bool(info["occluded"][i]),
                 "depth": float(P[i, 2]),
@@ -156,6 +161,8 @@ def summarize(records: list[dict], focal_px: float = 800.0) -> dict:
            "valid_error_px": _stats(norm[ok]), "valid_bias_px": err[ok].mean(axis=0).tolist(),
            "valid_axis_std_px": err[ok].std(axis=0).tolist(),
            "suspect_error_px": _stats(norm[st == STATUS_SUSPECT]),
+           "suspect_centroid_error_px": _stats([np.linalg.norm(ft["centroid_err_px"]) for _, ft in feats
+                                                if ft["status"] == STATUS_SUSPECT and ft.get("centroid_err_px")]),
            "missing_prediction_error_px": _stats(norm[st == STATUS_MISSING]),
            "invalid_error_px": _stats(norm[~ok]),
            "valid_depth_error_mm": _stats(1e3 * np.abs([ft["depth_err"] for _, ft in feats])[ok]),
@@ -372,7 +379,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     tag = "" if args.image_scale == 1.0 else f"_scale{args.image_scale:g}"
     (out / f"errors{tag}.json").write_text(json.dumps(records))
-    summary = {"command": "python tools/perception_study.py errors " + " ".join(argv or sys.argv[1:]),
+    summary = {"command": "python tools/perception_study.py " + " ".join(argv or sys.argv[1:]),
                "states": args.states, "seed": args.seed, "image_scale": args.image_scale, **summarize(records)}
     (out / f"summary{tag}.json").write_text(json.dumps(summary, indent=2))
     if not tag:
