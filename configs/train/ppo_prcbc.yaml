@@ -1,12 +1,16 @@
-# PPO behind the PrCBC shield (sigma = 0.9), residual on the IBVS law. Every key is an
-# agents.training.TrainConfig field; command-line flags override them.
+# PPO behind the PrCBC shield (prcbc_robust, sigma = 0.9), residual on the IBVS law. Every key
+# is an agents.training.TrainConfig field; command-line flags override them. prcbc_robust, not
+# the paper's prcbc (the default before 2026-12-22): behind prcbc the policies reached the goal
+# but held it in 0.80-0.94 of the comparison episodes (the plain mode intervenes at the goal);
+# behind prcbc_robust three seeds held 0.94-1.00 (docs/RESULTS.md, "three seeds behind
+# prcbc_robust").
 total_timesteps: 300000
 n_envs: 8             # sub-envs of the native vector env, stepped together in this process
 seed: 0
 device: cpu
 env_config: configs/env/default.yaml
 env_overrides: {}
-shield: prcbc
+shield: prcbc_robust
 shield_params:
   confidence: 0.9
   penalty: 0.1          # reward penalty on the shield's correction norm
