@@ -66,7 +66,8 @@ class TrainConfig:
     sub-envs stepped together in this process by the native vector env, behind the batched
     shield). The class defaults keep the earlier stack (``"subproc"``, 2 workers, PPO's
     ``n_steps`` 1024); ``configs/train/ppo_prcbc.yaml``, which ``train.py`` reads by default,
-    sets ``"native"`` with 8 sub-envs and ``n_steps`` 256 (the same 2048-step rollout).
+    sets ``"native"`` with 8 sub-envs and ``n_steps`` 256 (the same 2048-step rollout), and
+    the shield ``"prcbc_robust"`` (the class default stays the paper's ``"prcbc"``).
     """
 
     total_timesteps: int = 300_000
