@@ -1,0 +1,16 @@
+# Multi-v0 behind the joint-space prcbc_robust shield without its singularity barrier
+# (joint_options.sigma_floor: null), to measure what that barrier costs on Multi
+# (docs/RESULTS.md, "What is left on Fast and Multi in joint space"). Every key is an
+# agents.evaluation.EvalConfig field; command-line flags override them, e.g.
+#   python evaluate.py --config configs/eval/multi_joint_no_singularity.yaml --controller ibvs --out runs/multi_nosing/ibvs
+name: ""
+episodes: 200
+seed: 0
+controller: mpc
+shield: prcbc_robust
+shield_params:
+  joint_options:
+    sigma_floor: null
+env_id: OcclusionIBVS-Multi-v0
+space: joint
+workers: 1
