@@ -239,15 +239,35 @@ def camera_matrix(focal_px: float, principal) -> np.ndarray:
     return np.array([[focal_px, 0.0, px], [0.0, focal_px, py], [0.0, 0.0, 1.0]])
 
 
+def marker_image_areas(points_camera: np.ndarray, focal_px: float, marker_radius: float = MARKER_RADIUS) -> np.ndarray:
+    """Image areas (px^2) of marker spheres of ``marker_radius`` centred at ``points_camera``
+    ``(n, 3)``: ``pi (f r_m / Z)^2 / cos(alpha)``, ``cos(alpha) = Z / |P|`` (a small sphere's
+    image is an ellipse of area ``pi f^2 (r_m / |P|)^2 / cos^3(alpha)``, to first order in
+    ``r_m / |P|``)."""
+    P = np.asarray(points_camera, dtype=float)
+    Z = np.maximum(P[:, 2], 1e-6)
+    cos_a = Z / np.linalg.norm(P, axis=1)
+    return math.pi * (focal_px * marker_radius / Z) ** 2 / cos_a
+
+
 def solve_target_pose(object_points: np.ndarray, image_px: np.ndarray, K: np.ndarray,
-                      guess: tuple[np.ndarray, np.ndarray] | None = None, allow_ambiguous: bool = False):
+                      guess: tuple[np.ndarray, np.ndarray] | None = None, allow_ambiguous: bool = False,
+                      areas: np.ndarray | None = None, marker_radius: float = MARKER_RADIUS):
     """Pose ``(rvec, tvec)`` of the target from ``k >= 3`` correspondences, or ``None``.
 
     ``k >= 4``: IPPE (planar targets, no guess needed), refined by Levenberg-Marquardt
     (``cv2.solvePnPRefineLM``), or the iterative solver from ``guess``; ``k = 3`` uses the
     iterative solver from ``guess`` (the previous pose): three points alone have up to
-    four poses. Without a guess, ``allow_ambiguous`` takes SQPnP's (the global minimiser
-    of its objective, one of the four) instead of ``None``.
+    four poses, all with zero reprojection error. Without a guess and with the markers'
+    measured image ``areas`` (px^2; ``NaN`` for a marker whose area says nothing, e.g. a
+    partly covered one), the choice among P3P's poses (:func:`p3p_candidates`) is the one
+    whose predicted areas (:func:`marker_image_areas`) fit the finite ones best in
+    ``sum(log(area / predicted)^2)``. In the synthetic cases of ``tests/test_perception.py``
+    (a 0.16 m square at 0.5 m, turned 0 to 0.5 rad, 320x240) the wrong poses put some
+    marker 2.4-22 cm off in depth, and the best wrong pose's cost was 8-70x the true one's
+    (a clean marker's area is within 1% of its prediction there). Without a guess or
+    finite areas, ``allow_ambiguous``
+    takes SQPnP's pose (one of the four, arbitrary) instead of ``None``.
     """
     obj = np.ascontiguousarray(object_points, dtype=np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(image_px, dtype=np.float64).reshape(-1, 1, 2)
@@ -264,6 +284,11 @@ def solve_target_pose(object_points: np.ndarray, image_px: np.ndarray, K: np.nda
     elif k == 3 and guess is not None:
         ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, guess[0].copy(), guess[1].copy(),
                                       useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    elif k == 3 and areas is not None:
+        pose = _p3p_by_area(obj.reshape(3, 3), img, K, np.asarray(areas, dtype=float), marker_radius)
+        if pose is None:
+            return None
+        ok, rvec, tvec = True, pose[0], pose[1]
     elif k == 3 and allow_ambiguous:
         ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
     else:
@@ -271,6 +296,33 @@ def solve_target_pose(object_points: np.ndarray, image_px: np.ndarray, K: np.nda
     if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
         return None
     return rvec.reshape(3), tvec.reshape(3)
+
+
+def p3p_candidates(object_points: np.ndarray, image_px: np.ndarray, K: np.ndarray) -> list:
+    """Every pose ``(rvec, tvec)`` of P3P (``cv2.solveP3P``) with all three points in front."""
+    obj = np.ascontiguousarray(object_points, dtype=np.float64).reshape(3, 1, 3)
+    img = np.ascontiguousarray(image_px, dtype=np.float64).reshape(3, 1, 2)
+    try:
+        n, rvecs, tvecs = cv2.solveP3P(obj, img, K, np.zeros(4), flags=cv2.SOLVEPNP_P3P)
+    except cv2.error:
+        return []
+    out = []
+    for r, t in zip(rvecs[:n], tvecs[:n], strict=True):
+        r, t = np.asarray(r, dtype=float).reshape(3), np.asarray(t, dtype=float).reshape(3)
+        if np.all(np.isfinite(r)) and np.all(np.isfinite(t)) and np.all(
+                target_points_camera(obj.reshape(3, 3), (r, t))[:, 2] > 1e-3):
+            out.append((r, t))
+    return out
+
+
+def _p3p_by_area(obj, img, K, areas, marker_radius):
+    best, best_cost = None, math.inf
+    for pose in p3p_candidates(obj, img, K):
+        r = np.log(areas / marker_image_areas(target_points_camera(obj, pose), K[0, 0], marker_radius))
+        cost = float(np.sum(r[np.isfinite(r)] ** 2))
+        if cost < best_cost:
+            best, best_cost = pose, cost
+    return best
 
 
 def target_points_camera(object_points: np.ndarray, pose) -> np.ndarray:
@@ -330,8 +382,8 @@ class ImagePerception:
     sphere's image or the image border, or smaller than its depth predicts) its centroid,
     except that a suspect touching the sphere's image is moved towards its PnP reprojection
     when the pose was solved from at least three ok markers, starting from the previous
-    image's pose (three points alone have up to four poses; on the first image after
-    :meth:`reset` the centroid is kept): onto the reprojection if that
+    image's pose (on the first image after :meth:`reset` the centroid is kept unless four
+    markers are ok): onto the reprojection if that
     lies within the marker's image radius ``rho = r_m / Z_i`` (normalized) of the centroid,
     else ``rho`` along the way. The reason: a partly covered marker's visible part is its
     far side, so its centroid is biased *away from the sphere*, which overstates its
@@ -345,6 +397,12 @@ class ImagePerception:
     centroid (1.3 against 1.0 px median, 10.6 against 3.9 px p95), so they keep it. The
     centroids stay in :attr:`Measurement.detected`. A suspect feature keeps its status
     either way, so the shield's invalid-feature rule still applies to it.
+
+    **Pose from three markers.** With a previous pose, the iterative PnP starts from it. On
+    the first image (or after the pose was lost) three points alone have up to four exact
+    poses; their markers' areas choose one (:func:`solve_target_pose`). An arbitrary one of
+    the four put the depths up to 22 cm off, which then made the next image's area test
+    call clean markers suspect and its gated assignment lose a marker.
 
     Args:
         object_points: ``(n, 3)`` target points (m) in the target's own frame (here the
@@ -433,8 +491,13 @@ class ImagePerception:
         use = ok if ok.sum() >= 3 else status != STATUS_MISSING
         pose = None
         if use.sum() >= 3:
+            # three markers without a previous pose: their areas choose among P3P's poses (a
+            # suspect marker's area is cut, so it gives none)
+            areas = np.array([blobs.areas[assigned[i]] if ok[i] else np.nan for i in np.flatnonzero(use)])
+            areas = areas if np.isfinite(areas).any() else None
             pose = solve_target_pose(self.object_points[use], features[use] * self.f + self.principal, self.K,
-                                     self._pose, allow_ambiguous=True)
+                                     self._pose, allow_ambiguous=True, areas=areas,
+                                     marker_radius=self.marker_radius)
         if pose is not None:
             P = target_points_camera(self.object_points, pose)
             if np.any(P[:, 2] <= 1e-3):

@@ -181,7 +181,7 @@ def test_solve_target_pose_recovers_a_known_pose_from_four_and_from_three_points
         guess = (rvec + 0.02, tvec + 0.005)
         pose3 = solve_target_pose(obj[:3], px[:3], K, guess)
         np.testing.assert_allclose(target_points_camera(obj, pose3)[:, 2], P[:, 2], atol=1e-4)  # LM stops at ~1e-5
-    assert solve_target_pose(obj[:3], px[:3], K) is None   # three points without a guess are ambiguous
+    assert solve_target_pose(obj[:3], px[:3], K) is None   # three points without a guess or areas are ambiguous
 
 
 def test_label_by_layout_undoes_rotation_scale_shuffle_and_rejects_the_mirror():
@@ -445,3 +445,86 @@ def test_a_suspect_marker_at_the_image_border_keeps_its_centroid():
     assert m.status.tolist() == [STATUS_OK, STATUS_OK, STATUS_OK, STATUS_SUSPECT] and m.pnp_ok
     np.testing.assert_array_equal(m.features[3], m.detected[3])
     assert np.linalg.norm(m.predicted[3] - m.detected[3]) > 1e-4   # a reprojection that was not used
+
+
+# ------------------------------------------------------------------ three markers, no previous pose
+def test_marker_image_area_matches_a_sphere_image_counted_by_line_of_sight():
+    """Independent reference: the pixels whose rays pass within the sphere (angle to the centre
+    below ``asin(r / |P|)``), counted on a 0.1 px grid, against ``pi (f r / Z)^2 / cos(alpha)``,
+    on and off the axis (1/cos(alpha) = 1.09 at the largest offset)."""
+    from occlusion_ibvs_env.perception import marker_image_areas
+
+    f, r = 400.0, 0.008
+    for P in ([0.0, 0.0, 0.5], [0.12, 0.0, 0.4], [-0.1, 0.15, 0.45]):
+        P = np.array(P)
+        c = f * P[:2] / P[2]
+        half = 3.0 * f * r / P[2]
+        u, v = np.meshgrid(np.arange(c[0] - half, c[0] + half, 0.1), np.arange(c[1] - half, c[1] + half, 0.1))
+        rays = np.stack([u / f, v / f, np.ones_like(u)], axis=-1)
+        cosang = rays @ P / (np.linalg.norm(rays, axis=-1) * np.linalg.norm(P))
+        counted = np.count_nonzero(cosang > math.cos(math.asin(r / np.linalg.norm(P)))) * 0.01
+        assert marker_image_areas(P[None], f, r)[0] == pytest.approx(counted, rel=0.004)
+
+
+def test_p3p_candidates_include_the_true_pose_and_areas_choose_it():
+    """Three points without a guess: up to four exact poses; the markers' areas pick the true
+    one (here from the exact predicted areas, so the choice must reproduce the pose)."""
+    from occlusion_ibvs_env.perception import marker_image_areas, p3p_candidates
+
+    rng = np.random.default_rng(3)
+    obj = EnvConfig().target_local_points
+    K = camera_matrix(800.0, (320.0, 240.0))
+    for _ in range(6):
+        rvec = rng.normal(0, 0.3, 3)
+        tvec = np.array([0.02, -0.01, 0.3]) + rng.normal(0, 0.03, 3)
+        P = target_points_camera(obj, (rvec, tvec))
+        px = P[:, :2] / P[:, 2:3] * 800 + (320, 240)
+        cands = p3p_candidates(obj[:3], px[:3], K)
+        depth_err = [np.abs(target_points_camera(obj, c)[:, 2] - P[:, 2]).max() for c in cands]
+        assert min(depth_err) < 1e-6
+        pose = solve_target_pose(obj[:3], px[:3], K, areas=marker_image_areas(P[:3], 800.0))
+        np.testing.assert_allclose(target_points_camera(obj, pose)[:, 2], P[:, 2], atol=1e-6)
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.15, 0.3, 0.5])
+@pytest.mark.parametrize("cover", [0.6, 0.9])
+def test_first_image_with_three_clean_markers_has_the_true_depths_and_tracking_survives(angle, cover):
+    """A sphere covers most of marker 0 (suspect at 0.6, missing at 0.9) on the first image
+    after reset: the pose of the other three is the true one (P3P chosen by their areas, not an
+    arbitrary one of its four poses, which put the depths 6-22 cm off), and on the next, clean
+    image every marker is ok, at its true depth."""
+    from occlusion_ibvs_env.perception import MARKER_RADIUS, ImagePerception
+
+    rot = np.array([[math.cos(angle), 0.0, math.sin(angle)], [0.0, 1.0, 0.0],
+                    [-math.sin(angle), 0.0, math.cos(angle)]])
+    pts = _OBJ @ rot.T + [0.0, 0.0, 0.5]
+    per = ImagePerception(_OBJ, pts[:, :2] / pts[:, 2:], _F, _PP, 0.025)
+    c0 = _F * pts[0, :2] / pts[0, 2] + _PP
+    R = 30.0
+    first = per.measure(_synthetic_image(((c0[0] - R + cover * _F * MARKER_RADIUS / pts[0, 2], c0[1]), R), pts=pts))
+    assert first.status[0] != STATUS_OK and (first.status[1:] == STATUS_OK).all()
+    assert first.pnp_points == 3 and first.pnp_ok
+    np.testing.assert_allclose(first.depths, pts[:, 2], atol=0.005)
+    clean = per.measure(_synthetic_image(pts=pts))
+    assert (clean.status == STATUS_OK).all()
+    np.testing.assert_allclose(clean.depths, pts[:, 2], atol=0.002)
+
+
+def test_first_image_with_two_clean_markers_uses_their_areas_only():
+    """Marker 0 covered, marker 1 half covered (suspect, used for the pose: only two are
+    clean): the suspect's cut area is left out of the choice, a pose is found, and the clean
+    markers' depths are within 2 cm (two areas and a biased centroid do not always pick the
+    true one of P3P's poses; the suspect and missing markers get the shield's invalid rule)."""
+    from occlusion_ibvs_env.perception import ImagePerception
+
+    for angle in (0.0, 0.15, 0.3, 0.5):
+        rot = np.array([[math.cos(angle), 0.0, math.sin(angle)], [0.0, 1.0, 0.0],
+                        [-math.sin(angle), 0.0, math.cos(angle)]])
+        pts = _OBJ @ rot.T + [0.0, 0.0, 0.5]
+        c = _F * pts[:, :2] / pts[:, 2:] + _PP
+        centre = np.array([c[0, 0] + 40.0, c[0, 1] - 100.0])   # above the image, edge through marker 1
+        per = ImagePerception(_OBJ, pts[:, :2] / pts[:, 2:], _F, _PP, 0.025)
+        m = per.measure(_synthetic_image((centre, np.linalg.norm(c[1] - centre)), pts=pts))
+        assert m.status.tolist() == [STATUS_MISSING, STATUS_SUSPECT, STATUS_OK, STATUS_OK]
+        assert m.pnp_ok and m.pnp_points == 3
+        np.testing.assert_allclose(m.depths[2:], pts[2:, 2], atol=0.02)
