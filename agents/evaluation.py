@@ -539,7 +539,9 @@ def _trace_row(env, obs, info) -> dict:
     Keys: ``true_features`` (2n,), ``features`` (2n,), ``desired_features`` (2n,),
     ``obstacle_center`` (M, 2) true centres, ``obstacle_radius`` (M,) ``R / Z_o``,
     ``obstacle_depth`` (M,), ``min_distance_px``, ``feature_error_px``, ``occluded`` (n,)
-    (by any sphere) and ``occluded_pairs`` (n, M).
+    (by any sphere), ``occluded_pairs`` (n, M), ``collision`` (the sphere touches the arm:
+    ``info["collision"]``, False where the env has no arm ground truth) and
+    ``min_clearance_m`` (``inf`` there).
     """
     depth = np.asarray(obs["obstacle_depth"], float).reshape(-1)
     occluded = np.asarray(info["occluded"], bool).copy()
@@ -556,6 +558,8 @@ def _trace_row(env, obs, info) -> dict:
         "feature_error_px": float(info["feature_error_px"]),
         "occluded": occluded,
         "occluded_pairs": pairs,
+        "collision": bool(info.get("collision", False)),
+        "min_clearance_m": float(info.get("min_clearance_m", math.inf)),
     }
 
 

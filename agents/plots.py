@@ -4,8 +4,9 @@
   at the closest approach of an obstacle and at the end, with the circle of every obstacle
   in front of the camera and a legend for the start (red squares) and desired (blue
   squares) features; the minimum feature-obstacle
-  distance ``Dis`` against time in seconds (``t = step * dt``) with the zero safety line;
-  the feature error against time.
+  distance ``Dis`` against time in seconds (``t = step * dt``) with the zero safety line and
+  the 3-D occluded and arm-collision steps marked (:func:`plot_min_distance`); the feature
+  error against time.
 * :func:`plot_trials` -- the multi-trial summary of ``Dis`` (mean and spread per trial),
   coloured by obstacle start position when the trials cycle through ``period`` of them.
 """
@@ -114,17 +115,8 @@ def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 
 
     t = np.arange(T) * dt
     time_label = f"time (s); 1 step = {dt * 1000:g} ms"
-    dis = np.where(np.isfinite(trace["min_distance_px"]), trace["min_distance_px"], np.nan)
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.plot(t, dis, color="tab:blue", label="Dis (true state)")
-    ax.axhline(0.0, color="red", ls="--", label="occlusion-free safety line")
-    occ = trace["occluded"].any(axis=1)
-    if occ.any():
-        ax.plot(t[occ], dis[occ], ".", color="k", ms=4, label="3-D occluded")
-    ax.set_xlabel(time_label)
-    ax.set_ylabel("min feature-obstacle distance (px)")
-    ax.set_title(title)
-    ax.legend(fontsize=8)
+    plot_min_distance(ax, trace, dt, title)
     fig.tight_layout()
     paths.append(out / "min_distance.png")
     fig.savefig(paths[-1], dpi=90)
@@ -146,6 +138,27 @@ def plot_episode(trace: dict, out_dir: str | Path, ctx: dict, early_step: int = 
     fig.savefig(paths[-1], dpi=90)
     plt.close(fig)
     return paths
+
+
+def plot_min_distance(ax, trace: dict, dt: float, title: str = "") -> None:
+    """``Dis`` at the true state over time, the safety line, and the steps the 3-D ground truth
+    flags: black dots where a feature is occluded, red crosses where the sphere touches the
+    arm (``trace["collision"]``, the env's capsule ground truth; traces without it have none)."""
+    T = len(trace["min_distance_px"])
+    t = np.arange(T) * dt
+    dis = np.where(np.isfinite(trace["min_distance_px"]), trace["min_distance_px"], np.nan)
+    ax.plot(t, dis, color="tab:blue", label="Dis (true state)")
+    ax.axhline(0.0, color="red", ls="--", label="occlusion-free safety line")
+    occ = np.asarray(trace["occluded"], bool).any(axis=1)
+    if occ.any():
+        ax.plot(t[occ], dis[occ], ".", color="k", ms=4, label="3-D occluded")
+    col = np.asarray(trace.get("collision", np.zeros(T, bool)), bool).reshape(T)
+    if col.any():
+        ax.plot(t[col], dis[col], "x", color="tab:red", ms=6, label="arm collision (3-D)")
+    ax.set_xlabel(f"time (s); 1 step = {dt * 1000:g} ms")
+    ax.set_ylabel("min feature-obstacle distance (px)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
 
 
 def plot_trials(labels: list[str], dis_means: list[float], dis_stds: list[float], dis_mins: list[float],

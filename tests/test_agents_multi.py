@@ -341,3 +341,33 @@ def test_mpc_first_rows_match_the_wrappers_state_on_the_multi_scene():
         assert checked >= 6
     finally:
         env.close()
+
+
+def test_min_distance_plot_marks_occluded_and_arm_collision_steps():
+    import matplotlib.pyplot as plt
+
+    from agents.plots import plot_min_distance
+
+    tr = _synthetic_trace()
+    fig, ax = plt.subplots()
+    plot_min_distance(ax, tr, 0.02)
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert "3-D occluded" in labels and "arm collision (3-D)" not in labels   # no collision key: none
+    plt.close(fig)
+    tr["collision"] = np.zeros(len(tr["min_distance_px"]), bool)
+    tr["collision"][[1, 4]] = True
+    fig, ax = plt.subplots()
+    plot_min_distance(ax, tr, 0.02)
+    (crosses,) = [line for line in ax.get_lines() if line.get_label() == "arm collision (3-D)"]
+    np.testing.assert_allclose(crosses.get_xdata(), [0.02, 0.08])
+    np.testing.assert_allclose(crosses.get_ydata(), tr["min_distance_px"][[1, 4]])
+    plt.close(fig)
+
+
+def test_recorded_trace_carries_the_arm_ground_truth():
+    from agents.evaluation import EvalConfig, run_episode
+
+    tr = run_episode(EvalConfig(episodes=1, controller="ibvs", shield="none", max_steps=5, workers=1), 0,
+                     record=True)["trace"]
+    assert tr["collision"].shape == (6,) and tr["collision"].dtype == bool
+    assert np.isfinite(tr["min_clearance_m"]).all() and (tr["min_clearance_m"] > 0).all()
