@@ -85,9 +85,9 @@ class LocalPool:
 
     def __enter__(self) -> "LocalPool":
         if self.workers > 1 and self._pool is None:
-            from safety.solver import warmup
+            from agents.processes import warmup_kernels
 
-            warmup()  # compile the shield once here; the workers then load it from the cache
+            warmup_kernels()  # compile the shield's and the env's kernels once here; the workers load them
             self._start()
         return self
 

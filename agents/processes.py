@@ -65,3 +65,28 @@ def pool_worker_init(parent_pid: int) -> None:
     """
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def warmup_kernels() -> None:
+    """Compile (or load from numba's on-disk cache) the kernels an episode runs, here, before
+    workers start: the shield's solver (:func:`safety.solver.warmup`), the joint-space shield's
+    kernels (``safety._arm_kernels``) and the env's arm ground truth
+    (``occlusion_ibvs_env._arm_kernels``), by one ``prcbc_robust`` step of ``OcclusionIBVS-v0``
+    in joint space. Without it, every worker of a fresh checkout compiles the same kernels at
+    the same time (each a minute or more on a loaded 2-core machine); with a warm cache it
+    costs about a second."""
+    import gymnasium as gym
+    import numpy as np
+
+    import occlusion_ibvs_env  # noqa: F401  (registers the scenes)
+    from safety import PrCBCSafetyWrapper
+    from safety.solver import warmup
+
+    warmup()
+    env = PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0", action_space="joint_velocity"), mode="prcbc_robust",
+                             space="joint")
+    try:
+        env.reset(seed=0)
+        env.step(np.zeros(6, np.float32))
+    finally:
+        env.close()

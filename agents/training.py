@@ -447,9 +447,9 @@ def make_vec_env(cfg: TrainConfig, n_envs: int, seed: int, monitor_dir: str | No
 
     factories = [_EnvFactory(cfg, i, monitor_dir) for i in range(n_envs)]
     if n_envs > 1:
-        from safety.solver import warmup
+        from agents.processes import warmup_kernels
 
-        warmup()  # compile the shield once here; the workers then load it from the cache
+        warmup_kernels()  # compile the shield's and the env's kernels once here; the workers load them
     venv = SubprocVecEnv(factories, start_method="spawn") if n_envs > 1 else DummyVecEnv(factories)
     venv.seed(seed)
     return venv
