@@ -62,6 +62,12 @@ def test_eval_config_validation():
         EvalConfig(env_id="OcclusionIBVS-v9")
 
 
+@pytest.mark.parametrize("path", sorted((ROOT / "configs/eval").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_eval_config_loads(path):
+    """Each committed eval YAML (the commands of README and docs/RESULTS.md) is a valid EvalConfig."""
+    assert EvalConfig.from_yaml(path).episodes >= 1
+
+
 def test_make_env_builds_the_configs_scene(monkeypatch):
     import gymnasium as gym
 
