@@ -39,6 +39,8 @@ _SINGLE_OBSTACLE_OPTIONS = ("obstacle_start", "obstacle_end", "obstacle_speed")
 ACTION_SPACES = ("twist", "joint_velocity")
 #: Values of :attr:`EnvConfig.features_from`.
 FEATURE_SOURCES = ("projection", "image")
+#: Values of :attr:`EnvConfig.obstacle_out_of_view`.
+OUT_OF_VIEW_MODES = ("report", "absent")
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,14 @@ class EnvConfig:
         velocity), ``"estimated"`` (a Kalman filter on the measured centres and radii,
         :class:`~occlusion_ibvs_env.perception.ObstacleKalman`) or ``"auto"`` (default:
         ``"true"`` for projection features, ``"estimated"`` for image features).
+        ``obstacle_out_of_view`` (projection features): ``"report"`` (default: a sphere is
+        observed wherever it is, off the image too) or ``"absent"``: a sphere whose image
+        disc has lain wholly outside the image for more than 10 steps in a row reads as an
+        absent slot (centre ``(10, 10)``, depth 0, radius 0) until it returns, which is
+        what image mode reports for a sphere it has not seen for that long (it reports its
+        filter's prediction for 10 steps first). For training a policy that is to run on
+        image features. Image mode ignores it (its own detection decides). The ground
+        truth (``Dis``, occlusion) is not affected.
     Episode
         ``max_steps`` (truncation), ``success_threshold_px`` (mean true pixel error),
         ``terminate_on_success`` (default ``False``: the episode runs on after convergence,
@@ -192,6 +202,7 @@ class EnvConfig:
     depths_from: str = "pnp"
     obstacle_drift: str = "auto"
     image_scale: float = 1.0
+    obstacle_out_of_view: str = "report"
     # episode
     max_steps: int = 400
     success_threshold_px: float = 5.0
@@ -383,7 +394,8 @@ class EnvConfig:
         """``features_from``, ``depths_from``, ``obstacle_drift``, ``image_scale``; what image mode can detect."""
         bad = self._bad
         for name, allowed in (("features_from", FEATURE_SOURCES), ("depths_from", ("pnp", "exact")),
-                              ("obstacle_drift", ("auto", "true", "estimated"))):
+                              ("obstacle_drift", ("auto", "true", "estimated")),
+                              ("obstacle_out_of_view", OUT_OF_VIEW_MODES)):
             if getattr(self, name) not in allowed:
                 bad(name, f"must be one of {allowed}")
         if not (math.isfinite(self.image_scale) and 0.0 < self.image_scale <= 1.0):

@@ -845,6 +845,8 @@ class OcclusionIBVSEnv(gym.Env):
         if self._perception is not None:
             features, obs_depths, centers, depths, radii, extra_info = self._perceive(
                 executed, Z, depths, radii, s_true)
+        elif self._hide_unseen:
+            self._hide_unseen_obstacles(true_centers, radii, centers, depths)
         obs = {
             "features": features.astype(np.float32),
             "desired_features": self._desired.copy(),
@@ -889,6 +891,8 @@ class OcclusionIBVSEnv(gym.Env):
         self._perception = None
         self._drift_filters = None
         self._drift_reported = np.zeros(self.n_obstacles, dtype=bool)
+        self._hide_unseen = cfg.features_from == "projection" and cfg.obstacle_out_of_view == "absent"
+        self._unseen_steps = np.zeros(self.n_obstacles, dtype=int)
         if cfg.features_from == "image":
             s = cfg.image_scale
             self._image_wh = (int(round(s * cfg.image_width)), int(round(s * cfg.image_height)))
@@ -903,7 +907,28 @@ class OcclusionIBVSEnv(gym.Env):
                 std = max(cfg.noise_std_normalized, 1e-6)
             self._drift_filters = [ObstacleKalman(o.radius, std) for o in self.obstacles]
 
+    def _hide_unseen_obstacles(self, true_centers, radii, centers, depths):
+        """``obstacle_out_of_view="absent"`` (projection mode): a present slot whose true image
+        disc (centre ``true_centers[k]``, radius ``radii[k]``; behind the camera counts as out)
+        has lain wholly outside the image bounds for more than ``_COAST_STEPS`` steps in a row
+        is written as an absent slot into ``centers``/``radii``/``depths`` (in place)."""
+        x0, x1, y0, y1 = self.config.image_bounds
+        bo = _OBSTACLE_BOUND
+        for k in range(self.n_obstacles):
+            if not self.obstacle_present[k]:
+                continue
+            xo, yo = true_centers[k]
+            dx = max(x0 - xo, xo - x1, 0.0)
+            dy = max(y0 - yo, yo - y1, 0.0)
+            out = radii[k] <= 0.0 or dx * dx + dy * dy > radii[k] * radii[k]
+            self._unseen_steps[k] = self._unseen_steps[k] + 1 if out else 0
+            if self._unseen_steps[k] > _COAST_STEPS:
+                centers[2 * k], centers[2 * k + 1] = bo, bo
+                depths[k] = 0.0
+                radii[k] = 0.0
+
     def _reset_perception(self):
+        self._unseen_steps[:] = 0
         if self._perception is not None:
             self._perception.reset()
         if self._drift_filters is not None:
