@@ -138,3 +138,21 @@ def test_train_subproc_vec_env_tiny_budget(tmp_path):
     assert np.load(out / "eval" / "evaluations.npz")["results"].shape[1] == 5  # eval_episodes per evaluation
     monitors = sorted(p.name for p in (out / "monitor").glob("*.csv"))
     assert monitors and not any(name.startswith("native") for name in monitors), monitors
+
+
+def test_shipped_image_ready_policy_passes_a_short_image_mode_evaluation(tmp_path):
+    """models/ppo_prcbc_absent.zip (trained with the out-of-view sphere absent) on image
+    features behind the calibrated prcbc_robust: 5 seeded episodes, no 3-D occlusion."""
+    import json
+
+    from agents.evaluation import EvalConfig, run_evaluation
+
+    cal = json.loads((ROOT / "benchmarks/results/perception/summary_scale0.5.json").read_text())["calibration"]
+    sp = {"confidence": 0.9, "noise_std": cal["by_sigma"]["0.9"]["noise_std_px"] / 800.0,
+          "invalid_margin_px": cal["invalid_margin_px_conformal_0.99"]}
+    cfg = EvalConfig(episodes=5, seed=0, controller=f"ppo:{ROOT / 'models/ppo_prcbc_absent.zip'}",
+                     shield="prcbc_robust", shield_params=sp, workers=1,
+                     env_overrides={"features_from": "image", "image_scale": 0.5})
+    summary = run_evaluation(cfg, tmp_path, progress=False, plots=False)
+    assert summary["occlusion_episodes"] == 0, summary
+    assert summary["success_rate"] >= 0.6, summary

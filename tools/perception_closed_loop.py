@@ -33,9 +33,11 @@ KEYS = ("success_rate", "occlusion_episodes", "occluded_step_fraction", "certifi
         "final_error_px_mean", "out_of_view_episodes")
 
 
-def _run(name, env_id, controller, shield_params, episodes, scale):
-    """One :func:`run_evaluation` behind ``prcbc_robust``; ``scale=None``: projection features."""
+def _run(name, env_id, controller, shield_params, episodes, scale, extra_overrides=None):
+    """One :func:`run_evaluation` behind ``prcbc_robust``; ``scale=None``: projection features;
+    ``extra_overrides``: more ``EnvConfig`` fields."""
     overrides = {} if scale is None else {"features_from": "image", "image_scale": scale}
+    overrides.update(extra_overrides or {})
     cfg = EvalConfig(name=name, episodes=episodes, seed=0, controller=controller, shield="prcbc_robust",
                      shield_params=shield_params, env_id=env_id, workers=1, env_overrides=overrides)
     t0 = time.perf_counter()

@@ -49,6 +49,7 @@ features_from: projection  # or image: detect markers, PnP depths and the sphere
 depths_from: pnp           # image mode: pnp (from the image) or exact (the paper's setting)
 obstacle_drift: auto       # what the shield's obstacle_drift reads: true, estimated (Kalman), auto
 image_scale: 1.0           # image mode: detection image = image_scale x (image_width x image_height)
+obstacle_out_of_view: report  # projection mode: "absent" reads a sphere out of the image >10 steps as image mode does
 
 # --- episode
 max_steps: 400
