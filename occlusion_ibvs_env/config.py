@@ -155,7 +155,8 @@ class EnvConfig:
         what image mode reports for a sphere it has not seen for that long (it reports its
         filter's prediction for 10 steps first). For training a policy that is to run on
         image features. Image mode ignores it (its own detection decides). The ground
-        truth (``Dis``, occlusion) is not affected.
+        truth (``Dis``, occlusion) is not affected; the native vector env reads it the same
+        way.
     Episode
         ``max_steps`` (truncation), ``success_threshold_px`` (mean true pixel error),
         ``terminate_on_success`` (default ``False``: the episode runs on after convergence,

@@ -920,7 +920,8 @@ class OcclusionIBVSEnv(gym.Env):
             xo, yo = true_centers[k]
             dx = max(x0 - xo, xo - x1, 0.0)
             dy = max(y0 - yo, yo - y1, 0.0)
-            out = radii[k] <= 0.0 or dx * dx + dy * dy > radii[k] * radii[k]
+            r = float(np.float32(radii[k]))  # the observed (float32) radius, as the vector env has it
+            out = r <= 0.0 or dx * dx + dy * dy > r * r
             self._unseen_steps[k] = self._unseen_steps[k] + 1 if out else 0
             if self._unseen_steps[k] > _COAST_STEPS:
                 centers[2 * k], centers[2 * k + 1] = bo, bo

@@ -78,6 +78,7 @@ from occlusion_ibvs_env import _vector_kernels as _k
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import (
+    _COAST_STEPS,
     _COORD_BOUND,
     _DEPTH_BOUND,
     _OBSTACLE_BOUND,
@@ -98,7 +99,7 @@ SUPPORTED_FIELDS = (
     "obstacle_motion", "obstacle_start_jitter", "obstacle_speed_jitter", "obstacles", "noise_std_px", "max_steps",
     "success_threshold_px", "terminate_on_success", "reward_error_weight", "reward_progress_weight",
     "reward_occlusion_weight", "reward_success_bonus", "reward_failure_penalty", "reward_action_weight",
-    "render_width", "render_height",
+    "render_width", "render_height", "obstacle_out_of_view",
 )
 
 #: ``MovingSphere.motion`` codes of the batched obstacle arrays.
@@ -225,6 +226,9 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         self._ob_motion = np.zeros((N, m), dtype=np.int64)
         self._ob_radius = np.ones((N, m))
         self._present = np.ones((N, m), dtype=bool)
+        self._hide_unseen = cfg.obstacle_out_of_view == "absent"
+        self._unseen = np.zeros((N, m), dtype=np.int64)
+        self._bounds = tuple(float(b) for b in cfg.image_bounds)
         self._steps = np.zeros(N, dtype=np.int64)
         self._prev_err = np.zeros(N)
         self._noise = np.zeros((N, self._max_steps if self._noise_std > 0 else 1, self._noise_dim))
@@ -400,6 +404,7 @@ class OcclusionIBVSVectorEnv(VectorEnv):
             self._ob_motion[i, k] = _MOTION_CODE[sphere.motion]
             self._ob_radius[i, k] = sphere.radius
         self._present[i] = env.obstacle_present
+        self._unseen[i] = env._unseen_steps
         self._steps[i] = 0
         self._prev_err[i] = info["feature_error_px"]
         rng = env.np_random
@@ -472,6 +477,26 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         return out
 
     # ------------------------------------------------------------------ the batched step
+    def _hide_unseen_obstacles(self, active: np.ndarray, out: dict) -> None:
+        """``obstacle_out_of_view="absent"``: the single env's
+        :meth:`~occlusion_ibvs_env.env.OcclusionIBVSEnv._hide_unseen_obstacles` on the ``active``
+        rows of the kernel's output (in place): a present slot whose true disc has lain wholly
+        outside the image for more than ``_COAST_STEPS`` steps reads as absent."""
+        x0, x1, y0, y1 = self._bounds
+        c = out["true_centers"]
+        r = out["obstacle_radius"].astype(float)
+        dx = np.maximum(np.maximum(x0 - c[..., 0], c[..., 0] - x1), 0.0)
+        dy = np.maximum(np.maximum(y0 - c[..., 1], c[..., 1] - y1), 0.0)
+        unseen = (r <= 0.0) | (dx * dx + dy * dy > r * r)
+        rows = active[:, None] & self._present
+        self._unseen = np.where(rows, np.where(unseen, self._unseen + 1, 0), self._unseen)
+        hide = rows & (self._unseen > _COAST_STEPS)
+        if hide.any():
+            centers = out["obstacle_center"].reshape(self.num_envs, -1, 2)
+            centers[hide] = _OBSTACLE_BOUND
+            out["obstacle_depth"][hide] = 0.0
+            out["obstacle_radius"][hide] = 0.0
+
     def _step_batch(self, a: np.ndarray, active: np.ndarray):
         """One step of the ``active`` sub-envs: the compiled :func:`occlusion_ibvs_env._vector_kernels.step_kernel`."""
         N, n, m = self.num_envs, self.n_features, self.n_obstacles
@@ -501,6 +526,8 @@ class OcclusionIBVSVectorEnv(VectorEnv):
                        _DEPTH_BOUND, float(cfg.success_threshold_px), self._weights, self._prev_err,
                        self._cap_fidx, self._cap_local_a, self._cap_local_b, self._cap_radius, NO_OBSTACLE_CLEARANCE,
                        *out.values())
+        if self._hide_unseen:
+            self._hide_unseen_obstacles(active, out)
         obs = {
             "features": out["features"],
             "desired_features": self._desired32.copy(),

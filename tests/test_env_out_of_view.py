@@ -66,12 +66,12 @@ def test_absent_changes_only_the_obstacle_slot_of_the_observation():
     assert a[-1][0]["obstacle_depth"][0] == 0.0 and r[-1][0]["obstacle_depth"][0] > 0.0
 
 
-def test_obstacle_out_of_view_is_validated_and_the_vector_env_refuses_it():
+def test_obstacle_out_of_view_is_validated():
     with pytest.raises(ConfigError, match="obstacle_out_of_view"):
         gym.make("OcclusionIBVS-v0", obstacle_out_of_view="hide")
     with pytest.raises(ConfigError, match="obstacle_out_of_view"):
         gym.make_vec("OcclusionIBVS-v0", num_envs=2, vectorization_mode="vector_entry_point",
-                     obstacle_out_of_view="absent")
+                     obstacle_out_of_view="hide")
 
 
 def test_a_disc_that_reaches_into_the_image_is_in_view_and_a_reset_restarts_the_count():

@@ -57,11 +57,12 @@ def run_side_by_side(sid, n, seed, steps, rng_seed, action_scale, **kw):
         check_row(obs, info, i, o, inf, "reset")
     rng = np.random.default_rng(rng_seed)
     pending = np.zeros(n, dtype=bool)
-    ends = {"terminated": 0, "truncated": 0, "arm_collision": 0, "mixed_batches": 0}
+    ends = {"terminated": 0, "truncated": 0, "arm_collision": 0, "mixed_batches": 0, "absent_slots": 0}
     for t in range(steps):
         actions = (centring_actions(obs) + rng.uniform(-action_scale, action_scale, (n, 6))).astype(np.float32)
         obs, reward, term, trunc, info = venv.step(actions)
         assert venv.observation_space.contains(obs)
+        ends["absent_slots"] += int((obs["obstacle_depth"] <= 0).sum())
         sdot, rdot = venv.unwrapped.obstacle_image_drifts()
         for i, env in enumerate(singles):
             if pending[i]:
@@ -117,6 +118,19 @@ def test_each_sub_env_equals_the_single_env_over_whole_episodes(sid, n, seed, st
     ends = run_side_by_side(sid, n, seed, steps, rng_seed=seed + 100, action_scale=scale, **kw)
     # the run crossed the episode ends it is meant to test, each sub-env at least once
     assert ends[expect] >= n, ends
+
+
+@pytest.mark.parametrize("sid,n,seed,kw", [
+    ("OcclusionIBVS-v0", 3, 5, {"max_steps": 90}),
+    ("OcclusionIBVS-Multi-v0", 2, 3, {"max_steps": 120}),
+    ("OcclusionIBVS-Random-v0", 2, 5, {"max_steps": 90, "scene_seed": 2}),
+])
+def test_out_of_view_spheres_read_absent_as_in_the_single_env(sid, n, seed, kw):
+    """``obstacle_out_of_view="absent"``: the same slots go absent at the same steps (and come
+    back), across truncations and autoresets."""
+    ends = run_side_by_side(sid, n, seed, 260, rng_seed=seed + 100, action_scale=0.4,
+                            obstacle_out_of_view="absent", **kw)
+    assert ends["truncated"] >= n and ends["absent_slots"] > 0, ends
 
 
 def _sphere_through_the_forearm(speed=0.1, gap=0.10):

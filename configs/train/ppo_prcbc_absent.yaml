@@ -4,7 +4,8 @@
 # features (docs/RESULTS.md, "The shipped PPO policy on image features, diagnosed").
 #   python train.py --config configs/train/ppo_prcbc_absent.yaml --out runs/train_absent
 total_timesteps: 300000
-n_envs: 2             # SubprocVecEnv workers (the native vector env does not implement obstacle_out_of_view)
+n_envs: 2             # SubprocVecEnv workers, as models/ppo_prcbc_absent.zip was trained (vec_env: native
+                      # with n_envs 8 and n_steps 256 implements the option too)
 seed: 0
 device: cpu
 env_config: configs/env/default.yaml
