@@ -167,15 +167,24 @@ def test_smaller_detection_image_still_measures():
 
 
 # ---------------------------------------------------------------------------------- PnP
-def test_solve_target_pose_recovers_a_known_pose_from_four_and_from_three_points():
-    rng = np.random.default_rng(1)
+_K800 = camera_matrix(800.0, (320.0, 240.0))
+
+
+def _random_views(seed: int, count: int, depth: float, spread: float):
+    """``count`` random poses of the default target about ``depth`` m ahead: per view
+    ``(rvec, tvec, P, px)``, its camera-frame points and their pixels at f = 800 px."""
+    rng = np.random.default_rng(seed)
     obj = EnvConfig().target_local_points
-    K = camera_matrix(800.0, (320.0, 240.0))
-    for _ in range(5):
+    for _ in range(count):
         rvec = rng.normal(0, 0.3, 3)
-        tvec = np.array([0.02, -0.01, 0.2]) + rng.normal(0, 0.02, 3)
+        tvec = np.array([0.02, -0.01, depth]) + rng.normal(0, spread, 3)
         P = target_points_camera(obj, (rvec, tvec))
-        px = P[:, :2] / P[:, 2:3] * 800 + (320, 240)
+        yield rvec, tvec, P, P[:, :2] / P[:, 2:3] * 800 + (320, 240)
+
+
+def test_solve_target_pose_recovers_a_known_pose_from_four_and_from_three_points():
+    obj, K = EnvConfig().target_local_points, _K800
+    for rvec, tvec, P, px in _random_views(1, 5, 0.2, 0.02):
         pose = solve_target_pose(obj, px, K)
         np.testing.assert_allclose(target_points_camera(obj, pose)[:, 2], P[:, 2], atol=1e-7)
         guess = (rvec + 0.02, tvec + 0.005)
@@ -471,14 +480,8 @@ def test_p3p_candidates_include_the_true_pose_and_areas_choose_it():
     one (here from the exact predicted areas, so the choice must reproduce the pose)."""
     from occlusion_ibvs_env.perception import marker_image_areas, p3p_candidates
 
-    rng = np.random.default_rng(3)
-    obj = EnvConfig().target_local_points
-    K = camera_matrix(800.0, (320.0, 240.0))
-    for _ in range(6):
-        rvec = rng.normal(0, 0.3, 3)
-        tvec = np.array([0.02, -0.01, 0.3]) + rng.normal(0, 0.03, 3)
-        P = target_points_camera(obj, (rvec, tvec))
-        px = P[:, :2] / P[:, 2:3] * 800 + (320, 240)
+    obj, K = EnvConfig().target_local_points, _K800
+    for _, _, P, px in _random_views(3, 6, 0.3, 0.03):
         cands = p3p_candidates(obj[:3], px[:3], K)
         depth_err = [np.abs(target_points_camera(obj, c)[:, 2] - P[:, 2]).max() for c in cands]
         assert min(depth_err) < 1e-6
