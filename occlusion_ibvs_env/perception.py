@@ -266,8 +266,8 @@ def solve_target_pose(object_points: np.ndarray, image_px: np.ndarray, K: np.nda
     (a 0.16 m square at 0.5 m, turned 0 to 0.5 rad, 320x240) the wrong poses put some
     marker 2.4-22 cm off in depth, and the best wrong pose's cost was 8-70x the true one's
     (a clean marker's area is within 1% of its prediction there). Without a guess or
-    finite areas, ``allow_ambiguous``
-    takes SQPnP's pose (one of the four, arbitrary) instead of ``None``.
+    finite areas, ``allow_ambiguous`` takes SQPnP's pose (one of the four, arbitrary)
+    instead of ``None``.
     """
     obj = np.ascontiguousarray(object_points, dtype=np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(image_px, dtype=np.float64).reshape(-1, 1, 2)
@@ -491,10 +491,12 @@ class ImagePerception:
         use = ok if ok.sum() >= 3 else status != STATUS_MISSING
         pose = None
         if use.sum() >= 3:
-            # three markers without a previous pose: their areas choose among P3P's poses (a
-            # suspect marker's area is cut, so it gives none)
-            areas = np.array([blobs.areas[assigned[i]] if ok[i] else np.nan for i in np.flatnonzero(use)])
-            areas = areas if np.isfinite(areas).any() else None
+            areas = None
+            if self._pose is None and use.sum() == 3:
+                # three markers without a previous pose: their areas choose among P3P's poses
+                # (a suspect marker's area is cut, so it gives none)
+                areas = np.array([blobs.areas[assigned[i]] if ok[i] else np.nan for i in np.flatnonzero(use)])
+                areas = areas if np.isfinite(areas).any() else None
             pose = solve_target_pose(self.object_points[use], features[use] * self.f + self.principal, self.K,
                                      self._pose, allow_ambiguous=True, areas=areas,
                                      marker_radius=self.marker_radius)
