@@ -6,9 +6,11 @@
 
 Each repeat runs ``--steps`` steps with seeded random actions (resetting on episode end)
 and times them with ``time.perf_counter``; the JSON holds every repeat and the median.
-``results`` is ``OcclusionIBVS-v0`` (raw and through ``gym.make``'s checkers, as before);
+``results`` is ``OcclusionIBVS-v0``: raw (``env.unwrapped``, its default compiled step),
+raw with ``step_backend="numpy"`` (the numpy reference step, the baseline of the same run:
+``compiled_vs_numpy_step`` is their ratio) and through ``gym.make``'s checkers;
 ``scenes`` holds the raw rate and the mean step time (us) of every ``--env-id`` (default:
-v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``); ``arm`` holds the raw rate of v0
+v0 and the 3-sphere, 9-feature ``OcclusionIBVS-Multi-v0``), with both steps; ``arm`` holds the raw rate of v0
 in the ``joint_velocity`` action mode and the median time (us) of one ``arm_state()`` call
 on v0 and Multi-v0 (the joint-space shield's per-step read of the arm; issue 13), each
 beside the twist-mode step of the same run. ``--clock cpu`` times with
@@ -20,8 +22,9 @@ median either way.
 vectorization_mode="vector_entry_point")``, one process, one core) at each ``--num-envs``:
 sub-env steps per second over about ``--vector-steps`` sub-env steps per repeat (the same
 seeded uniform actions in ``[-1, 1]``, its own next-step autoresets included), and its ratio
-to the single env's raw rate measured in the same run (``speedup_vs_single``; both use one
-core, so it is also the per-core ratio). The numba kernel is compiled (or loaded from its
+to the single env's raw rate measured in the same run (``speedup_vs_single``, against the
+default compiled step; ``speedup_vs_single_numpy_step`` against the numpy step; all on one
+core, so these are also per-core ratios). The numba kernel is compiled (or loaded from its
 cache) before the timing.
 
 ``image`` (issue 14) times ``features_from="image"`` on ``OcclusionIBVS-v0``: every step
@@ -59,6 +62,8 @@ def time_steps(env, steps: int, seed: int, clock: str = "wall") -> float:
     now = CLOCKS[clock]
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, (steps, 6)).astype(np.float32)
+    env.reset(seed=seed)
+    env.step(actions[0])  # load (or compile) the step kernel outside the timing
     env.reset(seed=seed)
     t0 = now()
     for a in actions:
@@ -165,30 +170,43 @@ def main(argv=None):
     env_ids = args.env_ids if args.env_ids is not None else ["OcclusionIBVS-v0", "OcclusionIBVS-Multi-v0"]
     load_start = os.getloadavg()
     results = {}
-    raw_rows = () if args.only_image else (("raw_unwrapped", False), ("gym_make_with_checkers", True))
-    for label, wrap in raw_rows:
-        env = gym.make("OcclusionIBVS-v0")
+    # the default single env (its compiled step), the numpy reference step, and gym.make's wrappers
+    raw_rows = () if args.only_image else (("raw_unwrapped", False, {}),
+                                           ("raw_unwrapped_numpy_step", False, {"step_backend": "numpy"}),
+                                           ("gym_make_with_checkers", True, {}))
+    for label, wrap, kwargs in raw_rows:
+        env = gym.make("OcclusionIBVS-v0", **kwargs)
         target = env if wrap else env.unwrapped
         rates = [time_steps(target, args.steps, seed, args.clock) for seed in range(args.repeats)]
-        results[label] = {"steps_per_s_median": float(np.median(rates)), "steps_per_s_all": rates}
-        print(f"{label:28s} median {np.median(rates):9.0f} steps/s  (min {min(rates):.0f}, max {max(rates):.0f})")
+        results[label] = {"steps_per_s_median": float(np.median(rates)), "step_backend": env.unwrapped.step_backend,
+                          "steps_per_s_all": rates}
+        print(f"{label:28s} median {np.median(rates):9.0f} steps/s  (min {min(rates):.0f}, max {max(rates):.0f}; "
+              f"{env.unwrapped.step_backend} step)")
         env.close()
+    if results:
+        results["compiled_vs_numpy_step"] = (results["raw_unwrapped"]["steps_per_s_median"]
+                                             / results["raw_unwrapped_numpy_step"]["steps_per_s_median"])
+        print(f"{'compiled / numpy step':28s} {results['compiled_vs_numpy_step']:9.2f}x")
     scenes = {}
     for env_id in env_ids:
-        env = gym.make(env_id)
-        rates = [time_steps(env.unwrapped, args.steps, seed, args.clock) for seed in range(args.repeats)]
-        u = env.unwrapped
-        scenes[env_id] = {"n_features": u.n_features, "n_obstacles": u.n_obstacles,
-                          "steps_per_s_median": float(np.median(rates)),
-                          "step_time_us_median": 1e6 / float(np.median(rates)), "steps_per_s_all": rates}
-        print(f"{env_id:28s} median {np.median(rates):9.0f} steps/s  {1e6 / np.median(rates):6.1f} us/step  "
-              f"(n={u.n_features}, M={u.n_obstacles})")
-        env.close()
+        row = {}
+        for key, kwargs in (("", {}), ("numpy_step_", {"step_backend": "numpy"})):
+            env = gym.make(env_id, **kwargs)
+            rates = [time_steps(env.unwrapped, args.steps, seed, args.clock) for seed in range(args.repeats)]
+            u = env.unwrapped
+            row.update({"n_features": u.n_features, "n_obstacles": u.n_obstacles,
+                        f"{key}steps_per_s_median": float(np.median(rates)),
+                        f"{key}step_time_us_median": 1e6 / float(np.median(rates)), f"{key}steps_per_s_all": rates})
+            print(f"{env_id + (' (numpy step)' if key else ''):28s} median {np.median(rates):9.0f} steps/s  "
+                  f"{1e6 / np.median(rates):6.1f} us/step  (n={u.n_features}, M={u.n_obstacles})")
+            env.close()
+        scenes[env_id] = row
     arm = {}
     if not args.only_image:
         _time_arm_rows(arm, args)
 
     single = results["raw_unwrapped"]["steps_per_s_median"] if results else None
+    single_numpy = results["raw_unwrapped_numpy_step"]["steps_per_s_median"] if results else None
     vector = {}
     for n in args.num_envs:
         venv = gym.make_vec(args.vector_env_id, num_envs=n, vectorization_mode="vector_entry_point")
@@ -197,7 +215,7 @@ def main(argv=None):
         med = float(np.median(rates))
         vector[str(n)] = {"num_envs": n, "batch_steps_per_repeat": batch_steps, "steps_per_s_median": med,
                           "step_time_us_per_sub_env_median": 1e6 / med, "speedup_vs_single": med / single,
-                          "steps_per_s_all": rates}
+                          "speedup_vs_single_numpy_step": med / single_numpy, "steps_per_s_all": rates}
         print(f"vector N={n:<4d} {args.vector_env_id:18s} median {med:9.0f} steps/s  {1e6 / med:6.2f} us/sub-env "
               f"step  ({med / single:5.1f}x the single env)")
         venv.close()

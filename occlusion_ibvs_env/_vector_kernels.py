@@ -165,8 +165,8 @@ def camera_kinematics(q, dh_a, dh_d, cos_alpha, sin_alpha, flange, J, T, frames)
 
 
 @njit(cache=True, error_model="numpy")
-def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_dir, ob_pos, ob_vel, ob_speed,
-                ob_length, ob_travelled, ob_motion, ob_radius, present, noise, noise_row, has_noise,
+def step_kernel(active, actions, q, J, T, frames, target, desired, ob_start, ob_end, ob_dir, ob_pos, ob_vel, ob_speed,
+                ob_length, ob_travelled, ob_motion, ob_radius, present, ob_cam, noise, noise_row, has_noise,
                 twist_scale, damping2, rate_limit, joint_lo, joint_hi, dt, tracking_tol2,
                 dh_a, dh_d, cos_alpha, sin_alpha, flange,
                 f, principal, image_size, min_depth, coord_bound, obstacle_bound, depth_bound,
@@ -176,6 +176,11 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
                 true_features, true_centers, occluded, pairs, n_occ, min_dist, err_px, out_of_view, code,
                 is_success, terms, reward, clearance, min_clearance, collision, margin, sigma_min):
     """Advance the sub-envs with ``active[i]`` by one step (state arrays in place) and fill the outputs.
+
+    ``frames`` ``(N, 7, 4, 4)`` are the DH frames of :func:`camera_kinematics`, advanced
+    with ``q``, ``J`` and ``T`` (the single env's ``arm_state`` reads them); ``ob_cam``
+    ``(N, M, 3)`` receives each present sphere's centre in the camera frame (others keep
+    their last value).
 
     ``weights`` = ``(w_e, w_p, w_o, bonus, penalty, w_a)``; ``terms`` ``(N, 6)`` the reward
     terms in :data:`occlusion_ibvs_env.env._REWARD_TERMS` order; ``prev_err`` is updated.
@@ -196,7 +201,6 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
     a = np.empty(6)
     P = np.empty((n, 3))
     s = np.empty((n, 2))
-    frames = np.empty((7, 4, 4))
     L = cap_fidx.shape[0]
     cap_a = np.empty((L, 3))
     cap_b = np.empty((L, 3))
@@ -268,7 +272,7 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
         for k in range(6):
             q[i, k] = qn[k]
             rates[i, k] = qdot[k]
-        camera_kinematics(q[i], dh_a, dh_d, cos_alpha, sin_alpha, flange, J[i], T[i], frames)
+        camera_kinematics(q[i], dh_a, dh_d, cos_alpha, sin_alpha, flange, J[i], T[i], frames[i])
         # ---- obstacles (MovingSphere.step)
         for k in range(m):
             sp = ob_speed[i, k]
@@ -328,6 +332,9 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
             cx = wx * Ti[0, 0] + wy * Ti[1, 0] + wz * Ti[2, 0]
             cy = wx * Ti[0, 1] + wy * Ti[1, 1] + wz * Ti[2, 1]
             cz = wx * Ti[0, 2] + wy * Ti[1, 2] + wz * Ti[2, 2]
+            ob_cam[i, k, 0] = cx
+            ob_cam[i, k, 1] = cy
+            ob_cam[i, k, 2] = cz
             R_obs = ob_radius[i, k]
             obstacle_depth[i, k] = min(max(cz, -depth_bound), depth_bound)
             if cz > min_depth:
@@ -389,7 +396,7 @@ def step_kernel(active, actions, q, J, T, target, desired, ob_start, ob_end, ob_
         err_px[i] = err
         out_of_view[i] = not in_view
         # ---- arm ground truth (OcclusionIBVSEnv._arm_ground_truth)
-        mc = capsule_clearances(frames, cap_fidx, cap_local_a, cap_local_b, cap_radius, ob_pos[i], ob_radius[i],
+        mc = capsule_clearances(frames[i], cap_fidx, cap_local_a, cap_local_b, cap_radius, ob_pos[i], ob_radius[i],
                                 present[i], far, cap_a, cap_b, clearance[i])
         min_clearance[i] = mc
         hit = mc < 0.0

@@ -41,6 +41,8 @@ ACTION_SPACES = ("twist", "joint_velocity")
 FEATURE_SOURCES = ("projection", "image")
 #: Values of :attr:`EnvConfig.obstacle_out_of_view`.
 OUT_OF_VIEW_MODES = ("report", "absent")
+#: Values of :attr:`EnvConfig.step_backend`.
+STEP_BACKENDS = ("auto", "compiled", "numpy")
 
 
 @dataclass(frozen=True)
@@ -163,6 +165,18 @@ class EnvConfig:
         so the obstacle's later passes still test the shield, as in the paper's runs),
         and the reward weights ``reward_*`` (``reward_success_bonus`` is paid on every
         step spent within the success threshold).
+    Speed
+        ``step_backend``: how the single env computes a step. ``"compiled"``: one call of
+        the native vector env's compiled kernel
+        (:func:`occlusion_ibvs_env._vector_kernels.step_kernel`, one row), available for
+        every config the native vector env implements (twist actions, projected features,
+        the simulator's obstacle drift, scenes that keep the base env's step); it equals
+        ``"numpy"`` to ``1e-12`` over whole episodes (``tests/test_env_compiled_step.py``),
+        not bit for bit (a hand-written Cholesky solve and loop-order products).
+        ``"numpy"``: the reference implementation in numpy and LAPACK, the code the
+        kernel is tested against. ``"auto"`` (default): ``"compiled"`` where the config
+        allows it, ``"numpy"`` elsewhere; ``env.step_backend`` says which one runs.
+        Resets are the numpy code either way.
     """
 
     # camera
@@ -204,6 +218,8 @@ class EnvConfig:
     obstacle_drift: str = "auto"
     image_scale: float = 1.0
     obstacle_out_of_view: str = "report"
+    # speed
+    step_backend: str = "auto"
     # episode
     max_steps: int = 400
     success_threshold_px: float = 5.0
@@ -396,7 +412,7 @@ class EnvConfig:
         bad = self._bad
         for name, allowed in (("features_from", FEATURE_SOURCES), ("depths_from", ("pnp", "exact")),
                               ("obstacle_drift", ("auto", "true", "estimated")),
-                              ("obstacle_out_of_view", OUT_OF_VIEW_MODES)):
+                              ("obstacle_out_of_view", OUT_OF_VIEW_MODES), ("step_backend", STEP_BACKENDS)):
             if getattr(self, name) not in allowed:
                 bad(name, f"must be one of {allowed}")
         if not (math.isfinite(self.image_scale) and 0.0 < self.image_scale <= 1.0):

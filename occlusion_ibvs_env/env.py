@@ -276,6 +276,7 @@ class OcclusionIBVSEnv(gym.Env):
         self._steps = 0
         self._prev_error_px = 0.0
         self._last = None
+        self._init_step_backend(cfg)
 
     #: The scene's :class:`EnvConfig` field overrides (none for v0); see :mod:`occlusion_ibvs_env.scenes`.
     scene_overrides: dict[str, Any] = {}
@@ -477,6 +478,7 @@ class OcclusionIBVSEnv(gym.Env):
         obs, info = self._observe(action=np.zeros(6), commanded=np.zeros(6), executed=np.zeros(6),
                                   clipped=False, clamped=False)
         self._prev_error_px = info["feature_error_px"]
+        self._ks_stale = True  # the compiled step reloads the episode's state (step_backend)
         info.update({k: 0.0 for k in _REWARD_TERMS})
         if self.render_mode == "human":
             self.render()
@@ -529,10 +531,14 @@ class OcclusionIBVSEnv(gym.Env):
         a = np.asarray(action, dtype=float)
         if a.shape != (6,):
             raise ValueError(f"action must have shape (6,), got shape {a.shape}: {action!r}")
+        if self._ks is not None:
+            if not np.isfinite(a).all():
+                raise ValueError(f"action must be finite, got {action!r}")
+            return self._step_compiled(a)
         lo, hi = a.min(), a.max()
         if not (math.isfinite(lo) and math.isfinite(hi)):
             raise ValueError(f"action must be finite, got {action!r}")
-        clipped = lo < -1.0 or hi > 1.0
+        clipped = bool(lo < -1.0 or hi > 1.0)
         if clipped:
             a = np.minimum(np.maximum(a, -1.0), 1.0)
         J = self._J_cam
@@ -677,6 +683,138 @@ class OcclusionIBVSEnv(gym.Env):
         self._J_cam, self._T_wc = self.robot.camera_jacobian(q, frames)
         self._svd = None
         self._cap_ab = None
+        self._ks_stale = True  # a state set from outside the compiled step: reload it there
+        self._ks_sigma_min = None
+
+    # ------------------------------------------------------------------ the compiled step
+    def _init_step_backend(self, cfg: EnvConfig):
+        """:attr:`EnvConfig.step_backend`: a one-row :class:`~occlusion_ibvs_env._kernel_state.KernelState`
+        when the compiled step runs (``self._ks``), else ``None``; ``self.step_backend`` names it."""
+        self._ks = None
+        self.step_backend = "numpy"
+        if cfg.step_backend == "numpy":
+            return
+        from occlusion_ibvs_env.vector import check_vector_config  # (vector imports this module)
+
+        try:
+            check_vector_config(cfg, type(self))
+        except ConfigError as err:
+            if cfg.step_backend == "compiled":
+                raise ConfigError(f"EnvConfig.step_backend = 'compiled' is not available for this env: {err} "
+                                  "(step_backend 'auto' or 'numpy' runs the numpy step)",
+                                  field="step_backend") from err
+            return
+        from occlusion_ibvs_env._kernel_state import KernelState
+
+        self._ks = KernelState(self, 1)
+        self.step_backend = "compiled"
+        self._ks_active = np.ones(1, dtype=bool)
+        self._ks_row = np.zeros(1, dtype=np.int64)
+        self._ks_action = np.zeros((1, 6))
+        self._ks_noise = np.zeros((1, 1, 2 * self.n_features + 2 * self.n_obstacles))
+        self._ks_spheres: list = []
+        self._ks_scratch = self._ks.outputs()  # the per-step scalars, reused (read at once)
+
+    def _ks_in_sync(self) -> bool:
+        """Whether the kernel's row still holds the env's state: nothing was reset or set from
+        outside since the last compiled step (:meth:`_set_kinematics`, a sphere or its position
+        rebound). In-place writes into those arrays are not seen: rebind them, as the env does."""
+        if self._ks_stale:
+            return False
+        for sphere, (obj, pos, vel) in zip(self.obstacles, self._ks_spheres, strict=True):
+            if sphere is not obj or sphere.position is not pos or sphere.velocity is not vel:
+                return False
+        return True
+
+    def _step_compiled(self, a: np.ndarray):
+        """:meth:`step` as one call of :func:`~occlusion_ibvs_env._vector_kernels.step_kernel` on
+        one row (``a``: a finite ``(6,)`` float action, not yet clipped; the kernel clips it and
+        reports that). The same draws as the numpy step: ``2 n + 2 M`` normals from
+        ``np_random`` when there is noise. Returns what :meth:`step` returns."""
+        ks = self._ks
+        if not self._ks_in_sync():
+            ks.load(0, self)
+            self._ks_stale = False
+        self._ks_action[0] = a
+        has_noise = self._noise_std > 0
+        if has_noise:
+            self._ks_noise[0, 0] = self.np_random.normal(0.0, self._noise_std, self._ks_noise.shape[2])
+        out = ks.outputs(self._ks_scratch)
+        ks.step(self._ks_active, self._ks_action, self._ks_noise, self._ks_row, has_noise, out)
+        # the env's state after the step, as the numpy step leaves it (fresh arrays)
+        self._q = ks.q[0].copy()
+        self._J_cam = ks.J[0].copy()
+        self._T_wc = ks.T[0].copy()
+        self._frames = ks.frames[0].copy()
+        self._svd = None
+        self._cap_ab = None
+        self._obstacle_cams = ks.ob_cam[0].copy()  # (each present sphere's; the numpy step's to_camera)
+        spheres = []
+        for k, sphere in enumerate(self.obstacles):
+            if sphere.speed != 0.0:
+                sphere.position = ks.ob_pos[0, k].copy()
+                sphere.velocity = ks.ob_vel[0, k].copy()
+                sphere._travelled = float(ks.ob_travelled[0, k])
+            spheres.append((sphere, sphere.position, sphere.velocity))
+        self._ks_spheres = spheres
+        self._steps += 1
+        self._sim_dirty = True
+        true_centers = out["true_centers"][0]
+        centers, depths, radii = out["obstacle_center"][0], out["obstacle_depth"][0], out["obstacle_radius"][0]
+        if self._hide_unseen:
+            self._hide_unseen_obstacles(true_centers, radii, centers, depths)
+        obs = {
+            "features": out["features"][0],
+            "desired_features": self._desired.copy(),
+            "feature_depths": out["feature_depths"][0],
+            "obstacle_center": centers,
+            "obstacle_depth": depths,
+            "obstacle_radius": radii,
+        }
+        failure = _FAILURE_NAMES[int(out["code"][0])]
+        is_success = bool(out["is_success"][0])
+        n_occ = int(out["n_occ"][0])
+        out_of_view = bool(out["out_of_view"][0])
+        collision = bool(out["collision"][0])
+        err_px = float(out["err_px"][0])
+        flat, occluded = out["true_features"][0], out["occluded"][0]
+        info = {
+            "true_features": flat,
+            "true_obstacle_center": (float(true_centers[0, 0]), float(true_centers[0, 1])),
+            "true_obstacle_centers": true_centers,
+            "occluded": occluded,
+            "occluded_pairs": out["pairs"][0],
+            "n_occluded": n_occ,
+            "min_distance_px": float(out["min_dist"][0]),
+            "feature_error_px": err_px,
+            "out_of_view": out_of_view,
+            "cost": 1.0 if (n_occ > 0 or out_of_view or collision) else 0.0,
+            "is_success": is_success,
+            "failure": failure,
+            "action_clipped": bool(out["clipped"][0]),
+            "twist_clamped": bool(out["clamped"][0]),
+            "commanded_twist": out["commanded"][0],
+            "executed_twist": out["executed"][0],
+            "commanded_joint_rates": out["commanded_rates"][0],
+            "joint_rates": out["rates"][0],
+            "joint_limit_hit": bool(out["limit_hit"][0]),
+            "collision": collision,
+            "min_clearance_m": float(out["min_clearance"][0]),
+            "capsule_clearance_m": out["clearance"][0],
+            "joint_limit_margin_rad": float(out["margin"][0]),
+            "jacobian_sigma_min": float(out["sigma_min"][0]),
+        }
+        self._ks_sigma_min = info["jacobian_sigma_min"]
+        terms = out["terms"][0].tolist()
+        for key, value in zip(_REWARD_TERMS, terms, strict=True):
+            info[key] = value
+        self._prev_error_px = err_px
+        self._last = {"true_features": flat, "features": obs["features"], "occluded": occluded}
+        terminated = failure != "" or (self.config.terminate_on_success and is_success)
+        truncated = (not terminated) and self._steps >= self.config.max_steps
+        if self.render_mode == "human":
+            self.render()
+        return obs, float(out["reward"][0]), terminated, truncated, info
 
     def _capsule_endpoints(self) -> tuple[np.ndarray, np.ndarray]:
         """World capsule endpoints ``(a, b)`` of the current state (those of the last ground truth)."""
@@ -689,11 +827,16 @@ class OcclusionIBVSEnv(gym.Env):
 
         Every step needs ``sigma_min`` (``info["jacobian_sigma_min"]``); only :meth:`arm_state`
         needs the singular vectors, so the per-step call skips them (``dgesdd`` without
-        ``U, V``, 30 % cheaper) and :meth:`arm_state` reports these same values.
+        ``U, V``, 30 % cheaper) and :meth:`arm_state` reports these same values. After a
+        compiled step the smallest is the step's own ``sigma_min`` (the kernel's one-sided
+        Jacobi, within ``1e-12`` of LAPACK's), so the two readers still see one number.
         """
         if self._svd is None:
             _, S, _, info = _dgesdd(self._J_cam, compute_uv=0)
-            self._svd = S if info == 0 else np.linalg.svd(self._J_cam, compute_uv=False)
+            S = S if info == 0 else np.linalg.svd(self._J_cam, compute_uv=False)
+            if self._ks_sigma_min is not None:
+                S[-1] = self._ks_sigma_min
+            self._svd = S
         return self._svd
 
     def _visible(self, q: np.ndarray) -> np.ndarray:
@@ -1084,6 +1227,9 @@ _COAST_STEPS = 10
 #: (docs/RESULTS.md, perception study: the cone fit's centre error is below 0.2 px when the
 #: sphere is fully in view, a few px from a short arc at the image border).
 _IMAGE_OBSTACLE_STD_PX = 0.5
+
+#: ``info["failure"]`` by the compiled step's failure code (0: none; ``_vector_kernels``' order).
+_FAILURE_NAMES = ("", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle", "arm_collision")
 
 _REWARD_TERMS = ("reward_error", "reward_progress", "reward_occlusion", "reward_success",
                  "reward_failure", "reward_action")

@@ -75,20 +75,18 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from occlusion_ibvs_env import _vector_kernels as _k
+from occlusion_ibvs_env._kernel_state import FAILURES as _FAILURES
+from occlusion_ibvs_env._kernel_state import KernelState
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import (
     _COAST_STEPS,
-    _COORD_BOUND,
-    _DEPTH_BOUND,
     _OBSTACLE_BOUND,
     _REWARD_TERMS,
-    _TRACKING_TOL,
     MIN_DEPTH,
-    NO_OBSTACLE_CLEARANCE,
     OcclusionIBVSEnv,
 )
-from occlusion_ibvs_env.puma import DH_A, DH_ALPHA, DH_D, JOINT_LIMITS
+from occlusion_ibvs_env.puma import DH_A, DH_ALPHA, DH_D
 
 #: The :class:`EnvConfig` fields the vector env implements; any other field must keep its default.
 SUPPORTED_FIELDS = (
@@ -99,16 +97,8 @@ SUPPORTED_FIELDS = (
     "obstacle_motion", "obstacle_start_jitter", "obstacle_speed_jitter", "obstacles", "noise_std_px", "max_steps",
     "success_threshold_px", "terminate_on_success", "reward_error_weight", "reward_progress_weight",
     "reward_occlusion_weight", "reward_success_bonus", "reward_failure_penalty", "reward_action_weight",
-    "render_width", "render_height", "obstacle_out_of_view",
+    "render_width", "render_height", "obstacle_out_of_view", "step_backend",
 )
-
-#: ``MovingSphere.motion`` codes of the batched obstacle arrays.
-_MOTION_CODE = {"static": _k.STATIC, "pingpong": _k.PINGPONG, "constant": _k.CONSTANT}
-_JOINT_LO = np.ascontiguousarray(JOINT_LIMITS[:, 0])
-_JOINT_HI = np.ascontiguousarray(JOINT_LIMITS[:, 1])
-#: ``info["failure"]`` by code (0: none).
-_FAILURES = np.array(["", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle", "arm_collision"],
-                     dtype=object)
 
 _COS_ALPHA = np.cos(DH_ALPHA)
 _SIN_ALPHA = np.sin(DH_ALPHA)
@@ -191,46 +181,19 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         self.n_features, self.n_obstacles = first.n_features, first.n_obstacles
         self.twist_scale = first.twist_scale.copy()
         self.dt = float(cfg.dt)
-        self._flange_to_camera = first.camera.flange_to_camera.copy()
-        self._f = float(first.camera.focal_px)
-        self._principal = first._principal.copy()
-        self._image_size = first._image_size.copy()
         self._noise_std = float(first._noise_std)
         self._noise_dim = 2 * self.n_features + 2 * self.n_obstacles
-        self._rate_limit = float(cfg.joint_rate_limit)
-        self._damping2 = float(cfg.dls_damping**2)
-        self._weights = np.array([cfg.reward_error_weight, cfg.reward_progress_weight, cfg.reward_occlusion_weight,
-                                  cfg.reward_success_bonus, cfg.reward_failure_penalty, cfg.reward_action_weight])
         self._max_steps = int(cfg.max_steps)
-        caps = first._capsules  # the arm capsules of the ground truth (ArmCapsules, fixed per config)
-        self._cap_fidx = np.ascontiguousarray(caps.frame_index, dtype=np.int64)
-        self._cap_local_a = np.ascontiguousarray(caps.local_a, dtype=float)
-        self._cap_local_b = np.ascontiguousarray(caps.local_b, dtype=float)
-        self._cap_radius = np.ascontiguousarray(caps.radius, dtype=float)
-        self.n_capsules = int(caps.n)
-        N, n, m = self.num_envs, self.n_features, self.n_obstacles
-        self._q = np.zeros((N, 6))
-        self._J = np.zeros((N, 6, 6))
-        self._T = np.tile(np.eye(4), (N, 1, 1))
-        self._target = np.zeros((N, n, 3))
-        self._desired32 = np.zeros((N, 2 * n), dtype=np.float32)
-        self._desired = np.zeros((N, 2 * n))
-        self._ob_start = np.zeros((N, m, 3))
-        self._ob_end = np.zeros((N, m, 3))
-        self._ob_dir = np.zeros((N, m, 3))
-        self._ob_pos = np.zeros((N, m, 3))
-        self._ob_vel = np.zeros((N, m, 3))
-        self._ob_speed = np.zeros((N, m))
-        self._ob_length = np.zeros((N, m))
-        self._ob_travelled = np.zeros((N, m))
-        self._ob_motion = np.zeros((N, m), dtype=np.int64)
-        self._ob_radius = np.ones((N, m))
-        self._present = np.ones((N, m), dtype=bool)
+        N, m = self.num_envs, self.n_obstacles
+        #: the compiled step's state, one row per sub-env (the names below are its arrays)
+        self._ks = ks = KernelState(first, N)
+        self.n_capsules = ks.n_capsules
+        self._q, self._T, self._desired32 = ks.q, ks.T, ks.desired32
+        self._ob_pos, self._ob_vel, self._ob_radius, self._present = ks.ob_pos, ks.ob_vel, ks.ob_radius, ks.present
         self._hide_unseen = cfg.obstacle_out_of_view == "absent"
         self._unseen = np.zeros((N, m), dtype=np.int64)
         self._bounds = tuple(float(b) for b in cfg.image_bounds)
         self._steps = np.zeros(N, dtype=np.int64)
-        self._prev_err = np.zeros(N)
         self._noise = np.zeros((N, self._max_steps if self._noise_std > 0 else 1, self._noise_dim))
         self._rng_state: list[dict | None] = [None] * N
         self._autoreset = np.zeros(N, dtype=bool)
@@ -386,27 +349,9 @@ class OcclusionIBVSVectorEnv(VectorEnv):
         if self._started and self._rng_state[i] is not None and self._steps[i] < self._max_steps:
             self._rewind_noise(i)  # a reset before the episode's end: give back the unused noise
         o, info = env.reset(seed=seed, options=options)
-        self._q[i] = env._q
-        self._J[i] = env._J_cam
-        self._T[i] = env._T_wc
-        self._target[i] = env.target_world
-        self._desired32[i] = env._desired
-        self._desired[i] = env._desired_flat
-        for k, sphere in enumerate(env.obstacles):
-            self._ob_start[i, k] = sphere.start
-            self._ob_end[i, k] = sphere.end
-            self._ob_dir[i, k] = sphere.direction
-            self._ob_pos[i, k] = sphere.position
-            self._ob_vel[i, k] = sphere.velocity
-            self._ob_speed[i, k] = sphere.speed
-            self._ob_length[i, k] = sphere.length
-            self._ob_travelled[i, k] = sphere._travelled
-            self._ob_motion[i, k] = _MOTION_CODE[sphere.motion]
-            self._ob_radius[i, k] = sphere.radius
-        self._present[i] = env.obstacle_present
+        self._ks.load(i, env)
         self._unseen[i] = env._unseen_steps
         self._steps[i] = 0
-        self._prev_err[i] = info["feature_error_px"]
         rng = env.np_random
         if self._noise_std > 0:
             self._rng_state[i] = rng.bit_generator.state
@@ -499,33 +444,12 @@ class OcclusionIBVSVectorEnv(VectorEnv):
 
     def _step_batch(self, a: np.ndarray, active: np.ndarray):
         """One step of the ``active`` sub-envs: the compiled :func:`occlusion_ibvs_env._vector_kernels.step_kernel`."""
-        N, n, m = self.num_envs, self.n_features, self.n_obstacles
         cfg = self.config
         self._steps += active
         # fresh arrays every step (a caller may keep them); rows of resetting sub-envs are filled later
-        e, f32, b = np.empty, np.float32, bool
-        out = {
-            "clipped": e(N, dtype=b), "clamped": e(N, dtype=b), "commanded": e((N, 6)), "executed": e((N, 6)),
-            "commanded_rates": e((N, 6)), "rates": e((N, 6)), "limit_hit": e(N, dtype=b),
-            "features": e((N, 2 * n), dtype=f32), "feature_depths": e((N, n), dtype=f32),
-            "obstacle_center": e((N, 2 * m), dtype=f32), "obstacle_depth": e((N, m), dtype=f32),
-            "obstacle_radius": e((N, m), dtype=f32), "true_features": e((N, 2 * n)), "true_centers": e((N, m, 2)),
-            "occluded": e((N, n), dtype=b), "pairs": e((N, n, m), dtype=b), "n_occ": e(N, dtype=np.int64),
-            "min_dist": e(N), "err_px": e(N), "out_of_view": e(N, dtype=b), "code": np.zeros(N, dtype=np.int64),
-            "is_success": e(N, dtype=b), "terms": e((N, 6)), "reward": e(N),
-            "clearance": e((N, self.n_capsules, m)), "min_clearance": e(N), "collision": e(N, dtype=b),
-            "margin": e(N), "sigma_min": e(N),
-        }
+        out = self._ks.outputs()
         row = np.minimum(np.maximum(self._steps - 1, 0), self._noise.shape[1] - 1)
-        _k.step_kernel(active, a, self._q, self._J, self._T, self._target, self._desired, self._ob_start,
-                       self._ob_end, self._ob_dir, self._ob_pos, self._ob_vel, self._ob_speed, self._ob_length,
-                       self._ob_travelled, self._ob_motion, self._ob_radius, self._present, self._noise, row,
-                       self._noise_std > 0, self.twist_scale, self._damping2, self._rate_limit, _JOINT_LO, _JOINT_HI,
-                       self.dt, _TRACKING_TOL**2, DH_A, DH_D, _COS_ALPHA, _SIN_ALPHA, self._flange_to_camera,
-                       self._f, self._principal, self._image_size, MIN_DEPTH, _COORD_BOUND, _OBSTACLE_BOUND,
-                       _DEPTH_BOUND, float(cfg.success_threshold_px), self._weights, self._prev_err,
-                       self._cap_fidx, self._cap_local_a, self._cap_local_b, self._cap_radius, NO_OBSTACLE_CLEARANCE,
-                       *out.values())
+        self._ks.step(active, a, self._noise, row, self._noise_std > 0, out)
         if self._hide_unseen:
             self._hide_unseen_obstacles(active, out)
         obs = {

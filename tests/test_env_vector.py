@@ -1,8 +1,10 @@
 """The native vector env (issue 15): each sub-env equals the single env over whole episodes.
 
-References are independent of the batched code: the single env (``gym.make(id).unwrapped``,
-stepped one by one with the same seeds and actions), Gymnasium's own ``SyncVectorEnv`` for
-the autoreset and seeding semantics, and central finite differences for the kinematics.
+References are independent of the batched code: the single env's numpy step
+(``gym.make(id, step_backend="numpy").unwrapped``, stepped one by one with the same seeds and
+actions; its default compiled step is this env's kernel, ``tests/test_env_compiled_step.py``),
+Gymnasium's own ``SyncVectorEnv`` for the autoreset and seeding semantics, and central finite
+differences for the kinematics.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from occlusion_ibvs_env.puma import Puma560
 from occlusion_ibvs_env.vector import camera_kinematics_batch, check_vector_config
 
 TOL = 1e-12
+#: The reference single env: its numpy step (the default compiled step is the kernel under test).
+REF = {"step_backend": "numpy"}
 
 
 def make_vec(sid, n, **kw):
@@ -50,7 +54,7 @@ def centring_actions(obs):
 def run_side_by_side(sid, n, seed, steps, rng_seed, action_scale, **kw):
     """Step the vector env and ``n`` single envs with the same actions; count the ends seen."""
     venv = make_vec(sid, n, **kw)
-    singles = [gym.make(sid, **kw).unwrapped for _ in range(n)]
+    singles = [gym.make(sid, **{**kw, **REF}).unwrapped for _ in range(n)]
     obs, info = venv.reset(seed=seed)
     for i, env in enumerate(singles):
         o, inf = env.reset(seed=seed + i)
@@ -167,7 +171,7 @@ def test_arm_collision_terminates_a_sub_env_mid_batch_like_the_single_env():
 def test_arm_info_keys_shapes_and_dtypes_match_the_single_env():
     n = 2
     venv = make_vec("OcclusionIBVS-Multi-v0", n)
-    env = gym.make("OcclusionIBVS-Multi-v0").unwrapped
+    env = gym.make("OcclusionIBVS-Multi-v0", **REF).unwrapped
     _, info = venv.reset(seed=0)
     _, inf = env.reset(seed=0)
     for k in ("collision", "min_clearance_m", "capsule_clearance_m", "joint_limit_margin_rad",
@@ -186,7 +190,7 @@ def test_camera_inside_obstacle_is_reported_before_arm_collision_in_the_step():
     failure, ``camera_inside_obstacle``, with ``collision`` set, as the single env does."""
     n = 2
     venv = make_vec("OcclusionIBVS-v0", n, obstacle_start_jitter=0.0)
-    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0).unwrapped
+    env = gym.make("OcclusionIBVS-v0", obstacle_start_jitter=0.0, **REF).unwrapped
     env.reset(seed=0)
     opts = {"obstacle_start": tuple(env.camera_pose[:3, 3]), "obstacle_end": (9.0, 9.0, 9.0), "obstacle_speed": 0.0}
     venv.reset(seed=0, options=opts)
@@ -255,7 +259,7 @@ def test_matches_gymnasium_sync_vector_env_autoreset_and_seeding():
 
 def test_next_step_autoreset_ignores_the_action_and_returns_the_reset():
     venv = make_vec("OcclusionIBVS-v0", 2, max_steps=5)
-    single = gym.make("OcclusionIBVS-v0", max_steps=5).unwrapped
+    single = gym.make("OcclusionIBVS-v0", max_steps=5, **REF).unwrapped
     venv.reset(seed=9)
     single.reset(seed=9)
     a = np.full((2, 6), 0.2, dtype=np.float32)
@@ -275,7 +279,7 @@ def test_next_step_autoreset_ignores_the_action_and_returns_the_reset():
 
 def test_partial_reset_with_reset_mask():
     venv = make_vec("OcclusionIBVS-v0", 3)
-    singles = [gym.make("OcclusionIBVS-v0").unwrapped for _ in range(3)]
+    singles = [gym.make("OcclusionIBVS-v0", **REF).unwrapped for _ in range(3)]
     venv.reset(seed=1)
     for i, e in enumerate(singles):
         e.reset(seed=1 + i)

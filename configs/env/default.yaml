@@ -51,6 +51,9 @@ obstacle_drift: auto       # what the shield's obstacle_drift reads: true, estim
 image_scale: 1.0           # image mode: detection image = image_scale x (image_width x image_height)
 obstacle_out_of_view: report  # projection mode: "absent" reads a sphere out of the image >10 steps as image mode does
 
+# --- speed
+step_backend: auto  # compiled (one kernel call per step) where the config allows it, else numpy; or force either
+
 # --- episode
 max_steps: 400
 success_threshold_px: 5.0
