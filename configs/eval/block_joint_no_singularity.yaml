@@ -1,0 +1,17 @@
+# Block-v0 behind the joint-space prcbc_robust shield without its singularity barrier
+# (joint_options.sigma_floor: null): with the Fast and Multi files, the whole arm suite's
+# scene family without that barrier, to decide its default (docs/RESULTS.md, "The
+# singularity barrier's default"). Every key is an agents.evaluation.EvalConfig field;
+# command-line flags override them, e.g.
+#   python evaluate.py --config configs/eval/block_joint_no_singularity.yaml --controller ibvs --out runs/block_nosing/ibvs
+name: ""
+episodes: 200
+seed: 0
+controller: mpc
+shield: prcbc_robust
+shield_params:
+  joint_options:
+    sigma_floor: null
+env_id: OcclusionIBVS-Block-v0
+space: joint
+workers: 2
