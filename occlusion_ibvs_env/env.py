@@ -90,6 +90,14 @@ class OcclusionIBVSEnv(gym.Env):
     ``(limit - q) / dt``; ``info["joint_limit_hit"]``, ``info["twist_clamped"]``), and
     ``info["executed_twist"] = J_cam(q) qd``. Clipping and errors are those of twist mode.
 
+    ## Speed
+    By default (``EnvConfig.step_backend="auto"``) a twist-mode step with projected features
+    is one call of the native vector env's compiled kernel on one row (about 50 us, against
+    about 300 us for the numpy step); ``step_backend="numpy"`` runs the numpy step, the
+    reference the kernel equals to ``1e-12`` over whole episodes (not bit for bit). Other
+    configs (joint-velocity actions, image features, an estimated drift) always run the numpy
+    step; :attr:`step_backend` says which one runs.
+
     ## Observation Space
     ``Dict`` of ``float32`` arrays (camera frame, normalized image coordinates ``x = X/Z``):
 

@@ -225,3 +225,24 @@ def test_camera_render_after_compiled_steps_matches_the_numpy_step():
     assert np.mean(np.any(img1 != img0, axis=-1)) < 1e-3
     fast.close()
     ref.close()
+
+
+def test_reset_options_are_loaded_into_the_compiled_step():
+    """A reset that places the start pose and the spheres (``reset(options=...)``, radius and motion
+    included) starts the compiled step from them, episode after episode."""
+    fast, ref = pair("OcclusionIBVS-Multi-v0")
+    base = [dict(radius=r, start=(0.95, 0.1 - 0.1 * k, 0.6), end=(0.95, -0.3, 0.7), speed=0.05 * (k + 1),
+                 motion=m) for k, (r, m) in enumerate(((0.02, "pingpong"), (0.035, "constant"), (0.03, "static")))]
+    for episode, opts in enumerate(({"obstacles": base},
+                                    {"obstacles": base[::-1], "initial_joint_angles_deg": (-5, 57, -215, -8, 71, 32)})):
+        o1, _ = fast.reset(seed=episode, options=opts)
+        o0, _ = ref.reset(seed=episode, options=opts)
+        for t in range(40):
+            o1, r1, *_, i1 = fast.step(np.full(6, 0.05, np.float32))
+            o0, r0, *_, i0 = ref.step(np.full(6, 0.05, np.float32))
+            for k in o0:
+                assert close(o1[k], o0[k]), (episode, t, k)
+            assert close(r1, r0) and close(i1["capsule_clearance_m"], i0["capsule_clearance_m"]), (episode, t)
+        # the options took effect: R_n Z_o is each placed sphere's radius (float32 observations)
+        assert np.allclose(o0["obstacle_radius"] * o0["obstacle_depth"], [oc["radius"] for oc in opts["obstacles"]],
+                           rtol=1e-5)
