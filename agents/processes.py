@@ -72,9 +72,10 @@ def warmup_kernels() -> None:
     workers start: the shield's solver (:func:`safety.solver.warmup`), the joint-space shield's
     kernels (``safety._arm_kernels``) and the env's arm ground truth
     (``occlusion_ibvs_env._arm_kernels``), by one ``prcbc_robust`` step of ``OcclusionIBVS-v0``
-    in joint space. Without it, every worker of a fresh checkout compiles the same kernels at
-    the same time (each a minute or more on a loaded 2-core machine); with a warm cache it
-    costs about a second."""
+    in joint space, and the env's compiled step (``occlusion_ibvs_env._vector_kernels``, the
+    default ``step_backend`` of twist mode) by one plain step. Without it, every worker of a
+    fresh checkout compiles the same kernels at the same time (each a minute or more on a
+    loaded 2-core machine); with a warm cache it costs about a second."""
     import gymnasium as gym
     import numpy as np
 
@@ -85,8 +86,11 @@ def warmup_kernels() -> None:
     warmup()
     env = PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0", action_space="joint_velocity"), mode="prcbc_robust",
                              space="joint")
+    plain = gym.make("OcclusionIBVS-v0")
     try:
-        env.reset(seed=0)
-        env.step(np.zeros(6, np.float32))
+        for e in (env, plain):
+            e.reset(seed=0)
+            e.step(np.zeros(6, np.float32))
     finally:
         env.close()
+        plain.close()

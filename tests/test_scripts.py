@@ -579,7 +579,7 @@ def test_trust_pickle_reads_a_legacy_folder_with_the_same_actions(tmp_path, caps
 
 def test_warmup_kernels_compiles_the_joint_shield_and_the_arm_ground_truth():
     """In a fresh process (nothing compiled yet in it), ``warmup_kernels`` leaves every kernel
-    a joint-space episode enters from Python with a compiled signature, so pool workers
+    a joint-space episode enters from Python, and the env's compiled step, with a compiled signature, so pool workers
     started after it load them from the cache instead of compiling them each."""
     import subprocess
     import sys
@@ -587,8 +587,10 @@ def test_warmup_kernels_compiles_the_joint_shield_and_the_arm_ground_truth():
     code = (
         "from agents.processes import warmup_kernels\n"
         "import safety._arm_kernels as a, occlusion_ibvs_env._arm_kernels as b, safety._kernels as k\n"
+        "import occlusion_ibvs_env._vector_kernels as v\n"
         "fs = [a.arm_rows, a.joint_problem, a.joint_answer, a.robust_certificate,\n"
-        "      b.capsule_clearances, b.capsule_jacobians, b.sigma_min_gradient, k.project, k.gi_qp]\n"
+        "      b.capsule_clearances, b.capsule_jacobians, b.sigma_min_gradient, k.project, k.gi_qp,\n"
+        "      v.step_kernel]\n"
         "assert not any(f.signatures for f in fs)\n"
         "warmup_kernels()\n"
         "missing = [f.__name__ for f in fs if not f.signatures]\n"
