@@ -246,3 +246,45 @@ def test_reset_options_are_loaded_into_the_compiled_step():
         # the options took effect: R_n Z_o is each placed sphere's radius (float32 observations)
         assert np.allclose(o0["obstacle_radius"] * o0["obstacle_depth"], [oc["radius"] for oc in opts["obstacles"]],
                            rtol=1e-5)
+
+
+def _placed(sid="OcclusionIBVS-v0", seed=3, where=None):
+    """Both backends reset on ``seed`` with one static sphere put at ``where(env)`` (a function of
+    the reset state, which the placement does not change: the start pose is drawn first)."""
+    fast, ref = pair(sid, obstacle_motion="static", obstacle_start_jitter=0.0)
+    ref.reset(seed=seed)
+    point = tuple(float(x) for x in where(ref))
+    opts = {"obstacle_start": point, "obstacle_end": (point[0], point[1] + 0.1, point[2])}
+    for env in (fast, ref):
+        env.reset(seed=seed, options=opts)
+    return fast, ref
+
+
+def test_a_sphere_beyond_a_feature_does_not_occlude_it():
+    """The occlusion test is the segment camera -> feature, not the ray: a sphere centred on the
+    line of sight 10 cm *behind* feature 0 blocks the ray but not the segment."""
+    def behind_feature(env):
+        c, p = env.camera_pose[:3, 3], env.target_world[0]
+        u = (p - c) / np.linalg.norm(p - c)
+        return p + 0.10 * u
+
+    fast, ref = _placed(where=behind_feature)
+    R = ref.obstacles[0].radius
+    assert 0.10 > R  # the segment stays clear, the ray would pass through the centre
+    for _ in range(3):
+        _, _, *_, i1 = fast.step(np.zeros(6, np.float32))
+        _, _, *_, i0 = ref.step(np.zeros(6, np.float32))
+        assert not i0["occluded"].any() and not i1["occluded"].any()
+        assert close(i1["min_distance_px"], i0["min_distance_px"])
+
+
+def test_the_camera_inside_a_sphere_off_its_centre_is_reported():
+    """The camera 0.7 R from a sphere's centre is inside it: ``camera_inside_obstacle``."""
+    def near_camera(env):
+        T = env.camera_pose
+        return T[:3, 3] - 0.7 * env.config.obstacle_radius * T[:3, 2]
+
+    fast, ref = _placed(where=near_camera)
+    _, _, te1, _, i1 = fast.step(np.zeros(6, np.float32))
+    _, _, te0, _, i0 = ref.step(np.zeros(6, np.float32))
+    assert i0["failure"] == i1["failure"] == "camera_inside_obstacle" and te0 and te1

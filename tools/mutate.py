@@ -107,6 +107,7 @@ TESTS_FOR: dict[str, tuple[str, ...]] = {
     "ibvs_geometry/": ("tests/test_geometry.py", "tests/test_safety_barriers.py"),
     "ibvs_geometry/capsule.py": ("tests/test_capsule.py", "tests/test_env_arm.py"),
     "occlusion_ibvs_env/puma.py": ("tests/test_env_arm.py", "tests/test_env_kinematics.py"),
+    "occlusion_ibvs_env/_vector_kernels.py": ("tests/test_env_compiled_step.py", "tests/test_env_vector.py"),
     "safety/_kernels.py": ("tests/test_safety_solver.py", "tests/test_safety_reference.py"),
     "safety/_arm_kernels.py": ("tests/test_safety_joint_compiled.py", "tests/test_safety_joint.py",
                                "tests/test_safety_wrapper_joint.py"),
