@@ -8,7 +8,8 @@ Usage::
         [--joint-states 200] [--joint-cvxpy-states 30] [--only-joint] [--joint-out benchmarks/results/shield_joint.json]
 
 Joint space (``--only-joint`` runs this section alone; written to ``--joint-out``)
-    ``SafetyFilter(space="joint").project_joint(state, arm, v_ref)`` per mode (``"none"``
+    ``SafetyFilter(space="joint", sigma_floor=0.05).project_joint(state, arm, v_ref)`` (the
+    opt-in singularity barrier included, as issue 13's target asks) per mode (``"none"``
     included: the rate box only) on ``--joint-states`` problems: a random image state of
     :func:`safety.testing.random_state` (4 features, 1 obstacle), the env's
     ``arm_state()`` at a random pose near the working pose (PUMA kinematics, 5 capsules)
@@ -613,8 +614,9 @@ def _bench_joint(args, tqdm) -> dict:
         "repeats": args.repeats, "arm_state_from_context_us": _us(np.median(t_ctx)), "modes": {},
     }
     for mode in FILTER_MODES:
+        # with the opt-in singularity barrier: issue 13's target is "with collision and singularity rows"
         filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
-                            fov=True, space="joint")
+                            fov=True, space="joint", sigma_floor=0.05)
         times, statuses, rows, active = [], Counter(), [], Counter()
         for st, arm, v, _ in problems[:3]:  # warm-up (kernel load, first-call dispatch)
             filt.project_joint(st, arm, v)

@@ -261,7 +261,11 @@ class SafetyFilter:
             <= 1`` (checked per step against the arm's ``dt``) keeps them in the sampled loop.
         joint_margin: rad kept from each joint limit, ``>= 0``.
         sigma_floor: the singularity barrier keeps ``sigma_min(J_cam) >= sigma_floor``
-            (``>= 0``); None disables it.
+            (``>= 0``); None (the default) leaves it out. It is opt-in because, measured on
+            the arm suite's five scenes at 200 episodes (docs/RESULTS.md, "The singularity
+            barrier's default"), ``0.05`` never changed an outcome on v0, Block or Arm and
+            cost occlusion episodes on Fast and Multi: in joint space the arm executes
+            ``qd`` exactly, so nearing a singularity breaks no certificate.
         singularity_gamma: its class-K gain (1/s).
         collision_margin: m kept between every capsule and every sphere, ``>= 0``.
         collision_gamma: class-K gain (1/s) of the collision barriers.
@@ -289,7 +293,7 @@ class SafetyFilter:
         mu: float = 4e-6,
         joint_gamma: float = 5.0,
         joint_margin: float = 0.01,
-        sigma_floor: float | None = 0.05,
+        sigma_floor: float | None = None,
         singularity_gamma: float = 2.0,
         collision_margin: float = 0.02,
         collision_gamma: float = 3.0,

@@ -38,6 +38,7 @@ VMAX = np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6])
 
 def _filter(mode, space="joint", **kw):
     kw.setdefault("fov", True)
+    kw.setdefault("sigma_floor", 0.05)  # the opt-in singularity barrier: its row is tested here
     return SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
                         space=space, **kw)
 
@@ -371,6 +372,24 @@ def test_singularity_and_collision_families_are_reported_when_they_bind():
     res = _filter("cbc").project_joint(None, arm, arm.J_cam @ qd_in)
     assert "collision" in res.active
     _check_against_cvxpy(_filter("cbc"), None, arm, arm.J_cam @ qd_in)
+
+
+def test_the_singularity_barrier_is_opt_in():
+    """``SafetyFilter``'s default ``sigma_floor`` is None (no singularity row: docs/RESULTS.md, "The
+    singularity barrier's default"); ``sigma_floor=0.05`` puts the row in, and it then binds
+    where the default lets the reference drive ``sigma_min`` below the floor."""
+    rng = np.random.default_rng(11)
+    arm = make_arm(random_q(rng))
+    qd_bad = -arm.sigma_min_grad / np.linalg.norm(arm.sigma_min_grad)
+    v_ref = arm.J_cam @ qd_bad
+    kw = dict(confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX, space="joint")
+    default = SafetyFilter(mode="cbc", **kw)
+    assert default.sigma_floor is None
+    res = default.project_joint(None, arm, v_ref)
+    assert "singularity" not in res.active
+    assert arm.sigma_min_grad @ res.joint_rates < -2.0 * (arm.sigma_min - (arm.sigma_min - 1e-3)) - 1e-6
+    opt_in = SafetyFilter(mode="cbc", sigma_floor=arm.sigma_min - 1e-3, **kw)
+    assert "singularity" in opt_in.project_joint(None, arm, v_ref).active
 
 
 # ----------------------------------------------------------------------------- bad inputs

@@ -65,9 +65,13 @@ def dump(out: Path, ulp: bool) -> None:
     from safety.testing import DEFAULT_NOISE_STD
 
     vmax, sets = _problems()
-    settings = ((dict(fov=True), "bench"), (dict(fov=True, radius_model="cone", obstacle_drift=True), "extra"),
-                (dict(fov=False, sigma_floor=None), "extra"), (dict(fov=True, obstacle_drift=True), "extra"),
-                (dict(fov=True), "no_state"))
+    # sigma_floor 0.05 explicit where it was the default when the goldens were first dumped
+    s = 0.05
+    settings = ((dict(fov=True, sigma_floor=s), "bench"),
+                (dict(fov=True, radius_model="cone", obstacle_drift=True, sigma_floor=s), "extra"),
+                (dict(fov=False, sigma_floor=None), "extra"),
+                (dict(fov=True, obstacle_drift=True, sigma_floor=s), "extra"),
+                (dict(fov=True, sigma_floor=s), "no_state"))
     res = {}
     for mode in ("none", "cbc", "prcbc", "prcbc_tight", "prcbc_robust"):
         for kw, which in settings:

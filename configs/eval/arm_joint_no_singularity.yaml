@@ -4,6 +4,7 @@
 # singularity barrier's default"). Every key is an agents.evaluation.EvalConfig field;
 # command-line flags override them, e.g.
 #   python evaluate.py --config configs/eval/arm_joint_no_singularity.yaml --controller ibvs --out runs/arm_nosing/ibvs
+# sigma_floor: null is the default now (the barrier is opt-in); set 0.05 here for the old default.
 name: ""
 episodes: 50
 seed: 100

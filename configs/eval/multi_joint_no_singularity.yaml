@@ -3,6 +3,7 @@
 # (docs/RESULTS.md, "What is left on Fast and Multi in joint space"). Every key is an
 # agents.evaluation.EvalConfig field; command-line flags override them, e.g.
 #   python evaluate.py --config configs/eval/multi_joint_no_singularity.yaml --controller ibvs --out runs/multi_nosing/ibvs
+# sigma_floor: null is the default now (the barrier is opt-in); set 0.05 here for the old default.
 name: ""
 episodes: 200
 seed: 0
