@@ -33,6 +33,24 @@ KEYS = ("success_rate", "occlusion_episodes", "occluded_step_fraction", "certifi
         "final_error_px_mean", "out_of_view_episodes")
 
 
+FOCAL_PX = 800.0  # the study's detector errors are in pixels of the 640x480, f = 800 px image
+
+
+def shield_params(cal: dict, sigma: str = "0.9", noise: str = "calibrated") -> dict:
+    """``prcbc_robust``'s settings from a study's ``calibration`` block (``perception_study.py``):
+    confidence ``sigma``, ``noise_std`` (normalized) split-conformal for that ``sigma``
+    (``"calibrated"``) or the errors' per-axis RMS (``"gaussian"``), and the invalid-feature
+    margin, the conformal 0.99 bound (8 px where the study had too few invalid pairs for it)."""
+    if noise == "calibrated":
+        std_px = cal["by_sigma"][sigma]["noise_std_px"]
+    elif noise == "gaussian":
+        std_px = cal["gaussian_noise_std_px"]
+    else:
+        raise ValueError(f"noise must be 'calibrated' or 'gaussian', got {noise!r}")
+    margin = cal["invalid_margin_px_conformal_0.99"] or 8.0
+    return {"confidence": float(sigma), "noise_std": std_px / FOCAL_PX, "invalid_margin_px": margin}
+
+
 def _run(name, env_id, controller, shield_params, episodes, scale, extra_overrides=None):
     """One :func:`run_evaluation` behind ``prcbc_robust``; ``scale=None``: projection features;
     ``extra_overrides``: more ``EnvConfig`` fields."""
@@ -62,9 +80,7 @@ def main(argv=None):
                          "rows already in --out are kept")
     args = ap.parse_args(argv)
     cal = json.loads(Path(args.calibration).read_text())["calibration"]
-    f = 800.0
-    margin = cal["invalid_margin_px_conformal_0.99"] or 8.0
-    gauss = cal["gaussian_noise_std_px"] / f
+    margin = shield_params(cal)["invalid_margin_px"]
     out_path = Path(args.out)
     result = json.loads(out_path.read_text()) if out_path.is_file() else {}
     result.update({"command": "python tools/perception_closed_loop.py " + " ".join(argv or sys.argv[1:]),
@@ -74,7 +90,7 @@ def main(argv=None):
         for sigma, row in cal["by_sigma"].items():
             if row is None:
                 continue
-            sp = {"confidence": float(sigma), "noise_std": row["noise_std_px"] / f, "invalid_margin_px": margin}
+            sp = shield_params(cal, sigma)
             sweep[sigma] = _run(f"ibvs sigma={sigma}", "OcclusionIBVS-v0", "ibvs", sp, args.episodes,
                                 args.image_scale)
             sweep[sigma]["one_minus_sigma"] = 1.0 - float(sigma)
@@ -82,11 +98,10 @@ def main(argv=None):
         out_path.write_text(json.dumps(result, indent=2))
     if args.only in (None, "table"):
         table = result.get("table", {})
-        s90 = cal["by_sigma"]["0.9"]["noise_std_px"] / f
         for env_id in ("OcclusionIBVS-v0", "OcclusionIBVS-Pass-v0"):
             for controller in ("mpc", "ibvs"):
-                for label, std in (("calibrated", s90), ("gaussian", gauss)):
-                    sp = {"confidence": 0.9, "noise_std": std, "invalid_margin_px": margin}
+                for label in ("calibrated", "gaussian"):
+                    sp = shield_params(cal, "0.9", label)
                     key = f"{env_id} {controller} {label}"
                     if args.runs is not None and key not in args.runs:
                         continue

@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tools.perception_closed_loop import KEYS, _run  # noqa: E402
+from tools.perception_closed_loop import KEYS, _run, shield_params  # noqa: E402
 
 
 def main(argv=None):
@@ -34,8 +34,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/perception/ppo.json"))
     args = ap.parse_args(argv)
     cal = json.loads((ROOT / "benchmarks/results/perception/summary_scale0.5.json").read_text())["calibration"]
-    sp = {"confidence": 0.9, "noise_std": cal["by_sigma"]["0.9"]["noise_std_px"] / 800.0,
-          "invalid_margin_px": cal["invalid_margin_px_conformal_0.99"]}
+    sp = shield_params(cal)
     ctl = "ppo:" + str(args.model)
     rows = {"image": _run("ppo image", "OcclusionIBVS-v0", ctl, sp, args.episodes, args.image_scale),
             "projection": _run("ppo projection", "OcclusionIBVS-v0", ctl, {"confidence": 0.9}, args.episodes,
