@@ -1059,25 +1059,15 @@ class OcclusionIBVSEnv(gym.Env):
             self._drift_filters = [ObstacleKalman(o.radius, std) for o in self.obstacles]
 
     def _hide_unseen_obstacles(self, true_centers, radii, centers, depths):
-        """``obstacle_out_of_view="absent"`` (projection mode): a present slot whose true image
-        disc (centre ``true_centers[k]``, radius ``radii[k]``; behind the camera counts as out)
-        has lain wholly outside the image bounds for more than ``_COAST_STEPS`` steps in a row
-        is written as an absent slot into ``centers``/``radii``/``depths`` (in place)."""
-        x0, x1, y0, y1 = self.config.image_bounds
-        bo = _OBSTACLE_BOUND
-        for k in range(self.n_obstacles):
-            if not self.obstacle_present[k]:
-                continue
-            xo, yo = true_centers[k]
-            dx = max(x0 - xo, xo - x1, 0.0)
-            dy = max(y0 - yo, yo - y1, 0.0)
-            r = float(np.float32(radii[k]))  # the observed (float32) radius, as the vector env has it
-            out = r <= 0.0 or dx * dx + dy * dy > r * r
-            self._unseen_steps[k] = self._unseen_steps[k] + 1 if out else 0
-            if self._unseen_steps[k] > _COAST_STEPS:
-                centers[2 * k], centers[2 * k + 1] = bo, bo
-                depths[k] = 0.0
-                radii[k] = 0.0
+        """``obstacle_out_of_view="absent"`` (projection mode): the slots that
+        :func:`unseen_obstacles` hides this step (true image disc of centre ``true_centers[k]``
+        and radius ``radii[k]``) are written as absent into ``centers``/``radii``/``depths`` (in place)."""
+        self._unseen_steps, hide = unseen_obstacles(true_centers, radii, self.obstacle_present,
+                                                    self._unseen_steps, self.config.image_bounds)
+        for k in np.flatnonzero(hide):
+            centers[2 * k], centers[2 * k + 1] = _OBSTACLE_BOUND, _OBSTACLE_BOUND
+            depths[k] = 0.0
+            radii[k] = 0.0
 
     def _reset_perception(self):
         self._unseen_steps[:] = 0
@@ -1231,6 +1221,26 @@ def _obstacle_body(k: int) -> str:
 _SPHERE_SEGMENTS = 96
 #: Steps an undetected obstacle is still reported from its Kalman prediction (image mode).
 _COAST_STEPS = 10
+
+
+def unseen_obstacles(true_centers, radii, rows, unseen, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """The ``obstacle_out_of_view="absent"`` rule, for the single env and (batched) the vector env.
+
+    A slot with ``rows`` set (present; in the vector env also stepped) whose true image disc
+    (centre ``true_centers[..., k, :]``, radius ``radii[..., k]``, read as the observed float32
+    value; ``r <= 0``, behind the camera, counts as out) lies wholly outside ``bounds = (x0,
+    x1, y0, y1)`` adds one to its count ``unseen``; any other such slot resets it to 0; slots
+    without ``rows`` keep theirs. Returns ``(unseen, hide)``: the new counts and the slots
+    counted more than ``_COAST_STEPS`` steps in a row, which read as absent.
+    """
+    x0, x1, y0, y1 = bounds
+    c = np.asarray(true_centers, dtype=float)
+    r = np.asarray(radii, dtype=np.float32).astype(float)
+    dx = np.maximum(np.maximum(x0 - c[..., 0], c[..., 0] - x1), 0.0)
+    dy = np.maximum(np.maximum(y0 - c[..., 1], c[..., 1] - y1), 0.0)
+    out = (r <= 0.0) | (dx * dx + dy * dy > r * r)
+    unseen = np.where(rows, np.where(out, unseen + 1, 0), unseen)
+    return unseen, rows & (unseen > _COAST_STEPS)
 #: Pixel std of the measured obstacle centre and radius assumed by the image-mode filter
 #: (docs/RESULTS.md, perception study: the cone fit's centre error is below 0.2 px when the
 #: sphere is fully in view, a few px from a short arc at the image border).

@@ -80,11 +80,11 @@ from occlusion_ibvs_env._kernel_state import KernelState
 from occlusion_ibvs_env.config import EnvConfig
 from occlusion_ibvs_env.config_tools import ConfigError
 from occlusion_ibvs_env.env import (
-    _COAST_STEPS,
     _OBSTACLE_BOUND,
     _REWARD_TERMS,
     MIN_DEPTH,
     OcclusionIBVSEnv,
+    unseen_obstacles,
 )
 from occlusion_ibvs_env.puma import DH_A, DH_ALPHA, DH_D
 
@@ -423,19 +423,11 @@ class OcclusionIBVSVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ the batched step
     def _hide_unseen_obstacles(self, active: np.ndarray, out: dict) -> None:
-        """``obstacle_out_of_view="absent"``: the single env's
-        :meth:`~occlusion_ibvs_env.env.OcclusionIBVSEnv._hide_unseen_obstacles` on the ``active``
-        rows of the kernel's output (in place): a present slot whose true disc has lain wholly
-        outside the image for more than ``_COAST_STEPS`` steps reads as absent."""
-        x0, x1, y0, y1 = self._bounds
-        c = out["true_centers"]
-        r = out["obstacle_radius"].astype(float)
-        dx = np.maximum(np.maximum(x0 - c[..., 0], c[..., 0] - x1), 0.0)
-        dy = np.maximum(np.maximum(y0 - c[..., 1], c[..., 1] - y1), 0.0)
-        unseen = (r <= 0.0) | (dx * dx + dy * dy > r * r)
-        rows = active[:, None] & self._present
-        self._unseen = np.where(rows, np.where(unseen, self._unseen + 1, 0), self._unseen)
-        hide = rows & (self._unseen > _COAST_STEPS)
+        """``obstacle_out_of_view="absent"``: :func:`~occlusion_ibvs_env.env.unseen_obstacles`
+        (the single env's rule) on the ``active`` rows of the kernel's output; the slots it
+        hides read as absent (in place)."""
+        self._unseen, hide = unseen_obstacles(out["true_centers"], out["obstacle_radius"],
+                                              active[:, None] & self._present, self._unseen, self._bounds)
         if hide.any():
             centers = out["obstacle_center"].reshape(self.num_envs, -1, 2)
             centers[hide] = _OBSTACLE_BOUND
