@@ -98,6 +98,8 @@ WK_QP_CAP = 3  #: active-set iterations allowed per projection
 WK_FLAGS = 4  #: bit 1: a cap was reached; bit 2: a numerical failure
 FLAG_CAP = 1
 FLAG_NUMERICAL = 2
+#: SQP iterations of the infeasible path's near probe (:func:`_phase2`).
+_NEAR_ITER = 10
 
 #: Work budget of one projection, over every solve it needs (first solve, slack problem,
 #: relaxed solves of phase 2): SQP iterations and active-set steps. The kernels cannot be
@@ -1290,8 +1292,9 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
     conditioned and feasible exactly when ``s >= t*``. ``viol1`` (the violation of the
     phase-1 twist ``V1``) is always achievable; the slack problem's ``t1`` estimates ``t*``
     (it can miss it either way: rounding in its ill-conditioned rows, or an unconverged
-    solve; it overshoots by ``O(1/W)``). So: solve at ``t1``; if that works, probe below it
-    at the convexity bound (see the code); then bisect ``s`` between the largest level that
+    solve; it overshoots by ``O(1/W)``). So: solve at ``t1``; if that works, probe one
+    stopping tolerance below it (a failure there ends the search: the usual case), then at
+    the convexity bound (see the code); then bisect ``s`` between the largest level that
     failed and the smallest that worked (``viol1`` if nothing else did), at most 40 halvings
     and never past the projection's budget ``wk``.
 
@@ -1314,6 +1317,24 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             found = True
             hi = s
             bV, blam, bbox, bkkt = V, lam, box, kkt
+            # Near probe: one step of the stopping tolerance below hi. The slack problem's t1
+            # is almost always t* to within that tolerance (measured on the benchmark's
+            # infeasible problems), and then this one failed solve closes the bracket, where
+            # the bisection below would spend 10-20 failed solves climbing to hi from the
+            # convexity bound. It starts at hi's solution with a short SQP budget
+            # (_NEAR_ITER): a level this close to a feasible one is solved in a few steps if
+            # feasible, and taking it for infeasible when it is not costs at most the
+            # stopping tolerance, the precision the search promises anyway. If it is
+            # feasible, hi moves down to it and the search goes on as before.
+            s = hi - 0.999 * (1e-6 * hi + tol)
+            if s > 0.0:
+                ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, min(max_iter, _NEAR_ITER),
+                                                       weight, max_qp, bV, s, wk, ks)
+                total += iters
+                if not ok:
+                    return True, bV, blam, bbox, bkkt, total, hi
+                hi = s
+                bV, blam, bbox, bkkt = V, lam, box, kkt
             # Lower probe. D(s), the least squared distance at violation level s, is convex
             # and the slack optimum has subgradient -2 W t1 there, so
             # t1 - t* <= (D(t*) - D(t1)) / (2 W t1) <= Dmax / (2 W t1), Dmax the largest
@@ -1343,14 +1364,21 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             return False, V1, blam, bbox, _BIG, total, s
         hi = s
         bV, blam, bbox, bkkt = V, lam, box, kkt
-    for _ in range(40):
+    for it in range(40):
         if not hi - lo > 1e-6 * hi + tol:
             break
         if wk[WK_SQP] >= wk[WK_SQP_CAP] or wk[WK_QP] >= wk[WK_QP_CAP]:
             wk[WK_FLAGS] |= FLAG_CAP
             break
         mid = 0.5 * (lo + hi)
-        ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, mid, wk, ks)
+        near = it == 0 and hi - 0.999 * (1e-6 * hi + tol) > mid
+        if near:  # first, the near probe again (t* is usually within a tolerance of hi)
+            mid = hi - 0.999 * (1e-6 * hi + tol)
+            ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, min(max_iter, _NEAR_ITER), weight,
+                                                   max_qp, bV, mid, wk, ks)
+        else:
+            ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, mid,
+                                                   wk, ks)
         total += iters
         if ok:
             hi = mid

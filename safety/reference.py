@@ -111,42 +111,42 @@ def _cp():
     return cp
 
 
-def _rebuild_cbc(cp, V, filt: SafetyFilter, state: ImageState):
+def _rebuild_cbc(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
     cons = []
     for single in single_obstacle_states(state):
         G, g = _cbc_from_terms(barrier_terms(single, filt.radius_model, filt.obstacle_drift), filt.gamma)
-        cons.append(G @ V >= g)
+        cons.append(G @ V + shift >= g)
     return cons
 
 
-def _rebuild_prcbc(cp, V, filt: SafetyFilter, state: ImageState):
+def _rebuild_prcbc(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
     cons = []
     for single in single_obstacle_states(state):
         t = barrier_terms(single, filt.radius_model, filt.obstacle_drift)
         _, b, c = _prcbc_from_terms(t, filt.gamma, filt.halfwidth)
-        cons += [cp.sum_squares(t.DL[i] @ V) / filt.gamma**2 + b[i] @ V + c[i] <= 0 for i in range(c.shape[0])]
+        cons += [cp.sum_squares(t.DL[i] @ V) / filt.gamma**2 + b[i] @ V + c[i] <= shift for i in range(c.shape[0])]
     return cons
 
 
-def _rebuild_tight(cp, V, filt: SafetyFilter, state: ImageState):
+def _rebuild_tight(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
     cons = []
     for single in single_obstacle_states(state):
-        cons += _rebuild_tight_one(cp, V, filt, single)
+        cons += _rebuild_tight_one(cp, V, filt, single, shift)
     return cons
 
 
-def _rebuild_tight_one(cp, V, filt: SafetyFilter, state: ImageState):
+def _rebuild_tight_one(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
     tc = tight_coefficients(state, filt.gamma, filt.tight_radius, filt.radius_model, filt.obstacle_drift)
     cons = []
     for i in range(tc.c0.shape[0]):
         p = cp.Variable(2)
         qv = cp.Variable(2)
         u = tc.P[i] @ V + tc.p[i]
-        cons += [p + qv == u, cp.sum_squares(p) / tc.gamma + 2.0 * tc.r * cp.norm(qv) <= tc.q[i] @ V + tc.c0[i]]
+        cons += [p + qv == u, cp.sum_squares(p) / tc.gamma + 2.0 * tc.r * cp.norm(qv) <= tc.q[i] @ V + tc.c0[i] + shift]
     return cons
 
 
-def _rebuild_robust(cp, V, filt: SafetyFilter, state: ImageState):
+def _rebuild_robust(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
     cons = []
     for single in single_obstacle_states(state):
         rc = robust_coefficients(single, filt.gamma, filt.robust_radius, filt.radius_model, filt.obstacle_drift)
@@ -155,18 +155,22 @@ def _rebuild_robust(cp, V, filt: SafetyFilter, state: ImageState):
                 rc.alpha[i, k] * cp.norm(cp.hstack([rc.M[i, k] @ V + rc.n[i, k], np.array([rc.eps])]))
                 for k in range(rc.alpha.shape[1])
             ]
-            cons.append(rc.q[i] @ V + rc.c0[i] >= sum(terms))
+            cons.append(rc.q[i] @ V + rc.c0[i] + shift >= sum(terms))
     return cons
 
 
-def _constraints(cp, V, filt: SafetyFilter, state: ImageState):
+def _constraints(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
+    """The box and every certificate of the mode (and the FoV rows), each certificate
+    ``f_j(V) >= 0`` written relaxed by ``shift`` (a number or a cvxpy expression) as
+    ``f_j(V) + shift >= 0``, in the units of the filter's own constraint values (the
+    violation ``max_violation`` measures); the box is never relaxed."""
     key = MODES[filt.mode].cvxpy_form
     if key is None:
         raise ValueError(f"no reference for mode {filt.mode!r}")
-    cons = [V <= filt.v_max, V >= -filt.v_max] + _FORMS[key].rebuild(cp, V, filt, state)
+    cons = [V <= filt.v_max, V >= -filt.v_max] + _FORMS[key].rebuild(cp, V, filt, state, shift)
     if filt.fov:
         G, g = reference_fov_rows(filt, state)
-        cons.append(G @ V >= g)
+        cons.append(G @ V + shift >= g)
     return cons
 
 
@@ -186,6 +190,36 @@ def solve_rebuild(filt: SafetyFilter, state: ImageState, v_ref, solver_opts: dic
     if V.value is None:
         return None, prob.status
     return np.array(V.value), prob.status
+
+
+def least_violation(filt: SafetyFilter, state: ImageState, solver_opts: dict | None = None) -> tuple[float, str]:
+    """The least achievable violation ``t* = min_{|V| <= v_max} max_j (-f_j(V))^+`` with
+    clarabel (``min t`` s.t. every certificate relaxed by ``t``, ``t >= 0``): the level the
+    infeasible path's answer must reach. Returns ``(t*, status)`` (``nan`` without a solution)."""
+    cp = _cp()
+    V = cp.Variable(6)
+    t = cp.Variable(nonneg=True)
+    prob = cp.Problem(cp.Minimize(t), _constraints(cp, V, filt, state, t))
+    try:
+        prob.solve(solver=cp.CLARABEL, **(CLARABEL_TIGHT if solver_opts is None else solver_opts))
+    except cp.error.SolverError:
+        return float("nan"), "solver_error"
+    return (float("nan") if t.value is None else float(t.value)), prob.status
+
+
+def solve_relaxed(filt: SafetyFilter, state: ImageState, v_ref, shift: float, solver_opts: dict | None = None):
+    """``min ||V - v_ref||^2`` over the box with every certificate relaxed by ``shift``
+    (:func:`_constraints`): the closest twist at a violation level, what the infeasible
+    path's second phase returns at its level. Returns ``(V, status)``."""
+    cp = _cp()
+    V = cp.Variable(6)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(V - np.asarray(v_ref, float))),
+                      _constraints(cp, V, filt, state, float(shift)))
+    try:
+        prob.solve(solver=cp.CLARABEL, **(CLARABEL_TIGHT if solver_opts is None else solver_opts))
+    except cp.error.SolverError:
+        return None, "solver_error"
+    return (None if V.value is None else np.array(V.value)), prob.status
 
 
 class DPPProjector:

@@ -174,6 +174,41 @@ def test_infeasible_problems_return_flagged_least_violation_twist(mode):
     assert not np.array_equal(res.twist, v_ref)
 
 
+@pytest.mark.parametrize("fov", [False, True])
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+def test_infeasible_answer_reaches_the_least_violation_of_cvxpy(mode, fov):
+    """Every mode's infeasible answer (random near-occlusion states, paper box): its
+    violation is the least achievable one, ``t* = min_V max_j (-f_j(V))`` over the box,
+    computed independently by clarabel (``safety.reference.least_violation``: every
+    certificate written from its definition, relaxed by ``t``). The tolerance is clarabel's
+    precision at these levels (about 1e-8 absolute, a few 1e-6 relative), far above the
+    kernel's own stopping rule (1e-6 relative plus 2 tol): it catches a wrong level, a
+    phase-1 point taken for the answer, a search that stops at the slack estimate when t*
+    lies well below it; not the last 1e-5."""
+    pytest.importorskip("cvxpy")
+    from safety.reference import least_violation
+
+    rng = np.random.default_rng(5)
+    filt = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD,
+                        v_max=np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6]), fov=fov)
+    n = 0
+    for _ in range(300):
+        st = random_state(rng)
+        v_ref = rng.uniform(-1.2, 1.2, 6) * filt.v_max
+        res = filt.project(st, v_ref)
+        if res.feasible:
+            continue
+        t_ref, status = least_violation(filt, st)
+        if status != "optimal":  # ("optimal_inaccurate" at CLARABEL_TIGHT: no reference)
+            continue
+        assert t_ref > 0.0  # clarabel agrees that nothing in the box certifies
+        assert res.max_violation <= t_ref * (1 + 2e-5) + 1e-8, (res.max_violation, t_ref, res.status)
+        n += 1
+        if n == 12:
+            break
+    assert n >= 8
+
+
 def test_infeasible_linear_slack_matches_minimax_lp():
     """For CBC rows, the slack twist's violation is the LP minimum of max violation."""
     pytest.importorskip("scipy")
