@@ -174,6 +174,7 @@ def test_infeasible_problems_return_flagged_least_violation_twist(mode):
     assert not np.array_equal(res.twist, v_ref)
 
 
+@pytest.mark.filterwarnings("ignore:Solution may be inaccurate")  # (those states are skipped below)
 @pytest.mark.parametrize("fov", [False, True])
 @pytest.mark.parametrize("mode", SOLVED_MODES)
 def test_infeasible_answer_reaches_the_least_violation_of_cvxpy(mode, fov):
