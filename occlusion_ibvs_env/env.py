@@ -1221,6 +1221,16 @@ def _obstacle_body(k: int) -> str:
 _SPHERE_SEGMENTS = 96
 #: Steps an undetected obstacle is still reported from its Kalman prediction (image mode).
 _COAST_STEPS = 10
+#: Pixel std of the measured obstacle centre and radius assumed by the image-mode filter
+#: (docs/RESULTS.md, perception study: the cone fit's centre error is below 0.2 px when the
+#: sphere is fully in view, a few px from a short arc at the image border).
+_IMAGE_OBSTACLE_STD_PX = 0.5
+
+#: ``info["failure"]`` by the compiled step's failure code (0: none; ``_vector_kernels``' order).
+_FAILURE_NAMES = ("", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle", "arm_collision")
+
+_REWARD_TERMS = ("reward_error", "reward_progress", "reward_occlusion", "reward_success",
+                 "reward_failure", "reward_action")
 
 
 def unseen_obstacles(true_centers, radii, rows, unseen, bounds) -> tuple[np.ndarray, np.ndarray]:
@@ -1241,13 +1251,3 @@ def unseen_obstacles(true_centers, radii, rows, unseen, bounds) -> tuple[np.ndar
     out = (r <= 0.0) | (dx * dx + dy * dy > r * r)
     unseen = np.where(rows, np.where(out, unseen + 1, 0), unseen)
     return unseen, rows & (unseen > _COAST_STEPS)
-#: Pixel std of the measured obstacle centre and radius assumed by the image-mode filter
-#: (docs/RESULTS.md, perception study: the cone fit's centre error is below 0.2 px when the
-#: sphere is fully in view, a few px from a short arc at the image border).
-_IMAGE_OBSTACLE_STD_PX = 0.5
-
-#: ``info["failure"]`` by the compiled step's failure code (0: none; ``_vector_kernels``' order).
-_FAILURE_NAMES = ("", "feature_behind_camera", "feature_out_of_view", "camera_inside_obstacle", "arm_collision")
-
-_REWARD_TERMS = ("reward_error", "reward_progress", "reward_occlusion", "reward_success",
-                 "reward_failure", "reward_action")

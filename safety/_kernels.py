@@ -1284,6 +1284,12 @@ def _relaxed(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, shift,
 
 
 @njit(cache=True, error_model="numpy")
+def _near_level(hi, tol):
+    """The near probe's level: just inside one stopping tolerance (``1e-6 hi + tol``) below ``hi``."""
+    return hi - 0.999 * (1e-6 * hi + tol)
+
+
+@njit(cache=True, error_model="numpy")
 def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, viol1, wk, ks):
     """Second phase of the infeasible path: the closest twist to ``v_ref`` whose violation is
     the least achievable one, ``t*``, to ``1e-6`` relative plus ``2 tol``.
@@ -1326,7 +1332,7 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             # feasible, and taking it for infeasible when it is not costs at most the
             # stopping tolerance, the precision the search promises anyway. If it is
             # feasible, hi moves down to it and the search goes on as before.
-            s = hi - 0.999 * (1e-6 * hi + tol)
+            s = _near_level(hi, tol)
             if s > 0.0:
                 ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, min(max_iter, _NEAR_ITER),
                                                        weight, max_qp, bV, s, wk, ks)
@@ -1371,9 +1377,8 @@ def _phase2(v_ref, lb, ub, G, g, blk, tol, max_iter, weight, max_qp, V1, t1, vio
             wk[WK_FLAGS] |= FLAG_CAP
             break
         mid = 0.5 * (lo + hi)
-        near = it == 0 and hi - 0.999 * (1e-6 * hi + tol) > mid
-        if near:  # first, the near probe again (t* is usually within a tolerance of hi)
-            mid = hi - 0.999 * (1e-6 * hi + tol)
+        if it == 0 and _near_level(hi, tol) > mid:  # first, the near probe again (see above)
+            mid = _near_level(hi, tol)
             ok, V, lam, box, kkt, iters = _relaxed(v_ref, lb, ub, G, g, blk, tol, min(max_iter, _NEAR_ITER), weight,
                                                    max_qp, bV, mid, wk, ks)
         else:
