@@ -174,14 +174,18 @@ def _constraints(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
     return cons
 
 
-def solve_rebuild(filt: SafetyFilter, state: ImageState, v_ref, solver_opts: dict | None = None):
-    """Build and solve ``min ||V - v_ref||^2`` from scratch with clarabel.
+def solve_rebuild(filt: SafetyFilter, state: ImageState, v_ref, solver_opts: dict | None = None,
+                  shift: float = 0.0):
+    """Build and solve ``min ||V - v_ref||^2`` from scratch with clarabel; ``shift > 0``
+    relaxes every certificate by it (:func:`_constraints`: the closest twist at a violation
+    level, what the infeasible path's second phase returns at its level).
 
     Returns ``(V, status)``; ``V`` is None when clarabel reports no solution.
     """
     cp = _cp()
     V = cp.Variable(6)
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(V - np.asarray(v_ref, float))), _constraints(cp, V, filt, state))
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(V - np.asarray(v_ref, float))),
+                      _constraints(cp, V, filt, state, float(shift)))
     opts = CLARABEL_TIGHT if solver_opts is None else solver_opts
     try:
         prob.solve(solver=cp.CLARABEL, **opts)
@@ -205,21 +209,6 @@ def least_violation(filt: SafetyFilter, state: ImageState, solver_opts: dict | N
     except cp.error.SolverError:
         return float("nan"), "solver_error"
     return (float("nan") if t.value is None else float(t.value)), prob.status
-
-
-def solve_relaxed(filt: SafetyFilter, state: ImageState, v_ref, shift: float, solver_opts: dict | None = None):
-    """``min ||V - v_ref||^2`` over the box with every certificate relaxed by ``shift``
-    (:func:`_constraints`): the closest twist at a violation level, what the infeasible
-    path's second phase returns at its level. Returns ``(V, status)``."""
-    cp = _cp()
-    V = cp.Variable(6)
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(V - np.asarray(v_ref, float))),
-                      _constraints(cp, V, filt, state, float(shift)))
-    try:
-        prob.solve(solver=cp.CLARABEL, **(CLARABEL_TIGHT if solver_opts is None else solver_opts))
-    except cp.error.SolverError:
-        return None, "solver_error"
-    return (None if V.value is None else np.array(V.value)), prob.status
 
 
 class DPPProjector:
