@@ -96,7 +96,10 @@ class OcclusionIBVSEnv(gym.Env):
     about 300 us for the numpy step); ``step_backend="numpy"`` runs the numpy step, the
     reference the kernel equals to ``1e-12`` over whole episodes (not bit for bit). Other
     configs (joint-velocity actions, image features, an estimated drift) always run the numpy
-    step; :attr:`step_backend` says which one runs.
+    step; :attr:`step_backend` says which one runs. Public state changed between steps (a
+    sphere's position, velocity, radius, speed, motion or path, in place or rebound; the
+    target points; ``obstacle_present``) is read again by the next compiled step, as the
+    numpy step reads it; the camera is set through :meth:`_set_kinematics`.
 
     ## Observation Space
     ``Dict`` of ``float32`` arrays (camera frame, normalized image coordinates ``x = X/Z``):
@@ -720,19 +723,31 @@ class OcclusionIBVSEnv(gym.Env):
         self._ks_row = np.zeros(1, dtype=np.int64)
         self._ks_action = np.zeros((1, 6))
         self._ks_noise = np.zeros((1, 1, 2 * self.n_features + 2 * self.n_obstacles))
-        self._ks_spheres: list = []
+        self._ks_sig: tuple = ((), [])
         self._ks_scratch = self._ks.outputs()  # the per-step scalars, reused (read at once)
+
+    def _ks_signature(self) -> tuple:
+        """What the kernel's row was loaded from or left behind, as the public state reads now:
+        the target points and ``obstacle_present`` (identity and contents), and per sphere the
+        object, its ``position`` and ``velocity`` (identity and contents: ``+=`` on an array is
+        in place), ``radius``, ``speed``, ``motion``, ``start`` and ``end``."""
+        tw, op = self.target_world, self.obstacle_present
+        refs = [tw, op]
+        sig = [id(tw), tw.tobytes(), id(op), op.tobytes()]
+        for o in self.obstacles:
+            refs += [o, o.position, o.velocity, o.start, o.end]
+            sig += [id(o), id(o.position), o.position.tobytes(), id(o.velocity), o.velocity.tobytes(), o.radius,
+                    o.speed, o.motion, id(o.start), id(o.end)]
+        # (ids compare objects safely only while those objects live: the signature holds them)
+        return tuple(sig), refs
 
     def _ks_in_sync(self) -> bool:
         """Whether the kernel's row still holds the env's state: nothing was reset or set from
-        outside since the last compiled step (:meth:`_set_kinematics`, a sphere or its position
-        rebound). In-place writes into those arrays are not seen: rebind them, as the env does."""
-        if self._ks_stale:
-            return False
-        for sphere, (obj, pos, vel) in zip(self.obstacles, self._ks_spheres, strict=True):
-            if sphere is not obj or sphere.position is not pos or sphere.velocity is not vel:
-                return False
-        return True
+        outside since the last compiled step, neither by :meth:`_set_kinematics` nor on the
+        public state :meth:`_ks_signature` covers (a sphere moved, resized, re-pathed or
+        rebound, in place or not; the target or the present mask changed). Private arrays
+        (``_q`` and the like) are read again only through :meth:`_set_kinematics`."""
+        return not self._ks_stale and self._ks_signature()[0] == self._ks_sig[0]
 
     def _step_compiled(self, a: np.ndarray):
         """:meth:`step` as one call of :func:`~occlusion_ibvs_env._vector_kernels.step_kernel` on
@@ -757,14 +772,12 @@ class OcclusionIBVSEnv(gym.Env):
         self._svd = None
         self._cap_ab = None
         self._obstacle_cams = ks.ob_cam[0].copy()  # (each present sphere's; the numpy step's to_camera)
-        spheres = []
         for k, sphere in enumerate(self.obstacles):
             if sphere.speed != 0.0:
                 sphere.position = ks.ob_pos[0, k].copy()
                 sphere.velocity = ks.ob_vel[0, k].copy()
                 sphere._travelled = float(ks.ob_travelled[0, k])
-            spheres.append((sphere, sphere.position, sphere.velocity))
-        self._ks_spheres = spheres
+        self._ks_sig = self._ks_signature()
         self._steps += 1
         self._sim_dirty = True
         true_centers = out["true_centers"][0]

@@ -187,6 +187,39 @@ def test_state_set_from_outside_is_what_the_compiled_step_advances():
     assert 0 < np.linalg.norm(ref.obstacles[0].position - poked) < 0.01  # it moved on from there
 
 
+@pytest.mark.parametrize("poke", ["radius", "in_place_static", "in_place_constant", "speed", "target", "absent"])
+def test_public_state_changed_between_steps_is_read_by_the_compiled_step(poke):
+    """Public state changed by hand between two steps, the way a script or a wrapper would:
+    a sphere resized, a parked (``static``) or drifting (``constant``) sphere moved with ``+=``
+    (in place), a sphere stopped, the target points rebound, a slot marked absent. The
+    compiled step must read it as the numpy step does (it once kept its own copy of the
+    radius and of in-place-edited positions: a silently different episode)."""
+    kw = {"in_place_static": dict(obstacle_motion="static", obstacle_speed=0.0),
+          "in_place_constant": dict(obstacle_motion="constant")}.get(poke, {})
+    fast, ref = pair("OcclusionIBVS-v0", **kw)
+    for env in (fast, ref):
+        env.reset(seed=2)
+        for _ in range(4):
+            env.step(np.full(6, 0.05, np.float32))
+        o = env.obstacles[0]
+        if poke == "radius":
+            o.radius = 2.5 * o.radius
+        elif poke.startswith("in_place"):
+            o.position += np.array([0.0, 0.03, 0.0])
+        elif poke == "speed":
+            o.speed, o.velocity = 0.0, np.zeros(3)
+        elif poke == "target":
+            env.target_world = env.target_world + np.array([0.0, 0.02, 0.0])
+        else:
+            env.obstacle_present = np.zeros(env.n_obstacles, dtype=bool)
+    for t in range(6):
+        o1, r1, *_, i1 = fast.step(np.full(6, 0.05, np.float32))
+        o0, r0, *_, i0 = ref.step(np.full(6, 0.05, np.float32))
+        for key in o0:
+            assert close(o1[key], o0[key]), (poke, t, key)
+        assert close(r1, r0) and close(i1["min_distance_px"], i0["min_distance_px"]), (poke, t)
+
+
 def test_step_backend_resolution_and_errors():
     assert gym.make("OcclusionIBVS-v0").unwrapped.step_backend == "compiled"
     assert gym.make("OcclusionIBVS-v0", step_backend="numpy").unwrapped.step_backend == "numpy"
