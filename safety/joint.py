@@ -60,10 +60,11 @@ Choice of ``mu``
 exactly the env's twist-mode joint rate ``(J^T J + lambda^2 I)^{-1} J^T V_ref``. The
 twist error of the regularisation is ``J qd - V = -mu (J J^T + mu I)^{-1} V``, i.e. a
 relative ``mu / (sigma_i^2 + mu)`` along the ``i``-th singular direction: 0.16% at
-``sigma_min = 0.05`` (the default singularity floor), and it bounds ``||qd|| <=
-||V|| / (2 sqrt(mu))`` at an exact singularity. Larger ``mu`` trades tracking for smaller
-joint rates near singularities; the singularity barrier, not ``mu``, keeps the arm away
-from them. ``H``'s condition number is at most ``1 + sigma_max^2 / mu`` (~4e5), harmless
+``sigma_min = 0.05`` (the opt-in singularity floor's tested value), and it bounds
+``||qd|| <= ||V|| / (2 sqrt(mu))`` at an exact singularity. Larger ``mu`` trades tracking
+for smaller joint rates near singularities; the singularity barrier (opt-in, off by
+default: nearing a singularity breaks no certificate here, docs/RESULTS.md), not ``mu``,
+keeps the arm away from them. ``H``'s condition number is at most ``1 + sigma_max^2 / mu`` (~4e5), harmless
 in float64.
 
 Arm barriers (rows ``G_a qd >= g_a``; ``dh/dt + gamma h >= 0``)
@@ -72,11 +73,12 @@ Arm barriers (rows ``G_a qd >= g_a``; ``dh/dt + gamma h >= 0``)
   +-qd_i``. With ``joint_gamma * dt <= 1`` the sampled loop keeps them too: the env
   integrates ``q+ = q + qd dt``, and ``qd_i >= -gamma h`` gives ``h+ = h + qd_i dt >= (1 -
   gamma dt) h >= 0``, so the env never has to clamp a joint (``joint_limit_hit``);
-* singularity: ``h = sigma_min(J) - sigma_floor``, ``dh/dt = (d sigma_min / dq) qd`` with the
-  env's analytic gradient (linearised; a test checks it against central differences of
-  ``sigma_min`` along ``qd``). ``sigma_min`` is not differentiable where the two smallest
-  singular values cross; there the gradient is one of the one-sided ones (the env's
-  documented choice) and the row is still a valid first-order model of one branch;
+* singularity (only with ``sigma_floor`` set): ``h = sigma_min(J) - sigma_floor``, ``dh/dt
+  = (d sigma_min / dq) qd`` with the env's analytic gradient (linearised; a test checks it
+  against central differences of ``sigma_min`` along ``qd``). ``sigma_min`` is not
+  differentiable where the two smallest singular values cross; there the gradient is one
+  of the one-sided ones (the env's documented choice) and the row is still a valid first-
+  order model of one branch;
 * collision, one per (capsule, present sphere): ``h = d - r_capsule - r_sphere - margin``
   with ``d`` the distance of the centre ``c`` to the segment ``[a, b]`` and, by Danskin
   (:mod:`ibvs_geometry.capsule`), ``dh/dt = n . (c_dot - ((1 - t) Ja + t Jb) qd)``,
