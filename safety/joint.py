@@ -77,8 +77,8 @@ Arm barriers (rows ``G_a qd >= g_a``; ``dh/dt + gamma h >= 0``)
   = (d sigma_min / dq) qd`` with the env's analytic gradient (linearised; a test checks it
   against central differences of ``sigma_min`` along ``qd``). ``sigma_min`` is not
   differentiable where the two smallest singular values cross; there the gradient is one
-  of the one-sided ones (the env's documented choice) and the row is still a valid first-
-  order model of one branch;
+  of the one-sided ones (the env's documented choice) and the row is still a valid
+  first-order model of one branch;
 * collision, one per (capsule, present sphere): ``h = d - r_capsule - r_sphere - margin``
   with ``d`` the distance of the centre ``c`` to the segment ``[a, b]`` and, by Danskin
   (:mod:`ibvs_geometry.capsule`), ``dh/dt = n . (c_dot - ((1 - t) Ja + t Jb) qd)``,
