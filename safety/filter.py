@@ -67,6 +67,7 @@ from safety.constraints import NO_BLOCK as _NO_BLOCK
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
 from safety.joint import FAMILIES, ArmState, arm_rows, block_in_y
+from safety.metric import DEFAULT_IMAGE_WEIGHT, MetricMap, check_metric, image_metric
 from safety._arm_kernels import joint_answer, joint_problem, robust_certificate
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
@@ -249,6 +250,14 @@ class SafetyFilter:
         tol: solver tolerance on step, violation and KKT residual, in
             ``[safety.solver.TOL_MIN, safety.solver.TOL_MAX]`` = ``[1e-14, 1e-6]``:
             a ``feasible`` result violates no certificate by more than ``tol``.
+        metric: the objective, ``"twist"`` (``min ||V - V_ref||^2``, the paper's; default)
+            or ``"image"`` (``min (V - V_ref)^T W (V - V_ref)``, ``W`` weighting the change of
+            the features' image velocity; :mod:`safety.metric`). The certified set, and
+            every guarantee, is the same for both; only which of its twists is returned
+            changes. ``"image"`` is camera space only (:meth:`project`,
+            :meth:`project_fov_only`); :meth:`project_batch` and joint space refuse it.
+        image_weight: ``w >= 0`` of ``metric="image"`` (default
+            :data:`safety.metric.DEFAULT_IMAGE_WEIGHT`).
 
         space: ``"camera"`` (:meth:`project`: the twist is the variable) or ``"joint"``
             (:meth:`project_joint`: joint rates ``qd``, ``V = J_cam qd``; see
@@ -297,6 +306,8 @@ class SafetyFilter:
         singularity_gamma: float = 2.0,
         collision_margin: float = 0.02,
         collision_gamma: float = 3.0,
+        metric: str = "twist",
+        image_weight: float = DEFAULT_IMAGE_WEIGHT,
     ):
         if not isinstance(mode, str) or mode not in MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
@@ -319,6 +330,10 @@ class SafetyFilter:
             raise ConfigError(f"unknown radius_model {radius_model!r}; expected one of {RADIUS_MODELS}")
         mu, sigma_floor = _check_joint_settings(space, mu, joint_gamma, singularity_gamma, collision_gamma,
                                                 joint_margin, collision_margin, sigma_floor)
+        self.metric, self.image_weight = check_metric(metric, image_weight)
+        if self.metric != "twist" and space != "camera":
+            raise ConfigError(f"metric={metric!r} is implemented in camera space only; space={space!r} "
+                              "minimises ||J qd - V_ref||^2 + mu ||qd||^2 (use metric='twist')")
         self.space = space
         self.mu = float(mu)
         self.joint_gamma = float(joint_gamma)
@@ -363,6 +378,7 @@ class SafetyFilter:
             f"SafetyFilter(mode={self.mode!r}, confidence={self.confidence}, gamma={self.gamma}, "
             f"noise_std={self.noise_std}, v_max={tuple(self.v_max)}, fov={self.fov}, "
             f"radius_model={self.radius_model!r}, obstacle_drift={self.obstacle_drift}, tol={self.tol}"
+            + ("" if self.metric == "twist" else f", metric={self.metric!r}, image_weight={self.image_weight}")
             + (")" if self.space == "camera" else
                f", space='joint', mu={self.mu}, joint_gamma={self.joint_gamma}, joint_margin={self.joint_margin}, "
                f"sigma_floor={self.sigma_floor}, singularity_gamma={self.singularity_gamma}, "
@@ -433,6 +449,9 @@ class SafetyFilter:
         if self.spec.certificate is None:
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, "none")
         G, g, block = self.constraints(state)
+        if self.metric == "image":
+            return self._solve_metric(v, G, g, block, state.features, state.depths, t0,
+                                      lambda: _state_magnitudes(state))
         return self._solve(v, G, g, block, t0, lambda: _state_magnitudes(state))
 
     def project_batch(self, states, v_refs):
@@ -446,6 +465,9 @@ class SafetyFilter:
         if self.space != "camera":
             raise ConfigError(f"project_batch() solves the camera-space problem; this filter has space={self.space!r}: "
                               "call project_joint()")
+        if self.metric != "twist":
+            raise ConfigError(f"project_batch() solves metric='twist' only; this filter has metric={self.metric!r}: "
+                              "call project() per problem")
         return _project_batch(self, states, v_refs)
 
     def project_fov_only(self, features, depths, image_bounds, v_ref) -> FilterResult:
@@ -468,6 +490,9 @@ class SafetyFilter:
         if v.shape != (6,) or not np.isfinite(v).all():
             raise InputError(f"v_ref must be 6 finite numbers, got {v_ref!r}")
         G, g = fov_rows_of_features(features, depths, image_bounds, self.gamma, self.fov_shift)
+        if self.metric == "image":
+            return self._solve_metric(v, G, g, None, features, depths, t0,
+                                      lambda: f"{len(g) // 4} features, no obstacle")
         return self._solve(v, G, g, None, t0, lambda: f"{len(g) // 4} features, no obstacle")
 
     def _solve(self, v, G, g, block, t0, describe) -> FilterResult:
@@ -491,6 +516,30 @@ class SafetyFilter:
         return FilterResult(twist, feasible, True, slack, viol, perf_counter() - t0, iters, self.mode, kkt, status,
                             qp_iters)
 
+
+    def metric_map(self, features, depths) -> MetricMap:
+        """The change of variables of ``metric="image"`` at these (measured) features and
+        depths (:mod:`safety.metric`)."""
+        return MetricMap(image_metric(features, depths, self.v_max, self.image_weight), self.v_max)
+
+    def _solve_metric(self, v, G, g, block, features, depths, t0, describe) -> FilterResult:
+        """:meth:`_solve` for ``metric="image"``: the same problem in ``y = C V``."""
+        mm = self.metric_map(features, depths)
+        y_ref, Gy, gy, block_y = mm.problem(v, G, g, block)
+        y, feasible, slack, iters, kkt, viol, _, _, code, qp_iters = _project(
+            y_ref, -mm.y_bound, mm.y_bound, Gy, gy, block_y, self.tol, nhard=12)
+        if code == BAD_DATA:
+            raise InputError(f"{nonfinite_message(Gy, gy, block_y)} (mode {self.mode!r}, image metric; {describe()})")
+        if iters == 0 and feasible and (y == y_ref).all():
+            return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
+        status = STATUS_NAMES[code]
+        twist = mm.twist(y)
+        if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot, and say so
+            twist = np.clip(np.nan_to_num(twist), self._lb, self._ub)
+            feasible = False
+            status = "numerical"
+        return FilterResult(twist, bool(feasible), True, float(slack), float(viol), perf_counter() - t0, int(iters),
+                            self.mode, float(kkt), status, int(qp_iters))
 
     # ------------------------------------------------------------------ joint space
     def joint_constraints(self, state: ImageState | None, arm: ArmState, fov_features=None):

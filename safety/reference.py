@@ -175,17 +175,26 @@ def _constraints(cp, V, filt: SafetyFilter, state: ImageState, shift=0.0):
 
 
 def solve_rebuild(filt: SafetyFilter, state: ImageState, v_ref, solver_opts: dict | None = None,
-                  shift: float = 0.0):
+                  shift: float = 0.0, W=None):
     """Build and solve ``min ||V - v_ref||^2`` from scratch with clarabel; ``shift > 0``
     relaxes every certificate by it (:func:`_constraints`: the closest twist at a violation
-    level, what the infeasible path's second phase returns at its level).
+    level, what the infeasible path's second phase returns at its level). ``W`` (a
+    symmetric positive definite ``(6, 6)``) replaces the objective by ``(V - v_ref)^T W (V -
+    v_ref)`` (the filter's ``metric="image"``; the caller computes ``W``, this module does
+    not).
 
     Returns ``(V, status)``; ``V`` is None when clarabel reports no solution.
     """
     cp = _cp()
     V = cp.Variable(6)
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(V - np.asarray(v_ref, float))),
-                      _constraints(cp, V, filt, state, float(shift)))
+    d = V - np.asarray(v_ref, float)
+    if W is None:
+        objective = cp.sum_squares(d)
+    else:  # ||C d||^2 with W = C^T C (scaled to unit mean eigenvalue: the same minimiser,
+        # and clarabel's tolerances then mean what they do for the identity)
+        W = np.asarray(W, float)
+        objective = cp.sum_squares(np.linalg.cholesky(W * (6.0 / np.trace(W))).T @ d)
+    prob = cp.Problem(cp.Minimize(objective), _constraints(cp, V, filt, state, float(shift)))
     opts = CLARABEL_TIGHT if solver_opts is None else solver_opts
     try:
         prob.solve(solver=cp.CLARABEL, **opts)

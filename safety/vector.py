@@ -105,8 +105,11 @@ class PrCBCVectorWrapper(VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, mode: str = "prcbc", confidence: float = 0.9, gamma: float = 3.0,
                  fov: bool = True, radius_model: str = "cone", obstacle_drift: bool | None = None,
-                 noise_std: float | None = None, penalty: float = 0.0):
+                 noise_std: float | None = None, penalty: float = 0.0, metric: str = "twist"):
         super().__init__(env)
+        if metric != "twist":  # (the batched kernel solves the twist metric only)
+            raise ConfigError(f"PrCBCVectorWrapper solves metric='twist' only, got metric={metric!r}; "
+                              "use PrCBCSafetyWrapper on each env for metric='image'")
         if mode not in FILTER_MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
         penalty = float(penalty)

@@ -47,6 +47,7 @@ from safety.barriers import ImageState
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, SPACES, FilterResult, SafetyFilter
 from safety.joint import ArmState
+from safety.metric import DEFAULT_IMAGE_WEIGHT
 
 #: Default of ``PrCBCSafetyWrapper(invalid_margin_px=...)``: how far (px) a missing or
 #: suspect feature is moved towards the obstacle. Measured (docs/RESULTS.md, image
@@ -144,6 +145,12 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       ``collision_gamma``).
     - ``invalid_margin_px``: the rule for a missing or suspect feature (below); default
       :data:`DEFAULT_INVALID_MARGIN_PX`.
+    - ``metric``, ``image_weight``: the shield's objective, as in :class:`SafetyFilter`:
+      ``"twist"`` (default, the paper's ``min ||V - V_ref||^2``) or ``"image"``
+      (:mod:`safety.metric`: the change of the twist is weighted by the change of the
+      features' image velocity it causes, so the shield dodges a sphere by parallax
+      instead of pushing the whole pattern; camera space only). Same certified set,
+      same guarantees; measured in docs/RESULTS.md, "The shield's metric".
 
     ## Missing and suspect features (image observations)
     An observation with a ``feature_valid`` key (``features_from="image"``: 1 = detected
@@ -191,6 +198,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         space: str = "camera",
         joint_options: dict | None = None,
         invalid_margin_px: float | None = None,
+        metric: str = "twist",
+        image_weight: float = DEFAULT_IMAGE_WEIGHT,
     ):
         super().__init__(env)
         if space not in SPACES:
@@ -253,6 +262,8 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             radius_model=radius_model,
             obstacle_drift=obstacle_drift,
             space=space,
+            metric=metric,
+            image_weight=image_weight,
             **joint_options,
         )
         self._last_obs = None

@@ -1,0 +1,14 @@
+# MPC behind prcbc_robust (wrapper defaults) with the shield's image metric
+# (safety.metric: the change of the twist is weighted by the change of the features' image
+# velocity, so the shield dodges the sphere by parallax instead of pushing the pattern).
+# docs/RESULTS.md, "The shield's metric": compare with the same run at metric: twist.
+# Run on another scene with --env-id, other seeds with --seed.
+name: mpc+prcbc_robust+image_metric
+episodes: 50
+seed: 0
+controller: mpc
+controller_params: {}
+shield: prcbc_robust
+shield_params: {metric: image}
+env_id: OcclusionIBVS-v0
+workers: 2
