@@ -254,8 +254,9 @@ class SafetyFilter:
             or ``"image"`` (``min (V - V_ref)^T W (V - V_ref)``, ``W`` weighting the change of
             the features' image velocity; :mod:`safety.metric`). The certified set, and
             every guarantee, is the same for both; only which of its twists is returned
-            changes. ``"image"`` is camera space only (:meth:`project`,
-            :meth:`project_fov_only`); :meth:`project_batch` and joint space refuse it.
+            changes. In joint space the objective becomes ``||C (J qd - V_ref)||^2 + mu
+            ||qd||^2`` with ``C^T C`` the metric (:mod:`safety.metric`);
+            :meth:`project_batch` refuses it (the batched kernel takes the twist metric).
         image_weight: ``w >= 0`` of ``metric="image"`` (default
             :data:`safety.metric.DEFAULT_IMAGE_WEIGHT`).
 
@@ -331,9 +332,6 @@ class SafetyFilter:
         mu, sigma_floor = _check_joint_settings(space, mu, joint_gamma, singularity_gamma, collision_gamma,
                                                 joint_margin, collision_margin, sigma_floor)
         self.metric, self.image_weight = check_metric(metric, image_weight)
-        if self.metric != "twist" and space != "camera":
-            raise ConfigError(f"metric={metric!r} is implemented in camera space only; space={space!r} "
-                              "minimises ||J qd - V_ref||^2 + mu ||qd||^2 (use metric='twist')")
         self.space = space
         self.mu = float(mu)
         self.joint_gamma = float(joint_gamma)
@@ -605,7 +603,8 @@ class SafetyFilter:
             f"{_state_magnitudes(state)}"
         )
 
-    def project_joint(self, state: ImageState | None, arm: ArmState, v_ref, fov_features=None) -> FilterResult:
+    def project_joint(self, state: ImageState | None, arm: ArmState, v_ref, fov_features=None,
+                      features=None) -> FilterResult:
         """Certified joint rates for the reference twist ``v_ref`` (see :mod:`safety.joint`).
 
         Solves ``min ||J qd - v_ref||^2 + mu ||qd||^2`` (``J = arm.J_cam``) subject to every
@@ -624,6 +623,13 @@ class SafetyFilter:
         state, the certificate itself; the other modes' certificates come from
         :meth:`constraints`. The problem is the one :meth:`joint_constraints` and
         :class:`~safety.joint.JointMap` define.
+
+        With ``metric="image"`` the objective is ``||C (J qd - v_ref)||^2 + mu ||qd||^2``
+        (``C^T C = W / s``, :class:`~safety.metric.MetricMap`), solved as the twist metric's
+        problem with ``J' = C J``, ``v_ref' = C v_ref`` and every image constraint written
+        on ``V = C^-1 V'`` (exact). ``W`` comes from the features of ``state``, else of
+        ``fov_features``, else ``features = (features, depths)``; with none of them (or mode
+        ``"none"``) the twist metric is used.
 
         Raises:
             InputError: on a ``v_ref`` that is not 6 finite numbers, an ``arm`` that is not
@@ -649,9 +655,19 @@ class SafetyFilter:
         else:
             G_q, g_q, codes = self._arm_rows(arm)
         Bq, BM = (_NO_G, _NO_M) if robust is None else (robust[0], robust[2])
+        J_obj, v_obj = arm.J_cam, v
+        mm = self._joint_metric(state, fov_features, features)
+        if mm is not None:  # V' = C V: the objective's twist; the constraints on V = T_c V'
+            Tc = mm.T
+            J_obj, v_obj = mm.C @ arm.J_cam, mm.C @ v
+            G_v = G_v @ Tc if G_v.shape[0] else G_v
+            block = block_in_y(block, Tc)
+            if robust is not None:
+                Bq, BM = Bq @ Tc, BM @ Tc
         Rinv, T, ub, ok, Gy, gy, y_ref, q_y, M_y = joint_problem(
-            arm.J_cam, self.mu, arm.qd_max, v, np.ascontiguousarray(G_v, dtype=np.float64),
-            np.ascontiguousarray(g_v, dtype=np.float64), G_q, g_q, Bq, BM)
+            J_obj, self.mu, arm.qd_max, v_obj, np.ascontiguousarray(G_v, dtype=np.float64),
+            np.ascontiguousarray(g_v, dtype=np.float64), G_q, g_q, np.ascontiguousarray(Bq),
+            np.ascontiguousarray(BM))
         if not ok:  # cannot happen for mu > 0 and finite J
             raise InputError(f"J^T J + mu I is not positive definite (mu={self.mu!r}, J={arm.J_cam!r})")
         if robust is None:
@@ -676,6 +692,18 @@ class SafetyFilter:
         return FilterResult(twist, bool(feasible), bool(iters > 0 or not unchanged), float(slack), float(viol),
                             perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),
                             joint_rates=qd, active=active)
+
+    def _joint_metric(self, state, fov_features, features) -> MetricMap | None:
+        """The image metric's map for :meth:`project_joint` (None: the twist metric)."""
+        if self.metric != "image" or self.spec.certificate is None:
+            return None
+        if state is not None:
+            return self.metric_map(state.features, state.depths)
+        if fov_features is not None:
+            return self.metric_map(fov_features[0], fov_features[1])
+        if features is not None:
+            return self.metric_map(features[0], features[1])
+        return None
 
     def _joint_inputs(self, state, arm, v_ref) -> np.ndarray:
         """``v_ref`` as a float array after :meth:`project_joint`'s input checks (its Raises)."""

@@ -477,12 +477,15 @@ def reference_arm_rows(filt: SafetyFilter, arm) -> tuple[np.ndarray, np.ndarray]
 
 
 def solve_joint_rebuild(filt: SafetyFilter, state: ImageState | None, arm, v_ref, fov_features=None,
-                        solver_opts: dict | None = None):
+                        solver_opts: dict | None = None, W=None):
     """The joint-space problem solved directly in ``qd`` with clarabel (no change of variables):
     ``min ||J qd - v_ref||^2 + mu ||qd||^2`` s.t. the mode's image certificates written on the
     expression ``V = J qd`` (the same per-mode forms as :func:`solve_rebuild`), the FoV rows
     of :func:`reference_fov_rows`, :func:`reference_arm_rows` and ``|qd| <= qd_max``. Mode
-    ``"none"``: the rate box only. Returns ``(qd, status)`` (``qd`` None without a solution).
+    ``"none"``: the rate box only. ``W`` (symmetric positive definite, computed by the
+    caller) makes the objective ``||C (J qd - v_ref)||^2 + mu ||qd||^2`` with ``C^T C = W /
+    s``, ``s = tr(W) / 6`` (the filter's ``metric="image"``). Returns ``(qd, status)``
+    (``qd`` None without a solution).
     """
     cp = _cp()
     qd = cp.Variable(6)
@@ -506,7 +509,8 @@ def solve_joint_rebuild(filt: SafetyFilter, state: ImageState | None, arm, v_ref
         Ga, ga = reference_arm_rows(filt, arm)
         cons.append(Ga @ qd >= ga)
     v_ref = np.asarray(v_ref, float)
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(V - v_ref) + filt.mu * cp.sum_squares(qd)), cons)
+    Cw = np.eye(6) if W is None else np.linalg.cholesky(np.asarray(W, float) * (6.0 / np.trace(W))).T
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(Cw @ (V - v_ref)) + filt.mu * cp.sum_squares(qd)), cons)
     opts = CLARABEL_TIGHT if solver_opts is None else solver_opts
     try:
         prob.solve(solver=cp.CLARABEL, **opts)

@@ -149,8 +149,9 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
       ``"twist"`` (default, the paper's ``min ||V - V_ref||^2``) or ``"image"``
       (:mod:`safety.metric`: the change of the twist is weighted by the change of the
       features' image velocity it causes, so the shield dodges a sphere by parallax
-      instead of pushing the whole pattern; camera space only). Same certified set,
-      same guarantees; measured in docs/RESULTS.md, "The shield's metric".
+      instead of pushing the whole pattern; in joint space ``||C (J qd - V_ref)||^2 + mu
+      ||qd||^2``). Same certified set, same guarantees; measured in docs/RESULTS.md,
+      "The shield's metric".
 
     ## Missing and suspect features (image observations)
     An observation with a ``feature_valid`` key (``features_from="image"``: 1 = detected
@@ -456,7 +457,12 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
             if state is None and self.filter.fov:
                 depths = np.asarray(obs["feature_depths"], dtype=float).reshape(-1)
                 fov = (np.asarray(obs["features"], dtype=float).reshape(-1, 2), depths, self.fov_bounds(depths))
-        res = self.filter.project_joint(state, arm, v_ref, fov_features=fov)
+        feats = None
+        if self.filter.metric == "image":  # (the metric's features when no state is built)
+            obs = self._last_obs
+            feats = (np.asarray(obs["features"], dtype=float).reshape(-1, 2),
+                     np.asarray(obs["feature_depths"], dtype=float).reshape(-1))
+        res = self.filter.project_joint(state, arm, v_ref, fov_features=fov, features=feats)
         action = np.clip(res.joint_rates / self.joint_rate_limit, -1.0, 1.0)
         # the rates the env will execute (action * limit, to rounding) and their twist
         qd = action * self.joint_rate_limit

@@ -213,14 +213,56 @@ def test_fov_only_projection_with_the_image_metric():
     assert hits >= 3
 
 
+@pytest.mark.parametrize("mode", SOLVED_MODES + ["none"])
+def test_joint_space_image_metric_matches_clarabel(mode):
+    """``||C (J qd - V_ref)||^2 + mu ||qd||^2`` (``C^T C = W / s``) with every certificate on
+    ``V = J qd``: against clarabel solving directly in ``qd`` with the independent ``W``."""
+    pytest.importorskip("cvxpy")
+    from _arm_fixtures import make_arm, random_q, spheres_near_arm
+
+    from safety.reference import solve_joint_rebuild
+
+    rng = np.random.default_rng(90 + len(mode))
+    vmax = np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6])
+    filt = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=vmax, fov=True,
+                        space="joint", metric="image")
+    solved = 0
+    for _ in range(6):
+        st = random_state(rng)
+        q = random_q(rng)
+        arm = make_arm(q, *spheres_near_arm(rng, q, 2, clearance=(0.02, 0.1)))
+        W = None if mode == "none" else _reference_W(st.features, st.depths, vmax, filt.image_weight)
+        for scale in (1.0, 6.0):
+            d = rng.normal(size=6)
+            v_ref = scale * vmax * d / np.linalg.norm(d)
+            res = filt.project_joint(st, arm, v_ref)
+            assert np.allclose(res.twist, arm.J_cam @ res.joint_rates, atol=1e-12)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                qd_ref, status = solve_joint_rebuild(filt, st, arm, v_ref, W=W)
+            if qd_ref is None:
+                if status == "infeasible":
+                    assert not res.feasible
+                continue
+            assert res.feasible, (res.status, status)
+            Cw = np.eye(6) if W is None else np.linalg.cholesky(W * (6.0 / np.trace(W))).T
+
+            def obj(qd):
+                r = Cw @ (arm.J_cam @ qd - v_ref)
+                return float(r @ r + filt.mu * qd @ qd)
+
+            assert obj(res.joint_rates) <= obj(qd_ref) + 1e-6 * (1 + obj(qd_ref))
+            assert np.allclose(res.joint_rates, qd_ref, atol=2e-4 * (1 + np.abs(qd_ref).max()))
+            solved += 1
+    assert solved >= 4, solved
+
+
 def test_bad_metric_settings_raise_config_errors():
     with pytest.raises(ConfigError, match="metric"):
         SafetyFilter(metric="euclid")
     for w in (-1.0, float("nan"), float("inf"), "x"):
         with pytest.raises(ConfigError, match="image_weight"):
             SafetyFilter(metric="image", image_weight=w)
-    with pytest.raises(ConfigError, match="camera space only"):
-        SafetyFilter(metric="image", space="joint")
     filt = SafetyFilter(metric="image")
     with pytest.raises(ConfigError, match="project_batch"):
         filt.project_batch([random_state(np.random.default_rng(0))], np.zeros((1, 6)))
