@@ -6,8 +6,8 @@ are those of ``N`` calls of :func:`safety._kernels.project`: the same arithmetic
 same data, in a different loop. The problems are ragged: problem ``j`` has the linear rows
 ``G[row_off[j]:row_off[j + 1]]`` and the block constraints
 ``[blk_off[j]:blk_off[j + 1]]`` of every block array (``kind[j]`` picks the block kind,
-``NONE`` for a problem without one); the scalars ``gamma``, ``radius``, ``eps2``, the box
-and the solver settings are shared (one filter). Each iteration allocates its own work
+``NONE`` for a problem without one); the scalars ``gamma``, ``radius``, ``eps2`` and the
+solver settings are shared (one filter), the box is per problem. Each iteration allocates its own work
 arrays and writes only row ``j`` of the outputs, so the loop has no shared state and its
 result does not depend on the number of threads (``NUMBA_NUM_THREADS``,
 ``numba.set_num_threads``).
@@ -38,8 +38,12 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def project_many(v_refs, lb, ub, G, g, row_off, kind, A, q, c, P, p, alpha, blk_off, gamma, radius, eps2, tol,
-                 max_iter, weight):
+                 max_iter, weight, nhard):
     """Project ``v_refs[j]`` for every problem ``j`` (see the module docstring).
+
+    ``lb``, ``ub``: ``(N, 6)`` boxes, row ``j`` for problem ``j``; the last ``nhard`` linear
+    rows of every problem are hard (:func:`safety._kernels.project_block`; the image
+    metric's twist box, :mod:`safety.metric`; 0 for the twist metric).
 
     Returns ``(V (N, 6), feasible (N,), slack (N,), iterations (N,), kkt (N,),
     max_violation (N,), status (N,), qp_iterations (N,))``, row ``j`` equal to the
@@ -62,8 +66,8 @@ def project_many(v_refs, lb, ub, G, g, row_off, kind, A, q, c, P, p, alpha, blk_
         # (an unused block array is empty: its slice stays empty)
         blk = KernelBlock(kind[j], A[b0:b1], q[b0:b1], c[b0:b1], P[b0:b1], p[b0:b1], alpha[b0:b1], gamma, radius,
                           eps2)
-        res = project_block(v_refs[j], lb, ub, G[r0:r1], g[r0:r1], blk, tol, max_iter, weight, MAX_SQP_TOTAL,
-                            MAX_QP_TOTAL)
+        res = project_block(v_refs[j], lb[j], ub[j], G[r0:r1], g[r0:r1], blk, tol, max_iter, weight, MAX_SQP_TOTAL,
+                            MAX_QP_TOTAL, nhard)
         for a in range(6):
             V_out[j, a] = res[0][a]
         feas_out[j] = res[1]

@@ -731,6 +731,10 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
             singles = sorted(singles + [j for idx in groups.values() for j in idx])
             groups = {}
         order, data, bad = _gather(filt, problems, groups, singles, bad_ref.copy())
+    metric = None
+    if filt.metric == "image" and order:  # (always one kernel call: its answers are the single path's)
+        small = False
+        metric = _metric_data(filt, problems, order, data, V, bad)
     twists = V.copy()
     feasible = np.ones(N, dtype=bool)
     slack = np.zeros(N)
@@ -750,17 +754,100 @@ def project_problems(filt, problems, v_refs) -> BatchResult:
             twists[j], feasible[j], slack[j], iters[j], kkt[j], viol[j] = res[:6]
             codes[j], qp[j] = res[8], res[9]
     elif order:
-        G, g, row_off, kind, blk, blk_off = data.arrays()
-        try:
-            out = project_many(np.ascontiguousarray(V[order]), filt._lb, filt._ub, G, g, row_off, kind, *blk,
-                               blk_off, *_block_scalars(filt), filt.tol, 50, 1e8)
-        except SystemError as e:
-            if _interrupt_cause(e):
-                raise KeyboardInterrupt from None
-            raise
         o = np.asarray(order)
-        twists[o], feasible[o], slack[o], iters[o], kkt[o], viol[o], codes[o], qp[o] = out
+        twists[o], feasible[o], slack[o], iters[o], kkt[o], viol[o], codes[o], qp[o] = _solve_many(filt, V, o, data,
+                                                                                                   metric)
     return _results(filt, V, twists, feasible, slack, iters, kkt, viol, codes, qp, bad, passthrough, t0)
+
+
+def _solve_many(filt, V, o, data, metric):
+    """:func:`~safety._batch_kernels.project_many` on the problems ``o`` (kernel order): its
+    outputs, with the twists mapped back from ``y`` for the image metric (``metric``: the
+    data of :func:`_metric_data`, None for the twist metric)."""
+    n = o.size
+    if metric is None:
+        G, g, row_off, kind, blk, blk_off = data.arrays()
+        refs, nhard = np.ascontiguousarray(V[o]), 0
+        lbs, ubs = np.tile(filt._lb, (n, 1)), np.tile(filt._ub, (n, 1))
+    else:
+        G, g, row_off, kind, blk, blk_off, refs, ybound, T = metric
+        lbs, ubs, nhard = -ybound, ybound, 12
+    try:
+        out = project_many(refs, lbs, ubs, G, g, row_off, kind, *blk, blk_off, *_block_scalars(filt), filt.tol, 50,
+                           1e8, nhard)
+    except SystemError as e:
+        if _interrupt_cause(e):
+            raise KeyboardInterrupt from None
+        raise
+    if metric is None:
+        return out
+    y = out[0]  # y -> V = T y, clipped (rounding only); an untouched reference stays itself
+    same = (out[3] == 0) & out[1] & (y == refs).all(axis=1)
+    twist = np.clip(np.stack([T[i] @ y[i] for i in range(n)]), filt._lb, filt._ub)
+    twist[same] = V[o[same]]
+    return (twist,) + tuple(out[1:])
+
+
+def _problem_features(problems, j):
+    """``(features, depths)`` of problem ``j`` (an :class:`ImageState`, a :class:`FovOnly` or a
+    row of a :class:`StateStack`)."""
+    if isinstance(problems, StateStack):
+        return problems.features[j], problems.depths[j]
+    pr = problems[j]
+    return pr.features, pr.depths
+
+
+def _metric_data(filt, problems, order, data, V, bad):
+    """The kernel's data in ``y = C V`` for ``metric="image"`` (:mod:`safety.metric`), every
+    problem of ``order`` with its own map: rows ``G T`` and then the 12 hard box rows ``T``,
+    ``-T``; block arrays ``A -> T^T A T``, ``q -> q T``, ``P -> P T`` (every kernel block
+    is linear in ``V`` through these: :func:`safety.joint.block_in_y`); ``y_ref = C v_ref``
+    and the redundant box on ``y``. Each product is the single path's
+    (:meth:`safety.metric.MetricMap.problem`) with the same operands and shapes, one
+    problem at a time, so the data are bit-identical to it (an infeasible problem's answer
+    is sensitive to rounding). A problem whose features make no metric (non-finite) is
+    flagged in ``bad`` and solved on the identity map. Returns ``(G, g, row_off, kind, blk,
+    blk_off, y_refs, y_bound, T)``."""
+    G, g, row_off, kind, blk, blk_off = data.arrays()
+    A, q, c, P, p, alpha = blk
+    A, q, P = A.copy(), q.copy(), P.copy()
+    n = len(order)
+    T = np.empty((n, 6, 6))
+    yb = np.empty((n, 6))
+    refs = np.empty((n, 6))
+    rows = np.diff(row_off)
+    new_off = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(rows + 12, out=new_off[1:])
+    G2 = np.empty((new_off[-1], 6))
+    g2 = np.empty(new_off[-1])
+    for i, j in enumerate(order):
+        try:
+            mm = filt.metric_map(*_problem_features(problems, j))
+            Ti, Ci, yb[i] = mm.T, mm.C, mm.y_bound
+        except InputError:
+            bad[j] = True
+            Ti = Ci = np.eye(6)
+            yb[i] = filt._ub
+        T[i] = Ti
+        refs[i] = Ci @ V[j]
+        r0, r1, h = row_off[i], row_off[i + 1], new_off[i] + rows[i]
+        if r1 > r0:
+            G2[new_off[i]:h] = G[r0:r1] @ Ti
+            g2[new_off[i]:h] = g[r0:r1]
+        G2[h:h + 6], G2[h + 6:h + 12] = Ti, -Ti
+        g2[h:h + 6], g2[h + 6:h + 12] = -filt.v_max, -filt.v_max
+        b0, b1 = blk_off[i], blk_off[i + 1]
+        if b1 > b0:
+            if A.shape[0]:
+                A[b0:b1] = Ti.T @ A[b0:b1] @ Ti
+            q[b0:b1] = q[b0:b1] @ Ti
+            if P.shape[0]:
+                Pi = P[b0:b1]
+                if kind[i] == _kernels.HUBER:  # (the record's (m, 1, 2, 6) is the block's (m, 2, 6))
+                    P[b0:b1] = (Pi.reshape(b1 - b0, 2, 6) @ Ti).reshape(Pi.shape)
+                else:
+                    P[b0:b1] = Pi @ Ti
+    return G2, g2, new_off, kind, [A, q, c, P, p, alpha], blk_off, refs, yb, T
 
 
 def _gather_stack(filt, stack: StateStack, bad):

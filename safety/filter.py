@@ -255,8 +255,8 @@ class SafetyFilter:
             the features' image velocity; :mod:`safety.metric`). The certified set, and
             every guarantee, is the same for both; only which of its twists is returned
             changes. In joint space the objective becomes ``||C (J qd - V_ref)||^2 + mu
-            ||qd||^2`` with ``C^T C`` the metric (:mod:`safety.metric`);
-            :meth:`project_batch` refuses it (the batched kernel takes the twist metric).
+            ||qd||^2`` with ``C^T C`` the metric (:mod:`safety.metric`); :meth:`project_batch`
+            solves it in one kernel call too.
         image_weight: ``w >= 0`` of ``metric="image"`` (default
             :data:`safety.metric.DEFAULT_IMAGE_WEIGHT`).
 
@@ -463,9 +463,6 @@ class SafetyFilter:
         if self.space != "camera":
             raise ConfigError(f"project_batch() solves the camera-space problem; this filter has space={self.space!r}: "
                               "call project_joint()")
-        if self.metric != "twist":
-            raise ConfigError(f"project_batch() solves metric='twist' only; this filter has metric={self.metric!r}: "
-                              "call project() per problem")
         return _project_batch(self, states, v_refs)
 
     def project_fov_only(self, features, depths, image_bounds, v_ref) -> FilterResult:

@@ -46,6 +46,7 @@ from safety.barriers import ImageState
 from safety.batch import SMALL_BATCH, FovOnly, StateStack, project_problems
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, SafetyFilter
+from safety.metric import DEFAULT_IMAGE_WEIGHT
 from safety.wrapper import _CONTEXT_KEYS, EPISODE_INFO_KEYS, camera_constants
 
 #: Keys of ``infos["safety"]`` (those of the single wrapper's ``info["safety"]``).
@@ -96,7 +97,7 @@ class PrCBCVectorWrapper(VectorWrapper):
     Arguments are those of :class:`~safety.wrapper.PrCBCSafetyWrapper` (same defaults):
     ``mode``, ``confidence``, ``gamma``, ``fov``, ``radius_model``, ``obstacle_drift``
     (None: use the drift when every sub-env provides ``obstacle_image_drifts()`` or
-    ``obstacle_image_drift()``), ``noise_std`` and ``penalty``.
+    ``obstacle_image_drift()``), ``noise_std``, ``penalty``, ``metric`` and ``image_weight``.
 
     Raises:
         ConfigError: on an unknown mode, a bad penalty, sub-envs without the protocol or
@@ -105,11 +106,9 @@ class PrCBCVectorWrapper(VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, mode: str = "prcbc", confidence: float = 0.9, gamma: float = 3.0,
                  fov: bool = True, radius_model: str = "cone", obstacle_drift: bool | None = None,
-                 noise_std: float | None = None, penalty: float = 0.0, metric: str = "twist"):
+                 noise_std: float | None = None, penalty: float = 0.0, metric: str = "twist",
+                 image_weight: float = DEFAULT_IMAGE_WEIGHT):
         super().__init__(env)
-        if metric != "twist":  # (the batched kernel solves the twist metric only)
-            raise ConfigError(f"PrCBCVectorWrapper solves metric='twist' only, got metric={metric!r}; "
-                              "use PrCBCSafetyWrapper on each env for metric='image'")
         if mode not in FILTER_MODES:
             raise ConfigError(f"unknown mode {mode!r}; expected one of {FILTER_MODES}")
         penalty = float(penalty)
@@ -144,7 +143,7 @@ class PrCBCVectorWrapper(VectorWrapper):
         self.penalty = penalty
         self.filter = SafetyFilter(mode=mode, confidence=confidence, gamma=gamma, noise_std=noise_std,
                                    v_max=self.twist_scale, fov=fov, radius_model=radius_model,
-                                   obstacle_drift=obstacle_drift)
+                                   obstacle_drift=obstacle_drift, metric=metric, image_weight=image_weight)
         n = self.num_envs
         self._last_obs = None
         self._pending_reset = np.zeros(n, dtype=bool)

@@ -257,16 +257,48 @@ def test_joint_space_image_metric_matches_clarabel(mode):
     assert solved >= 4, solved
 
 
+@pytest.mark.parametrize("fov", [False, True])
+@pytest.mark.parametrize("mode", SOLVED_MODES)
+def test_batched_image_metric_equals_the_single_projection(mode, fov):
+    """project_batch / project_problems with metric="image": one kernel call, each problem
+    in its own y = C V, bit-identical to the single project (feasible and infeasible, one
+    and three obstacles, field-of-view-only problems, a bad problem flagged)."""
+    from safety.batch import FovOnly, project_problems
+    from safety.testing import random_multi_state
+
+    rng = np.random.default_rng(11 + SOLVED_MODES.index(mode) + 5 * fov)
+    filt = SafetyFilter(mode=mode, confidence=0.9, gamma=3.0, noise_std=DEFAULT_NOISE_STD, v_max=0.2 * VMAX, fov=fov,
+                        metric="image")
+    states = [random_state(rng) if k % 3 else random_multi_state(rng, num_features=9, num_obstacles=3)
+              for k in range(30)]
+    V = rng.uniform(-1, 1, (30, 6)) * filt.v_max
+    res = filt.project_batch(states, V)
+    for j, st in enumerate(states):
+        one = filt.project(st, V[j])
+        assert np.array_equal(res.twists[j], one.twist), (j, one.status, res.status[j])
+        assert (res.feasible[j], res.intervened[j], res.status[j]) == (one.feasible, one.intervened, one.status)
+    assert (~res.feasible).sum() >= 3 and res.feasible.sum() >= 3
+    if fov:  # field-of-view-only problems and a pass-through, mixed in
+        st = states[1]
+        problems = [FovOnly(st.features, st.depths, st.image_bounds), None, states[2]]
+        out = project_problems(filt, problems, V[:3])
+        one = filt.project_fov_only(st.features, st.depths, st.image_bounds, V[0])
+        assert np.array_equal(out.twists[0], one.twist) and np.array_equal(out.twists[1], V[1])
+        assert np.array_equal(out.twists[2], filt.project(states[2], V[2]).twist)
+    bad = states[:3] + [states[0]]
+    Vb = V[:4].copy()
+    Vb[3, 0] = np.nan
+    out = filt.project_batch(bad, Vb)
+    assert out.bad_data[3] and not out.bad_data[:3].any()
+
+
 def test_bad_metric_settings_raise_config_errors():
     with pytest.raises(ConfigError, match="metric"):
         SafetyFilter(metric="euclid")
     for w in (-1.0, float("nan"), float("inf"), "x"):
         with pytest.raises(ConfigError, match="image_weight"):
             SafetyFilter(metric="image", image_weight=w)
-    filt = SafetyFilter(metric="image")
-    with pytest.raises(ConfigError, match="project_batch"):
-        filt.project_batch([random_state(np.random.default_rng(0))], np.zeros((1, 6)))
-    assert "metric='image'" in repr(filt)
+    assert "metric='image'" in repr(SafetyFilter(metric="image"))
 
 
 def test_wrapper_with_the_image_metric_runs_an_episode():

@@ -110,6 +110,14 @@ def test_vector_wrapper_on_random_scene_with_absent_slots():
     assert iv > 0 and ended >= 3
 
 
+@pytest.mark.parametrize("env_id", ["OcclusionIBVS-v0", "OcclusionIBVS-Random-v0"])
+def test_vector_wrapper_equals_single_wrappers_with_the_image_metric(env_id):
+    """metric="image": every sub-env's problem solved in its own y = C V, in one kernel call
+    (several layouts on the Random scene)."""
+    iv, _, ended = _run_pair(env_id, 3, 24, 30, {"mode": "prcbc_robust", "metric": "image"}, {"max_steps": 10})
+    assert iv > 5 and ended >= 3
+
+
 def test_vector_wrapper_mode_none_passes_actions():
     iv, infeasible, _ = _run_pair("OcclusionIBVS-v0", 2, 5, 0, {"mode": "none"}, {"max_steps": 12}, scale=1.0)
     assert iv == 0 and infeasible == 0
