@@ -6,6 +6,7 @@ Usage::
         [--rollout-episodes 2] [--rollout-states 200] [--out benchmarks/results/shield.json]
         [--multi-states 60] [--multi-cvxpy-states 8] [--multi-repeats 2] [--only-multi]
         [--joint-states 200] [--joint-cvxpy-states 30] [--only-joint] [--joint-out benchmarks/results/shield_joint.json]
+        [--only-metric] [--metric-out benchmarks/results/shield_metric.json]
 
 Joint space (``--only-joint`` runs this section alone; written to ``--joint-out``)
     ``SafetyFilter(space="joint", sigma_floor=0.05).project_joint(state, arm, v_ref)`` (the
@@ -112,6 +113,15 @@ Batched shield (``--only-batch``, written to ``--batch-out``, default
     answers; ``kernel_floor_us_per_problem`` is the solver kernel's own time on each
     problem's prebuilt data (the floor of the batch's time times the thread count) and
     ``kernel_share_on_infeasible`` the part of it spent on the infeasible problems.
+
+Image metric (``--only-metric``, written to ``--metric-out``, default
+``benchmarks/results/shield_metric.json``)
+    ``metric="image"`` (:mod:`safety.metric`) against ``metric="twist"`` on the batched
+    section's wrapper-default problems, every mode, same run: the single ``project``
+    (per state the min over ``--repeats`` calls, the two metrics interleaved; median and
+    p99), ``project_batch`` on all problems (per problem, median over ``--repeats``
+    rounds) and a clarabel rebuild of the image-metric problem with the same ``W``
+    (``safety.reference.solve_rebuild(W=)``) on the first ``--cvxpy-states`` states.
 """
 
 from __future__ import annotations
@@ -674,6 +684,57 @@ def _print_joint(section: dict) -> None:
               f"{r['ratio_cvxpy_median'] or float('nan'):7.1f} {r['median_arm_rows']:5.0f}  {r['statuses']}")
 
 
+def _bench_metric(args) -> dict:
+    """``metric="image"`` against ``metric="twist"`` and clarabel with the same ``W``, same run.
+
+    The batched section's wrapper-default problems (FoV rows, cone radius, drift); per mode:
+    median single ``project`` per metric (each state's time the min over ``--repeats``
+    calls, the two metrics interleaved), the batched call at N = all problems (per problem,
+    median over ``--repeats`` rounds) and a cvxpy/clarabel rebuild of the image-metric
+    problem on the first ``--cvxpy-states`` states (``safety.reference.solve_rebuild(W=)``)."""
+    from safety.metric import image_metric
+    from safety.reference import solve_rebuild
+
+    kw, states, refs = _batch_problems(args, "defaults")
+    out = {"problems": len(states), "settings": kw, "repeats": args.repeats, "cvxpy_states": args.cvxpy_states,
+           "modes": {}}
+    for mode in [m for m in FILTER_MODES if m != "none"]:
+        f = {m: SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+                             metric=m, **kw) for m in ("twist", "image")}
+        for filt in f.values():  # (compile and warm)
+            filt.project(states[0], refs[0])
+            filt.project_batch(states[:16], refs[:16])
+        t = {m: [] for m in f}
+        for st, v in zip(states, refs, strict=True):
+            best = {m: np.inf for m in f}
+            for _ in range(args.repeats):
+                for m, filt in f.items():
+                    best[m] = min(best[m], _timed(filt.project, st, v)[1])
+            for m in f:
+                t[m].append(best[m])
+        batch = {m: [] for m in f}
+        for _ in range(args.repeats):
+            for m, filt in f.items():
+                batch[m].append(_timed(filt.project_batch, states, refs)[1] / len(states))
+        cv = []
+        for st, v in list(zip(states, refs, strict=True))[:args.cvxpy_states]:
+            W = image_metric(st.features, st.depths, VMAX, f["image"].image_weight)
+            cv.append(_timed(solve_rebuild, f["image"], st, v, None, 0.0, W)[1])
+        rec = {m: {"project_median_us": _us(np.median(t[m])), "project_p99_us": _us(np.quantile(t[m], 0.99)),
+                   "batch_per_problem_median_us": _us(np.median(batch[m]))} for m in f}
+        rec["image"]["cvxpy_rebuild_median_us"] = _us(np.median(cv))
+        rec["image_over_twist_project"] = float(np.median(t["image"]) / np.median(t["twist"]))
+        rec["image_over_twist_batch"] = float(np.median(batch["image"]) / np.median(batch["twist"]))
+        rec["cvxpy_over_image_project"] = float(np.median(cv) / np.median(t["image"][:len(cv)]))
+        out["modes"][mode] = rec
+        tw, im = rec["twist"], rec["image"]
+        print(f"{mode:>13}: project twist {tw['project_median_us']:.0f} us, image {im['project_median_us']:.0f} us "
+              f"({rec['image_over_twist_project']:.2f}x); batch per problem {tw['batch_per_problem_median_us']:.0f} / "
+              f"{im['batch_per_problem_median_us']:.0f} us ({rec['image_over_twist_batch']:.2f}x); clarabel rebuild "
+              f"{rec['cvxpy_over_image_project']:.0f}x image")
+    return out
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=300)
@@ -702,6 +763,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--joint-out", type=Path, default=Path(__file__).parent / "results" / "shield_joint.json")
     ap.add_argument("--only-joint", action="store_true",
                     help="run only the joint-space section and write it to --joint-out")
+    ap.add_argument("--only-metric", action="store_true",
+                    help="run only the image-metric section (metric='image' vs 'twist' vs clarabel) into --metric-out")
+    ap.add_argument("--metric-out", type=Path, default=Path(__file__).parent / "results" / "shield_metric.json")
     ap.add_argument("--only-multi", action="store_true",
                     help="run only the 'obstacles' section and write it into the existing --out JSON")
     args = ap.parse_args(argv)
@@ -721,6 +785,15 @@ def main(argv=None) -> dict:
         _print_batch(results)
         print(f"wrote {args.batch_out}")
         return results
+    if args.only_metric:
+        section = _bench_metric(args)
+        section.update(machine=platform.processor() or platform.machine(), python=platform.python_version(),
+                       measured=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), gamma=args.gamma,
+                       v_max=VMAX.tolist())
+        args.metric_out.parent.mkdir(parents=True, exist_ok=True)
+        args.metric_out.write_text(json.dumps(section, indent=2))
+        print(f"wrote {args.metric_out}")
+        return section
     if args.only_joint:
         section = _bench_joint(args, tqdm)
         section.update(machine=platform.processor() or platform.machine(), python=platform.python_version(),
