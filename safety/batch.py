@@ -59,6 +59,7 @@ import numpy as np
 from ibvs_geometry import interaction_matrix_gradients, point_interaction_matrix
 from safety import _kernels
 from safety._batch_kernels import project_many
+from safety._metric_kernels import metric_map, metric_problems
 from ibvs_geometry import CONE_RADIUS_CAP
 from ibvs_geometry.sphere import CONE_RHO_EPS
 from safety.barriers import _CONE_FD_STEP, ROBUST_NORM_EPS, ImageState, _as_float_array, _as_positive_float
@@ -799,55 +800,29 @@ def _problem_features(problems, j):
 
 def _metric_data(filt, problems, order, data, V, bad):
     """The kernel's data in ``y = C V`` for ``metric="image"`` (:mod:`safety.metric`), every
-    problem of ``order`` with its own map: rows ``G T`` and then the 12 hard box rows ``T``,
-    ``-T``; block arrays ``A -> T^T A T``, ``q -> q T``, ``P -> P T`` (every kernel block
-    is linear in ``V`` through these: :func:`safety.joint.block_in_y`); ``y_ref = C v_ref``
-    and the redundant box on ``y``. Each product is the single path's
-    (:meth:`safety.metric.MetricMap.problem`) with the same operands and shapes, one
-    problem at a time, so the data are bit-identical to it (an infeasible problem's answer
-    is sensitive to rounding). A problem whose features make no metric (non-finite) is
-    flagged in ``bad`` and solved on the identity map. Returns ``(G, g, row_off, kind, blk,
-    blk_off, y_refs, y_bound, T)``."""
+    problem of ``order`` with its own map (:func:`safety._metric_kernels.metric_map`), mapped
+    by :func:`safety._metric_kernels.metric_problems`: the single path's helpers on the same
+    operands, so the data are bit-identical to it (an infeasible problem's answer is
+    sensitive to rounding). A problem whose features make no metric (non-finite) is flagged
+    in ``bad`` and solved on the identity map. Returns ``(G, g, row_off, kind, blk, blk_off,
+    y_refs, y_bound, T)``."""
     G, g, row_off, kind, blk, blk_off = data.arrays()
     A, q, c, P, p, alpha = blk
-    A, q, P = A.copy(), q.copy(), P.copy()
     n = len(order)
+    C = np.empty((n, 6, 6))
     T = np.empty((n, 6, 6))
     yb = np.empty((n, 6))
-    refs = np.empty((n, 6))
-    rows = np.diff(row_off)
-    new_off = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(rows + 12, out=new_off[1:])
-    G2 = np.empty((new_off[-1], 6))
-    g2 = np.empty(new_off[-1])
     for i, j in enumerate(order):
-        try:
-            mm = filt.metric_map(*_problem_features(problems, j))
-            Ti, Ci, yb[i] = mm.T, mm.C, mm.y_bound
-        except InputError:
+        F, Z = _problem_features(problems, j)
+        C[i], T[i], yb[i], ok = metric_map(np.ascontiguousarray(F, dtype=np.float64).reshape(-1, 2),
+                                           np.ascontiguousarray(Z, dtype=np.float64).reshape(-1), filt.v_max,
+                                           filt.image_weight)
+        if not ok:
             bad[j] = True
-            Ti = Ci = np.eye(6)
-            yb[i] = filt._ub
-        T[i] = Ti
-        refs[i] = Ci @ V[j]
-        r0, r1, h = row_off[i], row_off[i + 1], new_off[i] + rows[i]
-        if r1 > r0:
-            G2[new_off[i]:h] = G[r0:r1] @ Ti
-            g2[new_off[i]:h] = g[r0:r1]
-        G2[h:h + 6], G2[h + 6:h + 12] = Ti, -Ti
-        g2[h:h + 6], g2[h + 6:h + 12] = -filt.v_max, -filt.v_max
-        b0, b1 = blk_off[i], blk_off[i + 1]
-        if b1 > b0:
-            if A.shape[0]:
-                A[b0:b1] = Ti.T @ A[b0:b1] @ Ti
-            q[b0:b1] = q[b0:b1] @ Ti
-            if P.shape[0]:
-                Pi = P[b0:b1]
-                if kind[i] == _kernels.HUBER:  # (the record's (m, 1, 2, 6) is the block's (m, 2, 6))
-                    P[b0:b1] = (Pi.reshape(b1 - b0, 2, 6) @ Ti).reshape(Pi.shape)
-                else:
-                    P[b0:b1] = Pi @ Ti
-    return G2, g2, new_off, kind, [A, q, c, P, p, alpha], blk_off, refs, yb, T
+    p_rows = int(np.prod(P.shape[1:-1])) if P.ndim > 2 else 1
+    refs, G2, g2, new_off, A2, q2, P2 = metric_problems(np.ascontiguousarray(V[order]), G, g, row_off, A, q,
+                                                        P.reshape(-1, 6), blk_off, p_rows, T, C, filt.v_max)
+    return G2, g2, new_off, kind, [A2, q2, c, P2.reshape(P.shape), p, alpha], blk_off, refs, yb, T
 
 
 def _gather_stack(filt, stack: StateStack, bad):

@@ -72,6 +72,8 @@ from safety._arm_kernels import joint_answer, joint_problem, robust_certificate
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
 from safety.solver import project_raw as _project
+from safety.solver import project_record as _project_record
+from safety._metric_kernels import metric_map as _metric_map, metric_problem as _metric_problem
 
 #: Largest ``gamma`` accepted (1/s): a barrier decay time of 0.1 ms, far faster than any
 #: camera loop; beyond it the certificate data of ordinary states grow without meaning.
@@ -517,18 +519,41 @@ class SafetyFilter:
         depths (:mod:`safety.metric`)."""
         return MetricMap(image_metric(features, depths, self.v_max, self.image_weight), self.v_max)
 
+    def _metric_factor(self, features, depths):
+        """``(C, T, y_bound)`` of ``metric="image"`` by the compiled kernel (the arithmetic of
+        :meth:`metric_map`, :func:`safety._metric_kernels.metric_map`).
+
+        Raises:
+            InputError: if a feature or depth is not finite or a depth is not positive.
+        """
+        F = np.ascontiguousarray(features, dtype=np.float64).reshape(-1, 2)
+        Z = np.ascontiguousarray(depths, dtype=np.float64).reshape(-1)
+        if Z.shape[0] != F.shape[0]:
+            raise InputError(f"the image metric needs one depth per feature, got {F.shape[0]} features and "
+                             f"{Z.shape[0]} depths")
+        C, T, yb, ok = _metric_map(F, Z, self.v_max, self.image_weight)
+        if not ok:
+            raise InputError(f"the image metric needs finite features and positive depths, got features {F!r}, "
+                             f"depths {Z!r}")
+        return C, T, yb
+
     def _solve_metric(self, v, G, g, block, features, depths, t0, describe) -> FilterResult:
-        """:meth:`_solve` for ``metric="image"``: the same problem in ``y = C V``."""
-        mm = self.metric_map(features, depths)
-        y_ref, Gy, gy, block_y = mm.problem(v, G, g, block)
-        y, feasible, slack, iters, kkt, viol, _, _, code, qp_iters = _project(
-            y_ref, -mm.y_bound, mm.y_bound, Gy, gy, block_y, self.tol, nhard=12)
+        """:meth:`_solve` for ``metric="image"``: the same problem in ``y = C V`` (the data
+        mapped by :func:`safety._metric_kernels.metric_problem`)."""
+        C, T, yb = self._metric_factor(features, depths)
+        kb = _NO_BLOCK if block is None else block.kernel
+        Gc, gc = (_NO_G, _NO_g) if G is None else (np.ascontiguousarray(G, dtype=np.float64),
+                                                   np.ascontiguousarray(g, dtype=np.float64))
+        y_ref, Gy, gy, A2, q2, P2 = _metric_problem(v, Gc, gc, T, C, self.v_max, kb.A, kb.q, kb.P.reshape(-1, 6))
+        rec = kb._replace(A=A2, q=q2, P=P2.reshape(kb.P.shape))
+        y, feasible, slack, iters, kkt, viol, _, _, code, qp_iters = _project_record(
+            y_ref, -yb, yb, Gy, gy, rec, self.tol, nhard=12)
         if code == BAD_DATA:
-            raise InputError(f"{nonfinite_message(Gy, gy, block_y)} (mode {self.mode!r}, image metric; {describe()})")
+            raise InputError(f"{nonfinite_message(G, g, block)} (mode {self.mode!r}, image metric; {describe()})")
         if iters == 0 and feasible and (y == y_ref).all():
             return FilterResult(v, True, False, 0.0, 0.0, perf_counter() - t0, 0, self.mode)
         status = STATUS_NAMES[code]
-        twist = mm.twist(y)
+        twist = np.clip(T @ y, self._lb, self._ub)  # (rounding only: the hard rows hold)
         if not np.isfinite(twist).all():  # defensive: never hand NaN to a robot, and say so
             twist = np.clip(np.nan_to_num(twist), self._lb, self._ub)
             feasible = False
@@ -655,8 +680,8 @@ class SafetyFilter:
         J_obj, v_obj = arm.J_cam, v
         mm = self._joint_metric(state, fov_features, features)
         if mm is not None:  # V' = C V: the objective's twist; the constraints on V = T_c V'
-            Tc = mm.T
-            J_obj, v_obj = mm.C @ arm.J_cam, mm.C @ v
+            Cc, Tc = mm
+            J_obj, v_obj = Cc @ arm.J_cam, Cc @ v
             G_v = G_v @ Tc if G_v.shape[0] else G_v
             block = block_in_y(block, Tc)
             if robust is not None:
@@ -690,16 +715,14 @@ class SafetyFilter:
                             perf_counter() - t0, int(iters), self.mode, float(kkt), status, int(qp_iters),
                             joint_rates=qd, active=active)
 
-    def _joint_metric(self, state, fov_features, features) -> MetricMap | None:
-        """The image metric's map for :meth:`project_joint` (None: the twist metric)."""
+    def _joint_metric(self, state, fov_features, features):
+        """``(C, T)`` of the image metric for :meth:`project_joint` (None: the twist metric)."""
         if self.metric != "image" or self.spec.certificate is None:
             return None
-        if state is not None:
-            return self.metric_map(state.features, state.depths)
-        if fov_features is not None:
-            return self.metric_map(fov_features[0], fov_features[1])
-        if features is not None:
-            return self.metric_map(features[0], features[1])
+        for src in ((state.features, state.depths) if state is not None else None, fov_features, features):
+            if src is not None:
+                C, T, _ = self._metric_factor(src[0], src[1])
+                return C, T
         return None
 
     def _joint_inputs(self, state, arm, v_ref) -> np.ndarray:

@@ -60,7 +60,6 @@ import numpy as np
 
 from ibvs_geometry.interaction import interaction_matrix_stack
 from safety.exceptions import ConfigError, InputError
-from safety.joint import block_in_y
 
 #: The shield's objective metrics (module docstring).
 METRICS = ("twist", "image")
@@ -117,6 +116,9 @@ class MetricMap:
 
     __slots__ = ("C", "T", "y_bound", "v_max")
 
+    # (the shield's per-step path computes the same with compiled loops,
+    # :mod:`safety._metric_kernels`; a test keeps the two equal)
+
     def __init__(self, W: np.ndarray, v_max: np.ndarray):
         # W scaled to unit mean eigenvalue (the twist metric's scale): the same minimiser, and
         # the infeasible path's slack weight and stopping rule keep the meaning they have in V
@@ -128,18 +130,3 @@ class MetricMap:
         self.T = np.linalg.solve(C, np.eye(6))
         self.v_max = np.asarray(v_max, dtype=float)
         self.y_bound = (np.abs(C) @ self.v_max) * (1.0 + 1e-9)
-
-    def problem(self, v_ref, G, g, block):
-        """The solver's data on ``y``: ``(y_ref, Gy, gy, block_y)``, the 12 hard box rows last."""
-        T = self.T
-        box = np.vstack((T, -T))
-        box_b = np.concatenate((-self.v_max, -self.v_max))
-        if G is None or not G.shape[0]:
-            Gy, gy = box, box_b
-        else:
-            Gy, gy = np.vstack((G @ T, box)), np.concatenate((g, box_b))
-        return self.C @ v_ref, np.ascontiguousarray(Gy), np.ascontiguousarray(gy), block_in_y(block, T)
-
-    def twist(self, y) -> np.ndarray:
-        """``V = T y``, clipped to the box (rounding only: the hard rows hold)."""
-        return np.clip(self.T @ y, -self.v_max, self.v_max)

@@ -368,9 +368,15 @@ def project_raw(v_ref, lb, ub, G, g, block=None, tol=1e-10, max_iter=50, slack_w
     else:  # (a no-op for the filter's arrays; another layout would compile a second version)
         G = np.ascontiguousarray(G, dtype=np.float64)
         g = np.ascontiguousarray(g, dtype=np.float64)
-    kb = _NO_BLOCK if block is None else block.kernel
+    return project_record(v_ref, lb, ub, G, g, _NO_BLOCK if block is None else block.kernel, tol, max_iter,
+                          slack_weight, nhard)
+
+
+def project_record(v_ref, lb, ub, G, g, record, tol=1e-10, max_iter=50, slack_weight=1e8, nhard=0) -> tuple:
+    """:func:`project_raw` with the block given as its kernel record (a
+    :class:`~safety._kernels.KernelBlock`) and ``G``, ``g`` already float64 and contiguous."""
     try:
-        return _kernels.project(v_ref, lb, ub, G, g, *kb, float(tol), int(max_iter), float(slack_weight),
+        return _kernels.project(v_ref, lb, ub, G, g, *record, float(tol), int(max_iter), float(slack_weight),
                                 int(nhard))
     except SystemError as e:  # zero cost unless raised (Python >= 3.11)
         if _interrupt_cause(e):
@@ -388,6 +394,12 @@ def warmup() -> None:
     """
     project(np.ones(6), -np.ones(6), np.ones(6), np.array([[1.0, 0, 0, 0, 0, 0]]), np.array([-2.0]))
     solve_qp(np.eye(2), np.zeros(2), np.eye(2), -np.ones(2))
+    # the image metric's kernels (safety._metric_kernels), one feature at the optical axis
+    from safety._metric_kernels import metric_map, metric_problem
+
+    C, T, _, _ = metric_map(np.zeros((1, 2)), np.ones(1), np.ones(6), 1.0)
+    metric_problem(np.ones(6), np.zeros((0, 6)), np.zeros(0), T, C, np.ones(6), np.zeros((0, 6, 6)), np.zeros((0, 6)),
+                   np.zeros((0, 6)))
 
 
 def _vec6(name: str, x) -> np.ndarray:

@@ -12,7 +12,7 @@ import pytest
 
 import occlusion_ibvs_env  # noqa: F401  (registers the scenes)
 from safety import FILTER_MODES, ImageState, PrCBCSafetyWrapper, SafetyFilter
-from safety.exceptions import ConfigError
+from safety.exceptions import ConfigError, InputError
 from safety.metric import image_metric
 from safety.testing import DEFAULT_NOISE_STD, random_state
 
@@ -57,6 +57,29 @@ def test_image_metric_matches_its_finite_difference_definition(weight):
         W_ref = _reference_W(st.features, st.depths, VMAX, weight)
         np.testing.assert_allclose(W, W_ref, rtol=1e-7, atol=1e-7 * np.abs(W_ref).max())
         assert np.allclose(W, W.T) and np.linalg.eigvalsh(W).min() > 0
+
+
+def test_compiled_metric_map_equals_the_documented_numpy_one():
+    """safety._metric_kernels.metric_map (the shield's per-step path) against
+    safety.metric.image_metric + MetricMap (the documented arithmetic), and its refusal of
+    bad data."""
+    from safety._metric_kernels import metric_map
+
+    rng = np.random.default_rng(4)
+    filt = SafetyFilter(metric="image", v_max=VMAX)
+    for _ in range(20):
+        st = random_state(rng, num_features=int(rng.integers(4, 10)))
+        mm = filt.metric_map(st.features, st.depths)
+        C, T, yb, ok = metric_map(np.ascontiguousarray(st.features), np.ascontiguousarray(st.depths), VMAX, 30.0)
+        assert ok
+        for a, b in ((C, mm.C), (T, mm.T), (yb, mm.y_bound)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.abs(b).max())
+    F = np.ascontiguousarray(st.features)
+    for bad_F, bad_Z in ((np.where(np.arange(F.size).reshape(F.shape) == 0, np.nan, F), st.depths),
+                         (F, np.where(np.arange(len(st.depths)) == 1, -0.1, st.depths))):
+        assert not metric_map(np.ascontiguousarray(bad_F), np.ascontiguousarray(bad_Z), VMAX, 30.0)[3]
+    with pytest.raises(InputError, match="finite features and positive depths"):
+        filt._metric_factor(bad_F, bad_Z)
 
 
 def _kkt_residual_W(filt, st, v_ref, V, W):
