@@ -8,6 +8,8 @@ Layers (docs/DESIGN.md §6), each in its own module:
 * :mod:`safety.solver` -- exact dual active-set QP and SQP projection (loops compiled with
   numba in :mod:`safety._kernels`);
 * :mod:`safety.filter` -- :class:`SafetyFilter`, :class:`FilterResult`, :data:`FILTER_MODES`;
+  :mod:`safety.metric` -- the shield's objective metric (``metric="image"``; compiled in
+  :mod:`safety._metric_kernels`);
 * :mod:`safety.wrapper` -- :class:`PrCBCSafetyWrapper`, the Gymnasium adapter (imported
   lazily, so the filter can guard a real robot without Gymnasium);
 * :mod:`safety.batch` -- :meth:`SafetyFilter.project_batch`, N projections in one compiled

@@ -513,7 +513,6 @@ class SafetyFilter:
         return FilterResult(twist, feasible, True, slack, viol, perf_counter() - t0, iters, self.mode, kkt, status,
                             qp_iters)
 
-
     def metric_map(self, features, depths) -> MetricMap:
         """The change of variables of ``metric="image"`` at these (measured) features and
         depths (:mod:`safety.metric`)."""
