@@ -3,6 +3,7 @@
     python tools/perception_closed_loop.py [--episodes 20] [--image-scale 0.5]
         [--calibration benchmarks/results/perception/summary_scale0.5.json]
         [--out benchmarks/results/perception/closed_loop.json] [--only sweep|table]
+        [--metric twist|image] [--workers 1]
 
 ``sweep``: IBVS behind ``prcbc_robust`` on ``OcclusionIBVS-v0`` with image features, at
 every ``sigma`` of the study, ``noise_std`` calibrated for that ``sigma`` (split-conformal,
@@ -11,7 +12,10 @@ every ``sigma`` of the study, ``noise_std`` calibrated for that ``sigma`` (split
 ``sigma = 0.9``, calibrated and with the Gaussian assumption (``noise_std`` = the errors'
 per-axis RMS) beside it. Every run is :func:`agents.evaluation.run_evaluation` (one worker)
 with ``env_overrides={"features_from": "image", "image_scale": ...}``; the invalid-feature
-margin is the study's conformal 0.99 bound. Seeds ``0 .. episodes-1``.
+margin is the study's conformal 0.99 bound. Seeds ``0 .. episodes-1``. ``--metric image``
+runs the table behind the shield's image metric (:mod:`safety.metric`) and keys its rows
+``"ENV_ID CONTROLLER LABEL image-metric"``; ``--workers`` processes per run (the answers do
+not depend on it).
 """
 
 from __future__ import annotations
@@ -51,13 +55,13 @@ def shield_params(cal: dict, sigma: str = "0.9", noise: str = "calibrated") -> d
     return {"confidence": float(sigma), "noise_std": std_px / FOCAL_PX, "invalid_margin_px": margin}
 
 
-def _run(name, env_id, controller, shield_params, episodes, scale, extra_overrides=None):
+def _run(name, env_id, controller, shield_params, episodes, scale, extra_overrides=None, workers=1):
     """One :func:`run_evaluation` behind ``prcbc_robust``; ``scale=None``: projection features;
     ``extra_overrides``: more ``EnvConfig`` fields."""
     overrides = {} if scale is None else {"features_from": "image", "image_scale": scale}
     overrides.update(extra_overrides or {})
     cfg = EvalConfig(name=name, episodes=episodes, seed=0, controller=controller, shield="prcbc_robust",
-                     shield_params=shield_params, env_id=env_id, workers=1, env_overrides=overrides)
+                     shield_params=shield_params, env_id=env_id, workers=workers, env_overrides=overrides)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
         s = run_evaluation(cfg, d, progress=False, plots=False)
@@ -78,6 +82,9 @@ def main(argv=None):
     ap.add_argument("--runs", nargs="*", default=None,
                     help="table rows to run, as 'ENV_ID CONTROLLER calibrated|gaussian' (default: all); "
                          "rows already in --out are kept")
+    ap.add_argument("--metric", choices=("twist", "image"), default="twist",
+                    help="the shield's objective metric for the table (safety.metric; default: twist)")
+    ap.add_argument("--workers", type=int, default=1, help="processes per run (default: 1)")
     args = ap.parse_args(argv)
     cal = json.loads(Path(args.calibration).read_text())["calibration"]
     margin = shield_params(cal)["invalid_margin_px"]
@@ -103,9 +110,13 @@ def main(argv=None):
                 for label in ("calibrated", "gaussian"):
                     sp = shield_params(cal, "0.9", label)
                     key = f"{env_id} {controller} {label}"
+                    if args.metric != "twist":
+                        sp["metric"] = args.metric
+                        key += f" {args.metric}-metric"
                     if args.runs is not None and key not in args.runs:
                         continue
-                    table[key] = _run(key, env_id, controller, sp, args.episodes, args.image_scale)
+                    table[key] = _run(key, env_id, controller, sp, args.episodes, args.image_scale,
+                                      workers=args.workers)
                     result["table"] = table
                     out_path.write_text(json.dumps(result, indent=2))
     return 0
