@@ -3,7 +3,7 @@
     python tools/perception_closed_loop.py [--episodes 20] [--image-scale 0.5]
         [--calibration benchmarks/results/perception/summary_scale0.5.json]
         [--out benchmarks/results/perception/closed_loop.json] [--only sweep|table]
-        [--metric twist|image] [--workers 1]
+        [--metric twist|image] [--workers 1] [--seed 0]
 
 ``sweep``: IBVS behind ``prcbc_robust`` on ``OcclusionIBVS-v0`` with image features, at
 every ``sigma`` of the study, ``noise_std`` calibrated for that ``sigma`` (split-conformal,
@@ -15,7 +15,8 @@ with ``env_overrides={"features_from": "image", "image_scale": ...}``; the inval
 margin is the study's conformal 0.99 bound. Seeds ``0 .. episodes-1``. ``--metric image``
 runs the table behind the shield's image metric (:mod:`safety.metric`) and keys its rows
 ``"ENV_ID CONTROLLER LABEL image-metric"``; ``--workers`` processes per run (the answers do
-not depend on it).
+not depend on it); ``--seed S`` runs the table on seeds ``S .. S+episodes-1`` (keys get a
+``" seeds S+"`` suffix when ``S > 0``). Each table row records its own command line.
 """
 
 from __future__ import annotations
@@ -55,19 +56,19 @@ def shield_params(cal: dict, sigma: str = "0.9", noise: str = "calibrated") -> d
     return {"confidence": float(sigma), "noise_std": std_px / FOCAL_PX, "invalid_margin_px": margin}
 
 
-def _run(name, env_id, controller, shield_params, episodes, scale, extra_overrides=None, workers=1):
+def _run(name, env_id, controller, shield_params, episodes, scale, extra_overrides=None, workers=1, seed=0):
     """One :func:`run_evaluation` behind ``prcbc_robust``; ``scale=None``: projection features;
     ``extra_overrides``: more ``EnvConfig`` fields."""
     overrides = {} if scale is None else {"features_from": "image", "image_scale": scale}
     overrides.update(extra_overrides or {})
-    cfg = EvalConfig(name=name, episodes=episodes, seed=0, controller=controller, shield="prcbc_robust",
+    cfg = EvalConfig(name=name, episodes=episodes, seed=seed, controller=controller, shield="prcbc_robust",
                      shield_params=shield_params, env_id=env_id, workers=workers, env_overrides=overrides)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
         s = run_evaluation(cfg, d, progress=False, plots=False)
     row = {k: s.get(k) for k in KEYS}
     row.update({"env_id": env_id, "controller": controller, "shield_params": shield_params,
-                "episodes": episodes, "wall_s": time.perf_counter() - t0})
+                "episodes": episodes, "seed": seed, "wall_s": time.perf_counter() - t0})
     print(name, json.dumps({k: row[k] for k in KEYS[:5]}), f"{row['wall_s']:.0f} s", flush=True)
     return row
 
@@ -85,6 +86,7 @@ def main(argv=None):
     ap.add_argument("--metric", choices=("twist", "image"), default="twist",
                     help="the shield's objective metric for the table (safety.metric; default: twist)")
     ap.add_argument("--workers", type=int, default=1, help="processes per run (default: 1)")
+    ap.add_argument("--seed", type=int, default=0, help="first seed of the table's runs (default: 0)")
     args = ap.parse_args(argv)
     cal = json.loads(Path(args.calibration).read_text())["calibration"]
     margin = shield_params(cal)["invalid_margin_px"]
@@ -113,10 +115,13 @@ def main(argv=None):
                     if args.metric != "twist":
                         sp["metric"] = args.metric
                         key += f" {args.metric}-metric"
+                    if args.seed:
+                        key += f" seeds {args.seed}+"
                     if args.runs is not None and key not in args.runs:
                         continue
                     table[key] = _run(key, env_id, controller, sp, args.episodes, args.image_scale,
-                                      workers=args.workers)
+                                      workers=args.workers, seed=args.seed)
+                    table[key]["command"] = result["command"]
                     result["table"] = table
                     out_path.write_text(json.dumps(result, indent=2))
     return 0
