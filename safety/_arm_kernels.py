@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 
 from safety._kernels import KernelBlock, block_count, block_eval
+from safety._metric_kernels import box_rows
 
 #: Family codes of :func:`arm_rows` (index into ``ARM_FAMILIES``).
 ARM_FAMILIES = ("joint_limit", "singularity", "collision")
@@ -334,13 +335,7 @@ def joint_problem(J, mu, qd_max, v_ref, Gv, gv, Gq, gq, Bq, BM):
         gy[i] = gv[i]
     for i in range(nq):
         gy[nv + i] = gq[i]
-    r0 = nv + nq
-    for i in range(6):
-        for c in range(6):
-            Gy[r0 + i, c] = Rinv[i, c]
-            Gy[r0 + 6 + i, c] = -Rinv[i, c]
-        gy[r0 + i] = -qd_max[i]
-        gy[r0 + 6 + i] = -qd_max[i]
+    box_rows(Rinv, qd_max, Gy, gy, nv + nq)
     w = np.zeros(6)  # J^T v_ref, then R^-T (J^T v_ref)
     for c in range(6):
         for p in range(6):

@@ -138,18 +138,25 @@ def _congruence(A, c0, c1, T, out):
 
 
 @njit(cache=True, error_model="numpy")
+def box_rows(M, bound, Gy, gy, h):
+    """The 12 rows of ``|M y| <= bound`` as ``Gy[h:h + 12] y >= gy[h:h + 12]``: ``M y >=
+    -bound`` then ``-M y >= -bound`` (the hard box rows of the image metric and of the
+    joint-space rate box, :func:`safety._arm_kernels.joint_problem`)."""
+    for i in range(6):
+        for c in range(6):
+            Gy[h + i, c] = M[i, c]
+            Gy[h + 6 + i, c] = -M[i, c]
+        gy[h + i] = -bound[i]
+        gy[h + 6 + i] = -bound[i]
+
+
+@njit(cache=True, error_model="numpy")
 def _one(v_ref, G, g, r0, r1, T, C, v_max, Gy, gy, o0, y_ref):
     """Rows ``r0:r1`` of ``G`` as ``Gy[o0:]`` (times ``T``), then the 12 hard box rows; ``y_ref = C v_ref``."""
     _times(G, r0, r1, T, Gy, o0)
     for k in range(r1 - r0):
         gy[o0 + k] = g[r0 + k]
-    h = o0 + r1 - r0
-    for i in range(6):
-        for c in range(6):
-            Gy[h + i, c] = T[i, c]
-            Gy[h + 6 + i, c] = -T[i, c]
-        gy[h + i] = -v_max[i]
-        gy[h + 6 + i] = -v_max[i]
+    box_rows(T, v_max, Gy, gy, o0 + r1 - r0)
     for a in range(6):
         acc = 0.0
         for b in range(6):

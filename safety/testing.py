@@ -223,3 +223,32 @@ def probe_twists(filt, state: ImageState, rng: np.random.Generator, count: int =
         if res.feasible:
             out.append(res.twist)
     return out
+
+
+def kkt_residual(filt, state: ImageState, v_ref, V, W=None, active_tol: float = 1e-7) -> tuple[float, float]:
+    """``(residual, min_value)`` of the KKT stationarity of ``min (V - v_ref)^T W (V - v_ref)``
+    (``W = I`` by default) at ``V`` under ``filt``'s certificates at ``state`` and the box,
+    computed from scratch: ``min ||2 W (V - v_ref) - J_A^T lam||`` over ``lam >= 0`` on the rows
+    active within ``active_tol`` (scipy's ``nnls``; the gradient's largest entry when none is
+    active), divided by ``1 + max|W|`` when ``W`` is given; ``min_value`` is the smallest
+    constraint value at ``V`` (negative: violated)."""
+    from scipy.optimize import nnls
+
+    vmax = filt.v_max
+    G, g, block = filt.constraints(state)
+    rows, vals = [np.eye(6), -np.eye(6)], [V + vmax, vmax - V]
+    if G is not None:
+        rows.append(G)
+        vals.append(G @ V - g)
+    if block is not None:
+        f, J = block.evaluate(V)
+        rows.append(J)
+        vals.append(f)
+    J, f = np.vstack(rows), np.concatenate(vals)
+    act = np.abs(f) <= active_tol * (1 + np.abs(J).sum(1))
+    grad = 2.0 * (V - v_ref) if W is None else 2.0 * np.asarray(W) @ (V - v_ref)
+    scale = 1.0 if W is None else 1.0 + float(np.abs(W).max())
+    if not act.any():
+        return float(np.abs(grad).max()) / scale, float(f.min())
+    return float(nnls(J[act].T, grad)[1]) / scale, float(f.min())
+

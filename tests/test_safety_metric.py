@@ -14,7 +14,7 @@ import occlusion_ibvs_env  # noqa: F401  (registers the scenes)
 from safety import FILTER_MODES, ImageState, PrCBCSafetyWrapper, SafetyFilter
 from safety.exceptions import ConfigError, InputError
 from safety.metric import image_metric
-from safety.testing import DEFAULT_NOISE_STD, random_state
+from safety.testing import DEFAULT_NOISE_STD, kkt_residual, random_state
 
 VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
 SOLVED_MODES = [m for m in FILTER_MODES if m != "none"]
@@ -82,28 +82,6 @@ def test_compiled_metric_map_equals_the_documented_numpy_one():
         filt._metric_factor(bad_F, bad_Z)
 
 
-def _kkt_residual_W(filt, st, v_ref, V, W):
-    """Stationarity ``2 W (V - v_ref) = J_A^T lam``, ``lam >= 0``, over the active rows (nnls)."""
-    from scipy.optimize import nnls
-
-    G, g, block = filt.constraints(st)
-    rows, vals = [np.eye(6), -np.eye(6)], [V + VMAX, VMAX - V]
-    if G is not None:
-        rows.append(G)
-        vals.append(G @ V - g)
-    if block is not None:
-        f, J = block.evaluate(V)
-        rows.append(J)
-        vals.append(f)
-    J, f = np.vstack(rows), np.concatenate(vals)
-    assert f.min() >= -1e-7, f"constraint violated by {-f.min():.2e}"
-    act = np.abs(f) <= 1e-7 * (1 + np.abs(J).sum(1))
-    grad = 2.0 * W @ (V - v_ref)
-    if not act.any():
-        return float(np.abs(grad).max() / (1 + np.abs(W).max()))
-    return nnls(J[act].T, grad)[1] / (1 + np.abs(W).max())
-
-
 @pytest.mark.parametrize("weight", [0.0, 30.0])
 @pytest.mark.parametrize("fov", [False, True])
 @pytest.mark.parametrize("mode", SOLVED_MODES)
@@ -132,7 +110,8 @@ def test_image_metric_answer_matches_clarabel_with_the_reference_metric(mode, fo
         scale = 1.0 + d_ref @ W @ d_ref
         assert d @ W @ d <= d_ref @ W @ d_ref + 1e-7 * scale  # never worse than clarabel
         np.testing.assert_allclose(res.twist, V, atol=2e-6 * VMAX.max())
-        assert _kkt_residual_W(filt, st, v_ref, res.twist, W) <= 1e-6
+        resid, fmin = kkt_residual(filt, st, v_ref, res.twist, W)
+        assert fmin >= -1e-7 and resid <= 1e-6
         compared += res.intervened
     assert compared >= 8, f"only {compared} intervening instances compared"
 

@@ -10,7 +10,7 @@ import pytest
 
 from safety import FILTER_MODES, FilterResult, ImageState, SafetyFilter
 from safety.solver import solve_qp
-from safety.testing import DEFAULT_NOISE_STD, random_state
+from safety.testing import DEFAULT_NOISE_STD, kkt_residual, random_state
 
 VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
 SOLVED_MODES = [m for m in FILTER_MODES if m != "none"]
@@ -29,32 +29,11 @@ def _with_drift(st, rng):
 
 
 def _kkt_check(filt, st, v_ref, res):
-    """Stationarity with non-negative multipliers on the active set, from scratch: solve
-    min ||2 (V - v_ref) - J_A^T lam||, lam >= 0 over the active rows, and require ~0."""
-    from scipy.optimize import nnls
-
-    V = res.twist
-    G, g, block = filt.constraints(st)
-    rows, vals = [], []
-    if G is not None:
-        rows.append(G)
-        vals.append(G @ V - g)
-    if block is not None:
-        f, J = block.evaluate(V)
-        rows.append(J)
-        vals.append(f)
-    rows.append(np.eye(6))
-    vals.append(V + VMAX)
-    rows.append(-np.eye(6))
-    vals.append(VMAX - V)
-    J = np.vstack(rows)
-    f = np.concatenate(vals)
-    assert f.min() >= -1e-7, f"constraint violated by {-f.min():.2e}"
-    act = np.abs(f) <= 1e-7 * (1 + np.abs(J).sum(1))
-    grad = 2.0 * (V - v_ref)
-    if not act.any():
-        return float(np.abs(grad).max())
-    lam, resid = nnls(J[act].T, grad)
+    """Stationarity with non-negative multipliers on the active set, from scratch
+    (:func:`safety.testing.kkt_residual`: nnls over the active rows), after checking that
+    ``res.twist`` is feasible."""
+    resid, fmin = kkt_residual(filt, st, v_ref, res.twist)
+    assert fmin >= -1e-7, f"constraint violated by {-fmin:.2e}"
     return resid
 
 
