@@ -64,6 +64,19 @@ def pair(sid, **kw):
     return fast, ref
 
 
+def step_both(fast, ref, action, steps, info_key, where=()):
+    """Step both backends ``steps`` times with ``action``: every observation key, the reward
+    and ``info[info_key]`` must agree at each step. Returns the numpy step's last
+    ``(observation, info)``."""
+    for t in range(steps):
+        o1, r1, *_, i1 = fast.step(action)
+        o0, r0, *_, i0 = ref.step(action)
+        for key in o0:
+            assert close(o1[key], o0[key]), (*where, t, key)
+        assert close(r1, r0) and close(i1[info_key], i0[info_key]), (*where, t)
+    return o0, i0
+
+
 def centring_action(obs):
     """Pans towards the desired features' centroid, so that random actions on top keep the
     pattern in view for long stretches."""
@@ -171,14 +184,9 @@ def test_state_set_from_outside_is_what_the_compiled_step_advances():
         env._set_kinematics(env._q)
         env.obstacles[0].position = env.camera_pose[:3, 3] + env.camera_pose[:3, 2] * 0.3
     def run(steps):
-        for t in range(steps):
-            o1, r1, *_, i1 = fast.step(np.zeros(6, np.float32))
-            o0, r0, *_, i0 = ref.step(np.zeros(6, np.float32))
-            assert close(o1["features"], o0["features"]) and close(r1, r0), t
-            assert close(i1["true_obstacle_centers"], i0["true_obstacle_centers"]), t
-        return i0
+        return step_both(fast, ref, np.zeros(6, np.float32), steps, "true_obstacle_centers")
 
-    assert run(30)["feature_error_px"] < 1.0  # it started at the goal
+    assert run(30)[1]["feature_error_px"] < 1.0  # it started at the goal
     # now only the sphere is moved (the arm is left alone): its new position is read too
     for env in (fast, ref):
         env.obstacles[0].position = env.obstacles[0].position + np.array([0.0, 0.05, 0.0])
@@ -212,12 +220,7 @@ def test_public_state_changed_between_steps_is_read_by_the_compiled_step(poke):
             env.target_world = env.target_world + np.array([0.0, 0.02, 0.0])
         else:
             env.obstacle_present = np.zeros(env.n_obstacles, dtype=bool)
-    for t in range(6):
-        o1, r1, *_, i1 = fast.step(np.full(6, 0.05, np.float32))
-        o0, r0, *_, i0 = ref.step(np.full(6, 0.05, np.float32))
-        for key in o0:
-            assert close(o1[key], o0[key]), (poke, t, key)
-        assert close(r1, r0) and close(i1["min_distance_px"], i0["min_distance_px"]), (poke, t)
+    step_both(fast, ref, np.full(6, 0.05, np.float32), 6, "min_distance_px", (poke,))
 
 
 def test_step_backend_resolution_and_errors():
@@ -268,14 +271,9 @@ def test_reset_options_are_loaded_into_the_compiled_step():
                  motion=m) for k, (r, m) in enumerate(((0.02, "pingpong"), (0.035, "constant"), (0.03, "static")))]
     for episode, opts in enumerate(({"obstacles": base},
                                     {"obstacles": base[::-1], "initial_joint_angles_deg": (-5, 57, -215, -8, 71, 32)})):
-        o1, _ = fast.reset(seed=episode, options=opts)
-        o0, _ = ref.reset(seed=episode, options=opts)
-        for t in range(40):
-            o1, r1, *_, i1 = fast.step(np.full(6, 0.05, np.float32))
-            o0, r0, *_, i0 = ref.step(np.full(6, 0.05, np.float32))
-            for k in o0:
-                assert close(o1[k], o0[k]), (episode, t, k)
-            assert close(r1, r0) and close(i1["capsule_clearance_m"], i0["capsule_clearance_m"]), (episode, t)
+        fast.reset(seed=episode, options=opts)
+        ref.reset(seed=episode, options=opts)
+        o0, _ = step_both(fast, ref, np.full(6, 0.05, np.float32), 40, "capsule_clearance_m", (episode,))
         # the options took effect: R_n Z_o is each placed sphere's radius (float32 observations)
         assert np.allclose(o0["obstacle_radius"] * o0["obstacle_depth"], [oc["radius"] for oc in opts["obstacles"]],
                            rtol=1e-5)
