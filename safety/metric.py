@@ -114,7 +114,7 @@ class MetricMap:
     ``y_bound`` (the redundant box on ``y``) for the twist box ``|V| <= v_max``.
     """
 
-    __slots__ = ("C", "T", "y_bound", "v_max")
+    __slots__ = ("C", "T", "y_bound")
 
     # (the shield's per-step path computes the same with compiled loops,
     # :mod:`safety._metric_kernels`; a test keeps the two equal)
@@ -128,5 +128,4 @@ class MetricMap:
             raise InputError(f"the shield's metric W is not positive definite: {W!r}") from e
         self.C = C
         self.T = np.linalg.solve(C, np.eye(6))
-        self.v_max = np.asarray(v_max, dtype=float)
-        self.y_bound = (np.abs(C) @ self.v_max) * (1.0 + 1e-9)
+        self.y_bound = (np.abs(C) @ np.asarray(v_max, dtype=float)) * (1.0 + 1e-9)
