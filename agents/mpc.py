@@ -352,7 +352,7 @@ class MPCController(Controller):
         dt: float,
         horizon: int = 10,
         Q=1.0,
-        R=1e-3,
+        R=3e-4,
         F=None,
         linearization: str = "frozen",
         sqp_iterations: int = 1,
@@ -364,7 +364,7 @@ class MPCController(Controller):
         slack_quadratic: float = 1.0,
         fallback: str = "previous_plan",
         warm_start: str = "previous",
-        eps_abs: float = 1e-9,
+        eps_abs: float = 1e-10,
         max_iter: int = 1000,
         feature_filter_gain: float = DEFAULT_FEATURE_FILTER_GAIN,
     ) -> None:

@@ -361,3 +361,47 @@ def test_cone_radius_model_is_more_cautious():
     qc = MPCController(TWIST_SCALE, DT, occlusion_constraints=True, radius_model="cone").build_qp(d)
     # l = -gamma h: a larger radius means a smaller h, a larger lower bound.
     assert np.all(qc.l[:4] > qd.l[:4])
+
+
+def _weak_direction_decay(R: float, steps: int = 50) -> float:
+    """``|e(steps)| / |e(0)|`` of the MPC (default weights but ``R``) in a linear model of v0's goal.
+
+    The scene is ``e(k+1) = e(k) + dt L(s*, Z*) V(k)`` at the env's desired features and depths
+    (no obstacle), started 10 px along the right singular vector of ``L`` with the smallest
+    singular value: the weak direction along which the shield's image metric leaves the
+    residual error after a dodge (docs/RESULTS.md, "The MPC's slow mode").
+    """
+    import gymnasium as gym
+
+    import occlusion_ibvs_env  # noqa: F401
+
+    env = gym.make("OcclusionIBVS-v0").unwrapped
+    obs, _ = env.reset(seed=0)
+    ctx = env.safety_context()
+    s_star, Z = obs["desired_features"].astype(float), env.desired_depths.copy()
+    f = env.camera.focal_px
+    env.close()
+    L = interaction_matrix_stack(s_star.reshape(-1, 2), Z)
+    U, sv, _ = np.linalg.svd(L)
+    e = U[:, np.argmin(sv)] * (10.0 / f) / np.linalg.norm(U[:, np.argmin(sv)])
+    e0 = np.linalg.norm(e)
+    mpc = MPCController(twist_scale=ctx["twist_scale"], dt=ctx["dt"], R=R)
+    mpc.reset()
+    for _ in range(steps):
+        o = dict(obs)
+        o.update(features=(s_star + e).astype(np.float32), feature_depths=Z.astype(np.float32),
+                 obstacle_radius=np.zeros_like(obs["obstacle_radius"]))
+        u = mpc.act(o)
+        e = e + ctx["dt"] * L @ (u * ctx["twist_scale"])
+    return float(np.linalg.norm(e) / e0)
+
+
+def test_default_weights_return_along_the_weak_direction_within_the_hold_window():
+    """The default ``R`` halves a 10 px error along v0's weakest image direction within the
+    50-step hold window (``R = 1e-3``, the default before 2026-12-22, did not: its slow mode
+    halves every ~86 steps, and the MPC behind the image metric held 44/50 on v0)."""
+    import inspect
+
+    default_R = inspect.signature(MPCController).parameters["R"].default
+    assert _weak_direction_decay(default_R) < 0.5
+    assert _weak_direction_decay(1e-3) > 0.6  # the model resolves the difference

@@ -22,10 +22,10 @@ from agents.base import unpack_observation
 
 try:
     from test_agents_scene import DT, TWIST_SCALE
-    from data.make_mpc_4x1_reference import CASES, QP_FIELDS, QP_RTOL, STEPS, qp_arrays
+    from data.make_mpc_4x1_reference import CASES, QP_FIELDS, QP_RTOL, RECORDED_DEFAULTS, STEPS, qp_arrays
 except ImportError:  # tests/ imported as a package
     from tests.test_agents_scene import DT, TWIST_SCALE
-    from tests.data.make_mpc_4x1_reference import CASES, QP_FIELDS, QP_RTOL, STEPS, qp_arrays
+    from tests.data.make_mpc_4x1_reference import CASES, QP_FIELDS, QP_RTOL, RECORDED_DEFAULTS, STEPS, qp_arrays
 
 from pathlib import Path
 
@@ -47,7 +47,7 @@ def test_four_features_one_obstacle_equals_main(case, variant):
         obs = {key: ref[pre + "obs/" + key][k] for key in keys}
         nominal = ref[pre + "nominal"][k]
         nominal = None if np.isnan(nominal).all() else nominal
-        ctrl = MPCController(TWIST_SCALE, DT, **CASES[case])
+        ctrl = MPCController(TWIST_SCALE, DT, **RECORDED_DEFAULTS, **CASES[case])
         for f, got in zip(QP_FIELDS, qp_arrays(ctrl, obs, nominal), strict=True):
             assert_same_array(got, ref[f"{pre}qp/{f}/{k}"], f"step {k}: QP array {f}")
         if nominal is not None:

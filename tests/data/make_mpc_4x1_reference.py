@@ -45,6 +45,10 @@ CASES = {
     "relinearize_cbf_cone": dict(linearization="relinearize", occlusion_constraints=True, radius_model="cone"),
     "frozen_cbf_cone": dict(linearization="frozen", occlusion_constraints=True, radius_model="cone", cbf_gamma=2.5),
 }
+#: The recording commit's defaults, passed explicitly since the defaults changed (2026-12-22:
+#: ``R`` 1e-3 -> 3e-4 and ``eps_abs`` 1e-9 -> 1e-10, docs/RESULTS.md "The MPC's slow mode"),
+#: so the recorded arrays stay the reference of the same problem.
+RECORDED_DEFAULTS = dict(R=1e-3, eps_abs=1e-9)
 QP_FIELDS = ("H", "g", "C", "l", "u", "lb", "ub")
 STEPS = 8
 #: Relative agreement demanded of every rebuilt QP array (module docstring).
@@ -77,7 +81,7 @@ def record(kwargs: dict, variant: int) -> dict[str, np.ndarray]:
     """The closed loop's ``obs/<key>`` (STEPS, ...) float32, ``nominal`` (STEPS, N, 6) (NaN
     where the controller had no previous plan), ``plans`` (STEPS, N, 6) and ``qp/<field>/<step>``."""
     scene = scene_for(variant)
-    ctrl = MPCController(TWIST_SCALE, DT, **kwargs)
+    ctrl = MPCController(TWIST_SCALE, DT, **RECORDED_DEFAULTS, **kwargs)
     out: dict[str, list] = {"nominal": [], "plans": []}
     for k in range(STEPS):
         obs = scene.obs()
