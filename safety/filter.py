@@ -67,7 +67,7 @@ from safety.constraints import NO_BLOCK as _NO_BLOCK
 from safety.constraints import HuberBlock, NormSumBlock, QuadraticBlock
 from safety.exceptions import ConfigError, InputError
 from safety.joint import FAMILIES, ArmState, arm_rows, block_in_y
-from safety.metric import DEFAULT_IMAGE_WEIGHT, MetricMap, check_metric, image_metric
+from safety.metric import DEFAULT_IMAGE_WEIGHT, DEFAULT_METRIC, MetricMap, check_metric, image_metric
 from safety._arm_kernels import joint_answer, joint_problem, robust_certificate
 from safety._kernels import BAD_DATA
 from safety.solver import STATUS_NAMES, check_tol, nonfinite_message
@@ -252,9 +252,10 @@ class SafetyFilter:
         tol: solver tolerance on step, violation and KKT residual, in
             ``[safety.solver.TOL_MIN, safety.solver.TOL_MAX]`` = ``[1e-14, 1e-6]``:
             a ``feasible`` result violates no certificate by more than ``tol``.
-        metric: the objective, ``"twist"`` (``min ||V - V_ref||^2``, the paper's; default)
-            or ``"image"`` (``min (V - V_ref)^T W (V - V_ref)``, ``W`` weighting the change of
-            the features' image velocity; :mod:`safety.metric`). The certified set, and
+        metric: the objective, ``"image"`` (``min (V - V_ref)^T W (V - V_ref)``, ``W``
+            weighting the change of the features' image velocity; :mod:`safety.metric`; the
+            default, :data:`safety.metric.DEFAULT_METRIC`) or ``"twist"`` (``min ||V -
+            V_ref||^2``, the paper's; the default before 2026-12-22). The certified set, and
             every guarantee, is the same for both; only which of its twists is returned
             changes. In joint space the objective becomes ``||C (J qd - V_ref)||^2 + mu
             ||qd||^2`` with ``C^T C`` the metric (:mod:`safety.metric`); :meth:`project_batch`
@@ -309,7 +310,7 @@ class SafetyFilter:
         singularity_gamma: float = 2.0,
         collision_margin: float = 0.02,
         collision_gamma: float = 3.0,
-        metric: str = "twist",
+        metric: str = DEFAULT_METRIC,
         image_weight: float = DEFAULT_IMAGE_WEIGHT,
     ):
         if not isinstance(mode, str) or mode not in MODES:
@@ -378,7 +379,8 @@ class SafetyFilter:
             f"SafetyFilter(mode={self.mode!r}, confidence={self.confidence}, gamma={self.gamma}, "
             f"noise_std={self.noise_std}, v_max={tuple(self.v_max)}, fov={self.fov}, "
             f"radius_model={self.radius_model!r}, obstacle_drift={self.obstacle_drift}, tol={self.tol}"
-            + ("" if self.metric == "twist" else f", metric={self.metric!r}, image_weight={self.image_weight}")
+            + (", metric='twist'" if self.metric == "twist"
+               else f", metric={self.metric!r}, image_weight={self.image_weight}")
             + (")" if self.space == "camera" else
                f", space='joint', mu={self.mu}, joint_gamma={self.joint_gamma}, joint_margin={self.joint_margin}, "
                f"sigma_floor={self.sigma_floor}, singularity_gamma={self.singularity_gamma}, "
@@ -523,7 +525,8 @@ class SafetyFilter:
         :meth:`metric_map`, :func:`safety._metric_kernels.metric_map`).
 
         Raises:
-            InputError: if a feature or depth is not finite or a depth is not positive.
+            InputError: if a feature or depth is not finite, a depth is not positive, or the
+                metric overflows (features so large that ``L^T L`` is not finite).
         """
         F = np.ascontiguousarray(features, dtype=np.float64).reshape(-1, 2)
         Z = np.ascontiguousarray(depths, dtype=np.float64).reshape(-1)
@@ -532,8 +535,8 @@ class SafetyFilter:
                              f"{Z.shape[0]} depths")
         C, T, yb, ok = _metric_map(F, Z, self.v_max, self.image_weight)
         if not ok:
-            raise InputError(f"the image metric needs finite features and positive depths, got features {F!r}, "
-                             f"depths {Z!r}")
+            raise InputError(f"the image metric cannot be computed (it needs finite features, positive depths "
+                             f"and an interaction matrix that does not overflow), got features {F!r}, depths {Z!r}")
         return C, T, yb
 
     def _solve_metric(self, v, G, g, block, features, depths, t0, describe) -> FilterResult:

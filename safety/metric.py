@@ -4,10 +4,10 @@ The shield returns the point of the certified set nearest to the policy's twist 
 *Nearest* needs a metric, and the metric decides where the camera goes when the shield
 acts; the certified set, and so every guarantee, does not depend on it.
 
-``metric="twist"`` (the paper's, and the default)
+``metric="twist"`` (the paper's; the default before 2026-12-22)
     ``min ||V - V_ref||^2`` in the twist's physical units (m/s and rad/s).
 
-``metric="image"``
+``metric="image"`` (the default, :data:`DEFAULT_METRIC`)
     ``min (V - V_ref)^T W (V - V_ref)`` with
 
     .. math::
@@ -63,6 +63,12 @@ from safety.exceptions import ConfigError, InputError
 
 #: The shield's objective metrics (module docstring).
 METRICS = ("twist", "image")
+
+#: Default ``metric`` of :class:`~safety.SafetyFilter` and the wrappers: ``"image"`` since
+#: 2026-12-22 (docs/RESULTS.md, "The image metric as the default": on v0 and Pass it holds
+#: 49-50 of 50 where the twist metric holds 19-50; on Fast the occlusion episodes are 56 of
+#: 800 against 57).
+DEFAULT_METRIC = "image"
 
 #: Default ``image_weight`` of ``metric="image"`` (screened on OcclusionIBVS-v0, seeds 0-49;
 #: docs/RESULTS.md, "The shield's metric").

@@ -46,7 +46,7 @@ from safety.barriers import ImageState
 from safety.batch import SMALL_BATCH, FovOnly, StateStack, project_problems
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, SafetyFilter
-from safety.metric import DEFAULT_IMAGE_WEIGHT
+from safety.metric import DEFAULT_IMAGE_WEIGHT, DEFAULT_METRIC
 from safety.wrapper import _CONTEXT_KEYS, EPISODE_INFO_KEYS, camera_constants
 
 #: Keys of ``infos["safety"]`` (those of the single wrapper's ``info["safety"]``).
@@ -106,7 +106,7 @@ class PrCBCVectorWrapper(VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, mode: str = "prcbc", confidence: float = 0.9, gamma: float = 3.0,
                  fov: bool = True, radius_model: str = "cone", obstacle_drift: bool | None = None,
-                 noise_std: float | None = None, penalty: float = 0.0, metric: str = "twist",
+                 noise_std: float | None = None, penalty: float = 0.0, metric: str = DEFAULT_METRIC,
                  image_weight: float = DEFAULT_IMAGE_WEIGHT):
         super().__init__(env)
         if mode not in FILTER_MODES:

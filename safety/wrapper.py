@@ -47,7 +47,7 @@ from safety.barriers import ImageState
 from safety.exceptions import ConfigError, InputError
 from safety.filter import FILTER_MODES, SPACES, FilterResult, SafetyFilter
 from safety.joint import ArmState
-from safety.metric import DEFAULT_IMAGE_WEIGHT
+from safety.metric import DEFAULT_IMAGE_WEIGHT, DEFAULT_METRIC
 
 #: Default of ``PrCBCSafetyWrapper(invalid_margin_px=...)``: how far (px) a missing or
 #: suspect feature is moved towards the obstacle. Measured (docs/RESULTS.md, image
@@ -146,12 +146,12 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
     - ``invalid_margin_px``: the rule for a missing or suspect feature (below); default
       :data:`DEFAULT_INVALID_MARGIN_PX`.
     - ``metric``, ``image_weight``: the shield's objective, as in :class:`SafetyFilter`:
-      ``"twist"`` (default, the paper's ``min ||V - V_ref||^2``) or ``"image"``
-      (:mod:`safety.metric`: the change of the twist is weighted by the change of the
-      features' image velocity it causes, so the shield dodges a sphere by parallax
-      instead of pushing the whole pattern; in joint space ``||C (J qd - V_ref)||^2 + mu
-      ||qd||^2``). Same certified set, same guarantees; measured in docs/RESULTS.md,
-      "The shield's metric".
+      ``"image"`` (the default since 2026-12-22; :mod:`safety.metric`: the change of the
+      twist is weighted by the change of the features' image velocity it causes, so the
+      shield dodges a sphere by parallax instead of pushing the whole pattern; in joint
+      space ``||C (J qd - V_ref)||^2 + mu ||qd||^2``) or ``"twist"`` (the paper's ``min
+      ||V - V_ref||^2``). Same certified set, same guarantees; measured in docs/RESULTS.md,
+      "The shield's metric" and "The image metric as the default".
 
     ## Missing and suspect features (image observations)
     An observation with a ``feature_valid`` key (``features_from="image"``: 1 = detected
@@ -199,7 +199,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
         space: str = "camera",
         joint_options: dict | None = None,
         invalid_margin_px: float | None = None,
-        metric: str = "twist",
+        metric: str = DEFAULT_METRIC,
         image_weight: float = DEFAULT_IMAGE_WEIGHT,
     ):
         super().__init__(env)

@@ -38,6 +38,7 @@ VMAX = np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6])
 
 def _filter(mode, space="joint", **kw):
     kw.setdefault("fov", True)
+    kw.setdefault("metric", "twist")  # the image metric in joint space: test_safety_metric.py
     kw.setdefault("sigma_floor", 0.05)  # the opt-in singularity barrier: its row is tested here
     return SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
                         space=space, **kw)
@@ -455,7 +456,7 @@ def test_camera_space_results_are_unchanged_by_the_joint_options():
     v = rng.normal(size=6) * VMAX * 3
     a = _filter("prcbc_robust", space="camera").project(st, v)
     b = SafetyFilter(mode="prcbc_robust", confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
-                     fov=True).project(st, v)
+                     fov=True, metric="twist").project(st, v)
     assert np.array_equal(a.twist, b.twist) and a.joint_rates is None and "joint_rates" not in a.as_info()
 
 

@@ -32,6 +32,7 @@ VMAX = np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6])
 def _filter(mode="prcbc_robust", **kw):
     kw.setdefault("sigma_floor", 0.05)  # the opt-in singularity barrier: its compiled row is tested here
     kw.setdefault("fov", True)
+    kw.setdefault("metric", "twist")  # the image metric in joint space: test_safety_metric.py
     return SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
                         space="joint", **kw)
 

@@ -13,7 +13,7 @@ import pytest
 import occlusion_ibvs_env  # noqa: F401  (registers the scenes)
 from safety import FILTER_MODES, ImageState, PrCBCSafetyWrapper, SafetyFilter
 from safety.exceptions import ConfigError, InputError
-from safety.metric import image_metric
+from safety.metric import DEFAULT_IMAGE_WEIGHT, DEFAULT_METRIC, image_metric
 from safety.testing import DEFAULT_NOISE_STD, kkt_residual, random_state
 
 VMAX = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
@@ -78,7 +78,7 @@ def test_compiled_metric_map_equals_the_documented_numpy_one():
     for bad_F, bad_Z in ((np.where(np.arange(F.size).reshape(F.shape) == 0, np.nan, F), st.depths),
                          (F, np.where(np.arange(len(st.depths)) == 1, -0.1, st.depths))):
         assert not metric_map(np.ascontiguousarray(bad_F), np.ascontiguousarray(bad_Z), VMAX, 30.0)[3]
-    with pytest.raises(InputError, match="finite features and positive depths"):
+    with pytest.raises(InputError, match="image metric cannot be computed"):
         filt._metric_factor(bad_F, bad_Z)
 
 
@@ -130,7 +130,8 @@ def test_the_metric_changes_the_answer_not_the_certified_set(mode):
         box = VMAX if k % 2 else 0.2 * VMAX  # (the small box makes some problems infeasible)
         img = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=box, fov=True,
                            metric="image")
-        tw = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=box, fov=True)
+        tw = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=box, fov=True,
+                          metric="twist")
         st = random_state(rng)
         v_ref = rng.uniform(-1.0, 1.0, 6) * box
         a, b = img.project(st, v_ref), tw.project(st, v_ref)
@@ -187,7 +188,7 @@ def test_the_image_metric_dodges_by_parallax():
                     obstacle_radius_rate=0.0)
     kw = dict(mode="prcbc_robust", confidence=0.9, gamma=3.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
               obstacle_drift=True)
-    tw = SafetyFilter(**kw).project(st, np.zeros(6))
+    tw = SafetyFilter(**kw, metric="twist").project(st, np.zeros(6))
     img = SafetyFilter(**kw, metric="image").project(st, np.zeros(6))
     assert tw.intervened and img.intervened and tw.feasible and img.feasible
     motion = [np.linalg.norm(_image_velocities_fd(f, np.full(4, 0.5), r.twist)) for r in (tw, img)]
@@ -197,7 +198,7 @@ def test_the_image_metric_dodges_by_parallax():
 def test_fov_only_projection_with_the_image_metric():
     rng = np.random.default_rng(9)
     img, tw = _filter("prcbc_robust"), SafetyFilter(mode="prcbc_robust", noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
-                                                     confidence=0.9, gamma=2.0, fov=True)
+                                                     confidence=0.9, gamma=2.0, fov=True, metric="twist")
     hits = 0
     for _ in range(40):
         st = random_state(rng)
@@ -301,6 +302,14 @@ def test_bad_metric_settings_raise_config_errors():
         with pytest.raises(ConfigError, match="image_weight"):
             SafetyFilter(metric="image", image_weight=w)
     assert "metric='image'" in repr(SafetyFilter(metric="image"))
+    assert "metric='twist'" in repr(SafetyFilter(metric="twist"))
+
+
+def test_the_image_metric_is_the_default():
+    """Since 2026-12-22 (docs/RESULTS.md, "The image metric as the default")."""
+    assert DEFAULT_METRIC == "image"
+    assert SafetyFilter().metric == "image" and SafetyFilter().image_weight == DEFAULT_IMAGE_WEIGHT
+    assert PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0")).filter.metric == "image"
 
 
 def test_wrapper_with_the_image_metric_runs_an_episode():
@@ -311,6 +320,7 @@ def test_wrapper_with_the_image_metric_runs_an_episode():
     for _ in range(120):
         obs, _, term, trunc, info = env.step(np.array([1.0, -1.0, 0.0, 0.0, 0.0, 0.5]))
         intervened += info["safety"]["intervened"]
+        assert not info["occluded"].any()  # the 3-D line of sight of every feature
         assert env.action_space.contains(np.asarray(info["safety"]["twist"] / env.twist_scale, np.float32).clip(-1, 1))
         if term or trunc:
             break

@@ -307,7 +307,7 @@ def test_projection_with_3_obstacles_matches_cvxpy(mode, m, fov):
     from safety.reference import DPPProjector, solve_rebuild
 
     filt = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX, fov=fov,
-                        radius_model="cone", obstacle_drift=True)
+                        radius_model="cone", obstacle_drift=True, metric="twist")  # (image: test_safety_metric.py)
     rng = np.random.default_rng(100 + 10 * SOLVED_MODES.index(mode) + fov + 1000 * m)
     compared = intervened = tried = 0
     dpp_checked, dpp, dpp_statuses = False, None, []

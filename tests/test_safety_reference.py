@@ -29,6 +29,7 @@ def _filter(mode, fov=False, radius_model="disc", drift=False):
     return SafetyFilter(
         mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
         fov=fov, radius_model=radius_model, obstacle_drift=drift,
+        metric="twist",  # the twist metric's solver; the image metric: test_safety_metric.py
     )
 
 

@@ -20,6 +20,7 @@ def _filter(mode, fov=False, radius_model="disc", drift=False, gamma=2.0):
     return SafetyFilter(
         mode=mode, confidence=0.9, gamma=gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
         fov=fov, radius_model=radius_model, obstacle_drift=drift,
+        metric="twist",  # the twist metric's solver; the image metric: test_safety_metric.py
     )
 
 
@@ -170,7 +171,7 @@ def test_infeasible_answer_reaches_the_least_violation_of_cvxpy(mode, fov):
 
     rng = np.random.default_rng(5)
     filt = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD,
-                        v_max=np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6]), fov=fov)
+                        v_max=np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6]), fov=fov, metric="twist")
     n = 0
     for _ in range(300):
         st = random_state(rng)

@@ -100,9 +100,13 @@ def test_wrapper_projects_and_reports():
 
 
 def test_wrapper_keeps_the_disc_clear_and_none_mode_does_not():
+    # The twist metric: these fake envs keep every depth (and so the disc radius R/Z_o) fixed,
+    # which the image metric, dodging partly along v_z, would exploit where the shield's model
+    # says the disc shrinks; the image metric is judged on the real env's 3-D line of sight
+    # (tests/test_safety_metric.py::test_wrapper_with_the_image_metric_runs_an_episode).
     rates = {}
     for mode in ("none", "cbc", "prcbc"):
-        env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=200), mode=mode, gamma=2.0)
+        env = PrCBCSafetyWrapper(FakeIBVSEnv(max_steps=200), mode=mode, gamma=2.0, metric="twist")
         env.reset(seed=0)
         occ = 0
         for _ in range(200):
@@ -481,7 +485,8 @@ def test_multi_slot_observation_gives_the_present_obstacles_in_slot_order():
 def test_multi_slot_shield_keeps_every_disc_clear_and_none_does_not():
     occ = {}
     for mode in ("none", "cbc", "prcbc_robust"):
-        env = PrCBCSafetyWrapper(FakeMultiEnv(max_steps=150, all_present=True), mode=mode, gamma=2.0)
+        env = PrCBCSafetyWrapper(FakeMultiEnv(max_steps=150, all_present=True), mode=mode, gamma=2.0,
+                                 metric="twist")  # (fixed depths: test_wrapper_keeps_the_disc_clear...)
         env.reset(seed=0)
         pairs = np.zeros((9, 3), bool)
         for _ in range(150):
