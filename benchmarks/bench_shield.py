@@ -141,6 +141,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from safety import FILTER_MODES, SafetyFilter, barrier_values  # noqa: E402
 from safety.reference import DPPProjector, solve_rebuild  # noqa: E402
+
+#: The metric of every section but ``--only-metric``: the twist metric, whose clarabel references
+#: (``solve_rebuild`` without ``W``) are the same problem and whose results the README quotes.
+#: The default metric (``"image"`` since 2026-12-22) costs 1.04-1.55x of it (``--only-metric``).
+METRIC = "twist"
 from safety.testing import DEFAULT_NOISE_STD, random_multi_state, random_state  # noqa: E402
 
 VMAX = np.array([0.25, 0.25, 0.25, 0.6, 0.6, 0.6])
@@ -161,7 +166,7 @@ def _record_closed_loop(mode, args):
     from safety import PrCBCSafetyWrapper
 
     env = gym.make("OcclusionIBVS-v0")
-    wrapper = PrCBCSafetyWrapper(env, mode=mode)
+    wrapper = PrCBCSafetyWrapper(env, mode=mode, metric=METRIC)
     ctrl = MPCController.from_env(env)
     recorded = []
     for ep in range(args.rollout_episodes):
@@ -434,7 +439,8 @@ def _bench_obstacles(args, tqdm) -> dict:
         problems = [(st, rng.uniform(-1.2, 1.2, 6) * VMAX) for st in states]
         size = {"features": m, "obstacles": M, "pairs": m * M, "states_drawn": drawn, "modes": {}}
         for mode in [md for md in FILTER_MODES if md != "none"]:
-            filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
+            filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+                                metric=METRIC)
             # (no proxsuite here: on a 16x5 CBC state its QP ran for 10 minutes)
             size["modes"][mode] = _bench(filt, problems, sub_args, tqdm, f"{mode} {m}x{M}", proxsuite=False)
         out["sizes"][f"{m}x{M}"] = size
@@ -494,7 +500,7 @@ def _bench_batch(args) -> dict:
         sec = {"filter_settings": kw or {"fov": False, "radius_model": "disc", "obstacle_drift": False}, "modes": {}}
         for mode in [md for md in FILTER_MODES if md != "none"]:
             filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
-                                **kw)
+                                metric=METRIC, **kw)
             full = filt.project_batch(states, refs)  # (compiles on first use; not timed)
             if out["threading_layer"] is None:
                 out["threading_layer"] = numba.threading_layer()
@@ -626,7 +632,7 @@ def _bench_joint(args, tqdm) -> dict:
     for mode in FILTER_MODES:
         # with the opt-in singularity barrier: issue 13's target is "with collision and singularity rows"
         filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
-                            fov=True, space="joint", sigma_floor=0.05)
+                            fov=True, space="joint", sigma_floor=0.05, metric=METRIC)
         times, statuses, rows, active = [], Counter(), [], Counter()
         for st, arm, v, _ in problems[:3]:  # warm-up (kernel load, first-call dispatch)
             filt.project_joint(st, arm, v)
@@ -641,7 +647,7 @@ def _bench_joint(args, tqdm) -> dict:
             rows.append(filt.joint_constraints(st, arm)[3].shape[0])
         # baseline in the same run: the camera-space filter on the same image states and references
         cam = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
-                           fov=True)
+                           fov=True, metric=METRIC)
         cam_times = []
         for st, _, v, _ in problems:
             best = np.inf
@@ -833,7 +839,8 @@ def main(argv=None) -> dict:
         "modes": {},
     }
     for mode in [m for m in FILTER_MODES if m != "none"]:
-        filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX)
+        filt = SafetyFilter(mode=mode, confidence=0.9, gamma=args.gamma, noise_std=DEFAULT_NOISE_STD, v_max=VMAX,
+                            metric=METRIC)
         results["modes"][mode] = _bench(filt, problems, args, tqdm, mode)
     if args.rollout_episodes > 0:
         results["closed_loop"] = {

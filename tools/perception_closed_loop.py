@@ -84,7 +84,8 @@ def main(argv=None):
                     help="table rows to run, as 'ENV_ID CONTROLLER calibrated|gaussian' (default: all); "
                          "rows already in --out are kept")
     ap.add_argument("--metric", choices=("twist", "image"), default="twist",
-                    help="the shield's objective metric for the table (safety.metric; default: twist)")
+                    help="the shield's objective metric for the table (safety.metric; default: twist, the metric of "
+                         "the recorded rows without a metric in their key; the library's default is image)")
     ap.add_argument("--workers", type=int, default=1, help="processes per run (default: 1)")
     ap.add_argument("--seed", type=int, default=0, help="first seed of the table's runs (default: 0)")
     args = ap.parse_args(argv)
