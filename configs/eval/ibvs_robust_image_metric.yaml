@@ -2,6 +2,8 @@
 # (safety.metric: the change of the twist is weighted by the change of the features' image
 # velocity, so the shield dodges the sphere by parallax instead of pushing the pattern).
 # docs/RESULTS.md, "The shield's metric": compare with the same run at metric: twist.
+# The image metric is the library default since 2026-12-22, so this config equals the
+# default shield; it is kept for the commands of docs/RESULTS.md that name it.
 # Run on another scene with --env-id, other seeds with --seed.
 name: ibvs+prcbc_robust+image_metric
 episodes: 50
