@@ -520,7 +520,7 @@ class SafetyFilter:
         depths (:mod:`safety.metric`)."""
         return MetricMap(image_metric(features, depths, self.v_max, self.image_weight), self.v_max)
 
-    def _metric_factor(self, features, depths):
+    def _metric_factor(self, features, depths, describe=None):
         """``(C, T, y_bound)`` of ``metric="image"`` by the compiled kernel (the arithmetic of
         :meth:`metric_map`, :func:`safety._metric_kernels.metric_map`).
 
@@ -535,14 +535,16 @@ class SafetyFilter:
                              f"{Z.shape[0]} depths")
         C, T, yb, ok = _metric_map(F, Z, self.v_max, self.image_weight)
         if not ok:
+            where = "" if describe is None else f" ({describe()})"
             raise InputError(f"the image metric cannot be computed (it needs finite features, positive depths "
-                             f"and an interaction matrix that does not overflow), got features {F!r}, depths {Z!r}")
+                             f"and an interaction matrix that does not overflow), got features {F!r}, depths {Z!r}"
+                             f"{where}")
         return C, T, yb
 
     def _solve_metric(self, v, G, g, block, features, depths, t0, describe) -> FilterResult:
         """:meth:`_solve` for ``metric="image"``: the same problem in ``y = C V`` (the data
         mapped by :func:`safety._metric_kernels.metric_problem`)."""
-        C, T, yb = self._metric_factor(features, depths)
+        C, T, yb = self._metric_factor(features, depths, describe)
         kb = _NO_BLOCK if block is None else block.kernel
         Gc, gc = (_NO_G, _NO_g) if G is None else (np.ascontiguousarray(G, dtype=np.float64),
                                                    np.ascontiguousarray(g, dtype=np.float64))

@@ -65,9 +65,9 @@ from safety.exceptions import ConfigError, InputError
 METRICS = ("twist", "image")
 
 #: Default ``metric`` of :class:`~safety.SafetyFilter` and the wrappers: ``"image"`` since
-#: 2026-12-22 (docs/RESULTS.md, "The image metric as the default": on v0 and Pass it holds
-#: 49-50 of 50 where the twist metric holds 19-50; on Fast the occlusion episodes are 56 of
-#: 800 against 57).
+#: 2026-12-22 (docs/RESULTS.md, "The MPC's slow mode, and the image metric as the default":
+#: on v0 and Pass IBVS and the MPC hold 49-50 of 50 with it, 19-50 with the twist metric; on
+#: Fast, 1,200 episodes in camera and joint space, 98 occlusion episodes against 100).
 DEFAULT_METRIC = "image"
 
 #: Default ``image_weight`` of ``metric="image"`` (screened on OcclusionIBVS-v0, seeds 0-49;

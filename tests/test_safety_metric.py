@@ -306,7 +306,7 @@ def test_bad_metric_settings_raise_config_errors():
 
 
 def test_the_image_metric_is_the_default():
-    """Since 2026-12-22 (docs/RESULTS.md, "The image metric as the default")."""
+    """Since 2026-12-22 (docs/RESULTS.md, "The MPC's slow mode, and the image metric as the default")."""
     assert DEFAULT_METRIC == "image"
     assert SafetyFilter().metric == "image" and SafetyFilter().image_weight == DEFAULT_IMAGE_WEIGHT
     assert PrCBCSafetyWrapper(gym.make("OcclusionIBVS-v0")).filter.metric == "image"

@@ -456,14 +456,16 @@ def _overflowing_states(st):
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("metric", ["twist", "image"])
 @pytest.mark.parametrize("mode", SOLVED_MODES)
-def test_overflowing_state_raises_input_error_never_feasible(mode):
+def test_overflowing_state_raises_input_error_never_feasible(mode, metric):
     """Was: cbc/tight/robust returned v_ref with feasible=True, prcbc raised OverflowError,
     obstacle_depth=1e-200 ZeroDivisionError."""
     from safety import InputError, ShieldError
 
     st = random_state(np.random.default_rng(11))
-    filt = _filter(mode, fov=True)
+    filt = SafetyFilter(mode=mode, confidence=0.9, gamma=2.0, noise_std=DEFAULT_NOISE_STD, v_max=VMAX, fov=True,
+                        metric=metric)
     for label, bad in _overflowing_states(st).items():
         with pytest.raises(InputError) as info:
             filt.project(bad, np.full(6, 0.05))
