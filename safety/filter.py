@@ -288,12 +288,14 @@ class SafetyFilter:
 
     The paper-exact configuration is
     ``SafetyFilter(mode="prcbc", confidence=sigma, gamma=gamma, noise_std=s, v_max=v,
-    fov=False, radius_model="disc", obstacle_drift=False)`` (or ``mode="cbc"``).
+    fov=False, radius_model="disc", obstacle_drift=False, metric="twist")`` (or
+    ``mode="cbc"``). The default ``mode`` is ``"prcbc_robust"`` (``"prcbc"`` before
+    2026-12-22; :class:`~safety.PrCBCSafetyWrapper`).
     """
 
     def __init__(
         self,
-        mode: str = "prcbc",
+        mode: str = "prcbc_robust",
         confidence: float = 0.9,
         gamma: float = 1.0,
         noise_std: float = 0.0,

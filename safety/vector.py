@@ -104,8 +104,8 @@ class PrCBCVectorWrapper(VectorWrapper):
             with different camera constants, or an unknown autoreset mode.
     """
 
-    def __init__(self, env: gym.vector.VectorEnv, mode: str = "prcbc", confidence: float = 0.9, gamma: float = 3.0,
-                 fov: bool = True, radius_model: str = "cone", obstacle_drift: bool | None = None,
+    def __init__(self, env: gym.vector.VectorEnv, mode: str = "prcbc_robust", confidence: float = 0.9,
+                 gamma: float = 3.0, fov: bool = True, radius_model: str = "cone", obstacle_drift: bool | None = None,
                  noise_std: float | None = None, penalty: float = 0.0, metric: str = DEFAULT_METRIC,
                  image_weight: float = DEFAULT_IMAGE_WEIGHT):
         super().__init__(env)

@@ -104,17 +104,20 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
 
     ## Arguments
     - ``mode``: one of :data:`safety.FILTER_MODES`; ``"none"`` passes actions through
-      (a baseline behind the same API).
+      (a baseline behind the same API). Default ``"prcbc_robust"`` (``"prcbc"``, the paper's,
+      before 2026-12-22): the only mode whose guarantee holds with ``L`` at the true state,
+      and behind the default image metric the plain modes lose the margin the twist
+      metric's over-correction gave them (docs/RESULTS.md, "The default mode").
     - ``confidence``, ``gamma``, ``fov``, ``radius_model``, ``obstacle_drift``: as in
       :class:`SafetyFilter`. ``noise_std`` (normalized) defaults to
       ``noise_std_px / focal_px`` from the env's context.
     - Defaults are the configuration measured safe on ``OcclusionIBVS-v0``'s moving
-      obstacle (docs/RESULTS.md), not the paper's: ``gamma=3``, field-of-view barriers on
+      obstacle (docs/RESULTS.md), not the paper's: ``mode="prcbc_robust"``, ``gamma=3``, field-of-view barriers on
       (``fov=True``), the conservative
       ``radius_model="cone"``, and ``obstacle_drift=None``, which uses the obstacle's image
       drift whenever the env provides ``obstacle_image_drifts()`` or
-      ``obstacle_image_drift()``. The paper-exact shield is
-      ``fov=False, radius_model="disc", obstacle_drift=False``.
+      ``obstacle_image_drift()``. The paper-exact shield is ``mode="prcbc", fov=False,
+      radius_model="disc", obstacle_drift=False, metric="twist"``.
       Why ``gamma=3`` stays the default although it costs liveness: with the obstacle's
       drift in ``dh/dt``, a camera standing still already has ``dh/dt = -2 Ds^T sdot_o``,
       so the certificate ``dh/dt + gamma h >= 0`` binds once ``h < 2 ||Ds|| |sdot_o| /
@@ -188,7 +191,7 @@ class PrCBCSafetyWrapper(gym.ActionWrapper):
     def __init__(
         self,
         env: gym.Env,
-        mode: str = "prcbc",
+        mode: str = "prcbc_robust",
         confidence: float = 0.9,
         gamma: float = 3.0,
         fov: bool = True,

@@ -131,7 +131,8 @@ def test_benchmark_grid_is_every_controller_shield_and_scene():
     assert by[(v0, "ppo", "none")].controller == "ppo:models/ppo_prcbc.zip"
     paper = by[(v0, "ibvs", "prcbc_paper")]
     assert paper.shield == "prcbc" and paper.shield_params == {"confidence": 0.9, "gamma": 3.0, "fov": False,
-                                                              "radius_model": "disc", "obstacle_drift": False}
+                                                              "radius_model": "disc", "obstacle_drift": False,
+                                                              "metric": "twist"}  # the paper's objective too
     for sh in ("cbc", "prcbc", "prcbc_tight", "prcbc_robust"):  # the library's defaults: no parameter set
         assert by[(v0, "mpc", sh)].shield == sh and by[(v0, "mpc", sh)].shield_params == {}
     with pytest.raises(ValueError, match="magic"):

@@ -5,7 +5,7 @@ episodes: 10
 seed: 0
 controller: mpc
 shield: cbc
-shield_params: {gamma: 3.0, fov: false, radius_model: disc, obstacle_drift: false}  # the paper-exact CBC
+shield_params: {gamma: 3.0, fov: false, radius_model: disc, obstacle_drift: false, metric: twist}  # the paper-exact CBC
 env_config: configs/paper/_scene.yaml
 env_overrides: {noise_std_px: 3.1622776601683795}
 workers: 0

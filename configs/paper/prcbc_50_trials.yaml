@@ -6,7 +6,7 @@ episodes: 50
 seed: 0
 controller: mpc
 shield: prcbc
-shield_params: {confidence: 0.9, gamma: 3.0, fov: false, radius_model: disc, obstacle_drift: false}  # paper-exact
+shield_params: {confidence: 0.9, gamma: 3.0, fov: false, radius_model: disc, obstacle_drift: false, metric: twist}  # paper-exact
 env_config: configs/paper/_scene.yaml
 env_overrides: {noise_std_px: 3.1622776601683795}
 reset_options:
