@@ -244,8 +244,10 @@ DOC_INTRO = """\
 
 The grid is controllers (IBVS, the MPC expert, MPC-CBF, the shipped PPO policy) x shields
 (none, `cbc`, `prcbc`, `prcbc_tight`, `prcbc_robust`, each with the wrapper's defaults, and
-`prcbc_paper`: the paper-exact PrCBC of `configs/paper/prcbc_50_trials.yaml`) x every
-registered scene, the same seeded episodes in every cell (`agents/benchmark.py`).
+`prcbc_paper`: the paper-exact PrCBC of `configs/paper/prcbc_50_trials.yaml`, as that file
+was at the run's commit: it sets the paper's objective, `metric: twist`, from `9e58e55` on;
+a run before that used the library's default metric there, the image metric from `052fd1f`)
+x every registered scene, the same seeded episodes in every cell (`agents/benchmark.py`).
 
 Measured by {run_line}
 
