@@ -367,8 +367,8 @@ def _weak_direction_decay(R: float, steps: int = 50) -> float:
     """``|e(steps)| / |e(0)|`` of the MPC (default weights but ``R``) in a linear model of v0's goal.
 
     The scene is ``e(k+1) = e(k) + dt L(s*, Z*) V(k)`` at the env's desired features and depths
-    (no obstacle), started 10 px along the right singular vector of ``L`` with the smallest
-    singular value: the weak direction along which the shield's image metric leaves the
+    (no obstacle), started 10 px along the left singular vector of ``L`` (an image-space
+    direction) with the smallest singular value: the weak direction along which the shield's image metric leaves the
     residual error after a dodge (docs/RESULTS.md, "The MPC's slow mode").
     """
     import gymnasium as gym
@@ -383,7 +383,7 @@ def _weak_direction_decay(R: float, steps: int = 50) -> float:
     env.close()
     L = interaction_matrix_stack(s_star.reshape(-1, 2), Z)
     U, sv, _ = np.linalg.svd(L)
-    e = U[:, np.argmin(sv)] * (10.0 / f) / np.linalg.norm(U[:, np.argmin(sv)])
+    e = U[:, np.argmin(sv)] * (10.0 / f)  # (a unit column of U)
     e0 = np.linalg.norm(e)
     mpc = MPCController(twist_scale=ctx["twist_scale"], dt=ctx["dt"], R=R)
     mpc.reset()

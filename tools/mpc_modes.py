@@ -8,7 +8,7 @@ Near the goal, with no active constraint and the frozen linearisation, the conde
 and depths, ``D`` the twist scale) and ``E = 1 (x) I``, the cost
 ``sum_k e(k)^T Q e(k) + sum_k u(k)^T D R D u(k)`` (``Q = F = I``, the defaults) is minimised by
 ``u = -(B^T B + I (x) D R D)^{-1} B^T E e(0)``; its first block is ``u(0) = K e(0)``, and the
-error evolves as ``e(k+1) = (I + dt L D K) e(k)``. Along a right singular vector of ``L``
+error evolves as ``e(k+1) = (I + dt L D K) e(k)``. Along a left singular vector of ``L``
 with singular value ``s`` the error's weight against the input's goes as ``(dt s)^2``
 against ``R``: a direction with small ``s`` is slow when ``R`` is not small against
 ``(dt s)^2``.
